@@ -1,0 +1,82 @@
+"""Samples (s, a, s', a') at the decision rate, the unit of training data.
+
+``states[i]`` is the window (i_{t-3} .. i_t) of the schema's state values, ``actions[i]`` is
+a_t = (v_{t+1} - v_t) / dt (ax, ay): never inside ``states[i]``. ``next_states``/``next_actions``
+are the same vehicle one decision step later (for inverse TD); ``has_next`` is False at the end
+of a track, where the next entries are copies and must be masked. ``gaps``/``closing_speeds``
+hold, per direction of DIRECTIONS, the bumper-to-bumper gap (m) and closing speed (m/s,
+positive = approaching) behind each TTC at frame t; NaN where there is no neighbour.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from dlirl.errors import DataFormatError
+from dlirl.features.schema import FeatureSchema
+from dlirl.io import atomic_file
+
+
+@dataclass
+class Samples:
+    schema: FeatureSchema
+    states: np.ndarray  # float32 [N, W, F]
+    actions: np.ndarray  # float32 [N, 2]
+    next_states: np.ndarray  # float32 [N, W, F]
+    next_actions: np.ndarray  # float32 [N, 2]
+    has_next: np.ndarray  # bool [N]
+    gaps: np.ndarray  # float32 [N, 8], m
+    closing_speeds: np.ndarray  # float32 [N, 8], m/s
+    recording_id: np.ndarray  # str [N]
+    track_id: np.ndarray  # int64 [N]
+    frame: np.ndarray  # int64 [N], native frame of decision step t
+    t: np.ndarray  # float64 [N], s
+
+    _ARRAYS = ("states", "actions", "next_states", "next_actions", "has_next", "gaps",
+               "closing_speeds", "recording_id", "track_id", "frame", "t")
+
+    def __len__(self) -> int:
+        return int(self.actions.shape[0])
+
+    def select(self, index: np.ndarray) -> Samples:
+        """Rows by boolean mask or integer index."""
+        return Samples(schema=self.schema, **{k: getattr(self, k)[index] for k in self._ARRAYS})
+
+    def vehicle_keys(self) -> np.ndarray:
+        """'recording/track' string per sample, for splits and fractions by vehicle."""
+        return np.char.add(np.char.add(self.recording_id.astype(str), "/"), self.track_id.astype(str))
+
+    @classmethod
+    def concat(cls, parts: Sequence[Samples]) -> Samples:
+        if not parts:
+            raise ValueError("no samples to concatenate")
+        schema = parts[0].schema
+        for p in parts[1:]:
+            schema.check_compatible(p.schema, what="other shard")
+        return cls(schema=schema,
+                   **{k: np.concatenate([getattr(p, k) for p in parts]) for k in cls._ARRAYS})
+
+    def save(self, path: str | Path) -> None:
+        """One .npz shard (no pickle), written atomically."""
+        arrays = {k: getattr(self, k) for k in self._ARRAYS}
+        arrays["recording_id"] = arrays["recording_id"].astype("U")
+        arrays["schema_json"] = np.array(json.dumps(self.schema.to_json()))
+        with atomic_file(path, "wb") as fh:
+            np.savez(fh, **arrays)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Samples:
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                schema = FeatureSchema.from_json(json.loads(str(z["schema_json"])))
+                return cls(schema=schema, **{k: z[k] for k in cls._ARRAYS})
+        except (OSError, KeyError, ValueError) as exc:
+            raise DataFormatError(f"not a dlirl samples shard ({exc})", file=path) from None
+
+
+assert {f.name for f in fields(Samples)} == {"schema", *Samples._ARRAYS}
