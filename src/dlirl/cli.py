@@ -16,6 +16,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "dlirl.data.commands",
     "dlirl.synth.commands",
     "dlirl.features.commands",
+    "dlirl.culture.commands",
     "dlirl.train.commands",
     "dlirl.sim.commands",
     "dlirl.experiments.commands",
