@@ -139,7 +139,7 @@ class DatasetMeta:
             raise DataFormatError(f"bad meta.json ({exc})", file=file) from None
 
 
-def assign_lanes(y: np.ndarray, lane_boundaries: Sequence[float]) -> np.ndarray:
+def assign_lanes(y: np.ndarray, lane_boundaries: Sequence[float] | np.ndarray) -> np.ndarray:
     """Lane id (1 = leftmost) of lateral positions ``y``; 0 where y is off the marked lanes."""
     b = np.asarray(lane_boundaries, dtype=np.float64)
     if b.size < 2:
@@ -152,7 +152,7 @@ def assign_lanes(y: np.ndarray, lane_boundaries: Sequence[float]) -> np.ndarray:
     return lane.astype(np.int64)
 
 
-def lane_centres(lane_boundaries: Sequence[float]) -> np.ndarray:
+def lane_centres(lane_boundaries: Sequence[float] | np.ndarray) -> np.ndarray:
     """Lateral centre (m) of each lane, lane 1 first."""
     b = np.asarray(lane_boundaries, dtype=np.float64)
     return (b[:-1] + b[1:]) / 2.0
@@ -201,7 +201,12 @@ class Dataset:
 
     # ------------------------------------------------------------ validation
     def validate(self, *, file: object = None) -> None:
-        """Check columns, dtypes, finiteness, uniqueness and frame order; coerce dtypes in place."""
+        """Check columns, dtypes, finiteness, uniqueness and frame order; coerce dtypes in place.
+
+        Rows must be in the canonical order: each (recording_id, track_id) one contiguous
+        block with strictly increasing frames (which also rules out duplicates). String columns
+        may be pandas' ``str`` dtype or object arrays of str. Rows in errors are 1-based.
+        """
         file = file if file is not None else "tracks"
         df = self.tracks
         for col in COLUMNS:
@@ -212,47 +217,61 @@ class Dataset:
                 continue
             if dtype == "string":
                 if df[col].isna().any():
-                    row = int(np.flatnonzero(df[col].isna().to_numpy())[0])
+                    row = int(np.flatnonzero(df[col].isna().to_numpy())[0]) + 1
                     raise DataFormatError("missing value", file=file, column=col, row=row)
-                if df[col].dtype != object:
-                    df[col] = df[col].astype(str).astype(object)
+                if not isinstance(df[col].dtype, pd.StringDtype) and not (
+                        df[col].dtype == object
+                        and pd.api.types.infer_dtype(df[col], skipna=False) == "string"):
+                    df[col] = df[col].astype(str)
                 continue
             values = df[col].to_numpy()
             if dtype == "bool":
-                df[col] = values.astype(bool)
+                if values.dtype != bool:
+                    df[col] = values.astype(bool)
                 continue
             if not np.issubdtype(values.dtype, np.number) and values.dtype != bool:
                 raise DataFormatError(f"non-numeric dtype {values.dtype}", file=file, column=col)
-            bad = ~np.isfinite(values.astype(np.float64))
-            if bad.any():
-                row = int(np.flatnonzero(bad)[0])
-                raise DataFormatError("NaN or infinite value", file=file, column=col, row=row)
+            if dtype == "float64" or not np.issubdtype(values.dtype, np.integer):
+                bad = ~np.isfinite(values)
+                if bad.any():
+                    row = int(np.flatnonzero(bad)[0]) + 1
+                    raise DataFormatError("NaN or infinite value", file=file, column=col, row=row)
             if dtype == "int64" and values.dtype != np.int64:
                 df[col] = values.astype(np.int64)
             elif dtype == "float64" and values.dtype != np.float64:
                 df[col] = values.astype(np.float64)
         if len(df) == 0:
             raise DataFormatError("dataset has no rows", file=file)
-        unknown = set(df["recording_id"].unique()) - set(self.meta.recordings)
+        rec_codes, rec_names = pd.factorize(df["recording_id"])
+        unknown = set(rec_names) - set(self.meta.recordings)
         if unknown:
             raise DataFormatError(
                 f"recording {sorted(unknown)[0]!r} has no entry in meta.json", file=file,
                 column="recording_id",
             )
-        key = df[["recording_id", "track_id", "frame"]]
-        dup = key.duplicated().to_numpy()
+        tid = df["track_id"].to_numpy()
+        frame = df["frame"].to_numpy()
+        same_track = (rec_codes[1:] == rec_codes[:-1]) & (tid[1:] == tid[:-1])
+        step = np.diff(frame)
+        dup = same_track & (step == 0)
         if dup.any():
-            row = int(np.flatnonzero(dup)[0])
+            row = int(np.flatnonzero(dup)[0]) + 2
             raise DataFormatError("duplicate (recording_id, track_id, frame)", file=file,
                                   column="frame", row=row)
-        same_track = (df["recording_id"].to_numpy()[1:] == df["recording_id"].to_numpy()[:-1]) & (
-            df["track_id"].to_numpy()[1:] == df["track_id"].to_numpy()[:-1]
-        )
-        back = same_track & (np.diff(df["frame"].to_numpy()) <= 0)
+        back = same_track & (step < 0)
         if back.any():
-            row = int(np.flatnonzero(back)[0]) + 1
+            row = int(np.flatnonzero(back)[0]) + 2
             raise DataFormatError("frames go backwards within a track (rows must be sorted by "
                                   "recording_id, track_id, frame)", file=file, column="frame", row=row)
+        # each track one block: the (recording, track) keys at block starts must be unique
+        starts = np.r_[0, np.flatnonzero(~same_track) + 1]
+        keys = pd.MultiIndex.from_arrays([rec_codes[starts], tid[starts]])
+        split = keys.duplicated()
+        if split.any():
+            row = int(starts[np.flatnonzero(split)[0]]) + 1
+            raise DataFormatError("a track's rows are not contiguous (rows must be sorted by "
+                                  "recording_id, track_id, frame)", file=file, column="track_id",
+                                  row=row)
 
     # --------------------------------------------------------------- queries
     def filter(

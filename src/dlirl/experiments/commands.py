@@ -1,9 +1,96 @@
-"""Command-line commands of this subpackage (registered by dlirl.cli)."""
+"""``dlirl experiment`` and ``dlirl demo``."""
 
 from __future__ import annotations
 
 import argparse
+import time
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from dlirl.cliutil import add_json_flag, emit
+from dlirl.experiments.config import load_config
+
+DEMO_CONFIG = "demo.toml"
+
+#: Columns of the summary table (shown where the experiment has them).
+SUMMARY_METRICS = (
+    ("one_step.rmse_ax", "RMSE ax"),
+    ("density_mse.vx", "MSE vx dens"),
+    ("lane_change.abs_diff", "LC freq err"),
+    ("ttc.rmse", "TTC RMSE"),
+    ("sim.collision_rate", "collisions"),
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Add this subpackage's commands to ``sub``. (Filled in by the subpackage's issue.)"""
+    p = sub.add_parser("experiment", help="run a deployment comparison from a TOML config")
+    p.add_argument("config", type=Path, help="experiment TOML (see docs/experiments.md)")
+    p.add_argument("-o", "--out", type=Path, required=True, help="experiment folder (resumes)")
+    _runner_flags(p)
+    p.set_defaults(func=_experiment)
+    d = sub.add_parser("demo", help="the main job: germany -> china, usa and NGSIM I-80")
+    d.add_argument("-o", "--out", type=Path, default=Path("demo-out"),
+                   help="experiment folder (default: demo-out; resumes)")
+    _runner_flags(d)
+    d.set_defaults(func=_demo)
+
+
+def _runner_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", choices=("local", "ray"), default="local")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: 2)")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: local Ray)")
+    add_json_flag(p)
+
+
+def _run(config_path: Path, args: argparse.Namespace) -> int:
+    from dlirl.experiments.runner import run_experiment
+
+    cfg = load_config(config_path)  # validated before any run starts
+    t0 = time.perf_counter()
+    metrics = run_experiment(cfg, args.out, backend=args.backend, workers=args.workers,
+                             address=args.address, progress=True)
+    wall = time.perf_counter() - t0
+    out = {"report": str(args.out / "report.html"), "metrics": str(args.out / "metrics.json"),
+           "wall_s": round(wall, 1), "runs": len(metrics["runs"]),
+           "summary": summary_rows(metrics)}
+    emit(out, args, _human)
+    return 0
+
+
+def _experiment(args: argparse.Namespace) -> int:
+    return _run(args.config, args)
+
+
+def _demo(args: argparse.Namespace) -> int:
+    with resources.as_file(resources.files("dlirl.experiments") / "configs" / DEMO_CONFIG) as p:
+        return _run(Path(p), args)
+
+
+def summary_rows(metrics: dict[str, Any]) -> list[dict[str, Any]]:
+    """One row per target x scheme x amount, with the summary metrics' means."""
+    rows = []
+    for target, by_label in metrics["aggregates"].items():
+        for label, by_amount in by_label.items():
+            for akey, v in by_amount.items():
+                row: dict[str, Any] = {"target": target, "scheme": label, "amount": akey,
+                                       "vehicles": v["vehicles"], "km": v["km"]}
+                for m, _ in SUMMARY_METRICS:
+                    if m in v["metrics"]:
+                        row[m] = v["metrics"][m]["mean"]
+                rows.append(row)
+    return rows
+
+
+def _human(out: dict[str, Any]) -> str:
+    cols = [(m, h) for m, h in SUMMARY_METRICS if any(m in r for r in out["summary"])]
+    head = f"{'target':<10} {'scheme':<28} {'amount':<9} {'veh':>5} {'km':>7} " + " ".join(
+        f"{h:>11}" for _, h in cols)
+    lines = [head, "-" * len(head)]
+    for r in out["summary"]:
+        vals = " ".join(f"{r[m]:>11.4g}" if m in r else f"{'':>11}" for m, _ in cols)
+        lines.append(f"{r['target']:<10} {r['scheme']:<28} {r['amount']:<9} "
+                     f"{r['vehicles']:>5.0f} {r['km']:>7.2f} {vals}")
+    lines += ["", f"{out['runs']} runs in {out['wall_s']} s",
+              f"metrics: {out['metrics']}", f"report:  {out['report']}"]
+    return "\n".join(lines)

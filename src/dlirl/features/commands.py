@@ -1,9 +1,96 @@
-"""Command-line commands of this subpackage (registered by dlirl.cli)."""
+"""``dlirl features DATASET -o OUT``: samples shards per split, a manifest and a summary."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+from typing import Any
+
+from dlirl.cliutil import add_json_flag, emit
+from dlirl.data.dataset import Dataset
+from dlirl.errors import ConfigError
+from dlirl.features.extract import MIN_STEPS, extract
+from dlirl.features.schema import FeatureSchema
+from dlirl.features.splits import METHODS, SPLITS, make_split
+from dlirl.io import atomic_dir, write_json
+
+MANIFEST = "manifest.json"
+SUMMARY = "summary.json"
+
+
+def write_features(dataset_path: str | Path, out: str | Path, *, lane_state: bool = True,
+                   rate_hz: float = 5.0, method: str = "vehicle", seed: int = 0,
+                   test: float = 0.2, val: float = 0.1, min_steps: int = MIN_STEPS,
+                   progress: bool = True) -> dict[str, Any]:
+    """Extract samples of a canonical dataset, split them by vehicle or recording and write
+    ``out/{train,val,test}.npz``, ``manifest.json`` and ``summary.json`` atomically."""
+    if method not in METHODS:
+        raise ConfigError(f"unknown split method {method!r} (choose from {', '.join(METHODS)})")
+    ds = Dataset.open(dataset_path)
+    schema = FeatureSchema.make(lane_state=lane_state, decision_rate_hz=rate_hz)
+    samples, report = extract(ds, schema, min_steps=min_steps, progress=progress)
+    split = make_split(samples, method, test=test, val=val, seed=seed)  # vehicles with samples
+    counts = {s: int(split.mask(samples, s).sum()) for s in SPLITS}
+    summary = {
+        "dataset": str(dataset_path), "culture": ds.meta.culture,
+        "source_format": ds.meta.source_format, "schema": schema.to_json(),
+        **report.to_json(),
+        "split": {"method": method, "seed": seed, "test": test, "val": val},
+        "samples_per_split": counts,
+        "vehicles_per_split": {s: len(split.keys(s)) for s in SPLITS},
+    }
+    with atomic_dir(out) as tmp:
+        shards = {}
+        for s in SPLITS:
+            if counts[s]:
+                split.samples(samples, s).save(tmp / f"{s}.npz")
+                shards[s] = [f"{s}.npz"]
+            else:
+                shards[s] = []
+        write_json(tmp / MANIFEST, {"split": split.to_json(), "shards": shards,
+                                    "schema": schema.to_json(), "culture": ds.meta.culture,
+                                    "dataset": str(dataset_path)})
+        write_json(tmp / SUMMARY, summary)
+    return summary
+
+
+def _human(r: dict[str, Any]) -> str:
+    sp = r["samples_per_split"]
+    return (f"{r['samples']:,} samples from {r['tracks'] - r['tracks_skipped']:,} of "
+            f"{r['tracks']:,} tracks ({r['tracks_skipped']:,} skipped: fewer than "
+            f"{r['min_steps']} decision steps)\n"
+            f"split by {r['split']['method']} (seed {r['split']['seed']}): train {sp['train']:,}, "
+            f"val {sp['val']:,}, test {sp['test']:,} samples\n"
+            f"state: {len(r['schema']['columns'])} values at {r['schema']['decision_rate_hz']:g} Hz")
+
+
+def _run(args: argparse.Namespace) -> int:
+    result = write_features(args.dataset, args.output, lane_state=not args.no_lane_state,
+                            rate_hz=args.rate, method=args.split, seed=args.seed,
+                            test=args.test, val=args.val, min_steps=args.min_steps,
+                            progress=not args.json)
+    result["output"] = str(args.output)
+    emit(result, args, _human)
+    return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Add this subpackage's commands to ``sub``. (Filled in by the subpackage's issue.)"""
+    """Add ``dlirl features``."""
+    p = sub.add_parser("features", help="samples (s, a, s', a') of a canonical dataset, split "
+                       "by vehicle or recording",
+                       description="Resample to the decision rate, compute the paper's state "
+                       "(plus lane state unless --no-lane-state) and write samples shards per "
+                       "split with a manifest and a summary.")
+    p.add_argument("dataset", help="canonical dataset folder")
+    p.add_argument("-o", "--output", required=True, help="output folder")
+    p.add_argument("--no-lane-state", action="store_true",
+                   help="the paper-exact 12-value state (no lane offset / edge distances)")
+    p.add_argument("--rate", type=float, default=5.0, help="decision rate in Hz (default 5)")
+    p.add_argument("--split", choices=METHODS, default="vehicle", help="split by (default vehicle)")
+    p.add_argument("--seed", type=int, default=0, help="split seed (default 0)")
+    p.add_argument("--test", type=float, default=0.2, help="test share (default 0.2)")
+    p.add_argument("--val", type=float, default=0.1, help="validation share (default 0.1)")
+    p.add_argument("--min-steps", type=int, default=MIN_STEPS,
+                   help=f"skip tracks with fewer decision steps (default {MIN_STEPS})")
+    add_json_flag(p)
+    p.set_defaults(func=_run)

@@ -11,15 +11,36 @@ values i_t; callers stack 4 frames into a window), plus the gap (m, bumper to bu
 closing speed (m/s, positive = approaching) per direction of ``DIRECTIONS`` (NaN = no
 neighbour). TTC = gap / closing speed where closing speed > 0, TTC_CAP where a neighbour
 exists but does not close in, 0 on overlap, TTC_ABSENT (-1) where there is none.
+
+Details of this implementation:
+
+* Neighbours come from ``world.neighbour_ids`` where given (track ids looked up within the
+  same group; an id absent from the snapshot counts as no neighbour), otherwise from lanes and
+  positions: front/back = nearest vehicle ahead/behind by centre x in the same lane; the left
+  lane is ``lane_id - 1`` and the right lane ``lane_id + 1`` (lane 1 = leftmost);
+  ``*_front`` = the vehicle of that lane whose rear bumper is the nearest one ahead of the
+  ego's front bumper, ``*_back`` = the one whose front bumper is the nearest behind the ego's
+  rear bumper, ``*_alongside`` = a vehicle overlapping the ego longitudinally (the nearest by
+  centre distance among the two nearest on each side). Vehicles in lane 0 (off the marked
+  lanes) neither have nor are position-path neighbours.
+* Gaps are bumper to bumper: longitudinal for front/back and the four diagonal directions,
+  lateral (side to side) for the two alongside directions, with the closing speed along the
+  same axis. TTC is capped at TTC_CAP.
+* Lane state: ``lane_offset = y - lane_centre_y``, ``dist_left_edge = road_left_y - (y +
+  width/2)``, ``dist_right_edge = (y - width/2) - road_right_y`` (negative = over the edge).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import pandas as pd
 
-from dlirl.features.schema import FeatureSchema
+from dlirl.data.dataset import NEIGHBOUR_COLUMNS, DatasetMeta, lane_centres
+from dlirl.errors import DataFormatError, SchemaError
+from dlirl.features.schema import DIRECTIONS, TTC_ABSENT, TTC_CAP, FeatureSchema
 
 
 @dataclass
@@ -40,6 +61,9 @@ class World:
     road_right_y: np.ndarray  # float64 [N], m, right road edge (last lane boundary)
     neighbour_ids: np.ndarray | None = None  # int64 [N, 8] track ids per direction, 0 = none
 
+    def __len__(self) -> int:
+        return int(np.shape(self.x)[0])
+
 
 @dataclass
 class StateFrame:
@@ -47,7 +71,290 @@ class StateFrame:
     gaps: np.ndarray  # float32 [N, 8], m, NaN = none
     closing_speeds: np.ndarray  # float32 [N, 8], m/s, NaN = none
 
+    def ttc(self) -> np.ndarray:
+        """TTC [N, 8] (s) from the gaps and closing speeds, with the module's conventions."""
+        return ttc_from_gaps(self.gaps, self.closing_speeds)
+
+
+# direction index by name
+_D = {d: i for i, d in enumerate(DIRECTIONS)}
+
+
+def ttc_from_gaps(gaps: np.ndarray, closing: np.ndarray) -> np.ndarray:
+    """TTC (s): gap/closing where closing > 0, TTC_CAP where not closing (and as upper bound),
+    0 where the gap is <= 0 (overlap), TTC_ABSENT where the gap is NaN (no neighbour)."""
+    gaps = np.asarray(gaps, dtype=np.float64)
+    closing = np.asarray(closing, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ttc = np.where(closing > 0, gaps / closing, TTC_CAP)
+    ttc = np.minimum(ttc, TTC_CAP)
+    ttc = np.where(gaps <= 0, 0.0, ttc)
+    return np.where(np.isnan(gaps), TTC_ABSENT, ttc)
+
+
+def _key(seg: np.ndarray, val: np.ndarray, lo: float, span: float) -> np.ndarray:
+    """One float64 sort key for (segment, value) pairs: seg * span + (val - lo).
+
+    Segments are dense non-negative ints and every value lies in [lo, lo + span), so keys of
+    different segments never interleave; at 1e6 segments over a 10 km range the key still
+    resolves 1e-4 m.
+    """
+    return seg.astype(np.float64) * span + (val - lo)
+
+
+class _Index:
+    """Items sorted by (segment, value) for searchsorted lookups within a segment."""
+
+    def __init__(self, rows: np.ndarray, seg: np.ndarray, val: np.ndarray, lo: float,
+                 span: float) -> None:
+        keys = _key(seg, val, lo, span)
+        order = np.argsort(keys, kind="stable")
+        self.keys = keys[order]
+        self.seg = seg[order]
+        self.rows = rows[order]
+        self.lo, self.span = lo, span
+
+    def __len__(self) -> int:
+        return int(self.keys.shape[0])
+
+    def at(self, i: np.ndarray, q_seg: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """Row at sorted position ``i`` where valid and in segment ``q_seg``, else -1."""
+        m = len(self)
+        if m == 0:
+            return np.full(i.shape, -1, dtype=np.int64)
+        ic = np.clip(i, 0, m - 1)
+        good = ok & (i >= 0) & (i < m) & (self.seg[ic] == q_seg)
+        return np.where(good, self.rows[ic], -1)
+
+    def search(self, q_seg: np.ndarray, q_val: np.ndarray, side: str) -> np.ndarray:
+        qk = _key(q_seg, q_val, self.lo, self.span)
+        return np.searchsorted(self.keys, qk, side=side)  # type: ignore[call-overload]
+
+
+def _neighbours_from_positions(
+    g: np.ndarray, lane: np.ndarray, x: np.ndarray, length: np.ndarray
+) -> np.ndarray:
+    """Row index [N, 8] of each vehicle's neighbour per direction, -1 = none."""
+    n = x.shape[0]
+    out = np.full((n, 8), -1, dtype=np.int64)
+    if n == 0:
+        return out
+    lane_max = int(lane.max(initial=0))
+    nl = lane_max + 2  # lanes 0 .. lane_max + 1 per group
+    on_lane = lane >= 1
+    seg = g * nl + np.clip(lane, 0, lane_max + 1)
+    front_b = x + length / 2.0
+    rear_b = x - length / 2.0
+    lo = float(rear_b.min()) - 1.0
+    span = float(front_b.max()) - lo + 2.0
+    rows = np.arange(n)
+
+    # same lane: the next and previous vehicle in centre order
+    idx = _Index(rows, seg, x, lo, span)
+    pos = np.empty(n, dtype=np.int64)
+    pos[idx.rows] = np.arange(n)
+    out[:, _D["front"]] = idx.at(pos + 1, seg, on_lane)
+    out[:, _D["back"]] = idx.at(pos - 1, seg, on_lane)
+
+    # adjacent lanes: only vehicles on the lanes can be found
+    cand = rows[on_lane]
+    by_rear = _Index(cand, seg[cand], rear_b[cand], lo, span)
+    by_front = _Index(cand, seg[cand], front_b[cand], lo, span)
+    by_centre = _Index(cand, seg[cand], x[cand], lo, span)
+    for side, dl in (("left", -1), ("right", 1)):
+        tl = lane + dl
+        q_ok = on_lane & (tl >= 1) & (tl <= lane_max)
+        q_seg = g * nl + np.clip(tl, 0, lane_max + 1)
+        # *_front: the first rear bumper strictly ahead of the ego's front bumper
+        i = by_rear.search(q_seg, front_b, "right")
+        out[:, _D[f"{side}_front"]] = by_rear.at(i, q_seg, q_ok)
+        # *_back: the last front bumper strictly behind the ego's rear bumper
+        i = by_front.search(q_seg, rear_b, "left") - 1
+        out[:, _D[f"{side}_back"]] = by_front.at(i, q_seg, q_ok)
+        # *_alongside: overlapping the ego, nearest by centre among 2 candidates each side
+        i = by_centre.search(q_seg, x, "left")
+        best = np.full(n, -1, dtype=np.int64)
+        best_d = np.full(n, np.inf)
+        for off in (-2, -1, 0, 1):
+            r = by_centre.at(i + off, q_seg, q_ok)
+            rc = np.maximum(r, 0)
+            ok = (r >= 0) & (rear_b[rc] <= front_b) & (front_b[rc] >= rear_b)
+            d = np.where(ok, np.abs(x[rc] - x), np.inf)
+            better = d < best_d
+            best = np.where(better, r, best)
+            best_d = np.where(better, d, best_d)
+        out[:, _D[f"{side}_alongside"]] = best
+    return out
+
+
+def _neighbours_from_ids(g: np.ndarray, track_id: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """Row index [N, 8] of the vehicles named by ``ids`` within each group, -1 = none."""
+    n = track_id.shape[0]
+    ids = np.asarray(ids, dtype=np.int64)
+    if ids.shape != (n, 8):
+        raise SchemaError(f"world.neighbour_ids has shape {ids.shape}, expected ({n}, 8)")
+    if n == 0:
+        return np.full((0, 8), -1, dtype=np.int64)
+    tids = np.unique(track_id)
+    code = np.searchsorted(tids, track_id)
+    key = g * tids.size + code
+    order = np.argsort(key, kind="stable")
+    sk = key[order]
+    flat = ids.reshape(-1)
+    qc = np.searchsorted(tids, flat)
+    qcc = np.minimum(qc, tids.size - 1)
+    known = (flat != 0) & (tids[qcc] == flat)
+    qkey = np.repeat(g, 8) * tids.size + qcc
+    i = np.searchsorted(sk, qkey)
+    ic = np.minimum(i, n - 1)
+    found = known & (i < n) & (sk[ic] == qkey)
+    return np.where(found, order[ic], -1).reshape(n, 8)
+
+
+def neighbour_rows(world: World) -> np.ndarray:
+    """Row index [N, 8] of each vehicle's neighbour per direction of DIRECTIONS, -1 = none."""
+    group = np.asarray(world.group, dtype=np.int64)
+    lo = int(group.min(initial=0))
+    if group.size and int(group.max()) - lo <= 4 * group.size:  # already compact: no sort
+        g = group - lo
+    else:
+        g = np.unique(group, return_inverse=True)[1].astype(np.int64).reshape(-1)
+    if world.neighbour_ids is not None:
+        return _neighbours_from_ids(g, np.asarray(world.track_id, dtype=np.int64),
+                                    world.neighbour_ids)
+    return _neighbours_from_positions(
+        g, np.asarray(world.lane_id, dtype=np.int64), np.asarray(world.x, dtype=np.float64),
+        np.asarray(world.length, dtype=np.float64))
+
+
+def gaps_and_closing(world: World, nb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bumper-to-bumper gap (m) and closing speed (m/s) [N, 8] to the neighbours ``nb``."""
+    x, y = np.asarray(world.x, np.float64), np.asarray(world.y, np.float64)
+    vx, vy = np.asarray(world.vx, np.float64), np.asarray(world.vy, np.float64)
+    half_l = np.asarray(world.length, np.float64) / 2.0
+    half_w = np.asarray(world.width, np.float64) / 2.0
+    present = nb >= 0
+    j = np.where(present, nb, 0)
+    n = x.shape[0]
+    gaps = np.full((n, 8), np.nan)
+    closing = np.full((n, 8), np.nan)
+    if n == 0:
+        return gaps, closing
+    for d, k in _D.items():  # 8 directions, each one gather
+        jk = j[:, k]
+        if d.endswith("front"):  # neighbour's rear bumper minus ego's front; ego faster closes
+            gk = (x[jk] - half_l[jk]) - (x + half_l)
+            ck = vx - vx[jk]
+        elif d.endswith("back"):
+            gk = (x - half_l) - (x[jk] + half_l[jk])
+            ck = vx[jk] - vx
+        elif d == "left_alongside":  # side to side, laterally
+            gk = (y[jk] - half_w[jk]) - (y + half_w)
+            ck = vy - vy[jk]
+        else:
+            gk = (y - half_w) - (y[jk] + half_w[jk])
+            ck = vy[jk] - vy
+        pk = present[:, k]
+        gaps[:, k] = np.where(pk, gk, np.nan)
+        closing[:, k] = np.where(pk, ck, np.nan)
+    return gaps, closing
+
 
 def compute_state(world: World, schema: FeatureSchema) -> StateFrame:
     """State values of every vehicle of ``world``. Vectorised: no Python loop over vehicles."""
-    raise NotImplementedError("issue 4")
+    nb = neighbour_rows(world)
+    gaps, closing = gaps_and_closing(world, nb)
+    ttc = ttc_from_gaps(gaps, closing)
+    n = len(world)
+    cols: dict[str, np.ndarray] = {
+        "vx": np.asarray(world.vx, np.float64),
+        "vy": np.asarray(world.vy, np.float64),
+        "ax_prev": np.asarray(world.ax_prev, np.float64),
+        "ay_prev": np.asarray(world.ay_prev, np.float64),
+    }
+    for d, k in _D.items():
+        cols[f"ttc_{d}"] = ttc[:, k]
+    y = np.asarray(world.y, np.float64)
+    half_w = np.asarray(world.width, np.float64) / 2.0
+    lazy = {
+        "lane_offset": lambda: y - np.asarray(world.lane_centre_y, np.float64),
+        "dist_left_edge": lambda: np.asarray(world.road_left_y, np.float64) - (y + half_w),
+        "dist_right_edge": lambda: (y - half_w) - np.asarray(world.road_right_y, np.float64),
+    }
+    values = np.empty((n, schema.n_features), dtype=np.float32)
+    for i, c in enumerate(schema.columns):
+        if c in cols:
+            values[:, i] = cols[c]
+        elif c in lazy:
+            values[:, i] = lazy[c]()
+        else:
+            raise SchemaError(f"unknown state column {c!r} in the feature schema")
+    return StateFrame(values=values, gaps=gaps.astype(np.float32),
+                      closing_speeds=closing.astype(np.float32))
+
+
+def world_from_rows(
+    df: pd.DataFrame,
+    meta: DatasetMeta,
+    *,
+    group: np.ndarray | Sequence[str] | None = None,
+    use_neighbour_ids: bool = True,
+    recording_codes: tuple[np.ndarray, Sequence[str]] | None = None,
+) -> World:
+    """A World from canonical rows (one vehicle per row).
+
+    ``group``: an int array, column names whose distinct combinations are the snapshots, or
+    None for (recording_id, frame). ``ax_prev``/``ay_prev`` come from the columns of those
+    names where present (resampled rows), else from ``ax``/``ay``. Lane centres and road edges
+    come from ``meta.recordings[rid].lane_boundaries``; a recording without boundaries gets
+    the vehicle's own y as lane centre and its sides as road edges. Neighbour ids come from
+    NEIGHBOUR_COLUMNS when all are present and ``use_neighbour_ids``. ``recording_codes``
+    (codes per row, names) saves factorising recording_id again where the caller has them.
+    """
+    if recording_codes is None:
+        codes, names = pd.factorize(df["recording_id"])
+    else:
+        codes, names = recording_codes  # type: ignore[assignment]
+    rec_codes = np.asarray(codes, dtype=np.int64)
+    rec_names = [str(r) for r in names]
+    if group is None:  # one snapshot per (recording, frame)
+        frame = df["frame"].to_numpy(np.int64)
+        f0 = int(frame.min(initial=0))
+        g = rec_codes * (int(frame.max(initial=0)) - f0 + 1) + (frame - f0)
+    elif isinstance(group, np.ndarray):
+        g = group.astype(np.int64)
+    else:
+        g = df.groupby(list(group), sort=False, observed=True).ngroup().to_numpy(np.int64)
+    y = df["y"].to_numpy(np.float64)
+    width = df["width"].to_numpy(np.float64)
+    lane = df["lane_id"].to_numpy(np.int64)
+    centre = y.copy()
+    left = y + width / 2.0
+    right = y - width / 2.0
+    for code, rid in enumerate(rec_names):  # a loop over recordings, not vehicles
+        if rid not in meta.recordings:
+            raise DataFormatError(f"recording {rid!r} has no entry in meta.json",
+                                  column="recording_id")
+        bounds = meta.recordings[rid].lane_boundaries
+        if len(bounds) < 2:
+            continue
+        b = np.asarray(bounds, dtype=np.float64)
+        sel = rec_codes == code
+        c = lane_centres(bounds)
+        ln = lane[sel]
+        inside = (ln >= 1) & (ln <= c.size)
+        centre[sel] = np.where(inside, c[np.clip(ln - 1, 0, c.size - 1)], y[sel])
+        left[sel] = b[0]
+        right[sel] = b[-1]
+    nb_ids = None
+    if use_neighbour_ids and all(c in df.columns for c in NEIGHBOUR_COLUMNS):
+        nb_ids = df[list(NEIGHBOUR_COLUMNS)].to_numpy(np.int64)
+    ax_col = "ax_prev" if "ax_prev" in df.columns else "ax"
+    ay_col = "ay_prev" if "ay_prev" in df.columns else "ay"
+    return World(
+        group=g, track_id=df["track_id"].to_numpy(np.int64), x=df["x"].to_numpy(np.float64),
+        y=y, vx=df["vx"].to_numpy(np.float64), vy=df["vy"].to_numpy(np.float64),
+        ax_prev=df[ax_col].to_numpy(np.float64), ay_prev=df[ay_col].to_numpy(np.float64),
+        length=df["length"].to_numpy(np.float64), width=width, lane_id=lane,
+        lane_centre_y=centre, road_left_y=left, road_right_y=right, neighbour_ids=nb_ids,
+    )

@@ -1,0 +1,1 @@
+"""Models: the DLIRL successor-feature networks, the localized LSTM, policies and model files."""

@@ -1,0 +1,43 @@
+"""Closed-loop deployment: a batched log-replay highway simulator and a gymnasium env.
+
+``simulate(policy, dataset, ...)`` drives many egos at once in logged traffic and returns
+rollouts as a canonical dataset (see docs/simulator.md). Importing this package registers the
+gymnasium environment ``dlirl/HighwayReplay-v0``::
+
+    import gymnasium, dlirl.sim
+    env = gymnasium.make("dlirl/HighwayReplay-v0", dataset="path/to/canonical")
+"""
+
+from __future__ import annotations
+
+import gymnasium
+
+from dlirl.sim.engine import DEFAULT_WORLD_RANGE, BatchSim, SimResult, check_schema, simulate
+from dlirl.sim.idm import IDMParams
+from dlirl.sim.references import (
+    REFERENCE_NAMES,
+    ConstantVelocityPolicy,
+    LogAware,
+    ReplayPolicy,
+    reference_policy,
+)
+
+ENV_ID = "dlirl/HighwayReplay-v0"
+
+if ENV_ID not in gymnasium.registry:
+    gymnasium.register(id=ENV_ID, entry_point="dlirl.sim.env:HighwayReplayEnv")
+
+__all__ = [
+    "DEFAULT_WORLD_RANGE",
+    "ENV_ID",
+    "REFERENCE_NAMES",
+    "BatchSim",
+    "ConstantVelocityPolicy",
+    "IDMParams",
+    "LogAware",
+    "ReplayPolicy",
+    "SimResult",
+    "check_schema",
+    "reference_policy",
+    "simulate",
+]

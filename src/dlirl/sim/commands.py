@@ -1,9 +1,88 @@
-"""Command-line commands of this subpackage (registered by dlirl.cli)."""
+"""``dlirl simulate``: closed-loop rollouts of a model (or a reference policy) in logged traffic."""
 
 from __future__ import annotations
 
 import argparse
+from typing import Any
+
+from dlirl.cliutil import add_json_flag, emit
+from dlirl.errors import ConfigError
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Add this subpackage's commands to ``sub``. (Filled in by the subpackage's issue.)"""
+    """Add ``simulate`` to ``sub``."""
+    p = sub.add_parser(
+        "simulate", help="drive egos with a model in logged traffic (closed loop)",
+        description="Each ego replaces one logged vehicle from its first W decision frames to "
+        "the end of its log; the others replay their logs (or, with --agents idm, those behind "
+        "an ego follow it with IDM). Writes the rollouts as a canonical dataset folder with "
+        "per_ego.parquet, collisions.parquet and totals.json beside tracks.parquet.")
+    p.add_argument("model", help="a model folder, or 'constant-velocity' / 'replay' (references)")
+    p.add_argument("dataset", help="a canonical dataset folder")
+    p.add_argument("-o", "--out", required=True, metavar="ROLLOUTS", help="output folder")
+    p.add_argument("--split", choices=("all", "train", "val", "test"), default="all",
+                   help="drive only the vehicles of this split (by vehicle, seeded; default all)")
+    p.add_argument("--split-seed", type=int, default=0,
+                   help="seed of the split, drawn as the training commands draw it: by vehicle "
+                   "(test 0.2, val 0.1) over the vehicles that have samples (default 0)")
+    p.add_argument("--split-manifest", default=None, metavar="JSON",
+                   help="take the split from this manifest (e.g. a features folder's) instead")
+    p.add_argument("--egos", type=int, default=None, help="how many egos (seeded choice; default all)")
+    p.add_argument("--agents", choices=("log", "idm"), default="log",
+                   help="other vehicles replay their logs, or followers use IDM (default log)")
+    p.add_argument("--stochastic", action="store_true", help="sample actions instead of the expected one")
+    p.add_argument("--rollouts", type=int, default=1, help="rollouts per ego (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the ego choice and sampling")
+    p.add_argument("--world-range", type=float, default=150.0,
+                   help="metres ahead/behind an ego within which logged vehicles are simulated "
+                   "(0 = all of the recording; default 150)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def _human(r: dict[str, Any]) -> str:
+    t = r["totals"]
+    return (f"simulated {t['egos']} egos x {t['rollouts']} rollout(s): {t['ego_steps']} ego-steps, "
+            f"{t['ego_km']:.2f} km in {t['wall_s']:.1f} s ({t['ego_steps_per_s']:.0f} steps/s)\n"
+            f"collision rate {t['collision_rate']:.3f}, off-road rate {t['offroad_rate']:.3f}, "
+            f"lane-change share {t['lane_change_share']:.3f}, ADE {t['ade_mean']:.2f} m, "
+            f"FDE {t['fde_mean']:.2f} m\nwrote {r['out']}")
+
+
+def run(args: argparse.Namespace) -> int:
+    from dlirl.data.dataset import Dataset
+    from dlirl.sim import REFERENCE_NAMES, reference_policy, simulate
+
+    if args.rollouts < 1:
+        raise ConfigError(f"--rollouts: expected a positive number, got {args.rollouts}")
+    if args.egos is not None and args.egos < 1:
+        raise ConfigError(f"--egos: expected a positive number, got {args.egos}")
+    if args.world_range < 0:
+        raise ConfigError(f"--world-range: expected a non-negative number, got {args.world_range}")
+    dataset = Dataset.open(args.dataset)
+    if args.model in REFERENCE_NAMES:
+        policy: Any = reference_policy(args.model)
+    else:
+        from dlirl.models.checkpoint import load_policy
+
+        policy = load_policy(args.model)
+    vehicles = None
+    if args.split != "all":
+        from dlirl.features.splits import Split, make_split
+
+        if args.split_manifest:
+            split = Split.load(args.split_manifest)
+        else:  # the training commands' split: by vehicle over the vehicles that have samples
+            from dlirl.features.extract import extract_samples
+
+            split = make_split(extract_samples(dataset, policy.schema), method="vehicle",
+                               seed=args.split_seed)
+        vehicles = split.keys(args.split)
+    result = simulate(policy, dataset, egos=args.egos, agents=args.agents,
+                      stochastic=args.stochastic, rollouts=args.rollouts, seed=args.seed,
+                      vehicles=vehicles, progress=not args.no_progress,
+                      world_range=args.world_range or None)
+    out = result.write(args.out)
+    emit({"out": str(out), "totals": result.totals}, args, _human)
+    return 0

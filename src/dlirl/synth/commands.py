@@ -1,9 +1,77 @@
-"""Command-line commands of this subpackage (registered by dlirl.cli)."""
+"""``dlirl synth``: make a synthetic driving culture with SUMO."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any
+
+from dlirl.cliutil import add_json_flag, emit
+from dlirl.errors import ConfigError
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Add this subpackage's commands to ``sub``. (Filled in by the subpackage's issue.)"""
+    """Add ``dlirl synth``."""
+    p = sub.add_parser(
+        "synth", help="make a synthetic driving culture with SUMO",
+        description="Simulate a culture preset (built-in name or TOML file) on a straight "
+        "highway with SUMO (IDM + SL2015 sublane) and write a canonical dataset or a "
+        "highD-layout recording. Same preset and seed, same dataset.")
+    p.add_argument("--culture", help="built-in preset name (see --list) or a preset .toml file")
+    p.add_argument("--minutes", type=float, default=10.0,
+                   help="observed minutes after the warm-up (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="SUMO random seed (default 0)")
+    p.add_argument("-o", "--output", help="output folder (replaced atomically)")
+    p.add_argument("--format", choices=("canonical", "highd"), default="canonical",
+                   help="canonical dataset (default) or a highD-layout recording at 25 Hz")
+    p.add_argument("--list", action="store_true", help="list the built-in presets and exit")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    add_json_flag(p)
+    p.set_defaults(func=run_synth)
+
+
+def _human(r: dict[str, Any]) -> str:
+    if "presets" in r:
+        return "\n".join(f"{p['name']:10s} {p['description']}" for p in r["presets"])
+    return (f"wrote {r['output']} ({r['format']}): culture {r['culture']}, seed {r['seed']}, "
+            f"{r['minutes']:g} min, {r['vehicles']} vehicles, {r['rows']} rows, "
+            f"{r['km_driven']:.1f} km in {r['wall_s']:.1f} s")
+
+
+def run_synth(args: argparse.Namespace) -> int:
+    from dlirl.synth.build import HIGHD_STEP, synthesize
+    from dlirl.synth.preset import list_presets, load_preset
+
+    if args.list:
+        presets = [load_preset(n) for n in list_presets()]
+        emit({"presets": [{"name": p.name, "description": p.description} for p in presets]},
+             args, _human)
+        return 0
+    if not args.culture:
+        raise ConfigError("--culture is required (a built-in preset or a .toml file)")
+    if not args.output:
+        raise ConfigError("-o/--output is required")
+    out = Path(args.output)
+    preset = load_preset(args.culture)
+    started = time.perf_counter()
+    step = HIGHD_STEP if args.format == "highd" else None
+    ds = synthesize(preset, args.minutes, args.seed, progress=not args.no_progress,
+                    step_length=step)
+    if args.format == "highd":
+        from dlirl.data.highd import write_highd
+
+        # highD frames count from 1 with t = (frame - 1) / frame rate
+        tracks = ds.tracks.copy()
+        tracks["frame"] = tracks["frame"].to_numpy() + 1
+        write_highd(dataclasses.replace(ds, tracks=tracks), out)
+    else:
+        ds.write(out)
+    s = ds.summary()
+    emit({"output": str(out), "format": args.format, "culture": preset.name,
+          "seed": args.seed, "minutes": args.minutes, "vehicles": s["vehicles"],
+          "rows": s["rows"], "km_driven": s["km_driven"],
+          "frame_rate_hz": s["frame_rates_hz"][0], "wall_s": time.perf_counter() - started},
+         args, _human)
+    return 0

@@ -1,9 +1,181 @@
-"""Command-line commands of this subpackage (registered by dlirl.cli)."""
+"""``dlirl train archetype | recalibrate | localized``."""
 
 from __future__ import annotations
 
 import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+from dlirl.cliutil import add_json_flag, emit
+
+#: Fewest training samples each trainer accepts (a batch of the paper's size for the networks).
+MIN_SAMPLES = {"archetype": 128, "recalibration": 10, "localized": 32}
+
+
+def _fraction(text: str) -> float:
+    try:
+        f = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--fraction must be a number in (0, 1], got {text!r}") from None
+    if not (0.0 < f <= 1.0):
+        raise argparse.ArgumentTypeError(f"--fraction must lie in (0, 1], got {text}")
+    return f
+
+
+def _summary(model: Any, path: Path, started: float, **extra: Any) -> dict[str, Any]:
+    hist = model.meta.get("history") or [{}]
+    return {"model": str(path), "kind": model.kind, "culture": model.meta.get("culture"),
+            "fraction": model.meta.get("fraction"), "samples": model.meta["n_samples"],
+            "vehicles": model.meta.get("n_vehicles"),
+            "trainable_parameters": model.meta.get("trainable_parameters"),
+            "epochs_run": sum(1 for h in hist if "epoch" in h) or None,
+            "last": hist[-1], "seconds": round(time.perf_counter() - started, 2), **extra}
+
+
+def _human(r: dict[str, Any]) -> str:
+    lines = [f"{r['kind']} model written to {r['model']} ({r['samples']['train']:,} training samples"
+             f"{', culture ' + str(r['culture']) if r.get('culture') else ''}"
+             f"{', fraction ' + format(r['fraction'], 'g') if r.get('fraction') is not None else ''})",
+             f"trainable parameters: {r['trainable_parameters']:,}"]
+    if "test_error" in r:
+        e = r["test_error"]
+        lines.append(f"one-step RMSE on the test split: ax {e['rmse_ax']:.3f}, ay {e['rmse_ay']:.3f} m/s²")
+    lines.append(f"took {r['seconds']:.1f} s")
+    return "\n".join(lines)
+
+
+def _schema(args: argparse.Namespace) -> Any:
+    from dlirl.features.schema import FeatureSchema
+
+    return FeatureSchema.make(lane_state=not getattr(args, "no_lane_state", False))
+
+
+def _run_archetype(args: argparse.Namespace) -> int:
+    from dlirl.errors import ConfigError
+    from dlirl.models.dlirl import DlirlConfig
+    from dlirl.train.data import load_split_samples
+    from dlirl.train.dlirl import one_step_error, train_archetype
+
+    started = time.perf_counter()
+    data = load_split_samples(args.dataset, schema=_schema(args), split_seed=args.split_seed,
+                              progress=not args.json)
+    if len(data.train) < MIN_SAMPLES["archetype"]:
+        raise ConfigError(f"{args.dataset}: {len(data.train)} training samples; archetype training "
+                          f"needs at least {MIN_SAMPLES['archetype']}")
+    ckpt = args.checkpoint_dir or Path(f"{args.output}.ckpt")
+    model = train_archetype(data.train, data.val, cumulants=args.cumulants, epochs=args.epochs,
+                            batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+                            checkpoint_dir=ckpt, resume=args.resume, patience=args.patience,
+                            config=DlirlConfig(encoder=args.encoder), culture=data.culture,
+                            progress=not args.json)
+    model.save(args.output)
+    emit(_summary(model, args.output, started, checkpoint_dir=str(ckpt),
+                  test_error=one_step_error(model, data.test) if len(data.test) else None),
+         args, _human)
+    return 0
+
+
+def _run_recalibrate(args: argparse.Namespace) -> int:
+    from dlirl.models.checkpoint import load_model
+    from dlirl.train.data import load_split_samples
+    from dlirl.train.dlirl import one_step_error, recalibrate
+
+    started = time.perf_counter()
+    archetype = load_model(args.archetype, kind="dlirl")
+    data = load_split_samples(args.dataset, schema=archetype.schema, split_seed=args.split_seed,
+                              progress=not args.json)
+    train, _, n_veh = data.fraction(args.fraction, args.seed, what="recalibration",
+                                    min_samples=MIN_SAMPLES["recalibration"])
+    model = recalibrate(archetype, train, seed=args.seed, mode=args.mode, culture=data.culture,
+                        fraction=args.fraction, progress=not args.json)
+    model.save(args.output)
+    emit(_summary(model, args.output, started, mode=args.mode,
+                  test_error=one_step_error(model, data.test) if len(data.test) else None),
+         args, _human)
+    return 0
+
+
+def _run_localized(args: argparse.Namespace) -> int:
+    from dlirl.train.data import load_split_samples
+    from dlirl.train.dlirl import one_step_error
+    from dlirl.train.localized import train_localized
+
+    started = time.perf_counter()
+    data = load_split_samples(args.dataset, schema=_schema(args), split_seed=args.split_seed,
+                              progress=not args.json)
+    train, val, _ = data.fraction(args.fraction, args.seed, what="localized training",
+                                  min_samples=MIN_SAMPLES["localized"])
+    model = train_localized(train, val, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+                            seed=args.seed, patience=args.patience, culture=data.culture,
+                            fraction=args.fraction, progress=not args.json)
+    model.save(args.output)
+    emit(_summary(model, args.output, started,
+                  test_error=one_step_error(model, data.test) if len(data.test) else None),
+         args, _human)
+    return 0
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-o", "--output", type=Path, required=True, metavar="MODEL",
+                   help="model folder to write (model.safetensors + model.json)")
+    p.add_argument("--seed", type=int, default=0, help="seed of initialisation, data order and "
+                   "fraction draw (default 0)")
+    p.add_argument("--split-seed", type=int, default=0,
+                   help="seed of the by-vehicle split of a canonical dataset (default 0)")
+    add_json_flag(p)
+
+
+def _epochs(p: argparse.ArgumentParser, default: int) -> None:
+    p.add_argument("--epochs", type=int, default=default, help=f"most epochs (default {default})")
+    p.add_argument("--batch-size", type=int, default=128, help="batch size (default 128, the paper)")
+    p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
+    p.add_argument("--patience", type=int, default=5,
+                   help="early stopping: epochs without a better validation loss (default 5)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Add this subpackage's commands to ``sub``. (Filled in by the subpackage's issue.)"""
+    """Add ``dlirl train`` and its three subcommands."""
+    p = sub.add_parser("train", help="train the DLIRL archetype, recalibrate w, or train the "
+                       "localized LSTM baseline")
+    tsub = p.add_subparsers(dest="train_command", metavar="WHAT", parser_class=type(p))
+    p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
+
+    a = tsub.add_parser("archetype", help="learn the archetype Ψ on a source culture")
+    a.add_argument("dataset", metavar="DATASET", help="canonical dataset folder or features folder")
+    a.add_argument("--cumulants", choices=("learned", "state"), default="learned",
+                   help="learned Φ head with w = 1 (the paper) or the 12 readable state cumulants")
+    a.add_argument("--encoder", choices=("paper", "small"), default="paper",
+                   help="state encoder: RNN(32)-LSTM(64)-LSTM(64)-GRU(64) or one GRU(64)")
+    a.add_argument("--resume", action="store_true",
+                   help="continue from the last checkpoint (same seed: ends where a run without "
+                   "interruption does)")
+    a.add_argument("--checkpoint-dir", type=Path, default=None,
+                   help="where the per-epoch checkpoint goes (default MODEL.ckpt)")
+    a.add_argument("--no-lane-state", action="store_true",
+                   help="the paper-exact 12-value state (no lane position)")
+    _common(a)
+    _epochs(a, 30)
+    a.set_defaults(func=_run_archetype)
+
+    r = tsub.add_parser("recalibrate", help="fit the culture vector w of an archetype on a "
+                        "fraction of a target culture")
+    r.add_argument("archetype", metavar="ARCHETYPE", help="archetype model folder")
+    r.add_argument("dataset", metavar="DATASET", help="canonical dataset folder or features folder")
+    r.add_argument("--fraction", type=_fraction, required=True,
+                   help="share of the target's training vehicles to use, in (0, 1]")
+    r.add_argument("--mode", choices=("w", "w+head", "full"), default="w",
+                   help="w only (24 numbers), w and the Ψ output heads, or a full fine-tune")
+    _common(r)
+    r.set_defaults(func=_run_recalibrate)
+
+    loc = tsub.add_parser("localized", help="train the paper's LSTM baseline on a fraction of a "
+                          "culture")
+    loc.add_argument("dataset", metavar="DATASET", help="canonical dataset folder or features folder")
+    loc.add_argument("--fraction", type=_fraction, required=True,
+                     help="share of the training vehicles to use, in (0, 1]")
+    loc.add_argument("--no-lane-state", action="store_true",
+                     help="the paper-exact 12-value state (no lane position)")
+    _common(loc)
+    _epochs(loc, 30)
+    loc.set_defaults(func=_run_localized)

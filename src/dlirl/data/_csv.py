@@ -1,0 +1,185 @@
+"""Fast, strict reading of raw delimited files into numpy columns (shared by the readers).
+
+Columns are selected by name (extra ones are ignored). Anything malformed becomes a
+:class:`DataFormatError` naming the file, the column and the row. Rows are reported as the
+**1-based data row** (the header is not counted; in a file with a header, line = row + 1).
+The fast path is pyarrow's multithreaded CSV parser; when it rejects a file, a slow scan of
+the text (error path only) finds the first offending row so the message can name it.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.csv as pacsv
+
+from dlirl.errors import DataFormatError
+
+NULLS = ["", "NaN", "nan", "NA", "N/A", "null", "NULL"]
+
+
+def header_of(path: Path, delimiter: str = ",") -> list[str]:
+    """The column names on the first line of ``path``; errors for a missing or empty file."""
+    if not path.is_file():
+        raise DataFormatError("missing file", file=path)
+    try:
+        with open(path, encoding="utf-8", newline="") as fh:
+            first = fh.readline()
+    except UnicodeDecodeError:
+        raise DataFormatError("not a UTF-8 text file", file=path) from None
+    if not first.strip():
+        raise DataFormatError("empty file (no header line)", file=path)
+    return [c.strip().strip('"') for c in first.rstrip("\r\n").split(delimiter)]
+
+
+def _scan_for_error(path: Path, names: list[str], numeric: set[str], delimiter: str | None,
+                    header: bool) -> DataFormatError:
+    """Slow scan (error path only): the first row with a wrong field count or a bad number."""
+    idx = {n: i for i, n in enumerate(names)}
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        return DataFormatError("not a UTF-8 text file", file=path)
+    lines = text.splitlines()
+    start = 1 if header else 0
+    reader = csv.reader(io.StringIO("\n".join(lines[start:])), delimiter=delimiter) if delimiter \
+        else (ln.split() for ln in lines[start:])
+    for row_no, fields in enumerate(reader, start=1):
+        if not fields or all(not f.strip() for f in fields):
+            continue
+        if len(fields) != len(names):
+            return DataFormatError(
+                f"expected {len(names)} fields, got {len(fields)} (truncated or malformed line)",
+                file=path, row=row_no)
+        for col in numeric:
+            value = fields[idx[col]].strip()
+            if value in NULLS:
+                continue
+            try:
+                float(value)
+            except ValueError:
+                return DataFormatError(f"not a number: {value[:40]!r}", file=path, column=col,
+                                       row=row_no)
+    return DataFormatError("unreadable delimited file", file=path)
+
+
+def _check_finite(path: Path, name: str, values: np.ndarray) -> None:
+    bad = ~np.isfinite(values)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0]) + 1
+        raise DataFormatError("missing, NaN or infinite value", file=path, column=name, row=row)
+
+
+def read_columns(
+    path: Path,
+    *,
+    numeric: Sequence[str],
+    strings: Sequence[str] = (),
+    optional_numeric: Sequence[str] = (),
+    optional_strings: Sequence[str] = (),
+    allow_missing: Sequence[str] = (),
+    delimiter: str = ",",
+) -> dict[str, np.ndarray]:
+    """Read the named columns of a delimited file with a header line.
+
+    Numeric columns come back as float64 and must be finite (except those in
+    ``allow_missing``, where a missing value is NaN); string columns as object arrays.
+    Optional columns are returned only when present. Raises DataFormatError.
+    """
+    names = header_of(path, delimiter)
+    present = set(names)
+    for col in (*numeric, *strings):
+        if col not in present:
+            raise DataFormatError("missing column", file=path, column=col)
+    num = [c for c in (*numeric, *optional_numeric) if c in present]
+    txt = [c for c in (*strings, *optional_strings) if c in present]
+    types: dict[str, pa.DataType] = {c: pa.float64() for c in num}
+    types.update({c: pa.string() for c in txt})
+    try:
+        table = pacsv.read_csv(
+            path,
+            parse_options=pacsv.ParseOptions(delimiter=delimiter),
+            convert_options=pacsv.ConvertOptions(
+                include_columns=num + txt, column_types=types, null_values=NULLS,
+                strings_can_be_null=True),
+        )
+    except (pa.ArrowException, UnicodeDecodeError, ValueError):
+        raise _scan_for_error(path, names, set(num), delimiter, header=True) from None
+    if table.num_rows == 0:
+        raise DataFormatError("no data rows (header only)", file=path)
+    out: dict[str, np.ndarray] = {}
+    for col in num:
+        arr = table.column(col).to_numpy(zero_copy_only=False).astype(np.float64, copy=False)
+        if col not in allow_missing:
+            _check_finite(path, col, arr)
+        out[col] = arr
+    for col in txt:
+        arr = table.column(col).to_numpy(zero_copy_only=False)
+        if col in strings:
+            nulls = pd.isna(arr)
+            if nulls.any():
+                raise DataFormatError("missing value", file=path, column=col,
+                                      row=int(np.flatnonzero(nulls)[0]) + 1)
+        out[col] = arr
+    return out
+
+
+def read_whitespace(path: Path, names: Sequence[str]) -> dict[str, np.ndarray]:
+    """Read a headerless whitespace-separated numeric file with the given column names."""
+    if not path.is_file():
+        raise DataFormatError("missing file", file=path)
+    try:
+        df = pd.read_csv(path, sep=r"\s+", header=None, names=list(names), dtype=np.float64,
+                         engine="c", na_values=NULLS, keep_default_na=False)
+    except pd.errors.EmptyDataError:
+        raise DataFormatError("empty file", file=path) from None
+    except (ValueError, pd.errors.ParserError, UnicodeDecodeError):
+        raise _scan_for_error(path, list(names), set(names), None, header=False) from None
+    if len(df) == 0:
+        raise DataFormatError("empty file", file=path)
+    if df.iloc[:, -1].isna().any():  # a short (truncated) line leaves the last fields empty
+        row = int(np.flatnonzero(df.iloc[:, -1].isna().to_numpy())[0]) + 1
+        raise DataFormatError(f"expected {len(names)} fields (truncated or malformed line)",
+                              file=path, row=row)
+    out = {c: df[c].to_numpy(dtype=np.float64) for c in names}
+    for c in names:
+        _check_finite(path, c, out[c])
+    return out
+
+
+def check_integer(path: Path, name: str, values: np.ndarray) -> np.ndarray:
+    """Values that must be whole numbers (ids, frames) as int64; errors name the first bad row."""
+    bad = values != np.round(values)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0]) + 1
+        raise DataFormatError(f"not a whole number: {values[row - 1]!r}", file=path, column=name,
+                              row=row)
+    if values.size and np.abs(values).max() > 2**62:
+        row = int(np.argmax(np.abs(values))) + 1
+        raise DataFormatError("value out of range", file=path, column=name, row=row)
+    return values.astype(np.int64)
+
+
+def check_track_order(path: Path, ids: np.ndarray, frames: np.ndarray, *, id_col: str,
+                      frame_col: str) -> np.ndarray:
+    """Stable order sorting rows by (id, frame); errors on a duplicate (id, frame) or on frames
+    that go backwards within a vehicle's rows as they appear in the file."""
+    order = np.argsort(ids, kind="stable")
+    sid, sfr = ids[order], frames[order]
+    same = sid[1:] == sid[:-1]
+    step = np.diff(sfr)
+    dup = same & (step == 0)
+    back = same & (step < 0)
+    for mask, what in ((dup, f"duplicate ({id_col}, {frame_col})"),
+                       (back, f"{frame_col} goes backwards within a vehicle")):
+        if mask.any():
+            row = int(order[np.flatnonzero(mask)[0] + 1]) + 1
+            raise DataFormatError(f"{what}: {id_col}={sid[np.flatnonzero(mask)[0] + 1]}",
+                                  file=path, column=frame_col, row=row)
+    return order

@@ -1,0 +1,459 @@
+"""The experiment runner: prepare the cultures, train the archetypes once, then run every
+scheme x amount x seed for every target in closed loop, each run cached by a hash of its inputs.
+
+Layout of an experiment folder::
+
+    OUT/cache/cultures/<hash>/       canonical datasets (synthetic, built-in or ingested)
+    OUT/cache/features/<hash>/       samples per split + manifest + vehicle table
+    OUT/cache/archetypes/<hash>/     archetype models, one per cumulant mode
+    OUT/runs/<hash>/                 result.json, profile.json, rollouts/ of one run
+    OUT/metrics.json, OUT/report.html
+
+A run whose result.json exists is not run again: an interrupted experiment resumes where it
+stopped. Runs execute in a local process pool or on Ray, with identical results.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from dlirl import __version__
+from dlirl.data.dataset import Dataset
+from dlirl.errors import ConfigError, DlirlError
+from dlirl.experiments.config import CultureSpec, ExperimentConfig
+from dlirl.features.samples import Samples
+from dlirl.features.schema import FeatureSchema
+from dlirl.io import atomic_dir, write_json
+
+CODE_VERSION = f"dlirl-{__version__}"
+
+
+def content_hash(obj: Any) -> str:
+    """Short sha256 of the canonical JSON of ``obj``: the cache key of a step."""
+    blob = json.dumps(obj, sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+# ---------------------------------------------------------------------------- cultures
+def load_culture(spec: CultureSpec, *, progress: bool = False) -> Dataset:
+    """The canonical dataset a culture spec names (synthesised, built-in, folder or raw)."""
+    if spec.preset is not None:
+        from dlirl.synth import synthesize
+
+        return synthesize(spec.preset, spec.minutes, spec.seed, progress=progress)
+    if spec.builtin is not None:
+        from dlirl.data.builtin import load_builtin
+
+        kw = {"series": spec.series} if spec.series else {}
+        return load_builtin(spec.builtin, **kw)
+    if spec.dataset is not None:
+        return Dataset.open(spec.dataset)
+    from dlirl.data.readers import read_raw
+
+    assert spec.raw is not None and spec.format is not None
+    return read_raw(spec.format, spec.raw)
+
+
+def prepare_culture(spec: CultureSpec, cache: Path, *, progress: bool = False) -> Path:
+    path = cache / "cultures" / content_hash({"spec": spec.to_json(), "v": CODE_VERSION})
+    if not (path / "meta.json").is_file():
+        load_culture(spec, progress=progress).write(path)
+    return path
+
+
+@dataclass
+class CultureData:
+    """A culture's samples per split, and its vehicles (key -> km driven)."""
+
+    name: str
+    dataset_path: Path
+    train: Samples
+    val: Samples
+    test: Samples
+    vehicle_km: dict[str, float]
+    longitudinal_only: bool
+
+    def train_keys(self) -> list[str]:
+        return sorted(set(self.train.vehicle_keys().tolist()))
+
+    def subset(self, keys: Iterable[str]) -> Samples:
+        return self.train.select(np.isin(self.train.vehicle_keys(), list(keys)))
+
+
+def prepare_features(dataset_path: Path, cache: Path, *, schema: FeatureSchema,
+                     split_seed: int, test_share: float) -> Path:
+    from dlirl.features.extract import extract_samples
+    from dlirl.features.splits import make_split
+
+    meta_hash = hashlib.sha256((dataset_path / "tracks.parquet").read_bytes()).hexdigest()[:16]
+    key = {"data": meta_hash, "schema": schema.to_json(), "split_seed": split_seed,
+           "test": test_share, "v": CODE_VERSION}
+    path = cache / "features" / content_hash(key)
+    if (path / "vehicles.json").is_file():
+        return path
+    ds = Dataset.open(dataset_path)
+    samples = extract_samples(ds, schema)
+    split = make_split(samples, method="vehicle", test=test_share, val=0.1, seed=split_seed)
+    veh = ds.vehicles()
+    km = dict(zip(veh["recording_id"].astype(str) + "/" + veh["track_id"].astype(str),
+                  (veh["distance"].to_numpy() / 1000.0).tolist(), strict=True))
+    keys = samples.vehicle_keys()
+    with atomic_dir(path) as tmp:
+        for name in ("train", "val", "test"):
+            samples.select(np.isin(keys, list(split.keys(name)))).save(tmp / f"{name}.npz")
+        split.save(tmp / "manifest.json")
+        write_json(tmp / "vehicles.json", km)
+    return path
+
+
+def load_culture_data(name: str, dataset_path: Path, features_path: Path,
+                      longitudinal_only: bool) -> CultureData:
+    return CultureData(
+        name=name, dataset_path=dataset_path,
+        train=Samples.load(features_path / "train.npz"),
+        val=Samples.load(features_path / "val.npz"),
+        test=Samples.load(features_path / "test.npz"),
+        vehicle_km=json.loads((features_path / "vehicles.json").read_text()),
+        longitudinal_only=longitudinal_only,
+    )
+
+
+# -------------------------------------------------------------------------------- runs
+@dataclass(frozen=True)
+class RunSpec:
+    """One closed-loop evaluation: a scheme trained on an amount of a target, one seed."""
+
+    target: str
+    scheme: str  # direct, cross, localized, idm, ablation
+    cumulants: str | None  # learned | state for DLIRL schemes
+    mode: str | None  # recalibration mode: w, w+head, full
+    fraction: float | None  # share of the target's training vehicles
+    vehicles: int | None  # or an absolute number of them
+    seed: int
+
+    @property
+    def label(self) -> str:
+        """Scheme label used in tables and figures."""
+        if self.scheme == "direct":
+            return f"direct ({self.cumulants})"
+        if self.scheme == "cross":
+            return f"cross-cultural ({self.cumulants})"
+        if self.scheme == "ablation":
+            return f"ablation {self.mode} ({self.cumulants})"
+        return {"localized": "localized LSTM", "idm": "calibrated IDM"}[self.scheme]
+
+    def to_json(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def plan_runs(cfg: ExperimentConfig) -> list[RunSpec]:
+    """Every run of the experiment, in a fixed order."""
+    s = cfg.schemes
+    runs: list[RunSpec] = []
+    amounts: list[tuple[float | None, int | None]]
+    for tgt in cfg.targets:
+        for seed in cfg.seeds:
+            if s.direct:
+                # Direct deployment has no target data and no randomness: seed 0 only.
+                if seed == cfg.seeds[0]:
+                    runs += [RunSpec(tgt.name, "direct", c, None, None, None, seed)
+                             for c in s.cumulants]
+            amounts = [(f, None) for f in s.cross_fractions]
+            amounts += [(None, n) for n in s.vehicles]
+            for c in s.cumulants:
+                runs += [RunSpec(tgt.name, "cross", c, "w", f, n, seed) for f, n in amounts]
+            if s.ablations and s.cumulants:
+                c0 = s.cumulants[0]
+                runs += [RunSpec(tgt.name, "ablation", c0, m, f, None, seed)
+                         for m in s.ablations for f in s.cross_fractions]
+            runs += [RunSpec(tgt.name, "localized", None, None, f, None, seed)
+                     for f in s.localized_fractions]
+            runs += [RunSpec(tgt.name, "localized", None, None, None, n, seed)
+                     for n in s.vehicles]
+            runs += [RunSpec(tgt.name, "idm", None, None, f, None, seed) for f in s.idm_fractions]
+            runs += [RunSpec(tgt.name, "idm", None, None, None, n, seed) for n in s.vehicles]
+    return runs
+
+
+@dataclass
+class Context:
+    """What a worker needs to execute runs: paths only, so that it pickles cheaply."""
+
+    out: Path
+    cultures: dict[str, tuple[str, str, bool]]  # name -> (dataset path, features path, lon-only)
+    archetypes: dict[str, str]  # cumulant mode -> model folder
+    egos: dict[str, list[str]]  # target -> vehicle keys driven in closed loop
+    train: dict[str, Any]
+    sim: dict[str, Any]
+
+
+def run_key(spec: RunSpec, ctx: Context) -> str:
+    # Folder names (content hashes), not full paths: the key survives moving OUT.
+    return content_hash({"run": spec.to_json(),
+                         "archetypes": {k: Path(v).name for k, v in ctx.archetypes.items()},
+                         "data": Path(ctx.cultures[spec.target][1]).name,
+                         "egos": ctx.egos[spec.target],
+                         "train": ctx.train, "sim": ctx.sim, "v": CODE_VERSION})
+
+
+def _select_keys(keys: list[str], spec: RunSpec) -> list[str]:
+    from dlirl.features.splits import select_fraction, select_vehicles
+
+    if spec.fraction is not None:
+        return list(select_fraction(keys, spec.fraction, spec.seed))
+    assert spec.vehicles is not None
+    if spec.vehicles > len(keys):
+        raise DlirlError(f"{spec.target}: {spec.vehicles} vehicles asked, the training split "
+                         f"has {len(keys)}")
+    return list(select_vehicles(keys, spec.vehicles, spec.seed))
+
+
+def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
+    """Train (or load) the run's policy, drive the target's test egos, profile and compare.
+
+    Returns the run's result; cached in OUT/runs/<key>/result.json.
+    """
+    import torch
+
+    torch.set_num_threads(1)  # one thread per worker: deterministic and no oversubscription
+    from dlirl.culture.compare import compare
+    from dlirl.culture.profile import CultureProfile, profile
+    from dlirl.experiments.evaluate import LongitudinalOnly, one_step_errors
+    from dlirl.models.checkpoint import load_policy
+    from dlirl.models.idm import calibrate_idm
+    from dlirl.sim import simulate
+    from dlirl.train import recalibrate, train_localized
+
+    key = run_key(spec, ctx)
+    run_dir = ctx.out / "runs" / key
+    if (run_dir / "result.json").is_file():
+        return dict(json.loads((run_dir / "result.json").read_text()))
+    ds_path, feat_path, lon_only = ctx.cultures[spec.target]
+    data = load_culture_data(spec.target, Path(ds_path), Path(feat_path), lon_only)
+    torch.manual_seed(spec.seed)
+    amount: dict[str, Any] = {"fraction": spec.fraction, "vehicles": 0, "km": 0.0, "samples": 0}
+    policy: Any
+    info: dict[str, Any] = {}
+    if spec.scheme == "direct":
+        assert spec.cumulants is not None
+        policy = load_policy(Path(ctx.archetypes[spec.cumulants]))
+    else:
+        keys = _select_keys(data.train_keys(), spec)
+        train = data.subset(keys)
+        amount = {"fraction": spec.fraction, "vehicles": len(keys),
+                  "km": float(sum(data.vehicle_km.get(k, 0.0) for k in keys)),
+                  "samples": len(train)}
+        if spec.scheme in ("cross", "ablation"):
+            assert spec.cumulants is not None and spec.mode is not None
+            archetype = load_policy(Path(ctx.archetypes[spec.cumulants]))
+            policy = recalibrate(archetype, train, seed=spec.seed, mode=spec.mode, progress=False)
+        elif spec.scheme == "localized":
+            policy = train_localized(train, data.val, epochs=int(ctx.train["localized_epochs"]),
+                                     seed=spec.seed, progress=False)
+        elif spec.scheme == "idm":
+            policy = calibrate_idm(train, lateral=not lon_only)
+        else:
+            raise ConfigError(f"unknown scheme {spec.scheme!r}")
+    w = getattr(policy, "culture_vectors", None)
+    if callable(w):
+        info["w"] = {k: np.asarray(v).tolist() for k, v in w().items()}
+    if lon_only:
+        policy = LongitudinalOnly(policy)
+    info["one_step"] = one_step_errors(policy, data.test)
+    dataset = Dataset.open(ds_path)
+    egos = [tuple_key(k) for k in ctx.egos[spec.target]]
+    result = simulate(policy, dataset, egos=egos, agents=ctx.sim["agents"],
+                      stochastic=bool(ctx.sim["stochastic"]), seed=spec.seed, progress=False)
+    prof = profile(result.rollouts)
+    ref = CultureProfile.from_json(
+        json.loads((ctx.out / "cache" / "reference" / f"{spec.target}.json").read_text()))
+    cmp = compare(ref, prof)
+    doc = {
+        "run": spec.to_json(), "label": spec.label, "key": key, "amount": amount,
+        "metrics": flatten_metrics(cmp, result.totals, info["one_step"]),
+        "comparison": cmp, "sim_totals": result.totals, **info,
+    }
+    with atomic_dir(run_dir) as tmp:
+        result.rollouts.write(tmp / "rollouts")
+        write_json(tmp / "profile.json", prof.to_json())
+        write_json(tmp / "result.json", doc)
+    return doc
+
+
+def tuple_key(key: str) -> tuple[str, int]:
+    rec, _, track = key.rpartition("/")
+    return rec, int(track)
+
+
+def flatten_metrics(cmp: dict[str, Any], totals: dict[str, Any],
+                    one_step: dict[str, float]) -> dict[str, float]:
+    """The scalar metrics of a run (lower is better for all of them)."""
+    out: dict[str, float] = {}
+
+    def walk(prefix: str, obj: Any) -> None:
+        if isinstance(obj, dict):
+            for k, v in obj.items():
+                walk(f"{prefix}{k}.", v)
+        elif isinstance(obj, int | float) and not isinstance(obj, bool):
+            out[prefix.rstrip(".")] = float(obj)
+
+    walk("", cmp)
+    for k in ("collision_rate", "offroad_rate", "ade_mean", "fde_mean"):
+        if k in totals and totals[k] is not None:
+            out[f"sim.{k}"] = float(totals[k])
+    for k, v in one_step.items():
+        out[f"one_step.{k}"] = float(v)
+    return {k: v for k, v in out.items() if np.isfinite(v)}
+
+
+# ---------------------------------------------------------------------------- executor
+def run_all(specs: list[RunSpec], ctx: Context, *, backend: str = "local", workers: int = 1,
+            address: str | None = None, progress: bool = True,
+            on_result: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+    """Execute ``specs`` (skipping cached ones) and return their results in spec order."""
+    results: dict[int, dict[str, Any]] = {}
+    todo = []
+    for i, spec in enumerate(specs):
+        cached = ctx.out / "runs" / run_key(spec, ctx) / "result.json"
+        if cached.is_file():
+            results[i] = json.loads(cached.read_text())
+        else:
+            todo.append(i)
+    bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc="runs", unit="run",
+               disable=not progress)
+
+    def done(i: int, res: dict[str, Any]) -> None:
+        results[i] = res
+        bar.update(1)
+        if on_result is not None:
+            on_result(res)
+
+    if backend == "ray":
+        import ray
+
+        if not ray.is_initialized():
+            ray.init(address=address, num_cpus=None if address else workers,
+                     include_dashboard=False, log_to_driver=False,
+                     runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
+        remote = ray.remote(num_cpus=1)(execute_run)
+        pending = {remote.remote(specs[i], ctx): i for i in todo}
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                done(pending.pop(ref), ray.get(ref))
+    elif workers > 1 and len(todo) > 1:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            futures = {pool.submit(execute_run, specs[i], ctx): i for i in todo}
+            for fut in as_completed(futures):
+                done(futures[fut], fut.result())
+    else:
+        for i in todo:
+            done(i, execute_run(specs[i], ctx))
+    bar.close()
+    return [results[i] for i in range(len(specs))]
+
+
+# ------------------------------------------------------------------------- experiment
+def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True) -> Context:
+    """Cultures, features, archetypes and the reference profiles of the targets' test egos."""
+    from dlirl.culture.profile import profile
+    from dlirl.features.resample import resample
+    from dlirl.models.checkpoint import load_policy
+    from dlirl.train import train_archetype
+
+    cache = out / "cache"
+    schema = FeatureSchema()
+    cultures: dict[str, tuple[str, str, bool]] = {}
+    steps = [cfg.source, *cfg.targets]
+    for spec in tqdm(steps, desc="cultures", unit="culture", disable=not progress):
+        ds_path = prepare_culture(spec, cache, progress=False)
+        feat_path = prepare_features(ds_path, cache, schema=schema, split_seed=cfg.split_seed,
+                                     test_share=cfg.test_share)
+        cultures["__source__" if spec is cfg.source else spec.name] = (
+            str(ds_path), str(feat_path), spec.longitudinal_only)
+    src = load_culture_data(cfg.source.name, Path(cultures["__source__"][0]),
+                            Path(cultures["__source__"][1]), cfg.source.longitudinal_only)
+    archetypes: dict[str, str] = {}
+    for mode in cfg.schemes.cumulants:
+        key = content_hash({"data": cultures["__source__"][1], "mode": mode,
+                            "train": cfg.train.__dict__, "v": CODE_VERSION})
+        path = cache / "archetypes" / key
+        if not (path / "model.json").is_file():
+            ckpt = cache / "archetypes" / f"{key}.checkpoints"
+            model = train_archetype(src.train, src.val, cumulants=mode,
+                                    epochs=cfg.train.archetype_epochs,
+                                    batch_size=cfg.train.batch_size,
+                                    seed=cfg.train.archetype_seed, checkpoint_dir=ckpt,
+                                    resume=ckpt.exists(), progress=progress)
+            model.save(path)
+            shutil.rmtree(ckpt, ignore_errors=True)
+        load_policy(path)  # fail early on a bad archetype
+        archetypes[mode] = str(path)
+    egos: dict[str, list[str]] = {}
+    ref_dir = cache / "reference"
+    ref_dir.mkdir(parents=True, exist_ok=True)
+    for tgt in cfg.targets:
+        data = load_culture_data(tgt.name, Path(cultures[tgt.name][0]),
+                                 Path(cultures[tgt.name][1]), tgt.longitudinal_only)
+        test_keys = sorted(set(data.test.vehicle_keys().tolist()))
+        if not test_keys:
+            raise DlirlError(f"target {tgt.name!r}: its test split has no vehicles")
+        rng = np.random.default_rng(cfg.split_seed)
+        n = len(test_keys) if cfg.sim.egos == 0 else min(cfg.sim.egos, len(test_keys))
+        chosen = sorted(rng.choice(test_keys, size=n, replace=False).tolist())
+        egos[tgt.name] = chosen
+        ref_path = ref_dir / f"{tgt.name}.json"
+        if not ref_path.is_file():
+            ds = Dataset.open(cultures[tgt.name][0])
+            logs = logged_egos(ds, chosen, resample, schema.decision_rate_hz)
+            write_json(ref_path, profile(logs).to_json())
+    return Context(out=out, cultures=cultures, archetypes=archetypes, egos=egos,
+                   train=dict(cfg.train.__dict__), sim=dict(cfg.sim.__dict__))
+
+
+def logged_egos(ds: Dataset, keys: list[str], resample: Callable[..., pd.DataFrame],
+                rate_hz: float) -> Dataset:
+    """The logged drives of the egos at the decision rate, as a canonical dataset: what the
+    rollouts are compared with."""
+    from dataclasses import replace
+
+    sub = ds.filter(tracks=[tuple_key(k) for k in keys])
+    rows = resample(sub, rate_hz)
+    cols = [c for c in sub.tracks.columns if c in rows.columns]
+    recs = {k: replace(v, frame_rate=rate_hz) for k, v in sub.meta.recordings.items()}
+    return Dataset(tracks=rows[cols].reset_index(drop=True),
+                   meta=replace(sub.meta, recordings=recs, source_format="log-resampled"))
+
+
+def run_experiment(cfg: ExperimentConfig, out: str | Path, *, backend: str = "local",
+                   workers: int | None = None, address: str | None = None,
+                   progress: bool = True) -> dict[str, Any]:
+    """Run (or resume) the whole experiment; write metrics.json and report.html."""
+    from dlirl.experiments.metrics import build_metrics
+    from dlirl.report.html import write_report
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "config.json", cfg.to_json())
+    workers = workers or max(1, min(2, os.cpu_count() or 1))
+    ctx = prepare(cfg, out, progress=progress)
+    specs = plan_runs(cfg)
+    results = run_all(specs, ctx, backend=backend, workers=workers, address=address,
+                      progress=progress)
+    metrics = build_metrics(cfg, ctx, results)
+    write_json(out / "metrics.json", metrics)
+    write_report(out, cfg, ctx, metrics)
+    return metrics

@@ -1,0 +1,257 @@
+"""Model files: a MODEL is a folder with model.safetensors (tensors) + model.json (everything else).
+
+No pickle anywhere: tensors go through safetensors, the rest (config, feature schema, input
+statistics, provenance, training history, optimizer hyper-parameters) through JSON. Loading
+dispatches on ``kind`` through POLICY_LOADERS / MODEL_LOADERS, so other kinds (e.g. "idm") can be
+registered by other modules.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from dlirl import __version__
+from dlirl.errors import ModelFileError
+from dlirl.features.schema import FeatureSchema
+from dlirl.io import atomic_dir, write_json
+from dlirl.models.dlirl import DlirlConfig, DlirlModel
+from dlirl.models.localized import LocalizedConfig, LocalizedModel
+from dlirl.models.policies import DlirlPolicy, LocalizedPolicy
+from dlirl.models.policy import Policy
+
+FORMAT = "dlirl-model"
+FORMAT_VERSION = 1
+WEIGHTS = "model.safetensors"
+META = "model.json"
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _tensors(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().contiguous().clone() for k, v in module.state_dict().items()}
+
+
+def save_model(model: DlirlModel | LocalizedModel, path: str | Path) -> Path:
+    """Write ``model`` to the folder ``path`` (replacing it atomically); returns the path."""
+    path = Path(path)
+    meta: dict[str, Any] = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "kind": model.kind,
+        "package_version": __version__,
+        "config": model.config.to_json(),
+        "schema": model.schema.to_json(),
+        "input_statistics": {
+            "columns": [c for c in model.schema.columns if not c.startswith("ttc_")],
+            "mean": model.transform.mean.tolist(),
+            "std": model.transform.std.tolist(),
+        },
+        **model.meta,
+    }
+    with atomic_dir(path) as tmp:
+        save_file(_tensors(model), str(tmp / WEIGHTS))
+        meta["weights_sha256"] = _sha256(tmp / WEIGHTS)
+        write_json(tmp / META, meta)
+    return path
+
+
+def read_model_json(path: str | Path) -> dict[str, Any]:
+    """The model.json of a model folder, checked to be a dlirl model file (ModelFileError)."""
+    path = Path(path)
+    if not path.is_dir():
+        raise ModelFileError(f"{path}: not a model folder (expected {META} and {WEIGHTS} inside)")
+    meta_path = path / META
+    if not meta_path.is_file():
+        raise ModelFileError(f"{path}: missing {META}")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelFileError(f"{meta_path}: corrupt model metadata ({exc})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ModelFileError(f"{meta_path}: not a dlirl model file (format {meta.get('format') if isinstance(meta, dict) else None!r})")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise ModelFileError(f"{meta_path}: unsupported model format version {meta.get('format_version')!r}")
+    return meta
+
+
+def _read_weights(path: Path, meta: dict[str, Any]) -> dict[str, torch.Tensor]:
+    wpath = path / WEIGHTS
+    if not wpath.is_file():
+        raise ModelFileError(f"{path}: missing {WEIGHTS}")
+    want = meta.get("weights_sha256")
+    if want is not None and _sha256(wpath) != want:
+        raise ModelFileError(f"{wpath}: corrupt weights (sha256 does not match {META})")
+    try:
+        return load_file(str(wpath))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise ModelFileError(f"{wpath}: corrupt weights ({exc})") from None
+
+
+def _fill(model: torch.nn.Module, tensors: dict[str, torch.Tensor], where: Path) -> None:
+    try:
+        model.load_state_dict(tensors, strict=True)
+    except RuntimeError as exc:
+        first = str(exc).splitlines()[0] if str(exc) else "mismatch"
+        raise ModelFileError(f"{where}: weights do not fit the model's config ({first})") from None
+
+
+def _provenance(meta: dict[str, Any]) -> dict[str, Any]:
+    skip = {"format", "format_version", "kind", "package_version", "config", "schema",
+            "input_statistics", "weights_sha256"}
+    return {k: v for k, v in meta.items() if k not in skip}
+
+
+def _load_dlirl(path: Path, meta: dict[str, Any]) -> DlirlModel:
+    try:
+        config = DlirlConfig.from_json(meta["config"])
+        schema = FeatureSchema.from_json(meta["schema"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ModelFileError(f"{path / META}: bad config ({exc})") from None
+    model = DlirlModel(schema, config)
+    _fill(model, _read_weights(path, meta), path)
+    model.meta = _provenance(meta)
+    return model.eval()
+
+
+def _load_localized(path: Path, meta: dict[str, Any]) -> LocalizedModel:
+    try:
+        config = LocalizedConfig.from_json(meta["config"])
+        schema = FeatureSchema.from_json(meta["schema"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ModelFileError(f"{path / META}: bad config ({exc})") from None
+    model = LocalizedModel(schema, config)
+    _fill(model, _read_weights(path, meta), path)
+    model.meta = _provenance(meta)
+    return model.eval()
+
+
+#: kind -> loader of the trained model object (with .save, .policy()).
+MODEL_LOADERS: dict[str, Callable[[Path, dict[str, Any]], Any]] = {
+    "dlirl": _load_dlirl,
+    "localized": _load_localized,
+}
+
+#: kind -> loader of a Policy; register further kinds (e.g. "idm") here.
+POLICY_LOADERS: dict[str, Callable[[Path, dict[str, Any]], Policy]] = {
+    "dlirl": lambda p, m: DlirlPolicy(_load_dlirl(p, m)),
+    "localized": lambda p, m: LocalizedPolicy(_load_localized(p, m)),
+}
+
+
+def _check_schema(meta: dict[str, Any], path: Path, schema: FeatureSchema | None) -> None:
+    if schema is None:
+        return
+    try:
+        own = FeatureSchema.from_json(meta["schema"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ModelFileError(f"{path / META}: bad feature schema ({exc})") from None
+    own.check_compatible(schema, what=f"data (model {path})")
+
+
+def load_model(path: str | Path, *, schema: FeatureSchema | None = None,
+               kind: str | None = None) -> Any:
+    """The trained model object in ``path`` (DlirlModel, LocalizedModel, ...).
+
+    Raises ModelFileError for missing/corrupt/foreign files or a kind other than ``kind``, and
+    SchemaError where ``schema`` is given and differs from the model's.
+    """
+    path = Path(path)
+    meta = read_model_json(path)
+    k = meta.get("kind")
+    if kind is not None and k != kind:
+        raise ModelFileError(f"{path}: a {k!r} model, expected a {kind!r} model")
+    if k not in MODEL_LOADERS:
+        raise ModelFileError(f"{path}: unknown model kind {k!r} (known: {sorted(MODEL_LOADERS)})")
+    _check_schema(meta, path, schema)
+    return MODEL_LOADERS[k](path, meta)
+
+
+def load_policy(path: str | Path, *, schema: FeatureSchema | None = None) -> Policy:
+    """A Policy from the model folder ``path``, dispatching on its kind through POLICY_LOADERS."""
+    path = Path(path)
+    meta = read_model_json(path)
+    k = meta.get("kind")
+    if k not in POLICY_LOADERS:
+        raise ModelFileError(f"{path}: unknown model kind {k!r} (known: {sorted(POLICY_LOADERS)})")
+    _check_schema(meta, path, schema)
+    return POLICY_LOADERS[k](path, meta)
+
+
+# --- training checkpoints (resume) -------------------------------------------------------------
+
+def optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Flatten an optimizer's state into tensors (for safetensors) and JSON (hyper-parameters)."""
+    sd = opt.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, dict[str, Any]] = {}
+    for idx, st in sd["state"].items():
+        for key, val in st.items():
+            if isinstance(val, torch.Tensor):
+                tensors[f"optim.{idx}.{key}"] = val.detach().contiguous().clone()
+            else:
+                scalars.setdefault(str(idx), {})[key] = val
+    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
+
+
+def restore_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor],
+                      info: dict[str, Any]) -> None:
+    """Inverse of optimizer_tensors."""
+    state: dict[int, dict[str, Any]] = {}
+    for name, val in tensors.items():
+        if not name.startswith("optim."):
+            continue
+        _, idx, key = name.split(".", 2)
+        state.setdefault(int(idx), {})[key] = val
+    for idx, st in info.get("scalars", {}).items():
+        state.setdefault(int(idx), {}).update(st)
+    opt.load_state_dict({"state": state, "param_groups": info["param_groups"]})
+
+
+def save_training_state(folder: str | Path, tensors: dict[str, torch.Tensor],
+                        info: dict[str, Any]) -> None:
+    """Write a training checkpoint folder (state.safetensors + state.json) atomically."""
+    torch_rng = torch.get_rng_state()
+    with atomic_dir(folder) as tmp:
+        save_file({**tensors, "rng.torch": torch_rng}, str(tmp / "state.safetensors"))
+        write_json(tmp / "state.json", {"format": "dlirl-checkpoint", **info})
+
+
+def load_training_state(folder: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Read a checkpoint written by save_training_state and restore torch's RNG state."""
+    folder = Path(folder)
+    try:
+        info = json.loads((folder / "state.json").read_text())
+        tensors = load_file(str(folder / "state.safetensors"))
+    except (OSError, ValueError, SafetensorError) as exc:
+        raise ModelFileError(f"{folder}: cannot resume, corrupt or missing checkpoint ({exc})") from None
+    if info.get("format") != "dlirl-checkpoint":
+        raise ModelFileError(f"{folder}: not a dlirl training checkpoint")
+    rng = tensors.pop("rng.torch", None)
+    if rng is not None:
+        torch.set_rng_state(rng)
+    return tensors, info
+
+
+def samples_sha256(*arrays: np.ndarray) -> str:
+    """sha256 of the training arrays (states, actions, ...): identifies the data a model saw."""
+    h = hashlib.sha256()
+    for a in arrays:
+        arr = np.ascontiguousarray(a)
+        h.update(str(arr.dtype).encode() + str(arr.shape).encode())
+        h.update(arr.tobytes())
+    return h.hexdigest()

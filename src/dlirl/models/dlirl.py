@@ -1,0 +1,235 @@
+"""The DLIRL successor-feature model (after PsiPhi-learning): one network per action axis.
+
+Per axis: input transform -> recurrent encoder over the 4 frames (the paper's RNN(32) ->
+LSTM(64) -> LSTM(64) -> GRU(64) by default) -> fusion of the state code with an embedding of
+every action of the axis grid (batched: [B, A, M], no loop over actions) -> Ψ(s, a) ∈ R^12 and,
+in the ``learned`` cumulant mode, Φ(s, a) ∈ R^12. Q = Ψ·w with w ∈ R^12 (one per driver group),
+π(a|s) = softmax_a Q.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from dlirl.errors import ConfigError
+from dlirl.features.schema import FeatureSchema
+from dlirl.models.cumulants import N_CUMULANTS
+from dlirl.models.transform import InputTransform
+
+#: The authors' encoder; ENCODERS["small"] is the faster alternative measured in BENCHMARKS.md.
+ENCODERS: dict[str, tuple[tuple[str, int], ...]] = {
+    "paper": (("rnn", 32), ("lstm", 64), ("lstm", 64), ("gru", 64)),
+    "small": (("gru", 64),),
+}
+AXES = ("lon", "lat")
+
+
+@dataclass(frozen=True)
+class AxisGrid:
+    """A discretised action axis: ``n`` values evenly spaced in [low, high] (m/s²)."""
+
+    low: float
+    high: float
+    n: int
+
+    def values(self) -> np.ndarray:
+        return np.linspace(self.low, self.high, self.n, dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class DlirlConfig:
+    """Everything that defines the networks and the losses; saved in model.json."""
+
+    cumulants: str = "learned"  # "learned" (Φ head, w = 1 on the source) | "state"
+    encoder: str = "paper"  # a key of ENCODERS
+    action_embed: int = 16
+    fusion: int = 64
+    lon_grid: AxisGrid = field(default_factory=lambda: AxisGrid(-5.0, 3.0, 41))
+    lat_grid: AxisGrid = field(default_factory=lambda: AxisGrid(-1.5, 1.5, 31))
+    gamma: float = 0.9
+    n_groups: int = 1
+    ce_weight: float = 1.0
+    mse_weight: float = 1.0
+    itd_weight: float = 1.0
+    # state mode: inverse TD at every action of the grid with counterfactual cumulants ("grid"),
+    # or only at the recorded action ("recorded")
+    itd_actions: str = "grid"
+
+    def __post_init__(self) -> None:
+        if self.cumulants not in ("learned", "state"):
+            raise ConfigError(f"cumulants must be 'learned' or 'state', not {self.cumulants!r}")
+        if self.encoder not in ENCODERS:
+            raise ConfigError(f"encoder must be one of {sorted(ENCODERS)}, not {self.encoder!r}")
+        if self.itd_actions not in ("grid", "recorded"):
+            raise ConfigError(f"itd_actions must be 'grid' or 'recorded', not {self.itd_actions!r}")
+        if self.n_groups < 1:
+            raise ConfigError(f"n_groups must be >= 1, not {self.n_groups}")
+
+    def grid(self, axis: str) -> AxisGrid:
+        return self.lon_grid if axis == "lon" else self.lat_grid
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> DlirlConfig:
+        d = dict(d)
+        d["lon_grid"] = AxisGrid(**d["lon_grid"])
+        d["lat_grid"] = AxisGrid(**d["lat_grid"])
+        return cls(**d)
+
+
+class Encoder(nn.Module):
+    """A stack of single-layer recurrent modules; returns the last step's hidden state."""
+
+    def __init__(self, in_features: int, spec: tuple[tuple[str, int], ...]) -> None:
+        super().__init__()
+        kinds = {"rnn": nn.RNN, "lstm": nn.LSTM, "gru": nn.GRU}
+        layers = []
+        size = in_features
+        for kind, hidden in spec:
+            layers.append(kinds[kind](size, hidden, batch_first=True))
+            size = hidden
+        self.layers = nn.ModuleList(layers)
+        self.out_features = size
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for layer in self.layers:
+            x, _ = layer(x)
+        return x[:, -1]
+
+
+class AxisNetwork(nn.Module):
+    """Ψ (and Φ) over one action axis; w [n_groups, 12]."""
+
+    grid: torch.Tensor
+    grid_norm: torch.Tensor
+
+    def __init__(self, in_features: int, config: DlirlConfig, grid: AxisGrid) -> None:
+        super().__init__()
+        values = torch.from_numpy(grid.values())
+        centre, half = (grid.high + grid.low) / 2, max((grid.high - grid.low) / 2, 1e-6)
+        self.register_buffer("grid", values)
+        self.register_buffer("grid_norm", ((values - centre) / half)[:, None])
+        self.encoder = Encoder(in_features, ENCODERS[config.encoder])
+        self.action_embed = nn.Sequential(nn.Linear(1, config.action_embed), nn.Tanh())
+        # fusion layer 1 split into a state part and an action part, so that [B, A, M] is one
+        # broadcast add instead of concatenating the state code A times.
+        self.fuse_state = nn.Linear(self.encoder.out_features, config.fusion)
+        self.fuse_action = nn.Linear(config.action_embed, config.fusion, bias=False)
+        self.psi_head = nn.Linear(config.fusion, N_CUMULANTS)
+        self.phi_head = nn.Linear(config.fusion, N_CUMULANTS) if config.cumulants == "learned" else None
+        self.w = nn.Parameter(torch.ones(config.n_groups, N_CUMULANTS))
+
+    def hidden(self, code: torch.Tensor, action_idx: torch.Tensor | None = None) -> torch.Tensor:
+        """Fusion hidden [B, A, M] over the whole grid, or [B, M] at ``action_idx`` [B]."""
+        emb = self.action_embed(self.grid_norm)  # [A, E]
+        s = self.fuse_state(code)
+        if action_idx is None:
+            return torch.relu(s[:, None, :] + self.fuse_action(emb)[None, :, :])
+        return torch.relu(s + self.fuse_action(emb)[action_idx])
+
+    def psi_grid(self, x: torch.Tensor) -> torch.Tensor:
+        """Ψ(s, a) [B, A, 12] for every action of the grid, from transformed inputs [B, W, D]."""
+        return self.psi_head(self.hidden(self.encoder(x)))
+
+    def q_values(self, psi: torch.Tensor, group: int | torch.Tensor | None) -> torch.Tensor:
+        """Q [B, A] = Ψ·w: for one group, per-sample groups [B], or GPI (max over groups) if None."""
+        if group is None:
+            return torch.einsum("bak,gk->bag", psi, self.w).amax(dim=-1)
+        if isinstance(group, int):  # a 2-D matmul: [B, A, 12] @ [12] backpropagates ~10x slower
+            return (psi.reshape(-1, psi.shape[-1]) @ self.w[group]).view(psi.shape[:-1])
+        return torch.einsum("bak,bk->ba", psi, self.w[group])
+
+    def bin_index(self, actions: torch.Tensor) -> torch.Tensor:
+        """Nearest grid bin [B] of continuous actions [B]."""
+        g = self.grid
+        step = (g[-1] - g[0]) / max(len(g) - 1, 1)
+        return torch.round((actions - g[0]) / step).clamp(0, len(g) - 1).long()
+
+    def two_hot_parts(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Two-hot label of continuous actions [B] as (lower bin, upper bin, weight of upper)."""
+        g = self.grid
+        n = len(g)
+        step = (g[-1] - g[0]) / max(n - 1, 1)
+        pos = ((actions - g[0]) / step).clamp(0, n - 1)
+        lo = pos.floor().long().clamp(max=n - 1)
+        hi = (lo + 1).clamp(max=n - 1)
+        return lo, hi, pos - lo.to(pos.dtype)
+
+    def two_hot(self, actions: torch.Tensor) -> torch.Tensor:
+        """Label distribution [B, A]: the weight split between the two bins around each action."""
+        lo, hi, frac = self.two_hot_parts(actions)
+        out = torch.zeros(actions.shape[0], len(self.grid), dtype=actions.dtype, device=actions.device)
+        out.scatter_add_(1, lo[:, None], (1 - frac)[:, None])
+        out.scatter_add_(1, hi[:, None], frac[:, None])
+        return out
+
+
+class DlirlModel(nn.Module):
+    """Both axis networks, the input transform, and (state mode) the cumulant statistics.
+
+    ``meta`` holds the provenance written to model.json (culture, fraction, sample counts, hash of
+    the training samples, training history, trainable parameters).
+    """
+
+    kind = "dlirl"
+    phi_mean: torch.Tensor
+    phi_std: torch.Tensor
+
+    def __init__(self, schema: FeatureSchema, config: DlirlConfig | None = None, *,
+                 input_mean: np.ndarray | None = None, input_std: np.ndarray | None = None,
+                 phi_mean: np.ndarray | None = None, phi_std: np.ndarray | None = None) -> None:
+        super().__init__()
+        self.schema = schema
+        self.config = config or DlirlConfig()
+        self.transform = InputTransform(schema, input_mean, input_std)
+        self.lon = AxisNetwork(self.transform.out_features, self.config, self.config.lon_grid)
+        self.lat = AxisNetwork(self.transform.out_features, self.config, self.config.lat_grid)
+        pm = np.zeros(N_CUMULANTS, np.float32) if phi_mean is None else np.asarray(phi_mean, np.float32)
+        ps = np.ones(N_CUMULANTS, np.float32) if phi_std is None else np.asarray(phi_std, np.float32)
+        self.register_buffer("phi_mean", torch.from_numpy(pm.copy()))
+        self.register_buffer("phi_std", torch.from_numpy(ps.copy()))
+        self.meta: dict[str, Any] = {}
+
+    def axes(self) -> tuple[AxisNetwork, AxisNetwork]:
+        return self.lon, self.lat
+
+    def psi_grids(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Ψ over both grids ([B, A_lon, 12], [B, A_lat, 12]) from raw states [B, W, F]."""
+        x = self.transform(states)
+        return self.lon.psi_grid(x), self.lat.psi_grid(x)
+
+    def policy_probs(self, states: torch.Tensor, group: int | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """π(a|s) per axis ([B, A_lon], [B, A_lat]); ``group`` None with several w = GPI."""
+        psi_lon, psi_lat = self.psi_grids(states)
+        g = 0 if self.config.n_groups == 1 and group is None else group
+        return (torch.softmax(self.lon.q_values(psi_lon, g), dim=-1),
+                torch.softmax(self.lat.q_values(psi_lat, g), dim=-1))
+
+    def expected_action(self, states: torch.Tensor, group: int | None = None) -> torch.Tensor:
+        """E_π[a] [B, 2] = Σ_a π(a|s) a per axis."""
+        p_lon, p_lat = self.policy_probs(states, group)
+        return torch.stack([p_lon @ self.lon.grid, p_lat @ self.lat.grid], dim=-1)
+
+    def trainable_parameters(self) -> int:
+        return int(sum(p.numel() for p in self.parameters() if p.requires_grad))
+
+    def save(self, path: str | Path) -> None:
+        """Write the model folder (model.safetensors + model.json) atomically."""
+        from dlirl.models.checkpoint import save_model
+
+        save_model(self, path)
+
+    def policy(self, group: int | None = None) -> Any:
+        """This model as a dlirl.models.policy.Policy."""
+        from dlirl.models.policies import DlirlPolicy
+
+        return DlirlPolicy(self, group=group)

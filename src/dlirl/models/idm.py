@@ -1,0 +1,159 @@
+"""Calibrated IDM: the classic data-light baseline of traffic engineering.
+
+Longitudinal: the Intelligent Driver Model (Treiber, Hennecke & Helbing 2000),
+    a = a_max [1 - (v / v0)^delta - (s* / s)^2],  s* = s0 + v T + v dv / (2 sqrt(a_max b)),
+with s the bumper gap to the leader and dv the closing speed. Its five parameters
+(v0, T, s0, a_max, b; delta fixed at 4 as usual) are fitted to the recorded actions of the
+target's training vehicles by bounded least squares: what a traffic engineer would try first
+(published calibration errors on NGSIM-type data: 11-29 %).
+
+Lateral: lane keeping, a PD law towards the lane centre, ay = -k_p offset - k_d vy, with its two
+gains fitted the same way when the schema has the lane state (0 otherwise).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from dlirl.errors import DlirlError, ModelFileError
+from dlirl.features.samples import Samples
+from dlirl.features.schema import FeatureSchema
+from dlirl.io import atomic_dir
+from dlirl.models.policy import Observation
+
+#: (lower, upper) bounds of the fitted parameters, SI units.
+BOUNDS: dict[str, tuple[float, float]] = {
+    "v0": (1.0, 60.0),  # m/s, desired speed
+    "T": (0.3, 4.0),  # s, desired time headway
+    "s0": (0.5, 10.0),  # m, jam distance
+    "a_max": (0.2, 5.0),  # m/s², maximum acceleration
+    "b": (0.3, 6.0),  # m/s², comfortable deceleration
+}
+DELTA = 4.0
+A_MIN, A_MAX = -9.0, 5.0  # m/s², physical clip of the IDM output (hard braking)
+
+
+@dataclass(frozen=True)
+class IDMParams:
+    v0: float = 30.0
+    T: float = 1.5
+    s0: float = 2.0
+    a_max: float = 1.0
+    b: float = 1.5
+    k_p: float = 0.0  # 1/s², lane-keeping gain on the lateral offset
+    k_d: float = 0.0  # 1/s, damping gain on the lateral speed
+
+
+def idm_acceleration(v: np.ndarray, gap: np.ndarray, closing: np.ndarray,
+                     p: IDMParams) -> np.ndarray:
+    """IDM acceleration for speeds ``v``; ``gap`` NaN (no leader) gives the free-road term."""
+    v = np.maximum(v, 0.0)
+    free = 1.0 - (v / p.v0) ** DELTA
+    has_leader = np.isfinite(gap)
+    s = np.where(has_leader, np.maximum(gap, 0.1), 1.0)
+    dv = np.where(has_leader, np.nan_to_num(closing), 0.0)
+    s_star = p.s0 + np.maximum(v * p.T + v * dv / (2.0 * np.sqrt(p.a_max * p.b)), 0.0)
+    interaction = np.where(has_leader, (s_star / s) ** 2, 0.0)
+    return np.clip(p.a_max * (free - interaction), A_MIN, A_MAX)
+
+
+class IDMPolicy:
+    """A Policy: IDM longitudinally, PD lane keeping laterally."""
+
+    kind = "idm"
+
+    def __init__(self, params: IDMParams, schema: FeatureSchema,
+                 meta: dict[str, Any] | None = None) -> None:
+        self.params = params
+        self.schema = schema
+        self.meta = dict(meta or {})
+        self._ivx = schema.index("vx")
+        self._ivy = schema.index("vy")
+        self._ioff = schema.index("lane_offset") if "lane_offset" in schema.columns else None
+
+    def act(self, obs: Observation, *, stochastic: bool = False,
+            rng: np.random.Generator | None = None) -> np.ndarray:
+        last = obs.states[:, -1, :].astype(np.float64)
+        ax = idm_acceleration(last[:, self._ivx], obs.gaps[:, 0].astype(np.float64),
+                              obs.closing_speeds[:, 0].astype(np.float64), self.params)
+        if self._ioff is None:
+            ay = np.zeros_like(ax)
+        else:
+            ay = -self.params.k_p * last[:, self._ioff] - self.params.k_d * last[:, self._ivy]
+        out = np.stack([ax, ay], axis=1)
+        if stochastic:
+            rng = rng or np.random.default_rng()
+            std = np.asarray(self.meta.get("residual_std", [0.0, 0.0]), dtype=np.float64)
+            out = out + rng.normal(size=out.shape) * std
+        return out.astype(np.float32)
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        with atomic_dir(path) as tmp:
+            doc = {"kind": self.kind, "params": asdict(self.params),
+                   "schema": self.schema.to_json(), **self.meta}
+            (tmp / "model.json").write_text(json.dumps(doc, indent=2) + "\n")
+        return path
+
+
+def load_idm(path: Path, doc: dict[str, Any]) -> IDMPolicy:
+    """Loader for the ``idm`` kind of model folder (registered with the checkpoint loader)."""
+    try:
+        params = IDMParams(**doc["params"])
+        schema = FeatureSchema.from_json(doc["schema"])
+    except (KeyError, TypeError) as exc:
+        raise ModelFileError(f"{path}: bad idm model.json ({exc})") from None
+    meta = {k: v for k, v in doc.items() if k not in ("kind", "params", "schema")}
+    return IDMPolicy(params, schema, meta)
+
+
+def calibrate_idm(train: Samples, *, lateral: bool = True) -> IDMPolicy:
+    """Fit IDM (and the lane-keeping gains) to the recorded actions of ``train``.
+
+    Bounded least squares (scipy's trust-region reflective) on the one-step action error.
+    """
+    if len(train) < 10:
+        raise DlirlError(f"IDM calibration needs at least 10 samples, got {len(train)}")
+    schema = train.schema
+    last = train.states[:, -1, :].astype(np.float64)
+    v = last[:, schema.index("vx")]
+    gap = train.gaps[:, 0].astype(np.float64)
+    closing = train.closing_speeds[:, 0].astype(np.float64)
+    ax = train.actions[:, 0].astype(np.float64)
+    names = list(BOUNDS)
+    lo = np.array([BOUNDS[n][0] for n in names])
+    hi = np.array([BOUNDS[n][1] for n in names])
+    v_hi = float(np.quantile(v, 0.95))
+    x0 = np.clip(np.array([max(v_hi * 1.05, 2.0), 1.5, 2.0, 1.0, 1.5]), lo, hi)
+
+    def residual(theta: np.ndarray) -> np.ndarray:
+        p = IDMParams(**dict(zip(names, theta, strict=True)))
+        return idm_acceleration(v, gap, closing, p) - ax
+
+    fit = least_squares(residual, x0, bounds=(lo, hi), method="trf", x_scale="jac", max_nfev=200)
+    fitted = dict(zip(names, (float(t) for t in fit.x), strict=True))
+    k_p = k_d = 0.0
+    res_y = train.actions[:, 1].astype(np.float64)
+    if lateral and "lane_offset" in schema.columns:
+        off = last[:, schema.index("lane_offset")]
+        vy = last[:, schema.index("vy")]
+        # Linear least squares for ay = -k_p off - k_d vy; gains kept non-negative (stable).
+        A = np.stack([-off, -vy], axis=1)
+        sol, *_ = np.linalg.lstsq(A, res_y, rcond=None)
+        k_p, k_d = (float(max(g, 0.0)) for g in sol)
+        res_y = res_y - A @ np.array([k_p, k_d])
+    params = IDMParams(**fitted, k_p=k_p, k_d=k_d)
+    res_x = residual(fit.x)
+    meta = {
+        "residual_std": [float(np.std(res_x)), float(np.std(res_y))],
+        "one_step_rmse_ax": float(np.sqrt(np.mean(res_x**2))),
+        "n_samples": len(train),
+        "trainable_parameters": len(names) + (2 if lateral else 0),
+    }
+    return IDMPolicy(params, schema, meta)

@@ -1,0 +1,77 @@
+"""The paper's localized baseline: a single-layer LSTM regressing (ax, ay) from the 4-frame state."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from dlirl.features.schema import FeatureSchema
+from dlirl.models.transform import InputTransform
+
+
+@dataclass(frozen=True)
+class LocalizedConfig:
+    hidden: int = 64
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> LocalizedConfig:
+        return cls(**d)
+
+
+class LocalizedModel(nn.Module):
+    """Input transform -> LSTM(hidden) -> Linear(2), predicting standardised actions.
+
+    ``residual_std`` [2] (m/s²) is the training residual std per axis: the stochastic policy adds
+    Gaussian noise of that size.
+    """
+
+    kind = "localized"
+    action_mean: torch.Tensor
+    action_std: torch.Tensor
+    residual_std: torch.Tensor
+
+    def __init__(self, schema: FeatureSchema, config: LocalizedConfig | None = None, *,
+                 input_mean: np.ndarray | None = None, input_std: np.ndarray | None = None,
+                 action_mean: np.ndarray | None = None, action_std: np.ndarray | None = None) -> None:
+        super().__init__()
+        self.schema = schema
+        self.config = config or LocalizedConfig()
+        self.transform = InputTransform(schema, input_mean, input_std)
+        self.lstm = nn.LSTM(self.transform.out_features, self.config.hidden, batch_first=True)
+        self.head = nn.Linear(self.config.hidden, 2)
+        am = np.zeros(2, np.float32) if action_mean is None else np.asarray(action_mean, np.float32)
+        ast = np.ones(2, np.float32) if action_std is None else np.asarray(action_std, np.float32)
+        self.register_buffer("action_mean", torch.from_numpy(am.copy()))
+        self.register_buffer("action_std", torch.from_numpy(ast.copy()))
+        self.register_buffer("residual_std", torch.zeros(2))
+        self.meta: dict[str, Any] = {}
+
+    def forward_std(self, states: torch.Tensor) -> torch.Tensor:
+        """Standardised action prediction [B, 2] from raw states [B, W, F]."""
+        out, _ = self.lstm(self.transform(states))
+        return self.head(out[:, -1])
+
+    def forward(self, states: torch.Tensor) -> torch.Tensor:
+        """Predicted (ax, ay) [B, 2] in m/s²."""
+        return self.forward_std(states) * self.action_std + self.action_mean
+
+    def trainable_parameters(self) -> int:
+        return int(sum(p.numel() for p in self.parameters() if p.requires_grad))
+
+    def save(self, path: str | Path) -> None:
+        from dlirl.models.checkpoint import save_model
+
+        save_model(self, path)
+
+    def policy(self) -> Any:
+        from dlirl.models.policies import LocalizedPolicy
+
+        return LocalizedPolicy(self)

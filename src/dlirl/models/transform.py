@@ -1,0 +1,67 @@
+"""The input transform every network applies to raw state windows; part of the model, saved with it.
+
+Non-TTC columns (speeds, accelerations, lane position) are standardised with statistics of the
+SOURCE culture's training samples. TTC columns are unbounded (up to TTC_CAP) and use -1 for "no
+neighbour", so each becomes two bounded values: a presence mask (1 = neighbour) and
+1 / (1 + ttc) where present (0 where absent). 1/(1+ttc) is 1 at contact, ~0.01 at TTC_CAP.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from dlirl.features.schema import FeatureSchema
+
+
+def ttc_columns(schema: FeatureSchema) -> list[int]:
+    """Indices of the TTC columns of ``schema``."""
+    return [i for i, c in enumerate(schema.columns) if c.startswith("ttc_")]
+
+
+def plain_columns(schema: FeatureSchema) -> list[int]:
+    """Indices of the columns that are standardised (all but TTC)."""
+    return [i for i, c in enumerate(schema.columns) if not c.startswith("ttc_")]
+
+
+def input_statistics(states: np.ndarray, schema: FeatureSchema) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std (floored at 1e-3) of the plain columns over every frame of ``states`` [N, W, F]."""
+    cols = plain_columns(schema)
+    flat = np.asarray(states, dtype=np.float64)[..., cols].reshape(-1, len(cols))
+    flat = np.nan_to_num(flat)
+    if flat.shape[0] == 0:
+        return np.zeros(len(cols), np.float32), np.ones(len(cols), np.float32)
+    mean = flat.mean(axis=0)
+    std = np.maximum(flat.std(axis=0), 1e-3)
+    return mean.astype(np.float32), std.astype(np.float32)
+
+
+class InputTransform(nn.Module):
+    """Raw states [B, W, F] -> network inputs [B, W, n_plain + 2 * n_ttc] (float32)."""
+
+    mean: torch.Tensor
+    std: torch.Tensor
+    plain_idx: torch.Tensor
+    ttc_idx: torch.Tensor
+
+    def __init__(self, schema: FeatureSchema, mean: np.ndarray | None = None,
+                 std: np.ndarray | None = None) -> None:
+        super().__init__()
+        plain = plain_columns(schema)
+        ttc = ttc_columns(schema)
+        self.register_buffer("plain_idx", torch.tensor(plain, dtype=torch.long), persistent=False)
+        self.register_buffer("ttc_idx", torch.tensor(ttc, dtype=torch.long), persistent=False)
+        m = np.zeros(len(plain), np.float32) if mean is None else np.asarray(mean, np.float32)
+        s = np.ones(len(plain), np.float32) if std is None else np.asarray(std, np.float32)
+        self.register_buffer("mean", torch.from_numpy(m.copy()))
+        self.register_buffer("std", torch.from_numpy(s.copy()))
+        self.out_features = len(plain) + 2 * len(ttc)
+
+    def forward(self, states: torch.Tensor) -> torch.Tensor:
+        states = torch.nan_to_num(states)
+        plain = (states.index_select(-1, self.plain_idx) - self.mean) / self.std
+        ttc = states.index_select(-1, self.ttc_idx)
+        present = (ttc >= 0).to(states.dtype)
+        inv = present / (1.0 + ttc.clamp(min=0.0))
+        return torch.cat([plain, present, inv], dim=-1)

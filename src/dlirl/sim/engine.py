@@ -1,0 +1,660 @@
+"""The batched log-replay simulator.
+
+Every ego replaces one logged vehicle. It starts from the vehicle's first W decision frames
+(the policy's window; the ego is at its logged place there) and drives from frame W-1 to the
+end of its log, or until it passes the end of the observed road. Egos live in independent
+worlds: the world of ego k at step j holds the ego, the logged vehicles of its recording at
+its frame within ``world_range`` metres of its x (its own log excluded) and, with
+``agents="idm"``, its reactive followers. One ``compute_state`` call per step covers all
+worlds (group = ego) and one ``policy.act`` call all egos.
+
+Integration is semi-implicit Euler at dt = 1 / decision rate on both axes, v += a·dt then
+x += v·dt, which reproduces the resampled log exactly when the actions are the log's
+a_t = (v_{t+1} - v_t) / dt. Nothing about the ego is clipped: NaN or infinite actions are an
+error. IDM followers clip their braking at ``IDMParams.max_decel`` and their speed at 0.
+
+Per ego the simulator records: collisions (axis-aligned box overlap with any vehicle of its
+world at a simulated frame; every (frame, partner) event is kept), off-road (the ego's centre
+beyond the outermost lane boundary, i.e. more than half its box over the road edge, lane 0),
+lane changes (changes between two non-zero lane ids), distance driven (path length) and the
+divergence from its log (ADE: mean, FDE: final position error over the simulated frames).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+from tqdm import tqdm
+
+from dlirl.data.dataset import Dataset, DatasetMeta, RecordingMeta
+from dlirl.errors import ConfigError, DataFormatError, SchemaError
+from dlirl.features.schema import DIRECTIONS, LANE_STATE, PAPER_STATE, FeatureSchema
+from dlirl.features.state import World, compute_state
+from dlirl.io import atomic_dir, write_json
+from dlirl.models.policy import Observation, Policy
+from dlirl.sim.idm import IDMParams, idm_accel
+from dlirl.sim.log import LogIndex, decision_rows
+from dlirl.sim.references import LogAware
+
+Agents = Literal["log", "idm"]
+
+#: Columns added to the rollout rows beside the canonical ones.
+TTC_COLUMNS: tuple[str, ...] = tuple(f"ttc_{d}" for d in DIRECTIONS)
+ROLLOUT_EXTRA_COLUMNS: tuple[str, ...] = ("rollout", "simulated", *TTC_COLUMNS)
+
+DEFAULT_WORLD_RANGE = 150.0  # m ahead and behind the ego
+
+
+def check_schema(schema: FeatureSchema, dataset: Dataset) -> None:
+    """Raise SchemaError unless the simulator can build ``schema``'s states from ``dataset``."""
+    known = set(PAPER_STATE) | set(LANE_STATE)
+    unknown = [c for c in schema.columns if c not in known]
+    if unknown:
+        raise SchemaError(f"feature schema of the model has state columns the simulator cannot "
+                          f"build: {unknown}")
+    if schema.window < 1 or schema.decision_rate_hz <= 0:
+        raise SchemaError(f"feature schema of the model has window {schema.window} and decision "
+                          f"rate {schema.decision_rate_hz} Hz")
+    needs_lanes = any(c in LANE_STATE for c in schema.columns)
+    for rid, rm in dataset.meta.recordings.items():
+        ratio = rm.frame_rate / schema.decision_rate_hz
+        if ratio < 1 - 1e-9 or abs(ratio - round(ratio)) > 1e-6:
+            raise SchemaError(f"feature schema of the model does not match the dataset: decision "
+                              f"rate {schema.decision_rate_hz} Hz does not divide recording "
+                              f"{rid!r}'s frame rate {rm.frame_rate} Hz")
+        if needs_lanes and rm.n_lanes < 1:
+            raise SchemaError(f"feature schema of the model does not match the dataset: it needs "
+                              f"lane-state values but recording {rid!r} has no lane boundaries")
+
+
+@dataclass
+class _Frames:
+    """Per-frame records of one observation step (egos ``ego`` at frame ``j``)."""
+
+    ego: np.ndarray
+    j: int
+    x: np.ndarray
+    y: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    lane: np.ndarray
+    ttc: np.ndarray  # float32 [B, 8]
+    action: np.ndarray  # float64 [B, 2], NaN until the step fills it
+
+
+class BatchSim:
+    """A batch of egos stepping together; ``simulate`` and the gymnasium env drive it.
+
+    Use: ``warmup()`` (the first W logged frames), then while ``alive.any()``:
+    ``observation()`` -> actions for the alive egos in index order -> ``step(actions)``.
+    """
+
+    def __init__(self, log: LogIndex, segs: np.ndarray, schema: FeatureSchema, *,
+                 agents: Agents = "log", idm: IDMParams | None = None,
+                 world_range: float | None = DEFAULT_WORLD_RANGE) -> None:
+        self.log, self.schema = log, schema
+        self.dt = schema.dt
+        self.idm = idm if idm is not None else IDMParams()
+        self.world_range = world_range
+        segs = np.asarray(segs, dtype=np.int64)
+        b = segs.size
+        self.segs = segs
+        self.n = log.seg_n[segs]
+        self.row0 = log.seg_row0[segs]
+        self.slot0 = log.seg_slot0[segs]
+        self.rec = log.rec[self.row0]
+        self.track = log.track_id[self.row0]
+        self.length = log.length[self.row0].copy()
+        self.width = log.width[self.row0].copy()
+        self.x_end = log.rec_x_end[self.rec]
+        self.bounds = log.rec_bounds[self.rec]
+        self.nbounds = log.rec_nb[self.rec]
+        self.has_road = self.nbounds >= 2
+        self.j = 0
+        self.alive = np.ones(b, dtype=bool)
+        r = self.row0
+        self.x, self.y = log.x[r].copy(), log.y[r].copy()
+        self.vx, self.vy = log.vx[r].copy(), log.vy[r].copy()
+        self.ax_prev, self.ay_prev = log.ax_prev[r].copy(), log.ay_prev[r].copy()
+        w, f = schema.window, schema.n_features
+        self.window = np.zeros((b, w, f), dtype=np.float32)
+        self.gaps = np.full((b, 8), np.nan, dtype=np.float32)
+        self.closing = np.full((b, 8), np.nan, dtype=np.float32)
+        self.lane = np.zeros(b, dtype=np.int64)
+        self.last_lane = np.zeros(b, dtype=np.int64)
+        # metrics
+        self.steps = np.zeros(b, dtype=np.int64)
+        self.distance = np.zeros(b)
+        self.err_sum = np.zeros(b)
+        self.fde = np.full(b, np.nan)
+        self.collision_t = np.full(b, np.nan)
+        self.collision_with = np.full(b, -1, dtype=np.int64)
+        self.collision_frames = np.zeros(b, dtype=np.int64)
+        self.offroad_t = np.full(b, np.nan)
+        self.offroad_frames = np.zeros(b, dtype=np.int64)
+        self.lane_changes = np.zeros(b, dtype=np.int64)
+        self.end_reason = np.full(b, "", dtype=object)
+        self.last_collided = np.zeros(b, dtype=bool)  # collided at the latest observed frame
+        self.last_offroad = np.zeros(b, dtype=bool)
+        # reactive followers (agents="idm"): per ego up to M logged segments driven by IDM
+        self.agents = agents
+        m = self.idm.max_followers if agents == "idm" else 0
+        self.fol_seg = np.full((b, m), -1, dtype=np.int64)
+        self.fol_x = np.zeros((b, m))
+        self.fol_vx = np.zeros((b, m))
+        self.fol_axp = np.zeros((b, m))
+        self.fol_v0 = np.zeros((b, m))
+        self.fol_gap = np.full((b, m), np.nan)
+        self.fol_close = np.full((b, m), np.nan)
+        self.followers_captured = np.zeros(b, dtype=np.int64)
+        self.frames: list[_Frames] = []
+        self.events: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # ego, t, partner
+
+    # ------------------------------------------------------------------ lanes
+    def _lanes(self, a: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Lane id, lane centre, left and right road edge of egos ``a`` at lateral ``y``
+        (the rule of dlirl.data.dataset.assign_lanes, vectorised over recordings)."""
+        bounds, nb = self.bounds[a], self.nbounds[a]
+        with np.errstate(invalid="ignore"):
+            count = (bounds > y[:, None]).sum(axis=1)  # NaN padding never counts
+        lane = np.where((count >= 1) & (count <= nb - 1), count, 0).astype(np.int64)
+        cols = bounds.shape[1]
+        bl = np.take_along_axis(bounds, np.clip(lane - 1, 0, cols - 1)[:, None], 1)[:, 0]
+        br = np.take_along_axis(bounds, np.clip(lane, 0, cols - 1)[:, None], 1)[:, 0]
+        centre = np.where(lane > 0, (bl + br) / 2.0, y)
+        hw = self.width[a] / 2.0
+        has = self.has_road[a]
+        left = np.where(has, bounds[:, 0], y + hw)
+        right_b = np.take_along_axis(bounds, np.clip(nb - 1, 0, cols - 1)[:, None], 1)[:, 0]
+        right = np.where(has, right_b, y - hw)
+        return lane, centre, left, right
+
+    # ---------------------------------------------------------- observation
+    def _followers(self, a: np.ndarray, slot: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Drop followers whose log has ended, compact the slots; return (ego position in a,
+        slot column, logged row) of the live followers of egos ``a``."""
+        log = self.log
+        fs = self.fol_seg[a]
+        fsc = np.maximum(fs, 0)
+        off = slot[:, None] - log.seg_slot0[fsc]
+        valid = (fs >= 0) & (off >= 0) & (off < log.seg_n[fsc])
+        order = np.argsort(~valid, axis=1, kind="stable")  # live ones first
+        for arr in (self.fol_seg, self.fol_x, self.fol_vx, self.fol_axp, self.fol_v0,
+                    self.fol_gap, self.fol_close):
+            arr[a] = np.take_along_axis(arr[a], order, 1)
+        valid = np.take_along_axis(valid, order, 1)
+        off = np.take_along_axis(off, order, 1)
+        self.fol_seg[a] = np.where(valid, self.fol_seg[a], -1)
+        fg, fm = np.nonzero(valid)
+        frow = log.seg_row0[self.fol_seg[a][fg, fm]] + off[fg, fm]
+        return fg, fm, frow
+
+    def _neighbours(self, a: np.ndarray, slot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(ego position in a, logged row) of the logged vehicles in each ego's world."""
+        log = self.log
+        if self.world_range is None:
+            lo = np.searchsorted(log.f_slot, slot, side="left")
+            hi = np.searchsorted(log.f_slot, slot, side="right")
+        else:
+            base = slot * log.span - log.x_lo
+            lo = np.searchsorted(log.f_key, base + (self.x[a] - self.world_range), side="left")
+            hi = np.searchsorted(log.f_key, base + (self.x[a] + self.world_range), side="right")
+        counts = hi - lo
+        grp = np.repeat(np.arange(a.size), counts)
+        starts = np.cumsum(counts) - counts
+        pos = np.arange(grp.size) - np.repeat(starts - lo, counts)
+        rows = log.f_rows[pos]
+        keep = log.track_id[rows] != self.track[a][grp]  # the ego replaces its own log
+        if self.fol_seg.shape[1]:
+            keep &= ~(log.seg[rows][:, None] == self.fol_seg[a][grp]).any(axis=1)
+        return grp[keep], rows[keep]
+
+    def observe(self) -> None:
+        """Build every alive ego's world at frame j, compute states, record metrics."""
+        log, j = self.log, self.j
+        a = np.flatnonzero(self.alive)
+        ba = a.size
+        if ba == 0:
+            return
+        slot = self.slot0[a] + j
+        lane, centre, left, right = self._lanes(a, self.y[a])
+        self.lane[a] = lane
+        fg, fm, frow = self._followers(a, slot)
+        ng, nrow = self._neighbours(a, slot)
+        fe = a[fg]
+        cat = np.concatenate
+        world = World(
+            group=cat([np.arange(ba), fg, ng]),
+            track_id=cat([self.track[a], log.track_id[frow], log.track_id[nrow]]),
+            x=cat([self.x[a], self.fol_x[fe, fm], log.x[nrow]]),
+            y=cat([self.y[a], log.y[frow], log.y[nrow]]),
+            vx=cat([self.vx[a], self.fol_vx[fe, fm], log.vx[nrow]]),
+            vy=cat([self.vy[a], log.vy[frow], log.vy[nrow]]),
+            ax_prev=cat([self.ax_prev[a], self.fol_axp[fe, fm], log.ax_prev[nrow]]),
+            ay_prev=cat([self.ay_prev[a], log.ay_prev[frow], log.ay_prev[nrow]]),
+            length=cat([self.length[a], log.length[frow], log.length[nrow]]),
+            width=cat([self.width[a], log.width[frow], log.width[nrow]]),
+            lane_id=cat([lane, log.lane_id[frow], log.lane_id[nrow]]),
+            lane_centre_y=cat([centre, log.lane_centre_y[frow], log.lane_centre_y[nrow]]),
+            road_left_y=cat([left, log.road_left_y[frow], log.road_left_y[nrow]]),
+            road_right_y=cat([right, log.road_right_y[frow], log.road_right_y[nrow]]),
+        )
+        sf = compute_state(world, self.schema)
+        self.window[a] = np.concatenate([self.window[a][:, 1:], sf.values[:ba, None]], axis=1)
+        self.gaps[a] = sf.gaps[:ba]
+        self.closing[a] = sf.closing_speeds[:ba]
+        nf = fg.size
+        if nf:
+            self.fol_gap[fe, fm] = sf.gaps[ba:ba + nf, 0]
+            self.fol_close[fe, fm] = sf.closing_speeds[ba:ba + nf, 0]
+        t = log.t[self.row0[a] + j]
+        w = self.schema.window
+        if j >= w:  # a simulated frame
+            self._metrics(a, j, t, world, lane, ba)
+        changed = (lane != 0) & (self.last_lane[a] != 0) & (lane != self.last_lane[a])
+        if j >= w:
+            self.lane_changes[a] += changed
+        self.last_lane[a] = np.where(lane != 0, lane, self.last_lane[a])
+        if self.fol_seg.shape[1] and j >= w - 1:
+            self._capture(a, world, sf.gaps, sf.closing_speeds, ba + nf, ng, nrow, lane)
+        action = np.full((ba, 2), np.nan)
+        if j < w - 1:  # history frames: the ego follows its log
+            action = log.action[self.row0[a] + j].copy()
+        ttc = sf.ttc()[:ba].astype(np.float32)
+        self.frames.append(_Frames(ego=a, j=j, x=self.x[a].copy(), y=self.y[a].copy(),
+                                   vx=self.vx[a].copy(), vy=self.vy[a].copy(), lane=lane,
+                                   ttc=ttc, action=action))
+        final = a[j >= self.n[a] - 1]
+        self.alive[final] = False
+        self.end_reason[final] = "log_end"
+
+    def _metrics(self, a: np.ndarray, j: int, t: np.ndarray, world: World, lane: np.ndarray,
+                 ba: int) -> None:
+        log = self.log
+        self.steps[a] += 1
+        lr = self.row0[a] + j
+        err = np.hypot(self.x[a] - log.x[lr], self.y[a] - log.y[lr])
+        self.err_sum[a] += err
+        self.fde[a] = err
+        og = world.group[ba:]
+        hit = (np.abs(world.x[ba:] - self.x[a][og]) < (world.length[ba:] + self.length[a][og]) / 2) & (
+            np.abs(world.y[ba:] - self.y[a][og]) < (world.width[ba:] + self.width[a][og]) / 2)
+        hg = og[hit]
+        self.last_collided[a] = False
+        if hg.size:
+            partners = world.track_id[ba:][hit]
+            self.events.append((a[hg], t[hg], partners))
+            first_g, first_i = np.unique(hg, return_index=True)
+            e = a[first_g]
+            new = np.isnan(self.collision_t[e])
+            self.collision_t[e[new]] = t[first_g][new]
+            self.collision_with[e[new]] = partners[first_i][new]
+            self.collision_frames[e] += 1
+            self.last_collided[e] = True
+        off = self.has_road[a] & (lane == 0)
+        self.last_offroad[a] = off
+        eo = a[off]
+        self.offroad_frames[eo] += 1
+        first = eo[np.isnan(self.offroad_t[eo])]
+        self.offroad_t[first] = log.t[self.row0[first] + j]
+
+    def _capture(self, a: np.ndarray, world: World, gaps: np.ndarray, closing: np.ndarray,
+                 nb0: int, ng: np.ndarray, nrow: np.ndarray, lane: np.ndarray) -> None:
+        """Logged vehicles behind an ego in its lane, within capture range, become IDM followers."""
+        log, p = self.log, self.idm
+        xe = self.x[a][ng]
+        xn = log.x[nrow]
+        cand = (lane[ng] != 0) & (log.lane_id[nrow] == lane[ng]) & (xn < xe) & (xe - xn <= p.capture_range)
+        ci = np.flatnonzero(cand)
+        if ci.size == 0:
+            return
+        order = np.lexsort((-xn[ci], ng[ci]))  # per ego, nearest first
+        ci = ci[order]
+        g = ng[ci]
+        rank = np.arange(g.size) - np.searchsorted(g, g, side="left")
+        count = (self.fol_seg[a] >= 0).sum(axis=1)
+        pos = count[g] + rank
+        ok = pos < self.fol_seg.shape[1]
+        ci, g, pos = ci[ok], g[ok], pos[ok]
+        e, r = a[g], nrow[ci]
+        self.fol_seg[e, pos] = log.seg[r]
+        self.fol_x[e, pos] = log.x[r]
+        self.fol_vx[e, pos] = log.vx[r]
+        self.fol_axp[e, pos] = log.ax_prev[r]
+        self.fol_v0[e, pos] = log.seg_v0[log.seg[r]]
+        self.fol_gap[e, pos] = gaps[nb0 + ci, 0]
+        self.fol_close[e, pos] = closing[nb0 + ci, 0]
+        np.add.at(self.followers_captured, e, 1)
+
+    # ------------------------------------------------------------- stepping
+    def warmup(self) -> None:
+        """Observe the first W frames with every ego at its logged place."""
+        log = self.log
+        for j in range(self.schema.window):
+            self.j = j
+            r = self.row0 + j
+            self.x, self.y = log.x[r].copy(), log.y[r].copy()
+            self.vx, self.vy = log.vx[r].copy(), log.vy[r].copy()
+            self.ax_prev, self.ay_prev = log.ax_prev[r].copy(), log.ay_prev[r].copy()
+            self.observe()
+
+    def acting(self) -> np.ndarray:
+        """Indices of the egos that act at this step (the alive ones, ascending)."""
+        return np.flatnonzero(self.alive)
+
+    def observation(self) -> Observation:
+        a = self.acting()
+        return Observation(states=self.window[a], gaps=self.gaps[a], closing_speeds=self.closing[a])
+
+    def log_actions(self) -> np.ndarray:
+        """The log's actions [B_alive, 2] at the current frame (for the replay reference)."""
+        return self.log.action[self.row0[self.acting()] + self.j]
+
+    def step(self, actions: np.ndarray) -> None:
+        """Apply ``actions`` [B_alive, 2] (ax, ay) to the alive egos, move, observe."""
+        a = self.acting()
+        act = np.asarray(actions, dtype=np.float64)
+        if act.shape != (a.size, 2):
+            raise ValueError(f"policy returned actions of shape {act.shape}, expected ({a.size}, 2)")
+        if not np.isfinite(act).all():
+            raise ValueError("policy returned NaN or infinite actions")
+        last = self.frames[-1]
+        last.action[np.searchsorted(last.ego, a)] = act
+        dt = self.dt
+        if self.fol_seg.shape[1]:
+            fs = self.fol_seg[a]
+            live = fs >= 0
+            v = self.fol_vx[a]
+            acc = idm_accel(v, self.fol_v0[a], self.fol_gap[a], self.fol_close[a], self.idm)
+            v_new = np.maximum(v + acc * dt, 0.0)  # followers do not reverse
+            self.fol_axp[a] = np.where(live, (v_new - v) / dt, self.fol_axp[a])
+            self.fol_vx[a] = np.where(live, v_new, v)
+            self.fol_x[a] = np.where(live, self.fol_x[a] + v_new * dt, self.fol_x[a])
+        vx = self.vx[a] + act[:, 0] * dt
+        vy = self.vy[a] + act[:, 1] * dt
+        x = self.x[a] + vx * dt
+        y = self.y[a] + vy * dt
+        beyond = x > self.x_end[a] + 1e-6  # past the observed road: no traffic to drive in
+        stay = ~beyond
+        self.alive[a[beyond]] = False
+        self.end_reason[a[beyond]] = "road_end"
+        s = a[stay]
+        self.distance[s] += np.hypot(x[stay] - self.x[s], y[stay] - self.y[s])
+        self.x[s], self.y[s], self.vx[s], self.vy[s] = x[stay], y[stay], vx[stay], vy[stay]
+        self.ax_prev[s], self.ay_prev[s] = act[stay, 0], act[stay, 1]
+        self.j += 1
+        self.observe()
+
+    # -------------------------------------------------------------- results
+    def rows(self) -> dict[str, np.ndarray]:
+        """Recorded frames of every ego, sorted by (ego, j): ego, j, x, y, vx, vy, ax, ay,
+        lane, ttc [.., 8]; ax/ay = the action taken at that frame (the previous one at an
+        ego's final frame, which takes none)."""
+        fr = self.frames
+        ego = np.concatenate([f.ego for f in fr])
+        j = np.concatenate([np.full(f.ego.size, f.j, dtype=np.int64) for f in fr])
+        order = np.lexsort((j, ego))
+        out = {"ego": ego[order], "j": j[order]}
+        for k in ("x", "y", "vx", "vy", "lane", "ttc", "action"):
+            out[k] = np.concatenate([getattr(f, k) for f in fr])[order]
+        act = out.pop("action")
+        miss = np.flatnonzero(np.isnan(act[:, 0]))
+        act[miss] = act[miss - 1]  # an ego's final frame: never its first (>= W + 1 frames)
+        out["ax"], out["ay"] = act[:, 0], act[:, 1]
+        return out
+
+
+# ----------------------------------------------------------------- results
+@dataclass
+class SimResult:
+    """What ``simulate`` returns: rollouts (a canonical dataset at the decision rate), one row
+    of metrics per ego and rollout, the totals, and every collision event."""
+
+    rollouts: Dataset
+    per_ego: pd.DataFrame
+    totals: dict[str, Any]
+    collisions: pd.DataFrame = field(default_factory=pd.DataFrame)
+
+    def write(self, out_dir: str | Path) -> Path:
+        """Write atomically: the rollouts dataset folder (tracks.parquet, meta.json) holding
+        also per_ego.parquet, collisions.parquet and totals.json."""
+        out = Path(out_dir)
+        with atomic_dir(out) as tmp:
+            self.rollouts.write(tmp)
+            pq.write_table(pa.Table.from_pandas(self.per_ego, preserve_index=False),
+                           tmp / "per_ego.parquet")
+            pq.write_table(pa.Table.from_pandas(self.collisions, preserve_index=False),
+                           tmp / "collisions.parquet")
+            write_json(tmp / "totals.json", self.totals)
+        return out
+
+
+def _vehicle_key_set(vehicles: Iterable[Any]) -> set[tuple[str, int]]:
+    out = set()
+    for v in vehicles:
+        if isinstance(v, str):
+            rec, _, track = v.rpartition("/")
+            try:
+                out.add((rec, int(track)))
+            except ValueError:
+                raise ConfigError(f"vehicle key {v!r} is not 'recording/track'") from None
+        else:
+            rec, track = v
+            out.add((str(rec), int(track)))
+    return out
+
+
+def _choose_egos(cands: pd.DataFrame, egos: int | Sequence[Any] | None, seed: int) -> pd.DataFrame:
+    if egos is None:
+        return cands
+    if isinstance(egos, int | np.integer):
+        if egos < 1:
+            raise ConfigError(f"egos: expected a positive number, got {egos}")
+        n = min(int(egos), len(cands))
+        pick = np.sort(np.random.default_rng(seed).choice(len(cands), size=n, replace=False))
+        return cands.iloc[pick].reset_index(drop=True)
+    wanted = _vehicle_key_set(egos)
+    keys = list(zip(cands["recording_id"], cands["track_id"].astype(int)))
+    sel = np.array([k in wanted for k in keys], dtype=bool)
+    missing = wanted - {k for k, s in zip(keys, sel) if s}
+    if missing:
+        rec, track = sorted(missing)[0]
+        raise ConfigError(f"ego {rec}/{track} is not a vehicle of the dataset (or is too short to "
+                          f"start an ego); {len(missing)} of {len(wanted)} egos missing")
+    return cands[sel].reset_index(drop=True)
+
+
+def simulate(
+    policy: Policy,
+    dataset: Dataset,
+    *,
+    egos: int | Sequence[Any] | None = None,
+    agents: Agents = "log",
+    stochastic: bool = False,
+    rollouts: int = 1,
+    seed: int = 0,
+    vehicles: Iterable[Any] | None = None,
+    progress: bool = True,
+    world_range: float | None = DEFAULT_WORLD_RANGE,
+    idm: IDMParams | None = None,
+    batch_size: int = 4096,
+) -> SimResult:
+    """Drive egos with ``policy`` in the logged traffic of ``dataset`` (closed loop).
+
+    ``egos``: None = every vehicle long enough (W + 1 decision frames), an int = that many,
+    a seeded choice, or a list of (recording, track) / "recording/track" keys. ``vehicles``
+    restricts the candidates first (e.g. the test split's keys). ``agents``: "log" replays
+    every other vehicle; "idm" makes the logged vehicles behind each ego in its lane follow
+    it with IDM (``IDMParams``). ``rollouts`` copies of every ego (rollout k of ego e is
+    recording ``<rec>~r<k>`` when rollouts > 1; the ``rollout`` column says it always);
+    ``stochastic`` samples the policy's actions (seeded by ``seed``). ``world_range``: metres
+    ahead and behind the ego within which logged vehicles are in its world (None = all).
+    """
+    if agents not in ("log", "idm"):
+        raise ConfigError(f"agents: unknown value {agents!r} (known: log, idm)")
+    if rollouts < 1:
+        raise ConfigError(f"rollouts: expected a positive number, got {rollouts}")
+    schema = policy.schema
+    check_schema(schema, dataset)
+    t_start = time.perf_counter()
+    rate = schema.decision_rate_hz
+    log = LogIndex.build(decision_rows(dataset, rate), dataset.meta, rate)
+    w = schema.window
+    cands = log.vehicle_segments(w + 1)
+    if vehicles is not None:
+        keep = _vehicle_key_set(vehicles)
+        sel = [(r, int(t)) in keep for r, t in zip(cands["recording_id"], cands["track_id"])]
+        cands = cands[np.asarray(sel, dtype=bool)].reset_index(drop=True)
+    if len(cands) == 0:
+        raise DataFormatError(f"no vehicle has the {w + 1} consecutive decision frames at "
+                              f"{rate:g} Hz needed to start an ego ({w} to fill the policy's "
+                              f"window, then one step)" + (" among the selected vehicles"
+                                                           if vehicles is not None else ""))
+    chosen = _choose_egos(cands, egos, seed)
+    segs = np.tile(chosen["seg"].to_numpy(np.int64), rollouts)
+    rollout = np.repeat(np.arange(rollouts), len(chosen))
+    n_steps = log.seg_n[segs] - w
+    order = np.argsort(-n_steps, kind="stable")  # similar lengths share a batch
+    rng = np.random.default_rng([seed, 1])
+    bar = tqdm(total=int(n_steps.sum()), desc="simulate", unit="step", disable=not progress,
+               file=None, leave=False)
+    feeds_log = isinstance(policy, LogAware)
+    parts: list[tuple[np.ndarray, BatchSim]] = []
+    for start in range(0, order.size, batch_size):
+        idx = order[start:start + batch_size]
+        sim = BatchSim(log, segs[idx], schema, agents=agents, idm=idm, world_range=world_range)
+        sim.warmup()
+        while sim.alive.any():
+            obs = sim.observation()
+            if feeds_log:
+                policy.observe_log(sim.log_actions())  # type: ignore[attr-defined]
+            act = policy.act(obs, stochastic=stochastic, rng=rng)
+            sim.step(act)
+            bar.update(obs.states.shape[0])
+        parts.append((idx, sim))
+    bar.close()
+    wall = time.perf_counter() - t_start
+    return _assemble(parts, log, dataset.meta, schema, rollout, segs, rollouts, wall,
+                     agents=agents, stochastic=stochastic, seed=seed, world_range=world_range,
+                     idm=idm if idm is not None else IDMParams(), policy=policy)
+
+
+def _assemble(parts: list[tuple[np.ndarray, BatchSim]], log: LogIndex, meta: DatasetMeta,
+              schema: FeatureSchema, rollout: np.ndarray, segs: np.ndarray, rollouts: int,
+              wall: float, **info: Any) -> SimResult:
+    names = np.asarray(log.rec_names, dtype=object)
+    tables, egos_tab, events = [], [], []
+    for idx, sim in parts:
+        r = sim.rows()
+        e = r["ego"]
+        row = sim.row0[e] + r["j"]
+        k = rollout[idx][e]
+        rec = names[sim.rec[e]]
+        if rollouts > 1:
+            rec = np.char.add(np.char.add(rec.astype(str), "~r"), k.astype(str)).astype(object)
+        t = log.t[row]
+        df = pd.DataFrame({
+            "recording_id": rec, "track_id": sim.track[e],
+            "frame": log.slot[row] - log.rec_slot0[sim.rec[e]], "t": t,
+            "x": r["x"], "y": r["y"], "vx": r["vx"], "vy": r["vy"], "ax": r["ax"], "ay": r["ay"],
+            "length": log.length[row], "width": log.width[row], "lane_id": r["lane"],
+            "vehicle_class": log.vehicle_class[row], "rollout": k.astype(np.int64),
+            "simulated": r["j"] >= schema.window,
+        })
+        for i, c in enumerate(TTC_COLUMNS):
+            df[c] = r["ttc"][:, i]
+        tables.append(df)
+        steps = np.maximum(sim.steps, 1)
+        erec = names[sim.rec]
+        egos_tab.append(pd.DataFrame({
+            "rollout": rollout[idx], "recording_id": erec, "track_id": sim.track,
+            "start_t": log.t[sim.row0], "log_frames": sim.n, "steps": sim.steps,
+            "duration_s": sim.steps * schema.dt, "distance_m": sim.distance,
+            "ade_m": np.where(sim.steps > 0, sim.err_sum / steps, np.nan), "fde_m": sim.fde,
+            "collided": ~np.isnan(sim.collision_t), "collision_t": sim.collision_t,
+            "collision_with": sim.collision_with, "collision_frames": sim.collision_frames,
+            "offroad": ~np.isnan(sim.offroad_t), "offroad_t": sim.offroad_t,
+            "offroad_frames": sim.offroad_frames, "lane_changes": sim.lane_changes,
+            "idm_followers": sim.followers_captured, "end_reason": sim.end_reason.astype(str),
+        }))
+        for ev_e, ev_t, ev_p in sim.events:
+            events.append(pd.DataFrame({"rollout": rollout[idx][ev_e], "recording_id": erec[ev_e],
+                                        "track_id": sim.track[ev_e], "t": ev_t, "partner": ev_p}))
+    tracks = pd.concat(tables, ignore_index=True)
+    tracks = tracks.sort_values(["recording_id", "track_id", "frame"], kind="stable").reset_index(drop=True)
+    per_ego = pd.concat(egos_tab, ignore_index=True).sort_values(
+        ["rollout", "recording_id", "track_id"], kind="stable").reset_index(drop=True)
+    collisions = (pd.concat(events, ignore_index=True) if events else pd.DataFrame(
+        {"rollout": pd.Series(dtype="int64"), "recording_id": pd.Series(dtype=object),
+         "track_id": pd.Series(dtype="int64"), "t": pd.Series(dtype="float64"),
+         "partner": pd.Series(dtype="int64")}))
+    totals = _json_safe(_totals(per_ego, wall, rollouts, info))
+    recs: dict[str, RecordingMeta] = {}
+    for rid in sorted(set(per_ego["recording_id"])):
+        rm = replace(meta.recordings[rid], frame_rate=schema.decision_rate_hz)
+        if rollouts > 1:
+            recs.update({f"{rid}~r{k}": rm for k in range(rollouts)})
+        else:
+            recs[rid] = rm
+    extra = {
+        "simulator": {
+            "schema": schema.to_json(), "agents": info["agents"], "stochastic": info["stochastic"],
+            "rollouts": rollouts, "seed": info["seed"], "world_range_m": info["world_range"],
+            "idm": info["idm"].to_json() if info["agents"] == "idm" else None,
+            "policy": type(info["policy"]).__name__, "source": meta.source_format,
+            "columns": {"ax/ay": "action taken at the frame, a_t = (v_{t+1} - v_t)/dt",
+                        "simulated": "False for the W logged frames the ego started from",
+                        "ttc_*": "TTC per direction in the ego's simulated world (s, -1 none)"},
+        },
+        "totals": totals,
+        "per_ego": per_ego.to_dict(orient="records"),
+    }
+    rollout_meta = DatasetMeta(source_format="rollout", culture=meta.culture, recordings=recs,
+                               extra=_json_safe(extra))
+    ds = Dataset(tracks=tracks, meta=rollout_meta)
+    ds.validate()
+    return SimResult(rollouts=ds, per_ego=per_ego, totals=totals, collisions=collisions)
+
+
+def _totals(per_ego: pd.DataFrame, wall: float, rollouts: int, info: dict[str, Any]) -> dict[str, Any]:
+    n = len(per_ego)
+    steps = int(per_ego["steps"].sum())
+    km = float(per_ego["distance_m"].sum() / 1000.0)
+    coll = int(per_ego["collided"].sum())
+    off = int(per_ego["offroad"].sum())
+    sim_ok = per_ego["steps"] > 0
+    return {
+        "egos": n // rollouts, "rollouts": rollouts, "ego_runs": n, "ego_steps": steps,
+        "ego_km": km, "ego_hours": float(per_ego["duration_s"].sum()) / 3600.0,
+        "collisions": coll, "collision_rate": coll / n if n else 0.0,
+        "collisions_per_100km": 100.0 * coll / km if km > 0 else None,
+        "offroad": off, "offroad_rate": off / n if n else 0.0,
+        "lane_change_share": float((per_ego["lane_changes"] > 0).mean()) if n else 0.0,
+        "lane_changes_per_km": float(per_ego["lane_changes"].sum() / km) if km > 0 else None,
+        "ade_mean": float(per_ego.loc[sim_ok, "ade_m"].mean()) if sim_ok.any() else None,
+        "fde_mean": float(per_ego.loc[sim_ok, "fde_m"].mean()) if sim_ok.any() else None,
+        "agents": info["agents"], "stochastic": bool(info["stochastic"]),
+        "wall_s": wall, "ego_steps_per_s": steps / wall if wall > 0 else None,
+        "km_per_s": km / wall if wall > 0 else None,
+    }
+
+
+def _json_safe(obj: Any) -> Any:
+    """NaN -> None and numpy scalars -> Python, for strict JSON."""
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj

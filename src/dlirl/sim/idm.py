@@ -1,0 +1,47 @@
+"""Intelligent Driver Model (Treiber, Hennecke & Helbing 2000) for the reactive followers.
+
+With ``agents="idm"`` the logged vehicles behind an ego in its lane stop replaying their
+longitudinal log and follow with IDM instead (their lateral motion still replays the log).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class IDMParams:
+    """IDM parameters (SI units). The desired speed v0 is each follower's own highest logged
+    speed (so a follower in free flow drives at its logged pace), floored at ``v0_min``."""
+
+    time_headway: float = 1.5  # T, s
+    min_gap: float = 2.0  # s0, m
+    max_accel: float = 1.0  # a, m/s²
+    comfort_decel: float = 1.5  # b, m/s²
+    delta: float = 4.0  # acceleration exponent
+    v0_min: float = 1.0  # m/s, floor of the desired speed
+    max_decel: float = 9.0  # m/s², IDM braking is clipped here (IDM diverges as the gap -> 0)
+    capture_range: float = 100.0  # m, a vehicle this close behind the ego in its lane is captured
+    max_followers: int = 4  # reactive followers per ego; further candidates keep replaying
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def idm_accel(v: np.ndarray, v0: np.ndarray, gap: np.ndarray, closing: np.ndarray,
+              p: IDMParams) -> np.ndarray:
+    """IDM acceleration (m/s²) for speeds ``v``, desired speeds ``v0``, bumper gaps ``gap`` to
+    the leader and closing speeds ``closing`` (v - v_leader); NaN gap = no leader (free road).
+    Clipped to [-max_decel, max_accel]."""
+    v = np.maximum(v, 0.0)
+    free = 1.0 - (v / np.maximum(v0, p.v0_min)) ** p.delta
+    s_star = p.min_gap + np.maximum(
+        0.0, v * p.time_headway + v * closing / (2.0 * np.sqrt(p.max_accel * p.comfort_decel)))
+    has_leader = np.isfinite(gap)
+    safe_gap = np.where(has_leader, np.maximum(gap, 1e-3), 1.0)
+    inter = np.where(has_leader, (s_star / safe_gap) ** 2, 0.0)
+    acc = p.max_accel * (free - inter)
+    return np.clip(acc, -p.max_decel, p.max_accel)

@@ -1,0 +1,79 @@
+"""Training the paper's localized baseline: an LSTM regressing (ax, ay) on the target's own data."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dlirl.features.samples import Samples
+from dlirl.models.localized import LocalizedConfig, LocalizedModel
+from dlirl.models.transform import input_statistics
+from dlirl.train.dlirl import EVAL_CHUNK, _meta, len_params
+from dlirl.train.loop import fit
+
+
+def _t(a: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
+
+
+def _predict(model: LocalizedModel, states: torch.Tensor) -> torch.Tensor:
+    with torch.no_grad():
+        return torch.cat([model(states[i:i + EVAL_CHUNK]) for i in range(0, len(states), EVAL_CHUNK)]) \
+            if len(states) else torch.zeros(0, 2)
+
+
+def train_localized(
+    train: Samples,
+    val: Samples,
+    *,
+    epochs: int = 30,
+    batch_size: int = 128,
+    lr: float = 1e-3,
+    seed: int = 0,
+    patience: int = 5,
+    checkpoint_dir: str | Path | None = None,
+    resume: bool = False,
+    config: LocalizedConfig | None = None,
+    culture: str | None = None,
+    fraction: float | None = None,
+    progress: bool = True,
+) -> LocalizedModel:
+    """Train the LSTM baseline by MSE on standardised (ax, ay); returns the best-validation model.
+
+    Its ``residual_std`` (m/s², per axis) is the std of the training residuals.
+    """
+    train.schema.check_compatible(val.schema, what="validation samples")
+    torch.manual_seed(seed)
+    mean, std = input_statistics(train.states, train.schema)
+    a = np.asarray(train.actions, np.float64)
+    a_mean = a.mean(axis=0) if len(a) else np.zeros(2)
+    a_std = np.maximum(a.std(axis=0), 1e-3) if len(a) else np.ones(2)
+    model = LocalizedModel(train.schema, config, input_mean=mean, input_std=std,
+                           action_mean=a_mean, action_std=a_std)
+    xs, ys = _t(train.states), (_t(train.actions) - model.action_mean) / model.action_std
+    vs = val if len(val) else train
+    xv, yv = _t(vs.states), (_t(vs.actions) - model.action_mean) / model.action_std
+
+    def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        loss = ((model.forward_std(xs[idx]) - ys[idx]) ** 2).mean()
+        return loss, {"loss": float(loss)}
+
+    def val_loss() -> float:
+        pred = (_predict(model, xv) - model.action_mean) / model.action_std
+        return float(((pred - yv) ** 2).mean())
+
+    params = list(model.parameters())
+    identity = {"kind": "localized", "config": model.config.to_json(), "seed": seed, "lr": lr,
+                "batch_size": batch_size, "patience": patience,
+                "data": _meta(train, val)["samples_sha256"]}
+    history = fit(model, params, len(train), batch_loss, val_loss, epochs=epochs,
+                  batch_size=batch_size, lr=lr, seed=seed, patience=patience,
+                  checkpoint_dir=checkpoint_dir, resume=resume, progress=progress,
+                  identity=identity, desc="localized")
+    resid = _predict(model, _t(train.states)) - _t(train.actions)
+    model.residual_std.copy_(resid.std(dim=0) if len(resid) > 1 else torch.zeros(2))
+    model.meta = _meta(train, val, role="localized", culture=culture, fraction=fraction, seed=seed,
+                       history=history, trainable_parameters=len_params(params))
+    return model.eval()

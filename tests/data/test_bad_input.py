@@ -1,0 +1,141 @@
+"""Bad raw input through ``dlirl ingest``: one line naming file/column/row, exit 2, no output."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from rawkit import write_highd_recording, write_ngsim_original
+
+from dlirl.cli import main
+from dlirl.data.readers import read_raw
+from dlirl.errors import ConfigError
+
+
+def _ingest(capsys: pytest.CaptureFixture[str], fmt: str, src: Path, out: Path) -> str:
+    try:
+        code = main(["ingest", "--format", fmt, str(src), "-o", str(out)])
+    except SystemExit as exc:  # argparse's own usage errors (e.g. an unknown --format choice)
+        code = int(exc.code or 0)
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.count("\n") == 1 and err.startswith("dlirl: error: "), err
+    assert not out.exists()
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(f".{out.name}")]
+    return err
+
+
+def _edit(path: Path, line: int, old: str, new: str) -> None:
+    lines = path.read_text().splitlines()
+    assert old in lines[line]
+    lines[line] = lines[line].replace(old, new, 1)
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.fixture
+def raw(tmp_path: Path) -> Path:
+    return write_highd_recording(tmp_path / "raw")
+
+
+def test_missing_file(raw: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (raw / "01_tracksMeta.csv").unlink()
+    err = _ingest(capsys, "highd", raw, tmp_path / "out")
+    assert "01_tracksMeta.csv" in err and "missing file" in err
+
+
+def test_missing_column(raw: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    p = raw / "01_tracks.csv"
+    _edit(p, 0, "xVelocity", "xVelocityX")
+    err = _ingest(capsys, "highd", raw, tmp_path / "out")
+    assert "01_tracks.csv" in err and "'xVelocity'" in err and "missing column" in err
+
+
+def test_non_numeric_value(raw: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    p = raw / "01_tracks.csv"
+    lines = p.read_text().splitlines()
+    fields = lines[2].split(",")
+    fields[2] = "abc"  # column x of data row 2
+    lines[2] = ",".join(fields)
+    p.write_text("\n".join(lines) + "\n")
+    err = _ingest(capsys, "highd", raw, tmp_path / "out")
+    assert "01_tracks.csv" in err and "'x'" in err and "row 2" in err and "abc" in err
+
+
+def test_nan_in_required_column(raw: Path, tmp_path: Path,
+                                capsys: pytest.CaptureFixture[str]) -> None:
+    p = raw / "01_tracks.csv"
+    lines = p.read_text().splitlines()
+    fields = lines[4].split(",")
+    fields[3] = "NaN"  # column y of data row 4
+    lines[4] = ",".join(fields)
+    p.write_text("\n".join(lines) + "\n")
+    err = _ingest(capsys, "highd", raw, tmp_path / "out")
+    assert "'y'" in err and "row 4" in err
+
+
+def test_duplicate_vehicle_frame(raw: Path, tmp_path: Path,
+                                 capsys: pytest.CaptureFixture[str]) -> None:
+    p = raw / "01_tracks.csv"
+    lines = p.read_text().splitlines()
+    lines.insert(2, lines[1])  # data row 2 repeats data row 1
+    p.write_text("\n".join(lines) + "\n")
+    err = _ingest(capsys, "highd", raw, tmp_path / "out")
+    assert "duplicate" in err and "'frame'" in err and "row 2" in err
+
+
+def test_frames_going_backwards(raw: Path, tmp_path: Path,
+                                capsys: pytest.CaptureFixture[str]) -> None:
+    p = raw / "01_tracks.csv"
+    lines = p.read_text().splitlines()
+    lines[2], lines[3] = lines[3], lines[2]  # vehicle 1: frames 1, 3, 2
+    p.write_text("\n".join(lines) + "\n")
+    err = _ingest(capsys, "highd", raw, tmp_path / "out")
+    assert "backwards" in err and "row 3" in err
+
+
+def test_empty_file(raw: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (raw / "01_tracks.csv").write_text("")
+    err = _ingest(capsys, "highd", raw, tmp_path / "out")
+    assert "01_tracks.csv" in err and "empty" in err
+
+
+def test_truncated_last_line(raw: Path, tmp_path: Path,
+                             capsys: pytest.CaptureFixture[str]) -> None:
+    p = raw / "01_tracks.csv"
+    text = p.read_text().rstrip("\n")
+    p.write_text(text[: len(text) - 30])  # the last of 6 data rows cut short
+    err = _ingest(capsys, "highd", raw, tmp_path / "out")
+    assert "01_tracks.csv" in err and "row 6" in err and "truncated" in err
+
+
+def test_unknown_format(raw: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    err = _ingest(capsys, "foo", raw, tmp_path / "out")
+    assert "highd" in err and "ngsim" in err
+    with pytest.raises(ConfigError, match="known formats: highd, ad4che, ngsim, sumo-fcd"):
+        read_raw("foo", raw)
+
+
+def test_ngsim_truncated_and_non_numeric(tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    p = write_ngsim_original(tmp_path / "t.txt")
+    lines = p.read_text().splitlines()
+    lines[9] = lines[9].replace("1113433", "x113433", 1)  # Global_Time of data row 10
+    p.write_text("\n".join(lines) + "\n")
+    err = _ingest(capsys, "ngsim", p, tmp_path / "out")
+    assert "'Global_Time'" in err and "row 10" in err
+    p = write_ngsim_original(tmp_path / "u.txt")
+    lines = p.read_text().splitlines()
+    p.write_text("\n".join(lines[:-1] + [" ".join(lines[-1].split()[:7])]) + "\n")
+    err = _ingest(capsys, "ngsim", p, tmp_path / "out")
+    assert "row 80" in err and "truncated" in err
+
+
+def test_failed_ingest_keeps_existing_output(raw: Path, tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "out"
+    assert main(["ingest", "--format", "highd", str(raw), "-o", str(out)]) == 0
+    before = (out / "tracks.parquet").read_bytes()
+    (raw / "01_tracks.csv").write_text("")
+    assert main(["ingest", "--format", "highd", str(raw), "-o", str(out)]) == 2
+    assert (out / "tracks.parquet").read_bytes() == before
+    capsys.readouterr()

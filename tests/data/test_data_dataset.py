@@ -1,0 +1,110 @@
+"""The canonical dataset: write/open round trip, validation, filter, atomic writes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from dlirl.data.dataset import (
+    Dataset,
+    DatasetMeta,
+    RecordingMeta,
+    assign_lanes,
+    lane_centres,
+    sort_tracks,
+)
+from dlirl.errors import DataFormatError
+
+
+def _ds() -> Dataset:
+    rows = []
+    for rec, tid, n in (("a", 1, 5), ("a", 2, 3), ("b", 1, 4)):
+        f = np.arange(n)
+        rows.append(pd.DataFrame({
+            "recording_id": rec, "track_id": tid, "frame": f, "t": f / 10.0, "x": 10.0 * f,
+            "y": -1.75, "vx": 10.0, "vy": 0.0, "ax": 0.0, "ay": 0.0, "length": 4.5, "width": 1.8,
+            "lane_id": 1, "vehicle_class": "car"}))
+    recs = {k: RecordingMeta(10.0, (0.0, -3.5, -7.0), 100.0, None) for k in ("a", "b")}
+    return Dataset(pd.concat(rows, ignore_index=True), DatasetMeta("test", "usa", recs))
+
+
+def test_write_open_round_trip(tmp_path: Path) -> None:
+    ds = _ds()
+    ds.write(tmp_path / "d")
+    back = Dataset.open(tmp_path / "d")
+    pd.testing.assert_frame_equal(back.tracks, ds.tracks, check_dtype=False)
+    assert back.meta == ds.meta
+    assert json.loads((tmp_path / "d" / "meta.json").read_text())["culture"] == "usa"
+
+
+def test_summary_counts_and_km() -> None:
+    s = _ds().summary()
+    assert (s["recordings"], s["vehicles"], s["rows"]) == (2, 3, 12)
+    assert s["km_driven"] == pytest.approx((40 + 20 + 30) / 1000)
+    assert s["lanes"] == {"a": 2, "b": 2}
+
+
+def test_filter_by_recording_vehicle_and_time() -> None:
+    ds = _ds()
+    assert list(ds.filter(recordings=["b"]).meta.recordings) == ["b"]
+    sub = ds.filter(tracks=[("a", 2)])
+    assert len(sub.tracks) == 3 and set(sub.tracks["track_id"]) == {2}
+    win = ds.filter(t_min=0.1, t_max=0.2)
+    assert sorted(win.tracks["frame"].unique()) == [1, 2]
+
+
+@pytest.mark.parametrize(("edit", "match"), [
+    (lambda d: d.drop(columns=["vx"]), "'vx'.*missing required column"),
+    (lambda d: d.assign(x=np.r_[np.nan, d["x"].to_numpy()[1:]]), "'x'.*row 1.*NaN"),
+    (lambda d: d.iloc[[0, 0, 1]].reset_index(drop=True), "row 2.*duplicate"),
+    (lambda d: d.iloc[[1, 0]].reset_index(drop=True), "row 2.*backwards"),
+    (lambda d: d.iloc[[0, 5, 1]].reset_index(drop=True), "row 3.*not contiguous"),
+    (lambda d: d.assign(recording_id="zz"), "'zz' has no entry"),
+])
+def test_validate_names_column_and_row(edit, match: str) -> None:  # type: ignore[no-untyped-def]
+    ds = _ds()
+    bad = Dataset(edit(ds.tracks.copy()), ds.meta)
+    with pytest.raises(DataFormatError, match=match):
+        bad.validate()
+
+
+def test_failed_write_leaves_nothing_and_keeps_old(tmp_path: Path) -> None:
+    ds = _ds()
+    ds.write(tmp_path / "d")
+    before = (tmp_path / "d" / "tracks.parquet").read_bytes()
+    bad = Dataset(ds.tracks.assign(x=np.nan), ds.meta)
+    with pytest.raises(DataFormatError):
+        bad.write(tmp_path / "d")
+    with pytest.raises(DataFormatError):
+        bad.write(tmp_path / "new")
+    assert (tmp_path / "d" / "tracks.parquet").read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]
+
+
+def test_open_errors_name_the_file(tmp_path: Path) -> None:
+    with pytest.raises(DataFormatError, match="no such folder"):
+        Dataset.open(tmp_path / "nope")
+    _ds().write(tmp_path / "d")
+    (tmp_path / "d" / "meta.json").write_text("{")
+    with pytest.raises(DataFormatError, match=r"meta.json.*not valid JSON"):
+        Dataset.open(tmp_path / "d")
+    (tmp_path / "d" / "tracks.parquet").write_bytes(b"junk")
+    (tmp_path / "d" / "meta.json").write_text(json.dumps(_ds().meta.to_json()))
+    with pytest.raises(DataFormatError, match=r"tracks.parquet.*Parquet"):
+        Dataset.open(tmp_path / "d")
+
+
+def test_assign_lanes_left_to_right() -> None:
+    b = (0.0, -3.5, -7.0)
+    np.testing.assert_array_equal(assign_lanes(np.array([-1.0, -5.0, 1.0, -8.0]), b), [1, 2, 0, 0])
+    np.testing.assert_allclose(lane_centres(b), [-1.75, -5.25])
+
+
+def test_sort_tracks_is_canonical_order() -> None:
+    ds = _ds()
+    shuffled = ds.tracks.sample(frac=1.0, random_state=0)
+    pd.testing.assert_frame_equal(sort_tracks(shuffled), ds.tracks)

@@ -1,0 +1,143 @@
+"""compute_state on hand-built scenes: neighbours, bumper gaps, TTC conventions, lane state."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from featkit import lane_y, make_world
+
+from dlirl.features.schema import DIRECTIONS, TTC_ABSENT, TTC_CAP, FeatureSchema
+from dlirl.features.state import compute_state, neighbour_rows, world_from_rows
+
+SCHEMA = FeatureSchema()
+D = {d: i for i, d in enumerate(DIRECTIONS)}
+
+
+def ttc(frame, i: int, d: str) -> float:
+    return float(frame.values[i, SCHEMA.index(f"ttc_{d}")])
+
+
+def test_follower_20m_behind_closing_at_5ms_has_ttc_4s_both_ways() -> None:
+    # leader centre 100 (rear bumper 98); follower front bumper 78 -> centre 76: gap 20 m
+    w = make_world([{"x": 100.0, "vx": 25.0, "lane": 2}, {"x": 76.0, "vx": 30.0, "lane": 2}])
+    f = compute_state(w, SCHEMA)
+    assert f.gaps[1, D["front"]] == pytest.approx(20.0)
+    assert f.closing_speeds[1, D["front"]] == pytest.approx(5.0)
+    assert ttc(f, 1, "front") == pytest.approx(4.0)
+    assert ttc(f, 0, "back") == pytest.approx(4.0)
+    assert ttc(f, 0, "front") == TTC_ABSENT and ttc(f, 1, "back") == TTC_ABSENT
+
+
+def test_no_neighbour_on_the_left_gives_minus_one_in_the_three_left_slots() -> None:
+    # ego in lane 2, lane 1 empty; a car in lane 3 beside it
+    w = make_world([{"x": 50.0, "lane": 2}, {"x": 50.0, "lane": 3}])
+    f = compute_state(w, SCHEMA)
+    for d in ("left_front", "left_alongside", "left_back"):
+        assert ttc(f, 0, d) == TTC_ABSENT
+        assert np.isnan(f.gaps[0, D[d]])
+    assert ttc(f, 0, "right_alongside") == TTC_CAP  # present, not closing laterally
+    # the leftmost lane has no left lane at all, even with traffic to its right
+    f = compute_state(make_world([{"x": 50.0, "lane": 1}, {"x": 50.0, "lane": 2}]), SCHEMA)
+    assert all(ttc(f, 0, d) == TTC_ABSENT for d in ("left_front", "left_alongside", "left_back"))
+    assert ttc(f, 0, "right_alongside") == TTC_CAP
+
+
+def test_left_lane_front_alongside_back_are_found_with_bumper_gaps() -> None:
+    ego = {"id": 10, "x": 50.0, "vx": 30.0, "lane": 2}
+    lf = {"id": 11, "x": 62.0, "vx": 25.0, "lane": 1}  # rear bumper 60, ego front 52: gap 8
+    la = {"id": 12, "x": 51.0, "vx": 30.0, "vy": -0.5, "lane": 1}  # overlaps, drifts right
+    lb = {"id": 13, "x": 30.0, "vx": 34.0, "lane": 1}  # front bumper 32, ego rear 48: gap 16
+    far = {"id": 14, "x": 90.0, "vx": 0.0, "lane": 1}  # further ahead: not the nearest
+    f = compute_state(make_world([ego, lf, la, lb, far]), SCHEMA)
+    assert f.gaps[0, D["left_front"]] == pytest.approx(8.0)
+    assert ttc(f, 0, "left_front") == pytest.approx(8.0 / 5.0)
+    assert f.gaps[0, D["left_back"]] == pytest.approx(16.0)
+    assert ttc(f, 0, "left_back") == pytest.approx(16.0 / 4.0)
+    # alongside: lateral side-to-side gap 3.5 - 2 = 1.5 m, closing at 0.5 m/s -> 3 s
+    assert f.gaps[0, D["left_alongside"]] == pytest.approx(1.5)
+    assert ttc(f, 0, "left_alongside") == pytest.approx(3.0)
+    # seen from the alongside car, the ego is its right alongside, closing at 0.5 m/s
+    assert ttc(f, 2, "right_alongside") == pytest.approx(3.0)
+
+
+def test_overlap_gives_zero_and_receding_gives_cap() -> None:
+    w = make_world([{"x": 50.0, "vx": 30.0}, {"x": 47.0, "vx": 30.0},  # bumpers overlap
+                    {"x": 80.0, "vx": 40.0}])  # ahead of the first, pulling away
+    f = compute_state(w, SCHEMA)
+    assert ttc(f, 1, "front") == 0.0
+    assert ttc(f, 0, "front") == TTC_CAP
+
+
+def test_ttc_is_capped() -> None:
+    w = make_world([{"x": 1000.0, "vx": 29.9}, {"x": 0.0, "vx": 30.0}])  # 996 m at 0.1 m/s
+    assert ttc(compute_state(w, SCHEMA), 1, "front") == TTC_CAP
+
+
+def test_groups_do_not_see_each_other() -> None:
+    w = make_world([{"x": 100.0, "group": 1}, {"x": 80.0, "group": 2}])
+    f = compute_state(w, SCHEMA)
+    assert (f.values[:, 4:12] == TTC_ABSENT).all()
+
+
+def test_off_lane_vehicles_are_no_neighbours() -> None:
+    w = make_world([{"x": 50.0, "lane": 1}, {"x": 60.0, "y": 3.0, "lane": 0}])
+    f = compute_state(w, SCHEMA)
+    assert (f.values[:, 4:12] == TTC_ABSENT).all()
+
+
+def test_neighbour_id_path_agrees_with_position_path() -> None:
+    rng = np.random.default_rng(3)
+    vehicles = [{"id": 100 + i, "x": float(x), "lane": int(ln), "vx": float(v),
+                 "vy": float(vy), "length": float(le), "group": int(g)}
+                for i, (x, ln, v, vy, le, g) in enumerate(zip(
+                    np.arange(30) * 9.0 + rng.uniform(0, 3, 30), rng.integers(1, 4, 30),
+                    rng.uniform(20, 35, 30), rng.normal(0, 0.3, 30), rng.uniform(4, 12, 30),
+                    rng.integers(0, 2, 30)))]
+    w = make_world(vehicles)
+    by_pos = compute_state(w, SCHEMA)
+    nb = neighbour_rows(w)
+    assert (nb >= 0).sum() > 30  # the scene has neighbours in many directions
+    ids = np.where(nb >= 0, w.track_id[np.maximum(nb, 0)], 0)
+    by_id = compute_state(make_world(vehicles, neighbour_ids=ids), SCHEMA)
+    np.testing.assert_array_equal(by_pos.values, by_id.values)
+    np.testing.assert_array_equal(by_pos.gaps, by_id.gaps)
+
+
+def test_unknown_neighbour_id_counts_as_absent() -> None:
+    ids = np.zeros((2, 8), dtype=np.int64)
+    ids[1, D["front"]] = 1
+    ids[0, D["back"]] = 999  # not in the snapshot
+    w = make_world([{"id": 1, "x": 100.0, "vx": 25.0}, {"id": 2, "x": 76.0, "vx": 30.0}],
+                   neighbour_ids=ids)
+    f = compute_state(w, SCHEMA)
+    assert ttc(f, 1, "front") == pytest.approx(4.0)
+    assert ttc(f, 0, "back") == TTC_ABSENT
+
+
+def test_state_values_and_lane_state() -> None:
+    w = make_world([{"x": 0.0, "y": lane_y(2) + 0.5, "lane": 2, "vx": 31.0, "vy": 0.2,
+                     "ax": 0.7, "ay": -0.1}])
+    f = compute_state(w, SCHEMA)
+    v = dict(zip(SCHEMA.columns, f.values[0].tolist()))
+    assert v["vx"] == pytest.approx(31.0) and v["vy"] == pytest.approx(0.2)
+    assert v["ax_prev"] == pytest.approx(0.7) and v["ay_prev"] == pytest.approx(-0.1)
+    assert v["lane_offset"] == pytest.approx(0.5)
+    # y = -4.75, width 2: left side at -3.75, road edge at 0 -> 3.75 m; right side -5.75 vs -10.5
+    assert v["dist_left_edge"] == pytest.approx(3.75)
+    assert v["dist_right_edge"] == pytest.approx(4.75)
+    paper = FeatureSchema.make(lane_state=False)
+    assert compute_state(w, paper).values.shape == (1, 12)
+
+
+def test_world_from_rows_uses_meta_lanes_and_frames(highway) -> None:
+    df = highway.tracks
+    w = world_from_rows(df, highway.meta)
+    f = compute_state(w, SCHEMA)
+    first = df["frame"].to_numpy() == 0
+    rows = np.flatnonzero(first)
+    follower = rows[df["track_id"].to_numpy()[rows] == 2][0]
+    assert ttc(f, follower, "front") == pytest.approx(4.0, rel=1e-6)
+    assert f.values[follower, SCHEMA.index("lane_offset")] == pytest.approx(0.0)
+    # the lane-3 car sees the pair on its left; each frame is its own snapshot
+    assert (f.values[:, SCHEMA.index("ttc_left_front")] != TTC_ABSENT).sum() > 0
+    assert len(np.unique(w.group)) == 100

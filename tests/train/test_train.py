@@ -1,0 +1,134 @@
+"""Archetype training, w recalibration (and ablations), resume, the localized baseline."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import idm_samples, split_by_vehicle
+
+from dlirl.errors import ConfigError, SchemaError
+from dlirl.features.samples import Samples
+from dlirl.features.schema import FeatureSchema
+from dlirl.models.checkpoint import load_model
+from dlirl.models.dlirl import DlirlConfig, DlirlModel
+from dlirl.train import one_step_error, recalibrate, train_archetype, train_localized
+from dlirl.train.dlirl import dlirl_loss, make_batch
+
+
+@pytest.fixture(scope="module")
+def archetype(source_split: tuple[Samples, Samples]) -> DlirlModel:
+    train, val = source_split
+    return train_archetype(train, val, cumulants="state", epochs=6, seed=0, progress=False)
+
+
+def _w_free(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v for k, v in state.items() if not k.endswith(".w")}
+
+
+def test_w_recalibration_changes_only_w(archetype: DlirlModel) -> None:
+    before = copy.deepcopy(archetype.state_dict())
+    target = idm_samples(22.0, 10, 40, seed=5)
+    r = recalibrate(archetype, target, seed=0)
+    assert r.meta["trainable_parameters"] == 24
+    for k, v in _w_free(r.state_dict()).items():
+        assert torch.equal(v, before[k]), k  # bit for bit
+    for k, v in archetype.state_dict().items():
+        assert torch.equal(v, before[k]), k  # the archetype itself is untouched
+    assert not torch.equal(r.lon.w, archetype.lon.w)
+    assert not torch.equal(r.lat.w, archetype.lat.w)
+
+
+def test_recalibrated_w_beats_direct_deployment_on_a_preference_shift(
+        archetype: DlirlModel) -> None:
+    """Source drivers want 32 m/s, target drivers 22 m/s (same IDM otherwise): w fitted on 2 %
+    of the target vehicles must lower the one-step error on the target's held-out vehicles."""
+    target = idm_samples(22.0, 250, 60, seed=11, recording="tgt")
+    rest, test = split_by_vehicle(target, 0.2, seed=1)
+    keys = np.unique(rest.vehicle_keys())
+    few = np.random.default_rng(0).choice(keys, max(1, round(0.02 * len(keys))), replace=False)
+    small = rest.select(np.isin(rest.vehicle_keys(), few))
+    assert len(np.unique(small.vehicle_keys())) == 4
+    direct = one_step_error(archetype, test)["rmse_ax"]
+    recal = one_step_error(recalibrate(archetype, small, seed=0), test)["rmse_ax"]
+    assert recal < 0.85 * direct, (recal, direct)
+
+
+def test_ablation_modes_free_more_parameters(archetype: DlirlModel) -> None:
+    target = idm_samples(22.0, 10, 30, seed=6)
+    head = recalibrate(archetype, target, mode="w+head", epochs=1)
+    assert head.meta["trainable_parameters"] == 24 + 2 * (64 * 12 + 12)
+    enc = {k: v for k, v in head.state_dict().items() if "encoder" in k}
+    for k, v in enc.items():
+        assert torch.equal(v, archetype.state_dict()[k]), k
+    full = recalibrate(archetype, target, mode="full", epochs=1)
+    assert full.meta["trainable_parameters"] == sum(p.numel() for p in archetype.parameters())
+    with pytest.raises(ConfigError, match="mode"):
+        recalibrate(archetype, target, mode="everything")
+
+
+def test_recalibration_refuses_other_schema(archetype: DlirlModel) -> None:
+    other = idm_samples(22.0, 3, 10, seed=1, schema=FeatureSchema.make(lane_state=False))
+    with pytest.raises(SchemaError):
+        recalibrate(archetype, other)
+
+
+def test_learned_mode_keeps_w_at_one_and_itd_reaches_phi(
+        source_split: tuple[Samples, Samples]) -> None:
+    train, val = source_split
+    small = train.select(np.arange(300))
+    m = train_archetype(small, val.select(np.arange(100)), cumulants="learned", epochs=1,
+                        progress=False)
+    assert torch.equal(m.lon.w, torch.ones(1, 12)) and torch.equal(m.lat.w, torch.ones(1, 12))
+    m.zero_grad()
+    loss, parts = dlirl_loss(m, make_batch(m, small))
+    loss.backward()
+    assert m.lon.phi_head is not None and m.lat.phi_head is not None
+    assert float(m.lon.phi_head.weight.grad.abs().sum()) > 0
+    assert float(m.lat.phi_head.weight.grad.abs().sum()) > 0
+    assert parts["lon_itd"] > 0
+
+
+def test_state_mode_learns_w(archetype: DlirlModel) -> None:
+    assert not torch.equal(archetype.lon.w, torch.ones(1, 12))
+    assert archetype.meta["trainable_parameters"] == sum(p.numel() for p in archetype.parameters())
+    assert archetype.meta["history"][-1]["val_loss"] < archetype.meta["history"][0]["val_loss"]
+
+
+def test_resumed_run_ends_where_an_uninterrupted_one_does(
+        tmp_path: Path, source_split: tuple[Samples, Samples]) -> None:
+    train, val = source_split
+    train, val = train.select(np.arange(600)), val.select(np.arange(150))
+    cfg = DlirlConfig(encoder="small")
+    kw = {"cumulants": "learned", "seed": 4, "progress": False, "patience": 10, "config": cfg}
+    full = train_archetype(train, val, epochs=3, checkpoint_dir=tmp_path / "a", **kw)
+    train_archetype(train, val, epochs=1, checkpoint_dir=tmp_path / "b", **kw)  # "interrupted"
+    resumed = train_archetype(train, val, epochs=3, checkpoint_dir=tmp_path / "b", resume=True, **kw)
+    assert [h["epoch"] for h in resumed.meta["history"]] == [1, 2, 3]
+    for k, v in full.state_dict().items():
+        assert torch.equal(v, resumed.state_dict()[k]), k
+    assert full.meta["history"] == resumed.meta["history"]
+    with pytest.raises(ConfigError, match="another run"):
+        train_archetype(train, val, epochs=3, checkpoint_dir=tmp_path / "b", resume=True,
+                        **{**kw, "seed": 5})
+
+
+def test_saved_recalibrated_model_reports_24(tmp_path: Path, archetype: DlirlModel) -> None:
+    r = recalibrate(archetype, idm_samples(22.0, 5, 20, seed=2), fraction=0.02, culture="toy")
+    r.save(tmp_path / "m")
+    back = load_model(tmp_path / "m")
+    assert back.meta["trainable_parameters"] == 24 and back.meta["fraction"] == 0.02
+    assert back.meta["role"] == "recalibrated" and back.meta["culture"] == "toy"
+
+
+def test_localized_learns_the_target(source_split: tuple[Samples, Samples]) -> None:
+    train, val = source_split
+    m = train_localized(train, val, epochs=4, seed=0, progress=False)
+    err = one_step_error(m, val)
+    constant = float(np.sqrt(np.mean((val.actions[:, 0] - train.actions[:, 0].mean()) ** 2)))
+    assert err["rmse_ax"] < 0.7 * constant, (err, constant)
+    res = float(m.residual_std[0])
+    assert 0.0 < res < constant
