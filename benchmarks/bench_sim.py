@@ -3,7 +3,7 @@ with the DLIRL policy), also as simulated km per wall second and the time the pa
 of closed-loop testing would take.
 
     .venv/bin/python benchmarks/bench_sim.py [--vehicles 6000] [--policy dlirl|constant]
-        [--agents log|idm] [--world-range 150] [--batch 4096] [--threads 2] [--profile]
+        [--agents log|idm] [--world-range 150] [--batch 4096] [--threads 1] [--pipeline] [--profile]
 
 The traffic is generated: a highD-like 420 m, 3-lane carriageway at 25 Hz, a vehicle entering
 every ``--entry`` seconds (default 0.5 s, about 25 vehicles on the road at once, highD's
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import os
 import pstats
 import time
 
@@ -72,7 +73,9 @@ def main() -> None:
     p.add_argument("--agents", choices=("log", "idm"), default="log")
     p.add_argument("--world-range", type=float, default=150.0)
     p.add_argument("--batch", type=int, default=4096)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    p.add_argument("--pipeline", action="store_true",
+                   help="two pipelined half batches (policy in a worker thread)")
     p.add_argument("--profile", action="store_true")
     a = p.parse_args()
     import torch
@@ -88,24 +91,28 @@ def main() -> None:
     else:
         policy = ConstantVelocityPolicy(schema)
     kw = dict(agents=a.agents, world_range=a.world_range or None, batch_size=a.batch,
-              progress=False)
+              pipeline=a.pipeline, progress=False)
     simulate(policy, ds.filter(tracks=list(range(1, 300))), **kw)  # warm up torch
     prof = cProfile.Profile() if a.profile else None
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     if prof:
         prof.enable()
     res = simulate(policy, ds, **kw)
     if prof:
         prof.disable()
     wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     tot = res.totals
     sps = tot["ego_steps"] / wall
     kmps = tot["ego_km"] / wall
     enc = f" ({a.encoder} encoder)" if a.policy == "dlirl" else ""
     print(f"{len(ds.tracks):,} input rows, {tot['egos']:,} egos, policy {a.policy}{enc}, agents "
-          f"{a.agents}, world range {a.world_range} m, batch {a.batch}, {a.threads} threads")
+          f"{a.agents}, world range {a.world_range} m, batch {a.batch}, {a.threads} torch threads, "
+          f"pipeline {'on' if a.pipeline else 'off'}; load average before: {os.getloadavg()[0]:.1f}")
     print(f"{tot['ego_steps']:,} ego-steps, {tot['ego_km']:.1f} km in {wall:.2f} s (end to end, "
           f"incl. resample and rollout assembly) = {sps:,.0f} ego-steps/s = {kmps:.2f} km/s")
+    print(f"process CPU time {cpu:.2f} s ({tot['ego_steps'] / cpu:,.0f} ego-steps per CPU-second; "
+          f"wall > CPU means the machine was busy with other work)")
     print(f"paper's {PAPER_KM:,.0f} km of testing at this rate: {PAPER_KM / kmps / 60:.1f} min")
     print(f"collision rate {tot['collision_rate']:.3f}, off-road rate {tot['offroad_rate']:.3f}")
     if prof:

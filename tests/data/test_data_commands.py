@@ -46,6 +46,8 @@ def test_data_list_and_builtin_info(capsys: pytest.CaptureFixture[str]) -> None:
     assert [d["name"] for d in items] == ["ngsim-i80-lane1"]
     info = _json(capsys, ["data", "info", "ngsim-i80-lane1", "--json"])
     assert info["vehicles"] == 374 and info["culture"] == "usa"
+    orig = _json(capsys, ["data", "info", "ngsim-i80-lane1:ngsim_original", "--json"])
+    assert orig["rows"] == 68923 and orig["km_driven"] != info["km_driven"]
 
 
 def test_info_on_missing_dataset_is_one_line(tmp_path: Path,

@@ -141,3 +141,49 @@ def test_world_from_rows_uses_meta_lanes_and_frames(highway) -> None:
     # the lane-3 car sees the pair on its left; each frame is its own snapshot
     assert (f.values[:, SCHEMA.index("ttc_left_front")] != TTC_ABSENT).sum() > 0
     assert len(np.unique(w.group)) == 100
+
+
+def _brute_force_neighbours(w) -> np.ndarray:
+    """The neighbour definitions of state.py, checked vehicle by vehicle (slow, obvious)."""
+    n = len(w)
+    out = np.full((n, 8), -1)
+    front = w.x + w.length / 2
+    rear = w.x - w.length / 2
+    for i in range(n):
+        if w.lane_id[i] < 1:
+            continue
+        same = [j for j in range(n) if j != i and w.group[j] == w.group[i]]
+        lane = [j for j in same if w.lane_id[j] == w.lane_id[i]]
+        ahead = [j for j in lane if w.x[j] > w.x[i]]
+        behind = [j for j in lane if w.x[j] < w.x[i]]
+        if ahead:
+            out[i, D["front"]] = min(ahead, key=lambda j: w.x[j])
+        if behind:
+            out[i, D["back"]] = max(behind, key=lambda j: w.x[j])
+        for side, dl in (("left", -1), ("right", 1)):
+            other = [j for j in same if w.lane_id[j] == w.lane_id[i] + dl and w.lane_id[j] >= 1]
+            f = [j for j in other if rear[j] > front[i]]
+            b = [j for j in other if front[j] < rear[i]]
+            a = [j for j in other if rear[j] <= front[i] and front[j] >= rear[i]]
+            if f:
+                out[i, D[f"{side}_front"]] = min(f, key=lambda j: rear[j])
+            if b:
+                out[i, D[f"{side}_back"]] = max(b, key=lambda j: front[j])
+            if a:
+                out[i, D[f"{side}_alongside"]] = min(a, key=lambda j: abs(w.x[j] - w.x[i]))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_position_neighbours_match_a_brute_force_search(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n = 60
+    vehicles = [{"x": float(x), "lane": int(ln), "length": float(le), "group": int(g)}
+                for x, ln, le, g in zip(rng.uniform(0, 300, n), rng.integers(0, 4, n),
+                                        rng.choice([4.0, 4.5, 12.0, 18.0], n),
+                                        rng.integers(0, 3, n))]
+    for v in vehicles:
+        if v["lane"] == 0:
+            v["y"] = 3.0  # off the road, to the left
+    w = make_world(vehicles)
+    np.testing.assert_array_equal(neighbour_rows(w), _brute_force_neighbours(w))

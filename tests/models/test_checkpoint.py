@@ -103,7 +103,7 @@ def test_missing_foreign_and_garbled_files(tmp_path: Path, saved: tuple[DlirlMod
     with pytest.raises(ModelFileError, match="corrupt model metadata"):
         load_policy(foreign)
     (path / "model.safetensors").unlink()
-    with pytest.raises(ModelFileError, match="missing model.safetensors"):
+    with pytest.raises(ModelFileError, match=r"missing model\.safetensors"):
         load_policy(path)
 
 

@@ -83,15 +83,15 @@ def test_pi_sums_to_one(model: DlirlModel) -> None:
 
 
 def _peaked(model: DlirlModel, monkeypatch: pytest.MonkeyPatch, j_lon: int, j_lat: int) -> None:
-    """Make Ψ 10 at one bin per axis and 0 elsewhere: with w = 1, Q peaks at 120 there."""
-    def psi(j: int, n: int):  # type: ignore[no-untyped-def]
-        def f(x: torch.Tensor) -> torch.Tensor:
-            out = torch.zeros(x.shape[0], n, 12)
-            out[:, j] = 10.0
+    """Make Q 120 at one bin per axis and 0 elsewhere."""
+    def q(j: int):  # type: ignore[no-untyped-def]
+        def f(hidden: torch.Tensor, group: object) -> torch.Tensor:
+            out = torch.zeros(hidden.shape[:2])
+            out[:, j] = 120.0
             return out
         return f
-    monkeypatch.setattr(model.lon, "psi_grid", psi(j_lon, 41))
-    monkeypatch.setattr(model.lat, "psi_grid", psi(j_lat, 31))
+    monkeypatch.setattr(model.lon, "q_grid", q(j_lon))
+    monkeypatch.setattr(model.lat, "q_grid", q(j_lat))
 
 
 def test_expected_action_of_a_peaked_q_is_that_bins_value(model: DlirlModel,
@@ -148,3 +148,38 @@ def test_gpi_takes_the_best_group(monkeypatch: pytest.MonkeyPatch) -> None:
         assert float(q[7]) == pytest.approx(2.0) and float(q[3]) == pytest.approx(1.0)
         assert int(q.argmax()) == 7
         assert int(m.lon.q_values(psi, 0)[0].argmax()) == 3
+
+
+def test_counterfactual_cumulants_at_the_recorded_action_are_the_observed_ones() -> None:
+    from dlirl.models.cumulants import counterfactual_cumulants
+
+    rng = np.random.default_rng(0)
+    s = random_states(6, seed=1)
+    ix = SCHEMA.index
+    acts = np.stack([rng.uniform(-2, 2, 6), rng.uniform(-1, 1, 6)], axis=1).astype(np.float32)
+    n = np.roll(s, -1, axis=1).copy()
+    n[:, -1] = s[:, -1]
+    # the next frame as the kinematics of the features make it: v' = v + a dt, a_prev' = a
+    n[:, -1, ix("vx")] = s[:, -1, ix("vx")] + acts[:, 0] * 0.2
+    n[:, -1, ix("vy")] = s[:, -1, ix("vy")] + acts[:, 1] * 0.2
+    n[:, -1, ix("ax_prev")], n[:, -1, ix("ay_prev")] = acts[:, 0], acts[:, 1]
+    phi = torch.from_numpy(state_cumulants(s, n, SCHEMA))
+    for k, axis in enumerate(("lon", "lat")):
+        grid = torch.from_numpy(acts[:, k].copy())  # a "grid" holding each sample's own action
+        cf = counterfactual_cumulants(phi, torch.from_numpy(s[:, -1]), torch.from_numpy(n[:, -1]),
+                                      torch.from_numpy(acts), grid, axis, SCHEMA)
+        diag = cf[torch.arange(6), torch.arange(6)]
+        np.testing.assert_allclose(diag.numpy(), phi.numpy(), rtol=1e-4, atol=1e-3)
+
+
+def test_folded_q_equals_psi_dot_w() -> None:
+    torch.manual_seed(1)
+    m = DlirlModel(SCHEMA, DlirlConfig(n_groups=3)).eval()
+    with torch.no_grad():
+        m.lon.w.normal_()
+        hidden = m.lon.hidden(m.lon.encoder(m.transform(torch.from_numpy(random_states(7)))))
+        psi = m.lon.psi_head(hidden)
+        groups = torch.tensor([0, 1, 2, 2, 1, 0, 1])
+        for g in (1, None, groups):
+            np.testing.assert_allclose(m.lon.q_grid(hidden, g).numpy(),
+                                       m.lon.q_values(psi, g).numpy(), rtol=1e-4, atol=1e-5)

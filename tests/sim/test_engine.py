@@ -159,13 +159,18 @@ def test_idm_follower_brakes_by_the_model() -> None:
 def test_stochastic_rollouts_are_seeded_and_separate(wavy_highd: Dataset) -> None:
     import torch
 
-    from dlirl.models.dlirl import DlirlModel
+    from dlirl.models.dlirl import DlirlConfig, DlirlModel
 
     torch.manual_seed(0)
-    policy = DlirlModel(FeatureSchema()).policy()
-    a = simulate(policy, wavy_highd, stochastic=True, rollouts=2, seed=3, progress=False)
-    b = simulate(policy, wavy_highd, stochastic=True, rollouts=2, seed=3, progress=False)
-    c = simulate(policy, wavy_highd, stochastic=True, rollouts=2, seed=4, progress=False)
+    policy = DlirlModel(FeatureSchema(), DlirlConfig(encoder="small")).policy()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # batches of 6: extra threads only cost on a busy machine
+    try:
+        a = simulate(policy, wavy_highd, stochastic=True, rollouts=2, seed=3, progress=False)
+        b = simulate(policy, wavy_highd, stochastic=True, rollouts=2, seed=3, progress=False)
+        c = simulate(policy, wavy_highd, stochastic=True, rollouts=2, seed=4, progress=False)
+    finally:
+        torch.set_num_threads(threads)
     pd.testing.assert_frame_equal(a.rollouts.tracks, b.rollouts.tracks)
     assert not np.allclose(a.rollouts.tracks["x"], c.rollouts.tracks["x"])
     assert set(a.rollouts.meta.recordings) == {"r1~r0", "r1~r1"}
@@ -184,6 +189,16 @@ def test_ego_choice_and_vehicle_restriction(wavy_highd: Dataset) -> None:
     assert only.per_ego["track_id"].tolist() == [3]
     with pytest.raises(ConfigError, match="r1/9"):
         simulate(ConstantVelocityPolicy(), wavy_highd, egos=[("r1", 9)], progress=False)
+
+
+def test_listed_egos_skipped_to_start_are_skipped_and_counted() -> None:
+    t, short = grid(4.0), grid(0.6)
+    ds = make_dataset([Track(1, t, 20.0 * t, np.full(t.size, LANE_Y[2])),
+                       Track(2, short, 20.0 * short, np.full(short.size, LANE_Y[1]))])
+    res = simulate(ConstantVelocityPolicy(), ds, egos=["r1/1", "r1/2"], progress=False)
+    assert res.per_ego["track_id"].tolist() == [1] and res.totals["egos_skipped"] == 1
+    with pytest.raises(DataFormatError, match="none of the 1 listed egos is a vehicle with"):
+        simulate(ConstantVelocityPolicy(), ds, egos=[("r1", 2)], progress=False)
 
 
 def test_an_ego_leaving_the_observed_road_ends_there() -> None:
@@ -210,3 +225,38 @@ def test_bad_input() -> None:
     res = simulate(ConstantVelocityPolicy(FeatureSchema.make(lane_state=False)), no_lanes,
                    progress=False)
     assert not res.per_ego["offroad"].any()
+
+
+def test_pipelined_halves_give_the_same_rollouts(wavy_highd: Dataset) -> None:
+    for policy in (ReplayPolicy(), ConstantVelocityPolicy()):
+        one = simulate(policy, wavy_highd, pipeline=False, progress=False)
+        two = simulate(policy, wavy_highd, pipeline=True, agents="log", progress=False)
+        pd.testing.assert_frame_equal(one.rollouts.tracks, two.rollouts.tracks)
+        pd.testing.assert_frame_equal(one.per_ego, two.per_ego)
+    assert (two.per_ego["ade_m"] > 0).any()  # constant velocity leaves the log
+
+
+class _RecordingReplay(ReplayPolicy):
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: list[np.ndarray] = []
+
+    def act(self, obs, *, stochastic=False, rng=None):  # type: ignore[no-untyped-def]
+        self.seen.append(obs.states.copy())
+        return super().act(obs, stochastic=stochastic, rng=rng)
+
+
+@pytest.mark.parametrize("world_range", [None, 150.0])
+def test_replayed_egos_see_exactly_the_training_samples_states(wavy_highd: Dataset,
+                                                               world_range: float | None) -> None:
+    from dlirl.features.extract import extract_samples
+
+    pol = _RecordingReplay()
+    simulate(pol, wavy_highd, world_range=world_range, progress=False)
+    samples = extract_samples(wavy_highd)
+    assert len(samples) == sum(s.shape[0] for s in pol.seen)  # one sample per ego-step
+    for ego, track in enumerate((1, 2, 3)):  # egos in candidate order, all equally long
+        m = samples.track_id == track
+        want = samples.states[m][np.argsort(samples.t[m])]
+        got = np.stack([s[ego] for s in pol.seen])
+        np.testing.assert_array_equal(got, want)

@@ -86,9 +86,15 @@ def test_lateral_motion_is_continuous(cultures: dict[str, Dataset]) -> None:
         tid, y, vy = d["track_id"].to_numpy(), d["y"].to_numpy(), d["vy"].to_numpy()
         same = tid[1:] == tid[:-1]
         dy = np.abs(np.diff(y))[same]
-        # y moves by the lateral speed times the 0.1 s step (no lane-width jumps as posLat has)
+        # y moves by the lateral speed times the 0.1 s step, to SUMO's rounding of a
+        # centimetre: no lane-width (3.5 m) jumps as posLat has at a lane change
+        allowed = np.maximum(np.abs(vy[1:]), np.abs(vy[:-1]))[same] * 0.1 + 0.011
+        assert (dy <= allowed).all()
         assert dy.max() < 0.5
-        np.testing.assert_allclose(dy, np.abs(vy[1:][same]) * 0.1, atol=2e-3)
+        # lateral speeds stay near the presets' maxSpeedLat (<= 1.5 m/s); SUMO exceeds it
+        # in rare evasive steps
+        assert (np.abs(d["vy"]) <= 1.5 + 1e-9).mean() > 0.999
+        assert (dy > 0.02).sum() > 50  # there is lateral motion to check
 
 
 def _sha(p: Path) -> str:
@@ -151,6 +157,14 @@ def _preset_copy(tmp_path: Path, old: str, new: str) -> Path:
 def test_unknown_culture(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     msg = _fails(["--culture", "atlantis"], capsys, tmp_path / "o")
     assert "unknown culture 'atlantis'" in msg and "germany" in msg
+    msg = _fails(["--culture", str(tmp_path / "nothere.toml")], capsys, tmp_path / "o")
+    assert "nothere.toml: no such preset file" in msg
+
+
+def test_bad_minutes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rc = main(["synth", "--culture", "germany", "--minutes", "-1", "-o", str(tmp_path / "o")])
+    assert rc == 2 and "--minutes must be in (0, 1440], got -1.0" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
 
 
 @pytest.mark.parametrize(
@@ -203,3 +217,55 @@ def test_sumo_failing_mid_run_passes_its_message(tmp_path: Path,
     msg = _fails(["--culture", "germany"], capsys, tmp_path / "o")
     assert msg.startswith("dlirl: error: sumo failed (exit code 1): Error:")
     assert "road.net.xml" in msg
+
+
+# ------------------------------------------------------------------------ road building
+def _net(tmp_path: Path, old: str, new: str) -> tuple[list[tuple[str, int, str, int]], dict[str, float]]:
+    """netconvert the road of a changed germany preset: (from, lane, to, lane) connections
+    between normal edges and each normal edge's speed."""
+    import xml.etree.ElementTree as ET
+
+    from dlirl.synth import load_preset
+    from dlirl.synth.sumo import run_tool
+
+    preset = load_preset(_preset_copy(tmp_path, old, new))
+    nod, edg, con = build.write_network_sources(preset, tmp_path)
+    run_tool("netconvert", ["--node-files", nod.name, "--edge-files", edg.name,
+                            "--connection-files", con.name, "-o", "n.net.xml",
+                            "--offset.disable-normalization", "true"], cwd=tmp_path)
+    root = ET.parse(tmp_path / "n.net.xml").getroot()
+    conns = sorted((c.get("from", ""), int(c.get("fromLane", -1)), c.get("to", ""),
+                    int(c.get("toLane", -1))) for c in root.iter("connection")
+                   if not c.get("from", ":").startswith(":"))
+    speeds = {e.get("id", ""): float(e.find("lane").get("speed", 0))  # type: ignore[union-attr]
+              for e in root.iter("edge") if e.get("function") != "internal"}
+    return conns, speeds
+
+
+def test_lane_drop_keeps_the_left_lanes(tmp_path: Path) -> None:
+    conns, _ = _net(tmp_path, 'bottleneck = "none"', 'bottleneck = "lane_drop"\nbottleneck_lanes = 1')
+    # 3 lanes -> 1: only the leftmost main lane (SUMO index 2) continues, into narrow lane 0
+    assert [c for c in conns if c[0] == "main"] == [("main", 2, "narrow", 0)]
+
+
+def test_on_ramp_joins_an_acceleration_lane(tmp_path: Path) -> None:
+    conns, _ = _net(tmp_path, 'bottleneck = "none"', 'bottleneck = "on_ramp"')
+    assert [c for c in conns if c[0] in ("main", "ramp")] == [
+        ("main", 0, "merge", 1), ("main", 1, "merge", 2), ("main", 2, "merge", 3),
+        ("ramp", 0, "merge", 0)]
+    # the acceleration lane (merge 0) ends: its vehicles must move left
+    assert not [c for c in conns if c[0] == "merge" and c[1] == 0]
+
+
+def test_slow_zone_speed(tmp_path: Path) -> None:
+    _, speeds = _net(tmp_path, 'bottleneck = "none"', 'bottleneck = "slow_zone"\nbottleneck_speed = 6.0')
+    assert speeds["slow"] == 6.0 and speeds["main"] == pytest.approx(36.1)
+
+
+def test_on_ramp_culture_runs(tmp_path: Path) -> None:
+    path = _preset_copy(tmp_path, 'bottleneck = "none"',
+                        'bottleneck = "on_ramp"\nramp_vehicles_per_hour = 900.0')
+    path.write_text(path.read_text().replace("warmup = 90.0", "warmup = 40.0"))
+    ds = synthesize(path, 0.3, 1, progress=False)
+    assert ds.tracks["track_id"].nunique() > 5
+    assert ds.tracks["lane_id"].between(1, 3).all()

@@ -1,90 +1,11 @@
-"""Hand-built samples for the training tests: IDM-like drivers whose cultures differ only in
-desired speed (a preference), with the same lane keeping."""
+"""Fixtures of the training tests; the helpers live in trainkit.py."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
+from trainkit import idm_samples, split_by_vehicle
 
 from dlirl.features.samples import Samples
-from dlirl.features.schema import DIRECTIONS, FeatureSchema
-
-
-def idm_samples(desired_speed: float, n_vehicles: int, steps: int, seed: int,
-                schema: FeatureSchema | None = None, recording: str = "toy") -> Samples:
-    """Vehicles following a leader with IDM (a=1.5, b=2, T=1.2 s, s0=2 m) at 5 Hz.
-
-    Leaders drive at a varying speed; the ego's action is the IDM acceleration towards
-    ``desired_speed`` plus noise; laterally it steers back to the lane centre (ay = -0.8 offset
-    - 1.2 vy). Each step's state is i_t; the action a_t is what moves t to t+1.
-    """
-    schema = schema or FeatureSchema.make()
-    rng = np.random.default_rng(seed)
-    dt = schema.dt
-    n, total = n_vehicles, steps + 5
-    v = rng.uniform(15, 35, n)
-    gap = rng.uniform(20, 80, n)
-    lead_v = rng.uniform(18, 34, n)
-    has_lead = rng.random(n) < 0.7
-    off = rng.uniform(-0.5, 0.5, n)
-    vy = np.zeros(n)
-    ax_prev = np.zeros(n)
-    ay_prev = np.zeros(n)
-    F = schema.n_features
-    frames = np.zeros((total, n, F), np.float32)
-    acts = np.zeros((total, n, 2), np.float32)
-    for t in range(total):
-        closing = v - lead_v
-        ttc = np.where(closing > 0, gap / np.maximum(closing, 1e-6), 100.0)
-        st = np.full((n, F), -1.0)
-        st[:, schema.index("vx")] = v
-        st[:, schema.index("vy")] = vy
-        st[:, schema.index("ax_prev")] = ax_prev
-        st[:, schema.index("ay_prev")] = ay_prev
-        st[:, schema.index("ttc_front")] = np.where(has_lead, np.minimum(ttc, 100.0), -1.0)
-        if schema.lane_state:
-            st[:, schema.index("lane_offset")] = off
-            st[:, schema.index("dist_left_edge")] = 5.25 - off
-            st[:, schema.index("dist_right_edge")] = 5.25 + off
-        frames[t] = st
-        s_star = 2.0 + v * 1.2 + v * closing / (2 * np.sqrt(1.5 * 2.0))
-        inter = np.where(has_lead, (np.maximum(s_star, 2.0) / np.maximum(gap, 1.0)) ** 2, 0.0)
-        ax = 1.5 * (1 - (v / desired_speed) ** 4 - inter) + rng.normal(0, 0.1, n)
-        ax = np.clip(ax, -5, 3)
-        ay = np.clip(-0.8 * off - 1.2 * vy + rng.normal(0, 0.05, n), -1.5, 1.5)
-        acts[t, :, 0], acts[t, :, 1] = ax, ay
-        gap = np.clip(gap + (lead_v - v) * dt, 3.0, 150.0)
-        v = np.maximum(v + ax * dt, 0.0)
-        vy = vy + ay * dt
-        off = off + vy * dt
-        lead_v = np.clip(lead_v + rng.normal(0, 0.3, n), 15, 36)
-        ax_prev, ay_prev = ax, ay
-    W = schema.window
-    ts = np.arange(W - 1, total - 1)  # decision steps with a full window and a next state
-    win = np.stack([frames[ts - W + 1 + k] for k in range(W)], axis=2)  # [T', n, W, F]
-    nwin = np.stack([frames[ts - W + 2 + k] for k in range(W)], axis=2)
-    m = len(ts)
-    states = win.transpose(1, 0, 2, 3).reshape(n * m, W, F)
-    next_states = nwin.transpose(1, 0, 2, 3).reshape(n * m, W, F)
-    actions = acts[ts].transpose(1, 0, 2).reshape(n * m, 2)
-    next_actions = acts[ts + 1].transpose(1, 0, 2).reshape(n * m, 2)
-    has_next = np.tile(ts < ts[-1], n)
-    track = np.repeat(np.arange(1, n + 1), m)
-    gaps = np.full((n * m, len(DIRECTIONS)), np.nan, np.float32)
-    return Samples(schema=schema, states=states, actions=actions, next_states=next_states,
-                   next_actions=next_actions, has_next=has_next, gaps=gaps,
-                   closing_speeds=gaps.copy(), recording_id=np.full(n * m, recording),
-                   track_id=track.astype(np.int64), frame=np.tile(ts * 5, n).astype(np.int64),
-                   t=np.tile(ts * dt, n).astype(np.float64))
-
-
-def split_by_vehicle(s: Samples, val_share: float, seed: int) -> tuple[Samples, Samples]:
-    keys = s.vehicle_keys()
-    uniq = np.unique(keys)
-    rng = np.random.default_rng(seed)
-    val = set(rng.choice(uniq, max(1, int(len(uniq) * val_share)), replace=False))
-    mask = np.isin(keys, list(val))
-    return s.select(~mask), s.select(mask)
 
 
 @pytest.fixture(scope="session")

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import idm_samples, split_by_vehicle
+from trainkit import idm_samples, split_by_vehicle
 
 from dlirl.errors import ConfigError, SchemaError
 from dlirl.features.samples import Samples
@@ -18,11 +18,22 @@ from dlirl.models.dlirl import DlirlConfig, DlirlModel
 from dlirl.train import one_step_error, recalibrate, train_archetype, train_localized
 from dlirl.train.dlirl import dlirl_loss, make_batch
 
+SMALL = DlirlConfig(encoder="small")
+
 
 @pytest.fixture(scope="module")
 def archetype(source_split: tuple[Samples, Samples]) -> DlirlModel:
+    """The paper's archetype (learned cumulants, w = 1), with the small encoder for speed."""
     train, val = source_split
-    return train_archetype(train, val, cumulants="state", epochs=6, seed=0, progress=False)
+    return train_archetype(train, val, cumulants="learned", epochs=6, seed=0, config=SMALL,
+                           progress=False)
+
+
+@pytest.fixture(scope="module")
+def state_archetype(source_split: tuple[Samples, Samples]) -> DlirlModel:
+    train, val = source_split
+    return train_archetype(train.select(np.arange(600)), val.select(np.arange(200)),
+                           cumulants="state", epochs=3, seed=0, config=SMALL, progress=False)
 
 
 def _w_free(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -57,10 +68,18 @@ def test_recalibrated_w_beats_direct_deployment_on_a_preference_shift(
     assert recal < 0.85 * direct, (recal, direct)
 
 
+def test_state_mode_recalibration_changes_only_w(state_archetype: DlirlModel) -> None:
+    r = recalibrate(state_archetype, idm_samples(22.0, 5, 30, seed=5))
+    assert r.meta["trainable_parameters"] == 24
+    for k, v in _w_free(r.state_dict()).items():
+        assert torch.equal(v, state_archetype.state_dict()[k]), k
+    assert not torch.equal(r.lon.w, state_archetype.lon.w)
+
+
 def test_ablation_modes_free_more_parameters(archetype: DlirlModel) -> None:
     target = idm_samples(22.0, 10, 30, seed=6)
     head = recalibrate(archetype, target, mode="w+head", epochs=1)
-    assert head.meta["trainable_parameters"] == 24 + 2 * (64 * 12 + 12)
+    assert head.meta["trainable_parameters"] == 24 + 2 * (64 * 12 + 12)  # w and Ψ heads
     enc = {k: v for k, v in head.state_dict().items() if "encoder" in k}
     for k, v in enc.items():
         assert torch.equal(v, archetype.state_dict()[k]), k
@@ -81,7 +100,7 @@ def test_learned_mode_keeps_w_at_one_and_itd_reaches_phi(
     train, val = source_split
     small = train.select(np.arange(300))
     m = train_archetype(small, val.select(np.arange(100)), cumulants="learned", epochs=1,
-                        progress=False)
+                        config=SMALL, progress=False)
     assert torch.equal(m.lon.w, torch.ones(1, 12)) and torch.equal(m.lat.w, torch.ones(1, 12))
     m.zero_grad()
     loss, parts = dlirl_loss(m, make_batch(m, small))
@@ -92,10 +111,11 @@ def test_learned_mode_keeps_w_at_one_and_itd_reaches_phi(
     assert parts["lon_itd"] > 0
 
 
-def test_state_mode_learns_w(archetype: DlirlModel) -> None:
-    assert not torch.equal(archetype.lon.w, torch.ones(1, 12))
-    assert archetype.meta["trainable_parameters"] == sum(p.numel() for p in archetype.parameters())
-    assert archetype.meta["history"][-1]["val_loss"] < archetype.meta["history"][0]["val_loss"]
+def test_state_mode_learns_w(state_archetype: DlirlModel) -> None:
+    m = state_archetype
+    assert not torch.equal(m.lon.w, torch.ones(1, 12))
+    assert m.meta["trainable_parameters"] == sum(p.numel() for p in m.parameters())
+    assert m.meta["history"][-1]["val_loss"] < m.meta["history"][0]["val_loss"]
 
 
 def test_resumed_run_ends_where_an_uninterrupted_one_does(
@@ -126,9 +146,33 @@ def test_saved_recalibrated_model_reports_24(tmp_path: Path, archetype: DlirlMod
 
 def test_localized_learns_the_target(source_split: tuple[Samples, Samples]) -> None:
     train, val = source_split
-    m = train_localized(train, val, epochs=4, seed=0, progress=False)
+    m = train_localized(train, val, epochs=3, seed=0, progress=False)
     err = one_step_error(m, val)
     constant = float(np.sqrt(np.mean((val.actions[:, 0] - train.actions[:, 0].mean()) ** 2)))
     assert err["rmse_ax"] < 0.7 * constant, (err, constant)
     res = float(m.residual_std[0])
     assert 0.0 < res < constant
+
+
+def test_one_w_per_driver_group_over_a_shared_psi() -> None:
+    fast = idm_samples(32.0, 10, 30, seed=3, recording="fast")
+    slow = idm_samples(20.0, 10, 30, seed=4, recording="slow")
+    both = Samples.concat([fast, slow])
+    groups = np.r_[np.zeros(len(fast), np.int64), np.ones(len(slow), np.int64)]
+    m = train_archetype(both, both.select(np.arange(0, len(both), 5)), cumulants="state",
+                        epochs=3, n_groups=2, group_ids=groups, config=SMALL, progress=False)
+    assert m.lon.w.shape == (2, 12) and not torch.equal(m.lon.w[0], m.lon.w[1])
+    probe = fast.select(np.arange(200))
+    a_fast = m.policy(group=0).act(_obs(probe))[:, 0].mean()
+    a_slow = m.policy(group=1).act(_obs(probe))[:, 0].mean()
+    assert a_fast > a_slow  # the same states: the slow group's w brakes more
+    r = recalibrate(m, slow)
+    assert r.lon.w.shape == (1, 12) and r.meta["trainable_parameters"] == 24
+    with pytest.raises(ConfigError, match="group_ids"):
+        train_archetype(both, both, n_groups=2, epochs=1, progress=False)
+
+
+def _obs(s: Samples):  # type: ignore[no-untyped-def]
+    from dlirl.models.policy import Observation
+
+    return Observation(s.states, s.gaps, s.closing_speeds)

@@ -29,7 +29,7 @@ def header_of(path: Path, delimiter: str = ",") -> list[str]:
     if not path.is_file():
         raise DataFormatError("missing file", file=path)
     try:
-        with open(path, encoding="utf-8", newline="") as fh:
+        with open(path, encoding="utf-8-sig", newline="") as fh:  # tolerate a BOM
             first = fh.readline()
     except UnicodeDecodeError:
         raise DataFormatError("not a UTF-8 text file", file=path) from None
@@ -170,8 +170,12 @@ def check_track_order(path: Path, ids: np.ndarray, frames: np.ndarray, *, id_col
                       frame_col: str) -> np.ndarray:
     """Stable order sorting rows by (id, frame); errors on a duplicate (id, frame) or on frames
     that go backwards within a vehicle's rows as they appear in the file."""
-    order = np.argsort(ids, kind="stable")
-    sid, sfr = ids[order], frames[order]
+    if ids.size < 2 or bool(np.all(ids[1:] >= ids[:-1])):  # the usual case: already grouped
+        order = np.arange(ids.size)
+        sid, sfr = ids, frames
+    else:
+        order = np.argsort(ids, kind="stable")
+        sid, sfr = ids[order], frames[order]
     same = sid[1:] == sid[:-1]
     step = np.diff(sfr)
     dup = same & (step == 0)

@@ -80,7 +80,7 @@ def load_builtin(name: str, series: str = "reconstructed") -> Dataset:
         "ax": ax, "ay": np.zeros(n), "length": np.full(n, ASSUMED_LENGTH),
         "width": np.full(n, ASSUMED_WIDTH), "lane_id": np.ones(n, dtype=np.int64),
         "vehicle_class": np.full(n, "car", dtype=object),
-    })
+    }, copy=False)
     lo = float(np.min(x - ASSUMED_LENGTH / 2))
     hi = float(np.max(x + ASSUMED_LENGTH / 2))
     meta = DatasetMeta(

@@ -14,12 +14,13 @@ from dlirl.errors import ConfigError, DataFormatError
 
 
 def open_dataset(ref: str | Path) -> Dataset:
-    """A canonical dataset folder, or the name of a built-in dataset."""
+    """A canonical dataset folder, or a built-in dataset ``NAME`` or ``NAME:SERIES``."""
     p = Path(ref)
     if p.exists():
         return Dataset.open(p)
-    if is_builtin(str(ref)):
-        return load_builtin(str(ref))
+    name, _, series = str(ref).partition(":")
+    if is_builtin(name):
+        return load_builtin(name, series) if series else load_builtin(name)
     raise DataFormatError("no such dataset folder and no built-in dataset of that name "
                           f"(built-in: {', '.join(d['name'] for d in list_builtin())})", file=ref)
 
@@ -78,7 +79,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     dsub = d.add_subparsers(dest="data_command", metavar="SUBCOMMAND", required=True)
     pi = dsub.add_parser("info", help="recordings, vehicles, frames, duration, km, lanes, culture")
     pi.add_argument("dataset", metavar="DATASET", help="a canonical dataset folder or a built-in "
-                    "dataset name")
+                    "dataset NAME[:SERIES]")
     add_json_flag(pi)
     pi.set_defaults(func=cmd_info)
     pl = dsub.add_parser("list", help="the built-in datasets")

@@ -245,7 +245,12 @@ def _read_levelx(prefix: str, tracks_p: Path, meta_p: Path, rec_p: Path, flavour
 
     rec_code = (direction == 1).astype(np.int32)  # "-lower" sorts before "-upper"
     sorted_already = _is_sorted(rec_code, tid, frame)
-    order = np.arange(len(tid)) if sorted_already else np.lexsort((frame, tid, rec_code))
+    if sorted_already:
+        order = np.arange(len(tid))
+    elif _is_sorted(np.zeros_like(rec_code), tid, frame):  # highD: by id, carriageways mixed
+        order = np.argsort(rec_code, kind="stable")
+    else:
+        order = np.lexsort((frame, tid, rec_code))
     f0 = min(1, int(frame.min()))
     rec_str = pa.DictionaryArray.from_arrays(
         pa.array(rec_code[order]), pa.array([f"{prefix}-lower", f"{prefix}-upper"]),
@@ -273,7 +278,7 @@ def _read_levelx(prefix: str, tracks_p: Path, meta_p: Path, rec_p: Path, flavour
         cols["on_main_line"] = on_main
     take = (lambda a: a) if sorted_already else (lambda a: a[order])
     df = pd.DataFrame({k: (pd.Series(rec_str, dtype="str") if v is None else take(np.asarray(v)))
-                       for k, v in cols.items()})
+                       for k, v in cols.items()}, copy=False)  # no block consolidation copy
     recs: dict[str, RecordingMeta] = {}
     for d in (2, 1):
         sel = direction == d

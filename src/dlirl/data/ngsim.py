@@ -119,6 +119,27 @@ def _load(path: Path) -> tuple[dict[str, np.ndarray], str]:
     return {canon: raw[a] for canon, a in actual.items() if a in raw}, layout
 
 
+def _group_codes(*keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Group rows by several integer keys: (code per row, sorted unique key rows [k, n_keys]).
+    One mixed-radix int64 key and a hash factorisation (np.unique on rows if it would overflow)."""
+    cols = [np.asarray(k, dtype=np.int64) for k in keys]
+    mins = [int(c.min()) if c.size else 0 for c in cols]
+    spans = [int(c.max()) - m + 1 if c.size else 1 for c, m in zip(cols, mins, strict=True)]
+    if float(np.prod([float(sp) for sp in spans])) < 2.0**62:
+        key = np.zeros(len(cols[0]), dtype=np.int64)
+        for c, m, sp in zip(cols, mins, spans, strict=True):
+            key = key * sp + (c - m)
+        codes, uniq = pd.factorize(key, sort=True)
+        rows = np.empty((len(uniq), len(cols)), dtype=np.int64)
+        rest = np.asarray(uniq, dtype=np.int64)
+        for j in range(len(cols) - 1, -1, -1):
+            rows[:, j] = rest % spans[j] + mins[j]
+            rest = rest // spans[j]
+        return codes.astype(np.int64), rows
+    rows, inv = np.unique(np.column_stack(cols), axis=0, return_inverse=True)
+    return inv.reshape(-1).astype(np.int64), rows
+
+
 def _periods(gt: np.ndarray, frame_id: np.ndarray | None) -> np.ndarray:
     """Period index per row (0, 1, ... in time order)."""
     key = gt - 100.0 * frame_id if frame_id is not None else gt
@@ -218,19 +239,20 @@ def _read_file(path: Path, extra: dict[str, Any]) -> tuple[pd.DataFrame, dict[st
     for li in range(len(loc_codes)):  # a handful of locations, not a loop over rows
         sel = loc_inv == li
         period[sel] = _periods(gt[sel], None if frame_id is None else frame_id[sel].astype(float))
-    rec_key = pd.MultiIndex.from_arrays([loc_inv, period, dcode])
-    rec_codes, rec_uniques = pd.factorize(rec_key, sort=True)
+    rec_codes, rec_uniques = _group_codes(loc_inv, period, dcode)
     names = []
-    for li, p, dd in rec_uniques:
+    for li, p, dd in rec_uniques.tolist():
         name = f"{loc_codes[li]}-{p + 1}" + (f"-dir{dd}" if has_dir else "")
         names.append(name)
     rec_name = np.array(names, dtype=object)[rec_codes]
 
     # vehicles: (recording, Vehicle_ID, length, width); reused ids get new track ids
-    veh_key = pd.MultiIndex.from_arrays([rec_codes, vid, raw["v_Length"], raw["v_Width"]])
-    vcodes, vuniq = pd.factorize(veh_key, sort=True)
-    u = vuniq.to_frame(index=False)
-    variant = u.groupby([u.columns[0], u.columns[1]]).cumcount().to_numpy()
+    vcodes, vuniq = _group_codes(rec_codes, vid, pd.factorize(raw["v_Length"])[0],
+                                 pd.factorize(raw["v_Width"])[0])
+    # uniques are sorted, so variants of one (recording, Vehicle_ID) are adjacent
+    same = np.r_[False, (vuniq[1:, 0] == vuniq[:-1, 0]) & (vuniq[1:, 1] == vuniq[:-1, 1])]
+    run_start = np.maximum.accumulate(np.where(~same, np.arange(len(same)), 0))
+    variant = np.arange(len(same)) - run_start
     extra["reused_vehicle_ids"] += int((variant > 0).sum())
     track_id = (vid + REUSED_ID_STRIDE * variant[vcodes]).astype(np.int64)
 
@@ -292,7 +314,7 @@ def _read_file(path: Path, extra: dict[str, Any]) -> tuple[pd.DataFrame, dict[st
         "vehicle_class": np.array([CLASSES[k] for k in CLASSES], dtype=object)[
             np.searchsorted(np.array(list(CLASSES)), cls_num[order])],
         "on_main_line": main,
-    })
+    }, copy=False)
     del loc_o
     recs: dict[str, RecordingMeta] = {}
     rc_o = rec_codes[order]

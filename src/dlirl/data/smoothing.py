@@ -3,7 +3,7 @@
 Used where a source's recorded speeds and accelerations are too noisy to use (NGSIM) or
 missing (the built-in I-80 lane-1 data). Equivalent to ``scipy.signal.savgol_filter`` with
 ``mode="interp"`` applied to each contiguous segment: interior points use the filter's
-convolution coefficients (one strided pass over all rows), the first and last ``window // 2``
+convolution coefficients (one np.convolve pass over all rows), the first and last ``window // 2``
 points of a segment the derivatives of the least-squares polynomial fitted to its first or
 last ``window`` points (one batched solve for all segments). Segments shorter than the window
 are fitted whole with a lower-order polynomial (order ``min(polyorder, n - 2)``, at least 1),
@@ -15,7 +15,6 @@ from __future__ import annotations
 from math import factorial
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 from scipy.signal import savgol_coeffs
 
 
@@ -56,10 +55,11 @@ def savgol_tracks(values: np.ndarray, starts: np.ndarray, *, window: int = 21,
         pos_in_seg = np.arange(n) - starts[seg_of_row]
         interior = full[seg_of_row] & (pos_in_seg >= h) & (pos_in_seg < lengths[seg_of_row] - h)
         rows = np.flatnonzero(interior)
-        windows = sliding_window_view(v2, window, axis=0)  # [n-window+1, c, window]
         for d in range(3):
             coef = savgol_coeffs(window, polyorder, deriv=d, delta=dt, use="dot")
-            outs[d][rows] = np.einsum("rcw,w->rc", windows[rows - h], coef)
+            for j in range(c):  # valid[k] = sum_w coef[w] * v[k + w], centred on row k + h
+                valid = np.convolve(v2[:, j], coef[::-1], mode="valid")
+                outs[d][rows, j] = valid[rows - h]
         # edges: polynomial through the first / last `window` points of each long segment
         fs = starts[full]
         tt = np.arange(window) * dt

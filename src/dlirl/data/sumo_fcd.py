@@ -261,6 +261,12 @@ def read_sumo_fcd(
 
     keep = df["id"].to_numpy() != ""  # CSV rows of timesteps without vehicles
     df, rows = df.loc[keep].reset_index(drop=True), rows[keep]
+    for name in ("id", "lane", "type"):
+        text = df[name].to_numpy(dtype=object)
+        absent = (text == "") | (text == "\0")
+        if absent.any():
+            i = int(np.flatnonzero(absent)[0])
+            raise DataFormatError("missing value", file=path, column=label(name), row=int(rows[i]))
     # split the few distinct lane ids once, not every row
     lane = df["lane"].to_numpy(dtype=object)
     lane_u, lane_inv = np.unique(lane.astype(str), return_inverse=True)
@@ -301,10 +307,10 @@ def read_sumo_fcd(
     type_ids = df["type"].astype(str).to_numpy()
     uniq, inv = np.unique(type_ids, return_inverse=True)
     if types:
-        missing = [u for u in uniq if u not in types]
+        missing = [k for k, u in enumerate(uniq) if u not in types]
         if missing:
-            i = int(np.flatnonzero(type_ids == missing[0])[0])
-            raise DataFormatError(f"vehicle type {missing[0]!r} is not among the given vTypes "
+            i = int(np.flatnonzero(inv == missing[0])[0])
+            raise DataFormatError(f"vehicle type {uniq[missing[0]]!r} is not among the given vTypes "
                                   f"({', '.join(sorted(types))})", file=path,
                                   column=label("type"), row=int(rows[i]))
     default = VehicleType()

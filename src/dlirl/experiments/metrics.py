@@ -4,7 +4,6 @@ better."""
 
 from __future__ import annotations
 
-import json
 from collections import defaultdict
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -116,10 +115,11 @@ def culture_vectors(ctx: Context, results: list[dict[str, Any]]) -> dict[str, An
     """The archetype's (source) w per cumulant mode and each target's recalibrated w
     (mean over seeds at the largest cross-cultural fraction)."""
     out: dict[str, Any] = {"source": {}, "targets": {}}
+    from dlirl.experiments.runner import culture_vector
+    from dlirl.models.checkpoint import load_model
+
     for mode, path in ctx.archetypes.items():
-        doc = json.loads((Path(path) / "model.json").read_text())
-        if "w" in doc:
-            out["source"][mode] = doc["w"]
+        out["source"][mode] = culture_vector(load_model(Path(path), kind="dlirl"))
     by: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for r in results:
         if r["run"]["scheme"] == "cross" and r["run"]["fraction"] is not None and "w" in r:

@@ -27,7 +27,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pandas as pd
 from tqdm import tqdm
 
 from dlirl import __version__
@@ -232,7 +231,7 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
     from dlirl.culture.compare import compare
     from dlirl.culture.profile import CultureProfile, profile
     from dlirl.experiments.evaluate import LongitudinalOnly, one_step_errors
-    from dlirl.models.checkpoint import load_policy
+    from dlirl.models.checkpoint import load_model, load_policy
     from dlirl.models.idm import calibrate_idm
     from dlirl.sim import simulate
     from dlirl.train import recalibrate, train_localized
@@ -245,11 +244,12 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
     data = load_culture_data(spec.target, Path(ds_path), Path(feat_path), lon_only)
     torch.manual_seed(spec.seed)
     amount: dict[str, Any] = {"fraction": spec.fraction, "vehicles": 0, "km": 0.0, "samples": 0}
-    policy: Any
     info: dict[str, Any] = {}
+    staging = ctx.out / "runs" / f".{key}.model"  # the run's trained model, kept beside it
+    model_dir: Path
     if spec.scheme == "direct":
         assert spec.cumulants is not None
-        policy = load_policy(Path(ctx.archetypes[spec.cumulants]))
+        model_dir = Path(ctx.archetypes[spec.cumulants])
     else:
         keys = _select_keys(data.train_keys(), spec)
         train = data.subset(keys)
@@ -258,18 +258,22 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
                   "samples": len(train)}
         if spec.scheme in ("cross", "ablation"):
             assert spec.cumulants is not None and spec.mode is not None
-            archetype = load_policy(Path(ctx.archetypes[spec.cumulants]))
-            policy = recalibrate(archetype, train, seed=spec.seed, mode=spec.mode, progress=False)
+            archetype = load_model(Path(ctx.archetypes[spec.cumulants]), kind="dlirl")
+            model: Any = recalibrate(archetype, train, seed=spec.seed, mode=spec.mode,
+                                     culture=spec.target, fraction=spec.fraction)
         elif spec.scheme == "localized":
-            policy = train_localized(train, data.val, epochs=int(ctx.train["localized_epochs"]),
-                                     seed=spec.seed, progress=False)
+            model = train_localized(train, data.val, epochs=int(ctx.train["localized_epochs"]),
+                                    batch_size=int(ctx.train["batch_size"]), seed=spec.seed,
+                                    progress=False)
         elif spec.scheme == "idm":
-            policy = calibrate_idm(train, lateral=not lon_only)
+            model = calibrate_idm(train, lateral=not lon_only)
         else:
             raise ConfigError(f"unknown scheme {spec.scheme!r}")
-    w = getattr(policy, "culture_vectors", None)
-    if callable(w):
-        info["w"] = {k: np.asarray(v).tolist() for k, v in w().items()}
+        model.save(staging)
+        model_dir = staging
+    policy: Any = load_policy(model_dir)
+    if spec.scheme in ("direct", "cross", "ablation"):
+        info["w"] = culture_vector(load_model(model_dir, kind="dlirl"))
     if lon_only:
         policy = LongitudinalOnly(policy)
     info["one_step"] = one_step_errors(policy, data.test)
@@ -287,10 +291,18 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
         "comparison": cmp, "sim_totals": result.totals, **info,
     }
     with atomic_dir(run_dir) as tmp:
+        if model_dir == staging:
+            staging.rename(tmp / "model")
         result.rollouts.write(tmp / "rollouts")
         write_json(tmp / "profile.json", prof.to_json())
         write_json(tmp / "result.json", doc)
     return doc
+
+
+def culture_vector(model: Any) -> dict[str, list[float]]:
+    """w of a DLIRL model per axis (the first driver group's where there are several)."""
+    lon, lat = model.axes()
+    return {"ax": lon.w.detach()[0].tolist(), "ay": lat.w.detach()[0].tolist()}
 
 
 def tuple_key(key: str) -> tuple[str, int]:
@@ -310,7 +322,7 @@ def flatten_metrics(cmp: dict[str, Any], totals: dict[str, Any],
         elif isinstance(obj, int | float) and not isinstance(obj, bool):
             out[prefix.rstrip(".")] = float(obj)
 
-    walk("", cmp)
+    walk("", {k: v for k, v in cmp.items() if not k.endswith("_version")})
     for k in ("collision_rate", "offroad_rate", "ade_mean", "fde_mean"):
         if k in totals and totals[k] is not None:
             out[f"sim.{k}"] = float(totals[k])
@@ -370,7 +382,6 @@ def run_all(specs: list[RunSpec], ctx: Context, *, backend: str = "local", worke
 def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True) -> Context:
     """Cultures, features, archetypes and the reference profiles of the targets' test egos."""
     from dlirl.culture.profile import profile
-    from dlirl.features.resample import resample
     from dlirl.models.checkpoint import load_policy
     from dlirl.train import train_archetype
 
@@ -388,7 +399,7 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True) -> Conte
                             Path(cultures["__source__"][1]), cfg.source.longitudinal_only)
     archetypes: dict[str, str] = {}
     for mode in cfg.schemes.cumulants:
-        key = content_hash({"data": cultures["__source__"][1], "mode": mode,
+        key = content_hash({"data": Path(cultures["__source__"][1]).name, "mode": mode,
                             "train": cfg.train.__dict__, "v": CODE_VERSION})
         path = cache / "archetypes" / key
         if not (path / "model.json").is_file():
@@ -417,25 +428,20 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True) -> Conte
         egos[tgt.name] = chosen
         ref_path = ref_dir / f"{tgt.name}.json"
         if not ref_path.is_file():
+            # The egos' logs at the decision rate, their neighbours taken from all traffic.
             ds = Dataset.open(cultures[tgt.name][0])
-            logs = logged_egos(ds, chosen, resample, schema.decision_rate_hz)
-            write_json(ref_path, profile(logs).to_json())
+            ref = profile(ds, rate_hz=schema.decision_rate_hz, vehicles=chosen)
+            write_json(ref_path, ref.to_json())
     return Context(out=out, cultures=cultures, archetypes=archetypes, egos=egos,
                    train=dict(cfg.train.__dict__), sim=dict(cfg.sim.__dict__))
 
 
-def logged_egos(ds: Dataset, keys: list[str], resample: Callable[..., pd.DataFrame],
-                rate_hz: float) -> Dataset:
-    """The logged drives of the egos at the decision rate, as a canonical dataset: what the
-    rollouts are compared with."""
-    from dataclasses import replace
+def logged_egos(ds: Dataset, keys: list[str], rate_hz: float) -> Dataset:
+    """The logged drives of the egos at the decision rate, as a canonical dataset (for the
+    sample-case figure)."""
+    from dlirl.features.resample import resample_dataset
 
-    sub = ds.filter(tracks=[tuple_key(k) for k in keys])
-    rows = resample(sub, rate_hz)
-    cols = [c for c in sub.tracks.columns if c in rows.columns]
-    recs = {k: replace(v, frame_rate=rate_hz) for k, v in sub.meta.recordings.items()}
-    return Dataset(tracks=rows[cols].reset_index(drop=True),
-                   meta=replace(sub.meta, recordings=recs, source_format="log-resampled"))
+    return resample_dataset(ds.filter(tracks=[tuple_key(k) for k in keys]), rate_hz)
 
 
 def run_experiment(cfg: ExperimentConfig, out: str | Path, *, backend: str = "local",

@@ -49,7 +49,8 @@ def decimation(frame_rate: float, rate_hz: float, *, recording: str = "") -> int
 def resample(dataset: Dataset, rate_hz: float = 5.0) -> pd.DataFrame:
     """Canonical rows of ``dataset`` at ``rate_hz``, plus RESAMPLED_COLUMNS (see module doc).
 
-    Rows are sorted by recording_id, track_id, frame; vx/vy are replaced by the backward
+    Rows come in the input's recording order, then by track_id and frame (canonical order
+    in, canonical order out); vx/vy are replaced by the backward
     differences of the kept positions.
     """
     df = dataset.tracks

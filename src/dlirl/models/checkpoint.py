@@ -150,7 +150,14 @@ MODEL_LOADERS: dict[str, Callable[[Path, dict[str, Any]], Any]] = {
 POLICY_LOADERS: dict[str, Callable[[Path, dict[str, Any]], Policy]] = {
     "dlirl": lambda p, m: DlirlPolicy(_load_dlirl(p, m)),
     "localized": lambda p, m: LocalizedPolicy(_load_localized(p, m)),
+    "idm": lambda p, m: _load_idm(p, m),
 }
+
+
+def _load_idm(path: Path, meta: dict[str, Any]) -> Policy:
+    from dlirl.models.idm import load_idm  # lazy: idm saves with this module's constants
+
+    return load_idm(path, meta)
 
 
 def _check_schema(meta: dict[str, Any], path: Path, schema: FeatureSchema | None) -> None:

@@ -57,9 +57,9 @@ class DlirlConfig:
     ce_weight: float = 1.0
     mse_weight: float = 1.0
     itd_weight: float = 1.0
-    # state mode: inverse TD at every action of the grid with counterfactual cumulants ("grid"),
-    # or only at the recorded action ("recorded")
-    itd_actions: str = "grid"
+    # state mode: inverse TD only at the recorded action ("recorded", PsiPhi), or at every action
+    # of the grid with counterfactual cumulants ("grid", experimental: fits the source worse)
+    itd_actions: str = "recorded"
 
     def __post_init__(self) -> None:
         if self.cumulants not in ("learned", "state"):
@@ -132,12 +132,27 @@ class AxisNetwork(nn.Module):
         emb = self.action_embed(self.grid_norm)  # [A, E]
         s = self.fuse_state(code)
         if action_idx is None:
-            return torch.relu(s[:, None, :] + self.fuse_action(emb)[None, :, :])
-        return torch.relu(s + self.fuse_action(emb)[action_idx])
+            # in-place relu: the [B, A, M] tensor is the largest one; one allocation, not two
+            return (s[:, None, :] + self.fuse_action(emb)[None, :, :]).relu_()
+        return (s + self.fuse_action(emb)[action_idx]).relu_()
 
     def psi_grid(self, x: torch.Tensor) -> torch.Tensor:
         """Ψ(s, a) [B, A, 12] for every action of the grid, from transformed inputs [B, W, D]."""
         return self.psi_head(self.hidden(self.encoder(x)))
+
+    def q_grid(self, hidden: torch.Tensor, group: int | torch.Tensor | None) -> torch.Tensor:
+        """Q [B, A] = Ψ·w straight from the fusion hidden [B, A, M]: w is folded into the Ψ head
+        (Q = h·(Wᵀw) + b·w), which skips the [B, A, 12] tensor (12x less work in that layer)."""
+        weight, bias = self.psi_head.weight, self.psi_head.bias  # [12, M], [12]
+        flat = hidden.reshape(-1, hidden.shape[-1])  # 2-D matmuls: the batched 3-D ones are slower
+        if isinstance(group, int):
+            w = self.w[group]
+            return (flat @ (weight.t() @ w[:, None])).view(hidden.shape[:-1]) + bias @ w
+        if group is None:  # GPI over every group
+            q = (flat @ (weight.t() @ self.w.t())).view(*hidden.shape[:-1], -1) + self.w @ bias
+            return q.amax(dim=-1)
+        wk = self.w[group]  # [B, 12]: one w per sample
+        return torch.einsum("bam,bm->ba", hidden, wk @ weight) + (wk @ bias)[:, None]
 
     def q_values(self, psi: torch.Tensor, group: int | torch.Tensor | None) -> torch.Tensor:
         """Q [B, A] = Ψ·w: for one group, per-sample groups [B], or GPI (max over groups) if None."""
@@ -209,10 +224,10 @@ class DlirlModel(nn.Module):
     def policy_probs(self, states: torch.Tensor, group: int | None = None
                      ) -> tuple[torch.Tensor, torch.Tensor]:
         """π(a|s) per axis ([B, A_lon], [B, A_lat]); ``group`` None with several w = GPI."""
-        psi_lon, psi_lat = self.psi_grids(states)
+        x = self.transform(states)
         g = 0 if self.config.n_groups == 1 and group is None else group
-        return (torch.softmax(self.lon.q_values(psi_lon, g), dim=-1),
-                torch.softmax(self.lat.q_values(psi_lat, g), dim=-1))
+        return tuple(torch.softmax(net.q_grid(net.hidden(net.encoder(x)), g), dim=-1)  # type: ignore[return-value]
+                     for net in (self.lon, self.lat))
 
     def expected_action(self, states: torch.Tensor, group: int | None = None) -> torch.Tensor:
         """E_π[a] [B, 2] = Σ_a π(a|s) a per axis."""

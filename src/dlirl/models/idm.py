@@ -94,9 +94,14 @@ class IDMPolicy:
         return out.astype(np.float32)
 
     def save(self, path: str | Path) -> Path:
+        from dlirl import __version__
+        from dlirl.models.checkpoint import FORMAT, FORMAT_VERSION
+
         path = Path(path)
         with atomic_dir(path) as tmp:
-            doc = {"kind": self.kind, "params": asdict(self.params),
+            # No tensors: five numbers and two gains live in the JSON alone.
+            doc = {"format": FORMAT, "format_version": FORMAT_VERSION, "kind": self.kind,
+                   "package_version": __version__, "params": asdict(self.params),
                    "schema": self.schema.to_json(), **self.meta}
             (tmp / "model.json").write_text(json.dumps(doc, indent=2) + "\n")
         return path
@@ -109,7 +114,8 @@ def load_idm(path: Path, doc: dict[str, Any]) -> IDMPolicy:
         schema = FeatureSchema.from_json(doc["schema"])
     except (KeyError, TypeError) as exc:
         raise ModelFileError(f"{path}: bad idm model.json ({exc})") from None
-    meta = {k: v for k, v in doc.items() if k not in ("kind", "params", "schema")}
+    meta = {k: v for k, v in doc.items()
+            if k not in ("format", "format_version", "kind", "package_version", "params", "schema")}
     return IDMPolicy(params, schema, meta)
 
 

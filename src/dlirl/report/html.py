@@ -88,8 +88,7 @@ def fig_sample_case(ctx: Context, metrics: dict[str, Any], target: str,
     """Paths of the original, cross-cultural and localized drives of one ego, with TTC ahead,
     ax and ay over time (the paper's sample case)."""
     from dlirl.data.dataset import Dataset
-    from dlirl.experiments.runner import logged_egos, tuple_key
-    from dlirl.features.resample import resample
+    from dlirl.experiments.runner import logged_egos
 
     cross = _pick(runs, "cross")
     loc = _pick(runs, "localized", prefer_fraction=0.3)
@@ -99,8 +98,7 @@ def fig_sample_case(ctx: Context, metrics: dict[str, Any], target: str,
     lengths = dfc.groupby(["recording_id", "track_id"]).size()
     rec, track = (str(lengths.idxmax()[0]), int(lengths.idxmax()[1]))  # type: ignore[index]
     ds = Dataset.open(ctx.cultures[target][0])
-    log = logged_egos(ds, [f"{rec}/{track}"], resample, 5.0).tracks
-    assert tuple_key(f"{rec}/{track}") == (rec, track)
+    log = logged_egos(ds, [f"{rec}/{track}"], 5.0).tracks
     drives = {"original": log,
               f"cross-cultural ({cross['run']['cumulants']}, {100 * cross['run']['fraction']:.3g} %)":
                   dfc, f"localized ({100 * loc['run']['fraction']:.3g} %)": dfl}

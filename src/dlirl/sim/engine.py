@@ -4,8 +4,9 @@ Every ego replaces one logged vehicle. It starts from the vehicle's first W deci
 (the policy's window; the ego is at its logged place there) and drives from frame W-1 to the
 end of its log, or until it passes the end of the observed road. Egos live in independent
 worlds: the world of ego k at step j holds the ego, the logged vehicles of its recording at
-its frame within ``world_range`` metres of its x (its own log excluded) and, with
-``agents="idm"``, its reactive followers. One ``compute_state`` call per step covers all
+its frame within ``world_range`` metres of its x (its own log excluded; vehicles two or more
+lanes away are left out, as they can be neither a neighbour nor touching) and, with
+``agents="idm"``, its reactive followers (see dlirl.sim.idm). One ``compute_state`` call per step covers all
 worlds (group = ego) and one ``policy.act`` call all egos.
 
 Integration is semi-implicit Euler at dt = 1 / decision rate on both axes, v += a·dt then
@@ -18,12 +19,14 @@ world at a simulated frame; every (frame, partner) event is kept), off-road (the
 beyond the outermost lane boundary, i.e. more than half its box over the road edge, lane 0),
 lane changes (changes between two non-zero lane ids), distance driven (path length) and the
 divergence from its log (ADE: mean, FDE: final position error over the simulated frames).
+Egos are not stopped by a collision or by leaving the road; they drive on to the end.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -37,7 +40,7 @@ from tqdm import tqdm
 from dlirl.data.dataset import Dataset, DatasetMeta, RecordingMeta
 from dlirl.errors import ConfigError, DataFormatError, SchemaError
 from dlirl.features.schema import DIRECTIONS, LANE_STATE, PAPER_STATE, FeatureSchema
-from dlirl.features.state import World, compute_state
+from dlirl.features.state import World, compute_state, ttc_from_gaps
 from dlirl.io import atomic_dir, write_json
 from dlirl.models.policy import Observation, Policy
 from dlirl.sim.idm import IDMParams, idm_accel
@@ -213,6 +216,10 @@ class BatchSim:
         pos = np.arange(grp.size) - np.repeat(starts - lo, counts)
         rows = log.f_rows[pos]
         keep = log.track_id[rows] != self.track[a][grp]  # the ego replaces its own log
+        # two or more lanes away a vehicle can neither be a neighbour nor touch the ego's box
+        # (a whole lane lies between them); off the lanes (lane 0) the ego keeps everyone
+        ego_lane = self.lane[a][grp]
+        keep &= (np.abs(log.lane_id[rows] - ego_lane) <= 1) | (ego_lane == 0) | (log.lane_id[rows] == 0)
         if self.fol_seg.shape[1]:
             keep &= ~(log.seg[rows][:, None] == self.fol_seg[a][grp]).any(axis=1)
         return grp[keep], rows[keep]
@@ -268,7 +275,7 @@ class BatchSim:
         action = np.full((ba, 2), np.nan)
         if j < w - 1:  # history frames: the ego follows its log
             action = log.action[self.row0[a] + j].copy()
-        ttc = sf.ttc()[:ba].astype(np.float32)
+        ttc = ttc_from_gaps(sf.gaps[:ba], sf.closing_speeds[:ba]).astype(np.float32)
         self.frames.append(_Frames(ego=a, j=j, x=self.x[a].copy(), y=self.y[a].copy(),
                                    vx=self.vx[a].copy(), vy=self.vy[a].copy(), lane=lane,
                                    ttc=ttc, action=action))
@@ -452,24 +459,35 @@ def _vehicle_key_set(vehicles: Iterable[Any]) -> set[tuple[str, int]]:
     return out
 
 
-def _choose_egos(cands: pd.DataFrame, egos: int | Sequence[Any] | None, seed: int) -> pd.DataFrame:
+def _choose_egos(cands: pd.DataFrame, egos: int | Sequence[Any] | None, seed: int,
+                 everyone: pd.DataFrame) -> tuple[pd.DataFrame, int]:
+    """The egos among the candidates, and how many listed egos are not among them (too short
+    to start, or outside ``vehicles``); those are skipped and counted (``egos_skipped``)."""
     if egos is None:
-        return cands
+        return cands, 0
     if isinstance(egos, int | np.integer):
         if egos < 1:
             raise ConfigError(f"egos: expected a positive number, got {egos}")
         n = min(int(egos), len(cands))
         pick = np.sort(np.random.default_rng(seed).choice(len(cands), size=n, replace=False))
-        return cands.iloc[pick].reset_index(drop=True)
+        return cands.iloc[pick].reset_index(drop=True), 0
     wanted = _vehicle_key_set(egos)
-    keys = list(zip(cands["recording_id"], cands["track_id"].astype(int)))
-    sel = np.array([k in wanted for k in keys], dtype=bool)
-    missing = wanted - {k for k, s in zip(keys, sel) if s}
-    if missing:
-        rec, track = sorted(missing)[0]
-        raise ConfigError(f"ego {rec}/{track} is not a vehicle of the dataset (or is too short to "
-                          f"start an ego); {len(missing)} of {len(wanted)} egos missing")
-    return cands[sel].reset_index(drop=True)
+    known = set(zip(everyone["recording_id"], everyone["track_id"].astype(int)))
+    unknown = wanted - known
+    if unknown:
+        rec, track = sorted(unknown)[0]
+        raise ConfigError(f"ego {rec}/{track} is not a vehicle of the dataset "
+                          f"({len(unknown)} of {len(wanted)} egos unknown)")
+    sel = _isin(cands, wanted)
+    return cands[sel].reset_index(drop=True), len(wanted) - int(sel.sum())
+
+
+def _isin(cands: pd.DataFrame, keys: set[tuple[str, int]]) -> np.ndarray:
+    """Mask of the candidate rows whose (recording_id, track_id) is in ``keys``."""
+    if not keys:
+        return np.zeros(len(cands), dtype=bool)
+    idx = pd.MultiIndex.from_arrays([cands["recording_id"].astype(str), cands["track_id"].astype(np.int64)])
+    return np.asarray(idx.isin(list(keys)), dtype=bool)
 
 
 def simulate(
@@ -486,6 +504,7 @@ def simulate(
     world_range: float | None = DEFAULT_WORLD_RANGE,
     idm: IDMParams | None = None,
     batch_size: int = 4096,
+    pipeline: bool = False,
 ) -> SimResult:
     """Drive egos with ``policy`` in the logged traffic of ``dataset`` (closed loop).
 
@@ -497,6 +516,11 @@ def simulate(
     recording ``<rec>~r<k>`` when rollouts > 1; the ``rollout`` column says it always);
     ``stochastic`` samples the policy's actions (seeded by ``seed``). ``world_range``: metres
     ahead and behind the ego within which logged vehicles are in its world (None = all).
+    ``batch_size`` egos step together. ``pipeline`` splits each batch in two halves stepped
+    in lock-step, the policy deciding for one half in a worker thread while numpy steps the
+    other (same results for a deterministic policy; a stochastic one draws its samples in
+    another, still seeded, order). Off by default: on the 2-core development machine it did
+    not beat the plain loop (the stepping's many small numpy calls hold the GIL).
     """
     if agents not in ("log", "idm"):
         raise ConfigError(f"agents: unknown value {agents!r} (known: log, idm)")
@@ -510,15 +534,17 @@ def simulate(
     w = schema.window
     cands = log.vehicle_segments(w + 1)
     if vehicles is not None:
-        keep = _vehicle_key_set(vehicles)
-        sel = [(r, int(t)) in keep for r, t in zip(cands["recording_id"], cands["track_id"])]
-        cands = cands[np.asarray(sel, dtype=bool)].reset_index(drop=True)
+        cands = cands[_isin(cands, _vehicle_key_set(vehicles))].reset_index(drop=True)
     if len(cands) == 0:
         raise DataFormatError(f"no vehicle has the {w + 1} consecutive decision frames at "
                               f"{rate:g} Hz needed to start an ego ({w} to fill the policy's "
                               f"window, then one step)" + (" among the selected vehicles"
                                                            if vehicles is not None else ""))
-    chosen = _choose_egos(cands, egos, seed)
+    chosen, too_short = _choose_egos(cands, egos, seed, log.vehicle_segments(1))
+    if len(chosen) == 0:
+        where = " among the selected vehicles" if vehicles is not None else ""
+        raise DataFormatError(f"none of the {too_short} listed egos is a vehicle{where} with the "
+                              f"{w + 1} consecutive decision frames at {rate:g} Hz needed to start")
     segs = np.tile(chosen["seg"].to_numpy(np.int64), rollouts)
     rollout = np.repeat(np.arange(rollouts), len(chosen))
     n_steps = log.seg_n[segs] - w
@@ -526,25 +552,66 @@ def simulate(
     rng = np.random.default_rng([seed, 1])
     bar = tqdm(total=int(n_steps.sum()), desc="simulate", unit="step", disable=not progress,
                file=None, leave=False)
-    feeds_log = isinstance(policy, LogAware)
+    ask = _Asker(policy, stochastic, rng)
     parts: list[tuple[np.ndarray, BatchSim]] = []
     for start in range(0, order.size, batch_size):
         idx = order[start:start + batch_size]
-        sim = BatchSim(log, segs[idx], schema, agents=agents, idm=idm, world_range=world_range)
-        sim.warmup()
-        while sim.alive.any():
-            obs = sim.observation()
-            if feeds_log:
-                policy.observe_log(sim.log_actions())  # type: ignore[attr-defined]
-            act = policy.act(obs, stochastic=stochastic, rng=rng)
-            sim.step(act)
-            bar.update(obs.states.shape[0])
-        parts.append((idx, sim))
+        halves = [idx[0::2], idx[1::2]] if pipeline and idx.size >= 2 else [idx]
+        sims = [BatchSim(log, segs[h], schema, agents=agents, idm=idm, world_range=world_range)
+                for h in halves]
+        for sim in sims:
+            sim.warmup()
+        if len(sims) == 1:
+            _drive(sims[0], ask, bar)
+        else:
+            _drive_pipelined(sims[0], sims[1], ask, bar)
+        parts.extend(zip(halves, sims))
     bar.close()
     wall = time.perf_counter() - t_start
     return _assemble(parts, log, dataset.meta, schema, rollout, segs, rollouts, wall,
                      agents=agents, stochastic=stochastic, seed=seed, world_range=world_range,
-                     idm=idm if idm is not None else IDMParams(), policy=policy)
+                     idm=idm if idm is not None else IDMParams(), policy=policy,
+                     egos_skipped=too_short)
+
+
+class _Asker:
+    """One policy call for one batch: the log hand-over (replay) and ``act``, kept together."""
+
+    def __init__(self, policy: Policy, stochastic: bool, rng: np.random.Generator) -> None:
+        self.policy, self.stochastic, self.rng = policy, stochastic, rng
+        self.feeds_log = isinstance(policy, LogAware)
+
+    def __call__(self, sim: BatchSim) -> np.ndarray:
+        obs = sim.observation()
+        if self.feeds_log:
+            self.policy.observe_log(sim.log_actions())  # type: ignore[attr-defined]
+        return self.policy.act(obs, stochastic=self.stochastic, rng=self.rng)
+
+
+def _drive(sim: BatchSim, ask: _Asker, bar: tqdm) -> None:  # type: ignore[type-arg]
+    while sim.alive.any():
+        act = ask(sim)
+        sim.step(act)
+        bar.update(act.shape[0])
+
+
+def _drive_pipelined(a: BatchSim, b: BatchSim, ask: _Asker, bar: tqdm) -> None:  # type: ignore[type-arg]
+    """Two half batches in lock-step on two cores: while the policy (torch, which releases
+    the GIL) decides for one half in a worker thread, numpy steps the other half. Policy
+    calls never overlap, so the policy and its random generator are used in a fixed order."""
+    act_a = ask(a) if a.alive.any() else None
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="dlirl-policy") as pool:
+        while act_a is not None or b.alive.any():
+            fut = pool.submit(ask, b) if b.alive.any() else None
+            if act_a is not None:
+                a.step(act_a)
+                bar.update(act_a.shape[0])
+            act_b = fut.result() if fut is not None else None
+            fut = pool.submit(ask, a) if a.alive.any() else None
+            if act_b is not None:
+                b.step(act_b)
+                bar.update(act_b.shape[0])
+            act_a = fut.result() if fut is not None else None
 
 
 def _assemble(parts: list[tuple[np.ndarray, BatchSim]], log: LogIndex, meta: DatasetMeta,
@@ -632,7 +699,8 @@ def _totals(per_ego: pd.DataFrame, wall: float, rollouts: int, info: dict[str, A
     off = int(per_ego["offroad"].sum())
     sim_ok = per_ego["steps"] > 0
     return {
-        "egos": n // rollouts, "rollouts": rollouts, "ego_runs": n, "ego_steps": steps,
+        "egos": n // rollouts, "egos_skipped": int(info["egos_skipped"]),
+        "rollouts": rollouts, "ego_runs": n, "ego_steps": steps,
         "ego_km": km, "ego_hours": float(per_ego["duration_s"].sum()) / 3600.0,
         "collisions": coll, "collision_rate": coll / n if n else 0.0,
         "collisions_per_100km": 100.0 * coll / km if km > 0 else None,

@@ -2,6 +2,11 @@
 
 With ``agents="idm"`` the logged vehicles behind an ego in its lane stop replaying their
 longitudinal log and follow with IDM instead (their lateral motion still replays the log).
+From the ego's first simulated step on, every frame, the logged vehicles in the ego's lane
+behind it within ``capture_range`` become its followers, nearest first, up to
+``max_followers`` per ego; a follower stays one until its log ends. Its leader is whatever is
+ahead of it in its lane in the ego's world (usually the ego), found by ``compute_state``.
+Followers exist only in their ego's world (worlds are independent).
 """
 
 from __future__ import annotations

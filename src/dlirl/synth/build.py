@@ -3,12 +3,12 @@
 The road is a straight highway along +x built with netconvert from plain XML:
 an unobserved ``entry`` edge (x < 0, where vehicles are inserted and settle), the observed
 ``main`` edge (0 <= x <= road.length) and a downstream section that is either plain
-(``none``), loses its rightmost lane (``lane_drop``) or takes an on-ramp with an acceleration
-lane (``on_ramp``): the two bottlenecks make the queue that congested cultures need, and it
-spills back into the observed edge. Vehicles are Poisson arrivals drawn from one
-vTypeDistribution holding a car and a truck vType per driver type (IDM car following, SL2015
-sublane lane changing, so lateral motion is continuous). FCD is recorded at the simulation
-step after the warm-up (the road starts empty) and only on ``main``.
+(``none``), loses its rightmost lanes (``lane_drop``), is slow (``slow_zone``) or takes an
+on-ramp with an acceleration lane (``on_ramp``): the bottlenecks make the queues that dense
+and congested cultures need, and they spill back into the observed edge. Vehicles are Poisson
+arrivals drawn from one vTypeDistribution holding a car and a truck vType per driver type (IDM
+car following, SL2015 sublane lane changing, so lateral motion is continuous). FCD is recorded
+at every simulation step after the warm-up (the road starts empty) and only on ``main``.
 """
 
 from __future__ import annotations
@@ -26,6 +26,12 @@ OBSERVED_EDGE = "main"
 EXIT_LENGTH = 200.0  # m of plain road after the bottleneck, so vehicles leave smoothly
 FCD_ATTRIBUTES = "x,y,angle,type,speed,lane,acceleration,accelerationLat,posLat,speedLat"
 HIGHD_STEP = 0.04  # s: highD's 25 Hz
+BOTTLENECK_EDGES = ("narrow", "merge", "slow")  # run at road.bottleneck_speed
+ROUTES = {"none": "entry main exit", "lane_drop": "entry main narrow exit",
+          "on_ramp": "entry main merge exit", "slow_zone": "entry main slow exit"}
+#: A vehicle stuck this long (s; e.g. at a lane end in a jam) is teleported on by SUMO. It is
+#: then moved to a later edge, off the observed road, so a track ends instead of jumping.
+TELEPORT_AFTER = 120.0
 
 
 def _attr(**kw: object) -> str:
@@ -48,6 +54,9 @@ def write_network_sources(preset: CulturePreset, folder: Path) -> tuple[Path, Pa
     if kind == "none":
         nodes.append(("end", L + EXIT_LENGTH, 0.0))
         edges.append(("exit", "obs1", "end", n))
+    elif kind == "slow_zone":  # same lanes, lower speed (a work zone): less capacity
+        nodes += [("slow1", L + bl, 0.0), ("end", L + bl + EXIT_LENGTH, 0.0)]
+        edges += [("slow", "obs1", "slow1", n), ("exit", "slow1", "end", n)]
     elif kind == "lane_drop":
         m = int(r["bottleneck_lanes"])
         nodes += [("drop1", L + bl, 0.0), ("end", L + bl + EXIT_LENGTH, 0.0)]
@@ -56,8 +65,8 @@ def write_network_sources(preset: CulturePreset, folder: Path) -> tuple[Path, Pa
         cons += [("main", "narrow", i, i - (n - m)) for i in range(n - m, n)]
         cons += [("narrow", "exit", i, i) for i in range(m)]
     else:  # on_ramp: a one-lane ramp joins an acceleration lane that ends after bl metres
-        ramp_y = -(n * w) - 40.0
-        nodes += [("ramp0", L - 400.0, ramp_y), ("merge1", L + bl, 0.0),
+        # the ramp runs parallel to the main road, right beside it, so the junction stays small
+        nodes += [("ramp0", L - 300.0, -n * w), ("merge1", L + bl, 0.0),
                   ("end", L + bl + EXIT_LENGTH, 0.0)]
         edges += [("ramp", "ramp0", "obs1", 1), ("merge", "obs1", "merge1", n + 1),
                   ("exit", "merge1", "end", n)]
@@ -70,9 +79,15 @@ def write_network_sources(preset: CulturePreset, folder: Path) -> tuple[Path, Pa
         + "</nodes>\n")
     banned = n - int(r["truck_lanes"])  # leftmost lanes closed to trucks
 
+    slow = float(r["bottleneck_speed"])
+
     def edge_xml(i: str, a: str, b: str, k: int) -> str:
-        head = f"  <edge {_attr(id=i, **{'from': a}, to=b, numLanes=k, speed=_fmt(v), width=_fmt(w))}"
-        if banned <= 0 or i == "ramp":
+        speed = slow if i in BOTTLENECK_EDGES else v
+        head = f"  <edge {_attr(id=i, **{'from': a}, to=b, numLanes=k, speed=_fmt(speed), width=_fmt(w))}"
+        if i == "ramp":
+            shape = f"{_fmt(L - 300.0)},{_fmt(-n * w)} {_fmt(L)},{_fmt(-n * w)}"
+            return head + f" shape={su.quoteattr(shape)}/>\n"
+        if banned <= 0:
             return head + "/>\n"
         lanes = "".join(f"    <lane {_attr(index=j, disallow='truck')}/>\n"
                         for j in range(max(k - banned, 1), k))
@@ -110,8 +125,7 @@ def write_routes(preset: CulturePreset, folder: Path, end: float) -> Path:
             lines.append(f'      <param key="driverType" value={su.quoteattr(d.name)}/>')
             lines.append("    </vType>")
     lines.append("  </vTypeDistribution>")
-    exit_route = {"none": "entry main exit", "lane_drop": "entry main narrow exit",
-                  "on_ramp": "entry main merge exit"}[preset.road["bottleneck"]]
+    exit_route = ROUTES[preset.road["bottleneck"]]
     lines.append(f'  <route id="through" edges="{exit_route}"/>')
     rate = float(preset.demand["vehicles_per_hour"]) / 3600.0
     lines.append(f"  <flow {_attr(id='through', type='traffic', route='through', begin=0, end=_fmt(end), period=f'exp({rate:.9g})', departLane='random', departSpeed='max', departPos='base')}/>")
@@ -181,7 +195,7 @@ def _run(preset: CulturePreset, folder: Path, seed: int, dt: float, warmup: floa
     args = ["--net-file", "road.net.xml", "--route-files", routes.name,
             "--begin", "0", "--end", _fmt(end), "--step-length", _fmt(dt),
             "--lateral-resolution", _fmt(float(preset.sim["lateral_resolution"])),
-            "--seed", str(seed), "--time-to-teleport", "-1", "--collision.action", "warn",
+            "--seed", str(seed), "--time-to-teleport", _fmt(TELEPORT_AFTER), "--collision.action", "warn",
             "--fcd-output", "fcd.csv", "--fcd-output.attributes", FCD_ATTRIBUTES,
             "--fcd-output.filter-edges.input-file", "observed.txt",
             "--fcd-output.skip-empty", "true", "--device.fcd.begin", _fmt(warmup),

@@ -21,7 +21,7 @@ from typing import Any
 
 from dlirl.errors import ConfigError
 
-BOTTLENECKS = ("none", "lane_drop", "on_ramp")
+BOTTLENECKS = ("none", "lane_drop", "on_ramp", "slow_zone")
 
 #: (key, lower, upper, lower inclusive, upper inclusive, integer) per section.
 _Range = tuple[float, float, bool, bool, bool]
@@ -35,6 +35,7 @@ ROAD_KEYS: dict[str, _Range] = {
     "ramp_vehicles_per_hour": (0.0, 3000.0, True, True, False),
     "bottleneck_lanes": (1, 7, True, True, True),
     "truck_lanes": (1, 8, True, True, True),
+    "bottleneck_speed": (1.0, 70.0, True, True, False),
 }
 DEMAND_KEYS: dict[str, _Range] = {
     "vehicles_per_hour": (1.0, 20000.0, True, True, False),
@@ -77,8 +78,9 @@ CAR_KEYS: dict[str, _Range] = {
 #: Keys that may be left out, with their defaults.
 OPTIONAL_DEFAULTS: dict[str, dict[str, Any]] = {
     "road": {"bottleneck": "none", "bottleneck_length": 300.0, "ramp_vehicles_per_hour": 0.0,
-             "entry_length": 300.0, "bottleneck_lanes": 1, "truck_lanes": 1},
-    "sim": {"step_length": 0.1, "lateral_resolution": 0.5, "warmup": 120.0},
+             "entry_length": 300.0, "bottleneck_lanes": 1, "truck_lanes": 1,
+             "bottleneck_speed": 1.0},
+    "sim": {"step_length": 0.1, "lateral_resolution": 0.8, "warmup": 120.0},
     "cars": {"length": 4.6, "width": 1.8},
 }
 
@@ -194,6 +196,7 @@ def parse_preset(data: dict[str, Any], *, source: str = "preset",
         raise ConfigError(f"{source}: road.bottleneck_lanes = {road['bottleneck_lanes']} must be "
                           f"below road.lanes = {lanes} for a lane_drop")
     road["truck_lanes"] = raw_road.get("truck_lanes", lanes)
+    road["bottleneck_speed"] = float(raw_road.get("bottleneck_speed", road["speed_limit"]))
     if road["truck_lanes"] > lanes:
         raise ConfigError(f"{source}: road.truck_lanes = {road['truck_lanes']} is more than "
                           f"road.lanes = {lanes}")

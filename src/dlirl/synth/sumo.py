@@ -96,7 +96,7 @@ def run_tool(name: str, args: Sequence[str], *, cwd: Path,
         assert proc.stdout is not None
         tail = b""
         while True:
-            chunk = proc.stdout.read1(4096) if hasattr(proc.stdout, "read1") else proc.stdout.read(4096)
+            chunk = os.read(proc.stdout.fileno(), 4096)  # what is there; the step log ends in \r
             if not chunk:
                 break
             if on_step is not None:

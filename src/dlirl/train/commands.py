@@ -85,7 +85,7 @@ def _run_recalibrate(args: argparse.Namespace) -> int:
     archetype = load_model(args.archetype, kind="dlirl")
     data = load_split_samples(args.dataset, schema=archetype.schema, split_seed=args.split_seed,
                               progress=not args.json)
-    train, _, n_veh = data.fraction(args.fraction, args.seed, what="recalibration",
+    train, _, _ = data.fraction(args.fraction, args.seed, what="recalibration",
                                     min_samples=MIN_SAMPLES["recalibration"])
     model = recalibrate(archetype, train, seed=args.seed, mode=args.mode, culture=data.culture,
                         fraction=args.fraction, progress=not args.json)

@@ -54,8 +54,8 @@ class Batch:
                      None if self.phi is None else self.phi[idx],
                      self.current[idx], self.nxt[idx],
                      None if self.group is None else self.group[idx],
-                     tuple(tuple(t[idx] for t in lab) for lab in self.labels),
-                     tuple(tuple(t[idx] for t in bn) for bn in self.bins))
+                     tuple((lo[idx], hi[idx], fr[idx]) for lo, hi, fr in self.labels),
+                     tuple((a[idx], n[idx]) for a, n in self.bins))
 
 
 def _t(a: np.ndarray) -> torch.Tensor:
@@ -99,8 +99,7 @@ def dlirl_loss(model: DlirlModel, b: Batch, *, itd: bool = True
     for axis, net, col in (("lon", model.lon, 0), ("lat", model.lat, 1)):
         a = b.actions[:, col]
         hidden = net.hidden(net.encoder(x))  # [B, A, M]
-        psi = net.psi_head(hidden)  # [B, A, 12]
-        logp = torch.log_softmax(net.q_values(psi, group), dim=-1)
+        logp = torch.log_softmax(net.q_grid(hidden, group), dim=-1)
         lo, hi, frac = b.labels[col]
         ce = -((1 - frac) * logp[rows, lo] + frac * logp[rows, hi]).mean()
         mse = ((logp.exp() @ net.grid - a) ** 2).mean()
@@ -110,8 +109,9 @@ def dlirl_loss(model: DlirlModel, b: Batch, *, itd: bool = True
             idx, idx_next = b.bins[col]
             with torch.no_grad():
                 psi_next = net.psi_head(net.hidden(net.encoder(xn), idx_next))
+            h_sa = hidden[rows, idx]  # [B, M] at the recorded action
             if net.phi_head is not None:  # learned Φ: the gradient reaches the Φ head
-                err = ((psi[rows, idx] - (net.phi_head(hidden[rows, idx]) + cfg.gamma * psi_next))
+                err = ((net.psi_head(h_sa) - (net.phi_head(h_sa) + cfg.gamma * psi_next))
                        ** 2).sum(-1)
             else:
                 assert b.phi is not None
@@ -119,10 +119,10 @@ def dlirl_loss(model: DlirlModel, b: Batch, *, itd: bool = True
                     raw = counterfactual_cumulants(b.phi, b.current, b.nxt, b.actions, net.grid,
                                                    axis, model.schema)
                     phi = (raw - model.phi_mean) / model.phi_std  # [B, A, 12]
-                    err = ((psi - (phi + cfg.gamma * psi_next[:, None, :])) ** 2).sum(-1).mean(-1)
+                    err = ((net.psi_head(hidden) - (phi + cfg.gamma * psi_next[:, None, :])) ** 2).sum(-1).mean(-1)
                 else:
                     phi = (b.phi - model.phi_mean) / model.phi_std
-                    err = ((psi[rows, idx] - (phi + cfg.gamma * psi_next)) ** 2).sum(-1)
+                    err = ((net.psi_head(h_sa) - (phi + cfg.gamma * psi_next)) ** 2).sum(-1)
             itd_loss = (err * mask).sum() / mask.sum().clamp(min=1.0)
             loss = loss + cfg.itd_weight * itd_loss
             parts[f"{axis}_itd"] = float(itd_loss.detach())
@@ -149,7 +149,7 @@ def _meta(train: Samples, val: Samples | None, **extra: Any) -> dict[str, Any]:
         "samples_sha256": samples_sha256(train.states, train.actions, train.next_states,
                                          train.next_actions, train.has_next),
         "n_samples": {"train": len(train), "val": 0 if val is None else len(val)},
-        "n_vehicles": {"train": int(len(np.unique(train.vehicle_keys()))) if len(train) else 0},
+        "n_vehicles": {"train": len(np.unique(train.vehicle_keys())) if len(train) else 0},
         **extra,
     }
 
@@ -226,7 +226,7 @@ def recalibrate(
     seed: int = 0,
     lr: float = 0.01,
     max_steps: int = 2000,
-    tol: float = 1e-6,
+    tol: float = 1e-5,
     mode: str = "w",
     epochs: int = 10,
     finetune_lr: float = 1e-3,
@@ -266,7 +266,12 @@ def recalibrate(
         params = [model.lon.w, model.lat.w]
         for p in params:
             p.requires_grad_(True)
-        history = _fit_w(model, tb, lr=lr, max_steps=max_steps, tol=tol, progress=progress)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # a tiny problem: thread barriers cost more than they give
+        try:
+            history = _fit_w(model, tb, lr=lr, max_steps=max_steps, tol=tol, progress=progress)
+        finally:
+            torch.set_num_threads(threads)
     else:
         if mode == "w+head":
             params = [model.lon.w, model.lat.w, *model.lon.psi_head.parameters(),

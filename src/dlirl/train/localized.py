@@ -58,7 +58,7 @@ def train_localized(
 
     def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         loss = ((model.forward_std(xs[idx]) - ys[idx]) ** 2).mean()
-        return loss, {"loss": float(loss)}
+        return loss, {"loss": float(loss.detach())}
 
     def val_loss() -> float:
         pred = (_predict(model, xv) - model.action_mean) / model.action_std

@@ -1,0 +1,106 @@
+"""``dlirl train archetype | recalibrate | localized`` end to end on a small canonical dataset."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from trainkit import toy_dataset
+
+from dlirl.cli import main
+from dlirl.features.commands import write_features
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("train-cli")
+    src = toy_dataset(30, 12, seed=0, desired_speed=32.0, culture="src").write(root / "src")
+    tgt = toy_dataset(30, 12, seed=1, desired_speed=22.0, culture="tgt").write(root / "tgt")
+    short = toy_dataset(30, 6, seed=2, culture="short").write(root / "short")
+    return {"root": root, "src": src, "tgt": tgt, "short": short}
+
+
+def _run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    rc = main(argv)
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+@pytest.fixture(scope="module")
+def archetype(data: dict[str, Path]) -> Path:
+    out = data["root"] / "arch"
+    assert main(["train", "archetype", str(data["src"]), "-o", str(out), "--epochs", "2",
+                 "--encoder", "small", "--cumulants", "state", "--json"]) == 0
+    return out
+
+
+def test_archetype_writes_a_model_and_a_checkpoint(archetype: Path) -> None:
+    meta = json.loads((archetype / "model.json").read_text())
+    assert meta["kind"] == "dlirl" and meta["culture"] == "src"
+    assert meta["config"]["cumulants"] == "state" and len(meta["history"]) == 2
+    assert (Path(f"{archetype}.ckpt") / "last" / "state.safetensors").is_file()
+
+
+def test_recalibrate_reports_24_parameters(data: dict[str, Path], archetype: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    out = data["root"] / "recal"
+    rc, stdout, _ = _run(["train", "recalibrate", str(archetype), str(data["tgt"]),
+                          "--fraction", "0.2", "--seed", "3", "-o", str(out), "--json"], capsys)
+    assert rc == 0
+    r = json.loads(stdout)
+    assert r["trainable_parameters"] == 24 and r["fraction"] == 0.2 and r["mode"] == "w"
+    assert r["vehicles"]["train"] == 4  # 20 % of the 21 training vehicles of the 70/10/20 split
+    rc, stdout, _ = _run(["train", "recalibrate", str(archetype), str(data["tgt"]),
+                          "--fraction", "0.2", "-o", str(out)], capsys)
+    assert rc == 0 and "trainable parameters: 24" in stdout
+
+
+def test_localized_on_a_features_folder(data: dict[str, Path],
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    feats = data["root"] / "feats"
+    write_features(data["tgt"], feats, progress=False)
+    out = data["root"] / "loc"
+    rc, stdout, _ = _run(["train", "localized", str(feats), "--fraction", "1", "--epochs", "1",
+                          "-o", str(out), "--json"], capsys)
+    assert rc == 0
+    r = json.loads(stdout)
+    assert r["kind"] == "localized" and r["test_error"]["rmse_ax"] > 0
+    assert json.loads((out / "model.json").read_text())["fraction"] == 1.0
+
+
+@pytest.mark.parametrize("fraction", ["0", "1.5", "-0.1", "half"])
+def test_fraction_outside_0_1_is_one_line(fraction: str, data: dict[str, Path],
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["train", "localized", str(data["tgt"]), "--fraction", fraction, "-o",
+              str(data["root"] / "never")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--fraction" in err
+    assert not (data["root"] / "never").exists()
+
+
+def test_too_few_samples_for_the_fraction(data: dict[str, Path],
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    rc, _, err = _run(["train", "localized", str(data["short"]), "--fraction", "0.01", "-o",
+                       str(data["root"] / "never")], capsys)
+    assert rc == 2 and err.count("\n") == 1
+    # 1 of 21 training vehicles with 6 s at 5 Hz: 30 decision steps give fewer than 30 samples
+    assert "of 21 training vehicles" in err and "selects 1 vehicle(s) with" in err
+    assert "needs at least 32 samples" in err
+    assert not (data["root"] / "never").exists()
+
+
+def test_corrupt_or_foreign_archetype(data: dict[str, Path], archetype: Path,
+                                      capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "model.json").write_text("{}")
+    rc, _, err = _run(["train", "recalibrate", str(bad), str(data["tgt"]), "--fraction", "0.5",
+                       "-o", str(tmp_path / "out")], capsys)
+    assert rc == 2 and err.count("\n") == 1 and "not a dlirl model file" in err
+    rc, _, err = _run(["train", "recalibrate", str(data["src"]), str(data["tgt"]), "--fraction",
+                       "0.5", "-o", str(tmp_path / "out")], capsys)
+    assert rc == 2 and "missing model.json" in err
+    assert not (tmp_path / "out").exists()
