@@ -36,7 +36,7 @@ BOUNDS: dict[str, tuple[float, float]] = {
     "b": (0.3, 6.0),  # m/s², comfortable deceleration
 }
 DELTA = 4.0
-A_MIN, A_MAX = -9.0, 5.0  # m/s², physical clip of the IDM output (hard braking)
+A_MIN = -9.0  # m/s², hardest braking IDM may ask for
 
 
 @dataclass(frozen=True)
@@ -50,17 +50,26 @@ class IDMParams:
     k_d: float = 0.0  # 1/s, damping gain on the lateral speed
 
 
+def idm_formula(v: np.ndarray, gap: np.ndarray, closing: np.ndarray, *, v0: float | np.ndarray,
+                T: float, s0: float, a_max: float, b: float, delta: float = DELTA,
+                a_min: float = A_MIN) -> np.ndarray:
+    """The IDM acceleration (m/s²): speeds ``v``, bumper gaps ``gap`` to the leader (NaN = no
+    leader: the free-road term alone), closing speeds ``closing`` (v - v_leader); clipped to
+    [a_min, a_max] since IDM diverges as the gap goes to 0."""
+    v = np.maximum(v, 0.0)
+    free = 1.0 - (v / v0) ** delta
+    has_leader = np.isfinite(gap)
+    s = np.where(has_leader, np.maximum(gap, 1e-3), 1.0)
+    dv = np.where(has_leader, np.nan_to_num(closing), 0.0)
+    s_star = s0 + np.maximum(v * T + v * dv / (2.0 * np.sqrt(a_max * b)), 0.0)
+    interaction = np.where(has_leader, (s_star / s) ** 2, 0.0)
+    return np.clip(a_max * (free - interaction), a_min, a_max)
+
+
 def idm_acceleration(v: np.ndarray, gap: np.ndarray, closing: np.ndarray,
                      p: IDMParams) -> np.ndarray:
-    """IDM acceleration for speeds ``v``; ``gap`` NaN (no leader) gives the free-road term."""
-    v = np.maximum(v, 0.0)
-    free = 1.0 - (v / p.v0) ** DELTA
-    has_leader = np.isfinite(gap)
-    s = np.where(has_leader, np.maximum(gap, 0.1), 1.0)
-    dv = np.where(has_leader, np.nan_to_num(closing), 0.0)
-    s_star = p.s0 + np.maximum(v * p.T + v * dv / (2.0 * np.sqrt(p.a_max * p.b)), 0.0)
-    interaction = np.where(has_leader, (s_star / s) ** 2, 0.0)
-    return np.clip(p.a_max * (free - interaction), A_MIN, A_MAX)
+    """IDM acceleration for speeds ``v`` with the parameters ``p``."""
+    return idm_formula(v, gap, closing, v0=p.v0, T=p.T, s0=p.s0, a_max=p.a_max, b=p.b)
 
 
 class IDMPolicy:

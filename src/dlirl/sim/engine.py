@@ -39,12 +39,13 @@ from tqdm import tqdm
 
 from dlirl.data.dataset import Dataset, DatasetMeta, RecordingMeta
 from dlirl.errors import ConfigError, DataFormatError, SchemaError
+from dlirl.features.resample import resample
 from dlirl.features.schema import DIRECTIONS, LANE_STATE, PAPER_STATE, FeatureSchema
 from dlirl.features.state import World, compute_state, ttc_from_gaps
 from dlirl.io import atomic_dir, write_json
 from dlirl.models.policy import Observation, Policy
 from dlirl.sim.idm import IDMParams, idm_accel
-from dlirl.sim.log import LogIndex, decision_rows
+from dlirl.sim.log import LogIndex
 from dlirl.sim.references import LogAware
 
 Agents = Literal["log", "idm"]
@@ -530,7 +531,7 @@ def simulate(
     check_schema(schema, dataset)
     t_start = time.perf_counter()
     rate = schema.decision_rate_hz
-    log = LogIndex.build(decision_rows(dataset, rate), dataset.meta, rate)
+    log = LogIndex.build(resample(dataset, rate), dataset.meta, rate)
     w = schema.window
     cands = log.vehicle_segments(w + 1)
     if vehicles is not None:

@@ -27,10 +27,11 @@ from gymnasium import spaces
 
 from dlirl.data.dataset import Dataset
 from dlirl.errors import ConfigError, DataFormatError
+from dlirl.features.resample import resample
 from dlirl.features.schema import FeatureSchema
 from dlirl.sim.engine import DEFAULT_WORLD_RANGE, Agents, BatchSim, check_schema
 from dlirl.sim.idm import IDMParams
-from dlirl.sim.log import LogIndex, decision_rows
+from dlirl.sim.log import LogIndex
 
 
 class HighwayReplayEnv(gymnasium.Env[np.ndarray, np.ndarray]):
@@ -52,7 +53,7 @@ class HighwayReplayEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self.schema = schema if schema is not None else FeatureSchema()
         check_schema(self.schema, ds)
         rate = self.schema.decision_rate_hz
-        self.log = LogIndex.build(decision_rows(ds, rate), ds.meta, rate)
+        self.log = LogIndex.build(resample(ds, rate), ds.meta, rate)
         cands = self.log.vehicle_segments(self.schema.window + 1)
         if egos is not None:
             want = {(str(r), int(t)) for r, t in egos}

@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from dlirl.models.idm import idm_formula
+
 
 @dataclass(frozen=True)
 class IDMParams:
@@ -38,15 +40,8 @@ class IDMParams:
 
 def idm_accel(v: np.ndarray, v0: np.ndarray, gap: np.ndarray, closing: np.ndarray,
               p: IDMParams) -> np.ndarray:
-    """IDM acceleration (m/s²) for speeds ``v``, desired speeds ``v0``, bumper gaps ``gap`` to
-    the leader and closing speeds ``closing`` (v - v_leader); NaN gap = no leader (free road).
-    Clipped to [-max_decel, max_accel]."""
-    v = np.maximum(v, 0.0)
-    free = 1.0 - (v / np.maximum(v0, p.v0_min)) ** p.delta
-    s_star = p.min_gap + np.maximum(
-        0.0, v * p.time_headway + v * closing / (2.0 * np.sqrt(p.max_accel * p.comfort_decel)))
-    has_leader = np.isfinite(gap)
-    safe_gap = np.where(has_leader, np.maximum(gap, 1e-3), 1.0)
-    inter = np.where(has_leader, (s_star / safe_gap) ** 2, 0.0)
-    acc = p.max_accel * (free - inter)
-    return np.clip(acc, -p.max_decel, p.max_accel)
+    """IDM acceleration (m/s²) of the followers: desired speeds ``v0`` floored at v0_min,
+    braking clipped at max_decel (the one IDM formula: dlirl.models.idm.idm_formula)."""
+    return idm_formula(v, gap, closing, v0=np.maximum(v0, p.v0_min), T=p.time_headway,
+                       s0=p.min_gap, a_max=p.max_accel, b=p.comfort_decel, delta=p.delta,
+                       a_min=-p.max_decel)

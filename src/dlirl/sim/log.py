@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from dlirl.data.dataset import Dataset, DatasetMeta
-from dlirl.features.resample import decimation, resample
+from dlirl.data.dataset import DatasetMeta
+from dlirl.features.resample import decimation
 from dlirl.features.state import world_from_rows
 
 
@@ -139,9 +139,3 @@ class LogIndex:
         segs = segs.drop_duplicates(["rec", "track_id"], keep="first")
         segs.insert(0, "recording_id", np.asarray(self.rec_names, dtype=object)[segs["rec"].to_numpy()])
         return segs.drop(columns="rec").reset_index(drop=True)
-
-
-def decision_rows(dataset: Dataset, rate_hz: float) -> pd.DataFrame:
-    """The dataset's rows at the decision rate (features' resample: backward-difference
-    velocities, ax_prev/ay_prev and the actions action_ax/action_ay)."""
-    return resample(dataset, rate_hz)
