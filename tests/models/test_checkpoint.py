@@ -121,7 +121,7 @@ def test_unknown_or_unexpected_kind(saved: tuple[DlirlModel, Path]) -> None:
 def test_weights_of_another_config_are_refused(saved: tuple[DlirlModel, Path]) -> None:
     _, path = saved
     meta = json.loads((path / "model.json").read_text())
-    meta["config"]["encoder"] = "small"
+    meta["config"]["encoder"] = "paper"  # saved with the default "small"
     (path / "model.json").write_text(json.dumps(meta))
     with pytest.raises(ModelFileError, match="do not fit"):
         load_policy(path)

@@ -52,6 +52,8 @@ def test_constant_velocity_ego_hits_braking_leader_when_computed_by_hand(tmp_pat
     assert res.collisions["t"].min() == pytest.approx(4.8)
     assert set(res.collisions["partner"]) == {2}
     assert res.totals["collision_rate"] == 1.0
+    # the ego ran into the vehicle ahead of it: an at-fault collision
+    assert bool(row["collision_ahead"]) and res.totals["at_fault_collision_rate"] == 1.0
     # the rollout keeps the TTC ahead: at t = 4.2 s the leader stands (gap 95.5 - 20 t = 11.5 m,
     # closing at 20 m/s) -> 0.575 s
     tr = res.rollouts.tracks.set_index("t")

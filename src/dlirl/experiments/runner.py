@@ -91,6 +91,17 @@ class CultureData:
     def subset(self, keys: Iterable[str]) -> Samples:
         return self.train.select(np.isin(self.train.vehicle_keys(), list(keys)))
 
+    def val_share(self, fraction: float, seed: int) -> Samples:
+        """The same share of the validation vehicles (at least one): early stopping must not see
+        more target data than the amount under test."""
+        from dlirl.features.splits import select_fraction
+
+        keys = sorted(set(self.val.vehicle_keys().tolist()))
+        if not keys:
+            return self.val
+        chosen = select_fraction(keys, min(fraction, 1.0), seed)
+        return self.val.select(np.isin(self.val.vehicle_keys(), chosen))
+
 
 def prepare_features(dataset_path: Path, cache: Path, *, schema: FeatureSchema,
                      split_seed: int, test_share: float) -> Path:
@@ -262,7 +273,9 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
             model: Any = recalibrate(archetype, train, seed=spec.seed, mode=spec.mode,
                                      culture=spec.target, fraction=spec.fraction)
         elif spec.scheme == "localized":
-            model = train_localized(train, data.val, epochs=int(ctx.train["localized_epochs"]),
+            model = train_localized(train, data.val_share(len(keys) / len(data.train_keys()),
+                                                          spec.seed),
+                                    epochs=int(ctx.train["localized_epochs"]),
                                     batch_size=int(ctx.train["batch_size"]), seed=spec.seed,
                                     progress=False)
         elif spec.scheme == "idm":
@@ -293,7 +306,7 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
     with atomic_dir(run_dir) as tmp:
         if model_dir == staging:
             staging.rename(tmp / "model")
-        result.rollouts.write(tmp / "rollouts")
+        result.write(tmp / "rollouts")
         write_json(tmp / "profile.json", prof.to_json())
         write_json(tmp / "result.json", doc)
     return doc
@@ -323,7 +336,8 @@ def flatten_metrics(cmp: dict[str, Any], totals: dict[str, Any],
             out[prefix.rstrip(".")] = float(obj)
 
     walk("", {k: v for k, v in cmp.items() if not k.endswith("_version")})
-    for k in ("collision_rate", "offroad_rate", "ade_mean", "fde_mean"):
+    for k in ("collision_rate", "at_fault_collision_rate", "offroad_rate", "ade_mean",
+              "fde_mean"):
         if k in totals and totals[k] is not None:
             out[f"sim.{k}"] = float(totals[k])
     for k, v in one_step.items():

@@ -1,7 +1,7 @@
 """The DLIRL successor-feature model (after PsiPhi-learning): one network per action axis.
 
 Per axis: input transform -> recurrent encoder over the 4 frames (the paper's RNN(32) ->
-LSTM(64) -> LSTM(64) -> GRU(64) by default) -> fusion of the state code with an embedding of
+LSTM(64) -> LSTM(64) -> GRU(64) as the authors, or one GRU(64), the faster default) -> fusion of the state code with an embedding of
 every action of the axis grid (batched: [B, A, M], no loop over actions) -> Ψ(s, a) ∈ R^12 and,
 in the ``learned`` cumulant mode, Φ(s, a) ∈ R^12. Q = Ψ·w with w ∈ R^12 (one per driver group),
 π(a|s) = softmax_a Q.
@@ -22,7 +22,7 @@ from dlirl.features.schema import FeatureSchema
 from dlirl.models.cumulants import N_CUMULANTS
 from dlirl.models.transform import InputTransform
 
-#: The authors' encoder; ENCODERS["small"] is the faster alternative measured in BENCHMARKS.md.
+#: The authors' encoder ("paper") and the faster default ("small"), both measured in BENCHMARKS.md.
 ENCODERS: dict[str, tuple[tuple[str, int], ...]] = {
     "paper": (("rnn", 32), ("lstm", 64), ("lstm", 64), ("gru", 64)),
     "small": (("gru", 64),),
@@ -47,7 +47,9 @@ class DlirlConfig:
     """Everything that defines the networks and the losses; saved in model.json."""
 
     cumulants: str = "learned"  # "learned" (Φ head, w = 1 on the source) | "state"
-    encoder: str = "paper"  # a key of ENCODERS
+    # a key of ENCODERS; "small" by default: the paper's stack misses the speed targets on 2 cores
+    # (7,300 vs 14,300 training samples/s, BENCHMARKS.md)
+    encoder: str = "small"
     action_embed: int = 16
     fusion: int = 64
     lon_grid: AxisGrid = field(default_factory=lambda: AxisGrid(-5.0, 3.0, 41))

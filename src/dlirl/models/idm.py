@@ -151,7 +151,10 @@ def calibrate_idm(train: Samples, *, lateral: bool = True) -> IDMPolicy:
         p = IDMParams(**dict(zip(names, theta, strict=True)))
         return idm_acceleration(v, gap, closing, p) - ax
 
-    fit = least_squares(residual, x0, bounds=(lo, hi), method="trf", x_scale="jac", max_nfev=200)
+    # Robust (soft-L1) loss: cut-ins leave gaps of a few metres that drivers accept while IDM
+    # brakes hard; a plain L2 fit lets those few samples drag every parameter to a bound.
+    fit = least_squares(residual, x0, bounds=(lo, hi), method="trf", x_scale="jac",
+                        loss="soft_l1", f_scale=0.5, max_nfev=200)
     fitted = dict(zip(names, (float(t) for t in fit.x), strict=True))
     k_p = k_d = 0.0
     res_y = train.actions[:, 1].astype(np.float64)

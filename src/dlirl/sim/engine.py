@@ -141,6 +141,9 @@ class BatchSim:
         self.fde = np.full(b, np.nan)
         self.collision_t = np.full(b, np.nan)
         self.collision_with = np.full(b, -1, dtype=np.int64)
+        # First collision with a vehicle ahead of the ego (the ego ran into it), as opposed to
+        # a logged follower that cannot react running into the ego (log replay's artefact).
+        self.collision_ahead = np.zeros(b, dtype=bool)
         self.collision_frames = np.zeros(b, dtype=np.int64)
         self.offroad_t = np.full(b, np.nan)
         self.offroad_frames = np.zeros(b, dtype=np.int64)
@@ -305,6 +308,8 @@ class BatchSim:
             new = np.isnan(self.collision_t[e])
             self.collision_t[e[new]] = t[first_g][new]
             self.collision_with[e[new]] = partners[first_i][new]
+            ahead = world.x[ba:][hit][first_i] > self.x[e]
+            self.collision_ahead[e[new]] = ahead[new]
             self.collision_frames[e] += 1
             self.last_collided[e] = True
         off = self.has_road[a] & (lane == 0)
@@ -649,6 +654,7 @@ def _assemble(parts: list[tuple[np.ndarray, BatchSim]], log: LogIndex, meta: Dat
             "ade_m": np.where(sim.steps > 0, sim.err_sum / steps, np.nan), "fde_m": sim.fde,
             "collided": ~np.isnan(sim.collision_t), "collision_t": sim.collision_t,
             "collision_with": sim.collision_with, "collision_frames": sim.collision_frames,
+            "collision_ahead": sim.collision_ahead,
             "offroad": ~np.isnan(sim.offroad_t), "offroad_t": sim.offroad_t,
             "offroad_frames": sim.offroad_frames, "lane_changes": sim.lane_changes,
             "idm_followers": sim.followers_captured, "end_reason": sim.end_reason.astype(str),
@@ -704,6 +710,8 @@ def _totals(per_ego: pd.DataFrame, wall: float, rollouts: int, info: dict[str, A
         "rollouts": rollouts, "ego_runs": n, "ego_steps": steps,
         "ego_km": km, "ego_hours": float(per_ego["duration_s"].sum()) / 3600.0,
         "collisions": coll, "collision_rate": coll / n if n else 0.0,
+        # ego ran into a vehicle ahead of it: the share a reactive world would not excuse
+        "at_fault_collision_rate": float(per_ego["collision_ahead"].mean()) if n else 0.0,
         "collisions_per_100km": 100.0 * coll / km if km > 0 else None,
         "offroad": off, "offroad_rate": off / n if n else 0.0,
         "lane_change_share": float((per_ego["lane_changes"] > 0).mean()) if n else 0.0,

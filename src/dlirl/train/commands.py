@@ -145,8 +145,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     a.add_argument("dataset", metavar="DATASET", help="canonical dataset folder or features folder")
     a.add_argument("--cumulants", choices=("learned", "state"), default="learned",
                    help="learned Φ head with w = 1 (the paper) or the 12 readable state cumulants")
-    a.add_argument("--encoder", choices=("paper", "small"), default="paper",
-                   help="state encoder: RNN(32)-LSTM(64)-LSTM(64)-GRU(64) or one GRU(64)")
+    a.add_argument("--encoder", choices=("paper", "small"), default="small",
+                   help="state encoder: the authors' RNN(32)-LSTM(64)-LSTM(64)-GRU(64) ('paper') "
+                   "or one GRU(64) ('small', default: twice as fast)")
     a.add_argument("--resume", action="store_true",
                    help="continue from the last checkpoint (same seed: ends where a run without "
                    "interruption does)")
