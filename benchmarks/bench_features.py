@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -21,18 +20,7 @@ from dlirl.features.resample import resample
 from dlirl.features.schema import FeatureSchema
 from dlirl.features.state import compute_state, world_from_rows
 from synthetic_recording import generate
-
-
-def _timed(fn, repeat: int):  # type: ignore[no-untyped-def]
-    """Best wall time and best CPU time of ``repeat`` calls, and the last result."""
-    wall = cpu = float("inf")
-    out = None
-    for _ in range(repeat):
-        w0, c0 = time.perf_counter(), time.process_time()
-        out = fn()
-        wall = min(wall, time.perf_counter() - w0)
-        cpu = min(cpu, time.process_time() - c0)
-    return wall, cpu, out
+from timing import best_of
 
 
 def naive_front_ttc(df) -> list[float]:  # type: ignore[no-untyped-def]
@@ -68,12 +56,12 @@ def main() -> None:
     ds = generate(a.rows)
     n = len(ds.tracks)
     schema = FeatureSchema()
-    wall, cpu, (samples, _report) = _timed(lambda: extract(ds, schema, progress=False), a.repeat)
+    wall, cpu, (samples, _report) = best_of(lambda: extract(ds, schema, progress=False), a.repeat)
     print(f"extract: {n:,} input rows -> {len(samples):,} samples in {wall:.3f} s wall "
           f"({n / wall:,.0f} input rows/s), {cpu:.3f} s CPU ({n / cpu:,.0f} input rows/s)")
     rs = resample(ds, 5.0)
     world = world_from_rows(rs, ds.meta)
-    wall, cpu, _ = _timed(lambda: compute_state(world, schema), a.repeat)
+    wall, cpu, _ = best_of(lambda: compute_state(world, schema), a.repeat)
     print(f"compute_state: {len(rs):,} vehicle-frames in {wall:.3f} s wall "
           f"({len(rs) / wall:,.0f}/s), {cpu:.3f} s CPU ({len(rs) / cpu:,.0f}/s)")
     if a.anchor_rows:
@@ -83,7 +71,7 @@ def main() -> None:
         mid = frames.size // 2
         take = frames[mid: mid + max(1, int(a.anchor_rows / per_frame))]
         sub = rs[rs["frame"].isin(take)]
-        wall, cpu, _ = _timed(lambda: naive_front_ttc(sub), 1)
+        wall, cpu, _ = best_of(lambda: naive_front_ttc(sub), 1)
         print(f"anchor (per-vehicle Python loop, front TTC only): {len(sub):,} vehicle-frames "
               f"in {wall:.2f} s wall, {cpu:.2f} s CPU ({len(sub) / cpu:,.0f}/s)")
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -18,18 +17,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from dlirl.culture.compare import compare
 from dlirl.culture.profile import profile
 from synthetic_recording import generate
-
-
-def _timed(fn, repeat: int):  # type: ignore[no-untyped-def]
-    """Best wall time and best CPU time of ``repeat`` calls, and the last result."""
-    wall = cpu = float("inf")
-    out = None
-    for _ in range(repeat):
-        w0, c0 = time.perf_counter(), time.process_time()
-        out = fn()
-        wall = min(wall, time.perf_counter() - w0)
-        cpu = min(cpu, time.process_time() - c0)
-    return wall, cpu, out
+from timing import best_of
 
 
 def main() -> None:
@@ -39,11 +27,11 @@ def main() -> None:
     a = p.parse_args()
     ds = generate(a.rows)
     n = len(ds.tracks)
-    wall, cpu, prof = _timed(lambda: profile(ds), a.repeat)
+    wall, cpu, prof = best_of(lambda: profile(ds), a.repeat)
     print(f"profile: {n:,} rows, {prof.n_vehicles:,} vehicles in {wall:.3f} s wall "
           f"({n / wall:,.0f} rows/s), {cpu:.3f} s CPU ({n / cpu:,.0f} rows/s)")
     other = profile(generate(a.rows, seed=1))
-    wall, _, _ = _timed(lambda: compare(prof, other), a.repeat)
+    wall, _, _ = best_of(lambda: compare(prof, other), a.repeat)
     print(f"compare: {1000 * wall:.1f} ms")
 
 

@@ -132,28 +132,24 @@ def _compare_profiles(ctx: Context, target: str, runs: list[dict[str, Any]]
     return profiles, labels
 
 
-def fig_densities(ctx: Context, metrics: dict[str, Any], target: str,
-                  runs: list[dict[str, Any]]) -> Figure | None:
-    from dlirl.culture.plots import plot_densities
+def _profile_figure(plot_name: str) -> FigureMaker:
+    """A per-target figure overlaying the logs' and the main schemes' profiles with one of
+    dlirl.culture.plots' functions (densities, styles, TTC)."""
 
-    profiles, labels = _compare_profiles(ctx, target, runs)
-    return plot_densities(profiles, labels)
+    def make(ctx: Context, metrics: dict[str, Any], target: str,
+             runs: list[dict[str, Any]]) -> Figure | None:
+        from dlirl.culture import plots
+
+        profiles, labels = _compare_profiles(ctx, target, runs)
+        fig: Figure | None = getattr(plots, plot_name)(profiles, labels)
+        return fig
+
+    return make
 
 
-def fig_styles(ctx: Context, metrics: dict[str, Any], target: str,
-               runs: list[dict[str, Any]]) -> Figure | None:
-    from dlirl.culture.plots import plot_styles
-
-    profiles, labels = _compare_profiles(ctx, target, runs)
-    return plot_styles(profiles, labels)
-
-
-def fig_ttc(ctx: Context, metrics: dict[str, Any], target: str,
-            runs: list[dict[str, Any]]) -> Figure | None:
-    from dlirl.culture.plots import plot_ttc
-
-    profiles, labels = _compare_profiles(ctx, target, runs)
-    return plot_ttc(profiles, labels)
+fig_densities = _profile_figure("plot_densities")
+fig_styles = _profile_figure("plot_styles")
+fig_ttc = _profile_figure("plot_ttc")
 
 
 def fig_lane_change(ctx: Context, metrics: dict[str, Any], target: str,
