@@ -21,6 +21,7 @@ import pandas as pd
 from matplotlib.figure import Figure
 
 from dlirl.experiments.config import ExperimentConfig
+from dlirl.features.samples import Samples
 from dlirl.io import atomic_file
 
 if TYPE_CHECKING:
@@ -99,6 +100,13 @@ def fig_sample_case(ctx: Context, metrics: dict[str, Any], target: str,
     rec, track = (str(lengths.idxmax()[0]), int(lengths.idxmax()[1]))  # type: ignore[index]
     ds = Dataset.open(ctx.cultures[target][0])
     log = logged_egos(ds, [f"{rec}/{track}"], 5.0).tracks
+    # As for the rollouts: ax/ay = the action a_t, TTC ahead from the features of the logs.
+    log = log.assign(ax=log["action_ax"].fillna(log["ax_prev"]),
+                     ay=log["action_ay"].fillna(log["ay_prev"]))
+    test = Samples.load(Path(ctx.cultures[target][1]) / "test.npz")
+    mine = (test.recording_id == rec) & (test.track_id == track)
+    ttc = pd.Series(test.states[mine, -1, test.schema.index("ttc_front")], index=test.t[mine])
+    log["ttc_front"] = log["t"].map(ttc)
     drives = {"original": log,
               f"cross-cultural ({cross['run']['cumulants']}, {100 * cross['run']['fraction']:.3g} %)":
                   dfc, f"localized ({100 * loc['run']['fraction']:.3g} %)": dfl}
@@ -267,29 +275,46 @@ def _reduction_text(metrics: dict[str, Any], target: str) -> str:
 
 
 def _verdicts(metrics: dict[str, Any], target: str) -> str:
-    """Plain sentences: does cross-cultural (smallest fraction) beat each baseline?"""
+    """Plain sentences: does cross-cultural deployment at its smallest fraction beat direct
+    deployment, the calibrated IDM at the same fraction, and the localized LSTM at its
+    smallest fraction and at 100 %?"""
     agg = metrics["aggregates"].get(target, {})
+
+    def at(label: str, fraction: float | None) -> dict[str, Any] | None:
+        by = agg.get(label, {})
+        if fraction is None:
+            return by.get("none")
+        return next((v for v in by.values()
+                     if v["fraction"] is not None and abs(v["fraction"] - fraction) < 1e-9), None)
+
+    def pct(f: float | None) -> str:
+        return "" if f is None else f" at {100 * f:.3g} %"
+
     out = []
-    for m in EFFICIENCY_METRICS:
-        cross = [(v["fraction"], v["metrics"][m]["mean"], label) for label, by in agg.items()
-                 if label.startswith("cross-cultural") for v in by.values()
-                 if v["fraction"] is not None and m in v["metrics"]]
-        if not cross:
+    loc_fracs = sorted(v["fraction"] for v in agg.get("localized LSTM", {}).values()
+                       if v["fraction"] is not None)
+    for label in sorted(lab for lab in agg if lab.startswith("cross-cultural")):
+        mode = label[label.index("(") + 1:-1]
+        fracs = sorted(v["fraction"] for v in agg[label].values() if v["fraction"] is not None)
+        if not fracs:
             continue
-        f, err, label = min(cross)
-        for base in ("direct", "localized LSTM", "calibrated IDM"):
-            cands = [(lab, v) for lab, by in agg.items() if lab.startswith(base)
-                     for v in by.values() if m in v["metrics"]
-                     and (v["fraction"] is None or abs(v["fraction"] - f) < 1e-9
-                          or base == "direct")]
-            if not cands:
+        f = fracs[0]
+        cross = at(label, f)
+        assert cross is not None
+        baselines = [(f"direct ({mode})", None), ("calibrated IDM", f)]
+        baselines += [("localized LSTM", lf) for lf in sorted({*loc_fracs[:1], *loc_fracs[-1:]})]
+        for m in EFFICIENCY_METRICS:
+            if m not in cross["metrics"]:
                 continue
-            lab, v = cands[0]
-            b = v["metrics"][m]["mean"]
-            word = "beats" if err < b else "does <b>not</b> beat"
-            at = "" if v["fraction"] is None else f" at {100 * v['fraction']:.3g} %"
-            out.append(f"<li>{html.escape(m)}: {html.escape(label)} at {100 * f:.3g} % "
-                       f"({err:.4g}) {word} {html.escape(lab)}{at} ({b:.4g}).</li>")
+            err = cross["metrics"][m]["mean"]
+            for base, bf in baselines:
+                b = at(base, bf)
+                if b is None or m not in b["metrics"]:
+                    continue
+                ref = b["metrics"][m]["mean"]
+                word = "beats" if err < ref else "does <b>not</b> beat"
+                out.append(f"<li>{html.escape(m)}: {html.escape(label)}{pct(f)} ({err:.4g}) "
+                           f"{word} {html.escape(base)}{pct(bf)} ({ref:.4g}).</li>")
     return "<ul>" + "".join(out) + "</ul>" if out else ""
 
 
