@@ -187,3 +187,24 @@ def test_position_neighbours_match_a_brute_force_search(seed: int) -> None:
             v["y"] = 3.0  # off the road, to the left
     w = make_world(vehicles)
     np.testing.assert_array_equal(neighbour_rows(w), _brute_force_neighbours(w))
+
+
+@pytest.mark.parametrize("use_ids", [False, True])
+def test_states_of_some_rows_equal_those_rows_of_all(use_ids: bool) -> None:
+    # The simulator asks only for its egos: their values must not depend on that.
+    rng = np.random.default_rng(7)
+    n = 40
+    vehicles = [{"id": 100 + i, "x": float(x), "lane": int(ln), "vx": float(v),
+                 "length": float(le), "group": int(g)}
+                for i, (x, ln, v, le, g) in enumerate(zip(
+                    rng.uniform(0, 300, n), rng.integers(1, 4, n), rng.uniform(15, 35, n),
+                    rng.choice([4.5, 12.0], n), rng.integers(0, 2, n)))]
+    w = make_world(vehicles)
+    if use_ids:
+        nb = neighbour_rows(w)
+        w = make_world(vehicles, neighbour_ids=np.where(nb >= 0, w.track_id[np.maximum(nb, 0)], 0))
+    rows = np.array([5, 0, 17, 33])
+    full, part = compute_state(w, SCHEMA), compute_state(w, SCHEMA, rows)
+    np.testing.assert_array_equal(part.values, full.values[rows])
+    np.testing.assert_array_equal(part.gaps, full.gaps[rows])
+    np.testing.assert_array_equal(part.closing_speeds, full.closing_speeds[rows])

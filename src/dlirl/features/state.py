@@ -132,12 +132,13 @@ class _Index:
 
 
 def _neighbours_from_positions(
-    g: np.ndarray, lane: np.ndarray, x: np.ndarray, length: np.ndarray
+    g: np.ndarray, lane: np.ndarray, x: np.ndarray, length: np.ndarray, q: np.ndarray
 ) -> np.ndarray:
-    """Row index [N, 8] of each vehicle's neighbour per direction, -1 = none."""
+    """Row index [Q, 8] of the neighbours per direction of the query rows ``q``, -1 = none
+    (searched among all N vehicles)."""
     n = x.shape[0]
-    out = np.full((n, 8), -1, dtype=np.int64)
-    if n == 0:
+    out = np.full((q.size, 8), -1, dtype=np.int64)
+    if n == 0 or q.size == 0:
         return out
     lane_max = int(lane.max(initial=0))
     nl = lane_max + 2  # lanes 0 .. lane_max + 1 per group
@@ -153,8 +154,10 @@ def _neighbours_from_positions(
     idx = _Index(rows, seg, x, lo, span)
     pos = np.empty(n, dtype=np.int64)
     pos[idx.rows] = np.arange(n)
-    out[:, _D["front"]] = idx.at(pos + 1, seg, on_lane)
-    out[:, _D["back"]] = idx.at(pos - 1, seg, on_lane)
+    pos, q_lane, q_seg0, q_on = pos[q], lane[q], seg[q], on_lane[q]
+    q_x, q_front, q_rear = x[q], front_b[q], rear_b[q]
+    out[:, _D["front"]] = idx.at(pos + 1, q_seg0, q_on)
+    out[:, _D["back"]] = idx.at(pos - 1, q_seg0, q_on)
 
     # adjacent lanes: only vehicles on the lanes can be found
     cand = rows[on_lane]
@@ -162,24 +165,24 @@ def _neighbours_from_positions(
     by_front = _Index(cand, seg[cand], front_b[cand], lo, span)
     by_centre = _Index(cand, seg[cand], x[cand], lo, span)
     for side, dl in (("left", -1), ("right", 1)):
-        tl = lane + dl
-        q_ok = on_lane & (tl >= 1) & (tl <= lane_max)
-        q_seg = g * nl + np.clip(tl, 0, lane_max + 1)
+        tl = q_lane + dl
+        q_ok = q_on & (tl >= 1) & (tl <= lane_max)
+        q_seg = g[q] * nl + np.clip(tl, 0, lane_max + 1)
         # *_front: the first rear bumper strictly ahead of the ego's front bumper
-        i = by_rear.search(q_seg, front_b, "right")
+        i = by_rear.search(q_seg, q_front, "right")
         out[:, _D[f"{side}_front"]] = by_rear.at(i, q_seg, q_ok)
         # *_back: the last front bumper strictly behind the ego's rear bumper
-        i = by_front.search(q_seg, rear_b, "left") - 1
+        i = by_front.search(q_seg, q_rear, "left") - 1
         out[:, _D[f"{side}_back"]] = by_front.at(i, q_seg, q_ok)
         # *_alongside: overlapping the ego, nearest by centre among 2 candidates each side
-        i = by_centre.search(q_seg, x, "left")
-        best = np.full(n, -1, dtype=np.int64)
-        best_d = np.full(n, np.inf)
+        i = by_centre.search(q_seg, q_x, "left")
+        best = np.full(q.size, -1, dtype=np.int64)
+        best_d = np.full(q.size, np.inf)
         for off in (-2, -1, 0, 1):
             r = by_centre.at(i + off, q_seg, q_ok)
             rc = np.maximum(r, 0)
-            ok = (r >= 0) & (rear_b[rc] <= front_b) & (front_b[rc] >= rear_b)
-            d = np.where(ok, np.abs(x[rc] - x), np.inf)
+            ok = (r >= 0) & (rear_b[rc] <= q_front) & (front_b[rc] >= q_rear)
+            d = np.where(ok, np.abs(x[rc] - q_x), np.inf)
             better = d < best_d
             best = np.where(better, r, best)
             best_d = np.where(better, d, best_d)
@@ -187,33 +190,37 @@ def _neighbours_from_positions(
     return out
 
 
-def _neighbours_from_ids(g: np.ndarray, track_id: np.ndarray, ids: np.ndarray) -> np.ndarray:
-    """Row index [N, 8] of the vehicles named by ``ids`` within each group, -1 = none."""
+def _neighbours_from_ids(g: np.ndarray, track_id: np.ndarray, ids: np.ndarray,
+                         q: np.ndarray) -> np.ndarray:
+    """Row index [Q, 8] of the vehicles that the query rows ``q`` name in ``ids`` within their
+    group, -1 = none."""
     n = track_id.shape[0]
     ids = np.asarray(ids, dtype=np.int64)
     if ids.shape != (n, 8):
         raise SchemaError(f"world.neighbour_ids has shape {ids.shape}, expected ({n}, 8)")
-    if n == 0:
-        return np.full((0, 8), -1, dtype=np.int64)
+    if n == 0 or q.size == 0:
+        return np.full((q.size, 8), -1, dtype=np.int64)
     tids = np.unique(track_id)
     code = np.searchsorted(tids, track_id)
     key = g * tids.size + code
     order = np.argsort(key, kind="stable")
     sk = key[order]
-    flat = ids.reshape(-1)
+    flat = ids[q].reshape(-1)
     qc = np.searchsorted(tids, flat)
     qcc = np.minimum(qc, tids.size - 1)
     known = (flat != 0) & (tids[qcc] == flat)
-    qkey = np.repeat(g, 8) * tids.size + qcc
+    qkey = np.repeat(g[q], 8) * tids.size + qcc
     i = np.searchsorted(sk, qkey)
     ic = np.minimum(i, n - 1)
     found = known & (i < n) & (sk[ic] == qkey)
-    return np.where(found, order[ic], -1).reshape(n, 8)
+    return np.where(found, order[ic], -1).reshape(q.size, 8)
 
 
-def neighbour_rows(world: World) -> np.ndarray:
-    """Row index [N, 8] of each vehicle's neighbour per direction of DIRECTIONS, -1 = none."""
+def neighbour_rows(world: World, rows: np.ndarray | None = None) -> np.ndarray:
+    """Row index [Q, 8] of the neighbour per direction of DIRECTIONS (-1 = none) of the
+    vehicles ``rows`` (default: all), searched among all vehicles of their group."""
     group = np.asarray(world.group, dtype=np.int64)
+    q = np.arange(group.size) if rows is None else np.asarray(rows, dtype=np.int64)
     lo = int(group.min(initial=0))
     if group.size and int(group.max()) - lo <= 4 * group.size:  # already compact: no sort
         g = group - lo
@@ -221,21 +228,25 @@ def neighbour_rows(world: World) -> np.ndarray:
         g = np.unique(group, return_inverse=True)[1].astype(np.int64).reshape(-1)
     if world.neighbour_ids is not None:
         return _neighbours_from_ids(g, np.asarray(world.track_id, dtype=np.int64),
-                                    world.neighbour_ids)
+                                    world.neighbour_ids, q)
     return _neighbours_from_positions(
         g, np.asarray(world.lane_id, dtype=np.int64), np.asarray(world.x, dtype=np.float64),
-        np.asarray(world.length, dtype=np.float64))
+        np.asarray(world.length, dtype=np.float64), q)
 
 
-def gaps_and_closing(world: World, nb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bumper-to-bumper gap (m) and closing speed (m/s) [N, 8] to the neighbours ``nb``."""
+def gaps_and_closing(world: World, nb: np.ndarray, rows: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Bumper-to-bumper gap (m) and closing speed (m/s) [Q, 8] of the vehicles ``rows``
+    (default: all) to their neighbours ``nb`` (from ``neighbour_rows(world, rows)``)."""
     x, y = np.asarray(world.x, np.float64), np.asarray(world.y, np.float64)
     vx, vy = np.asarray(world.vx, np.float64), np.asarray(world.vy, np.float64)
     half_l = np.asarray(world.length, np.float64) / 2.0
     half_w = np.asarray(world.width, np.float64) / 2.0
+    q = slice(None) if rows is None else np.asarray(rows, dtype=np.int64)
+    ex, ey, evx, evy, ehl, ehw = x[q], y[q], vx[q], vy[q], half_l[q], half_w[q]
     present = nb >= 0
     j = np.where(present, nb, 0)
-    n = x.shape[0]
+    n = nb.shape[0]
     gaps = np.full((n, 8), np.nan)
     closing = np.full((n, 8), np.nan)
     if n == 0:
@@ -243,43 +254,49 @@ def gaps_and_closing(world: World, nb: np.ndarray) -> tuple[np.ndarray, np.ndarr
     for d, k in _D.items():  # 8 directions, each one gather
         jk = j[:, k]
         if d.endswith("front"):  # neighbour's rear bumper minus ego's front; ego faster closes
-            gk = (x[jk] - half_l[jk]) - (x + half_l)
-            ck = vx - vx[jk]
+            gk = (x[jk] - half_l[jk]) - (ex + ehl)
+            ck = evx - vx[jk]
         elif d.endswith("back"):
-            gk = (x - half_l) - (x[jk] + half_l[jk])
-            ck = vx[jk] - vx
+            gk = (ex - ehl) - (x[jk] + half_l[jk])
+            ck = vx[jk] - evx
         elif d == "left_alongside":  # side to side, laterally
-            gk = (y[jk] - half_w[jk]) - (y + half_w)
-            ck = vy - vy[jk]
+            gk = (y[jk] - half_w[jk]) - (ey + ehw)
+            ck = evy - vy[jk]
         else:
-            gk = (y - half_w) - (y[jk] + half_w[jk])
-            ck = vy[jk] - vy
+            gk = (ey - ehw) - (y[jk] + half_w[jk])
+            ck = vy[jk] - evy
         pk = present[:, k]
         gaps[:, k] = np.where(pk, gk, np.nan)
         closing[:, k] = np.where(pk, ck, np.nan)
     return gaps, closing
 
 
-def compute_state(world: World, schema: FeatureSchema) -> StateFrame:
-    """State values of every vehicle of ``world``. Vectorised: no Python loop over vehicles."""
-    nb = neighbour_rows(world)
-    gaps, closing = gaps_and_closing(world, nb)
+def compute_state(world: World, schema: FeatureSchema, rows: np.ndarray | None = None
+                  ) -> StateFrame:
+    """State values of the vehicles ``rows`` of ``world`` (default: every vehicle), their
+    neighbours searched among all vehicles of their group. Vectorised: no Python loop over
+    vehicles. The simulator asks only for its egos' rows."""
+    nb = neighbour_rows(world, rows)
+    gaps, closing = gaps_and_closing(world, nb, rows)
     ttc = ttc_from_gaps(gaps, closing)
-    n = len(world)
+    n = nb.shape[0]
+    q = slice(None) if rows is None else np.asarray(rows, dtype=np.int64)
+
+    def col(a: np.ndarray) -> np.ndarray:
+        return np.asarray(a, np.float64)[q]
+
     cols: dict[str, np.ndarray] = {
-        "vx": np.asarray(world.vx, np.float64),
-        "vy": np.asarray(world.vy, np.float64),
-        "ax_prev": np.asarray(world.ax_prev, np.float64),
-        "ay_prev": np.asarray(world.ay_prev, np.float64),
+        "vx": col(world.vx), "vy": col(world.vy),
+        "ax_prev": col(world.ax_prev), "ay_prev": col(world.ay_prev),
     }
     for d, k in _D.items():
         cols[f"ttc_{d}"] = ttc[:, k]
-    y = np.asarray(world.y, np.float64)
-    half_w = np.asarray(world.width, np.float64) / 2.0
+    y = col(world.y)
+    half_w = col(world.width) / 2.0
     lazy = {
-        "lane_offset": lambda: y - np.asarray(world.lane_centre_y, np.float64),
-        "dist_left_edge": lambda: np.asarray(world.road_left_y, np.float64) - (y + half_w),
-        "dist_right_edge": lambda: (y - half_w) - np.asarray(world.road_right_y, np.float64),
+        "lane_offset": lambda: y - col(world.lane_centre_y),
+        "dist_left_edge": lambda: col(world.road_left_y) - (y + half_w),
+        "dist_right_edge": lambda: (y - half_w) - col(world.road_right_y),
     }
     values = np.empty((n, schema.n_features), dtype=np.float32)
     for i, c in enumerate(schema.columns):

@@ -258,7 +258,10 @@ class BatchSim:
             road_left_y=cat([left, log.road_left_y[frow], log.road_left_y[nrow]]),
             road_right_y=cat([right, log.road_right_y[frow], log.road_right_y[nrow]]),
         )
-        sf = compute_state(world, self.schema)
+        # Only the egos' (and their IDM followers') states are needed; reactive followers'
+        # capture also reads the logged vehicles' gaps, so then every row is computed.
+        rows = None if self.fol_seg.shape[1] else np.arange(ba)
+        sf = compute_state(world, self.schema, rows)
         self.window[a] = np.concatenate([self.window[a][:, 1:], sf.values[:ba, None]], axis=1)
         self.gaps[a] = sf.gaps[:ba]
         self.closing[a] = sf.closing_speeds[:ba]
