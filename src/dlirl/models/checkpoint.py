@@ -116,28 +116,28 @@ def _provenance(meta: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in meta.items() if k not in skip}
 
 
-def _load_dlirl(path: Path, meta: dict[str, Any]) -> DlirlModel:
+def _load_torch(path: Path, meta: dict[str, Any], config_cls: Any, model_cls: Any) -> Any:
+    """A torch model of ``model_cls`` built from the folder's config and filled with its
+    weights (ModelFileError on a bad config or weights that do not fit it)."""
     try:
-        config = DlirlConfig.from_json(meta["config"])
+        config = config_cls.from_json(meta["config"])
         schema = FeatureSchema.from_json(meta["schema"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ModelFileError(f"{path / META}: bad config ({exc})") from None
-    model = DlirlModel(schema, config)
+    model = model_cls(schema, config)
     _fill(model, _read_weights(path, meta), path)
     model.meta = _provenance(meta)
     return model.eval()
+
+
+def _load_dlirl(path: Path, meta: dict[str, Any]) -> DlirlModel:
+    model: DlirlModel = _load_torch(path, meta, DlirlConfig, DlirlModel)
+    return model
 
 
 def _load_localized(path: Path, meta: dict[str, Any]) -> LocalizedModel:
-    try:
-        config = LocalizedConfig.from_json(meta["config"])
-        schema = FeatureSchema.from_json(meta["schema"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ModelFileError(f"{path / META}: bad config ({exc})") from None
-    model = LocalizedModel(schema, config)
-    _fill(model, _read_weights(path, meta), path)
-    model.meta = _provenance(meta)
-    return model.eval()
+    model: LocalizedModel = _load_torch(path, meta, LocalizedConfig, LocalizedModel)
+    return model
 
 
 #: kind -> loader of the trained model object (with .save, .policy()).
