@@ -11,6 +11,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from dlirl.errors import DataFormatError
+
 
 @contextlib.contextmanager
 def atomic_dir(dest: str | os.PathLike[str]) -> Iterator[Path]:
@@ -57,3 +59,14 @@ def write_json(dest: str | os.PathLike[str], obj: Any) -> None:
     with atomic_file(dest) as fh:
         json.dump(obj, fh, indent=2, sort_keys=False, allow_nan=False)
         fh.write("\n")
+
+
+def read_json(path: str | os.PathLike[str], *, what: str = "file") -> Any:
+    """Parse a JSON file; DataFormatError naming the file (and line) if it cannot be read."""
+    try:
+        return json.loads(Path(path).read_text())
+    except OSError as exc:
+        raise DataFormatError(f"cannot read {what} ({exc.strerror})", file=path) from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        where = f"{exc.msg}, line {exc.lineno}" if isinstance(exc, json.JSONDecodeError) else exc
+        raise DataFormatError(f"not valid JSON ({where})", file=path) from None

@@ -32,7 +32,6 @@ the whole dataset (the reference profile of a set of logged egos).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,7 +50,7 @@ from dlirl.features.state import (
     ttc_from_gaps,
     world_from_rows,
 )
-from dlirl.io import write_json
+from dlirl.io import read_json, write_json
 
 PROFILE_VERSION = 1
 
@@ -162,14 +161,7 @@ class CultureProfile:
 
     @classmethod
     def load(cls, path: str | Path) -> CultureProfile:
-        path = Path(path)
-        try:
-            d = json.loads(path.read_text())
-        except OSError as exc:
-            raise DataFormatError(f"cannot read profile ({exc.strerror})", file=path) from None
-        except json.JSONDecodeError as exc:
-            raise DataFormatError(f"not valid JSON ({exc.msg}, line {exc.lineno})",
-                                  file=path) from None
+        d = read_json(path, what="profile")
         return cls.from_json(d, file=path)
 
 

@@ -20,7 +20,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dlirl.errors import DataFormatError
-from dlirl.io import atomic_dir
+from dlirl.io import atomic_dir, read_json
 
 FORMAT_VERSION = 1
 TRACKS_FILE = "tracks.parquet"
@@ -176,10 +176,7 @@ class Dataset:
         for p in (meta_path, tracks_path):
             if not p.is_file():
                 raise DataFormatError("missing file", file=p)
-        try:
-            meta = DatasetMeta.from_json(json.loads(meta_path.read_text()), file=meta_path)
-        except json.JSONDecodeError as exc:
-            raise DataFormatError(f"not valid JSON ({exc.msg}, line {exc.lineno})", file=meta_path) from None
+        meta = DatasetMeta.from_json(read_json(meta_path, what="meta.json"), file=meta_path)
         try:
             tracks = pq.read_table(tracks_path).to_pandas()
         except (pa.ArrowInvalid, OSError) as exc:

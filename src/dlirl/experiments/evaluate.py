@@ -1,11 +1,9 @@
-"""Open-loop helpers of the experiments: one-step action errors and the longitudinal-only
-wrapper for targets without lateral data."""
+"""The longitudinal-only wrapper of the experiments, for targets without lateral data."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from dlirl.features.samples import Samples
 from dlirl.features.schema import FeatureSchema
 from dlirl.models.policy import Observation, Policy
 
@@ -23,17 +21,3 @@ class LongitudinalOnly:
         a = np.array(self.inner.act(obs, stochastic=stochastic, rng=rng), dtype=np.float32)
         a[:, 1] = 0.0
         return a
-
-
-def one_step_errors(policy: Policy, samples: Samples, *, batch: int = 8192) -> dict[str, float]:
-    """RMSE (m/s²) of the policy's deterministic action against the recorded one."""
-    if len(samples) == 0:
-        return {}
-    pred = np.concatenate([
-        policy.act(Observation(states=samples.states[i:i + batch], gaps=samples.gaps[i:i + batch],
-                               closing_speeds=samples.closing_speeds[i:i + batch]))
-        for i in range(0, len(samples), batch)
-    ])
-    err = pred.astype(np.float64) - samples.actions.astype(np.float64)
-    return {"rmse_ax": float(np.sqrt(np.mean(err[:, 0] ** 2))),
-            "rmse_ay": float(np.sqrt(np.mean(err[:, 1] ** 2)))}

@@ -241,9 +241,10 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
     torch.set_num_threads(1)  # one thread per worker: deterministic and no oversubscription
     from dlirl.culture.compare import compare
     from dlirl.culture.profile import CultureProfile, profile
-    from dlirl.experiments.evaluate import LongitudinalOnly, one_step_errors
+    from dlirl.experiments.evaluate import LongitudinalOnly
     from dlirl.models.checkpoint import load_model, load_policy
     from dlirl.models.idm import calibrate_idm
+    from dlirl.models.policy import one_step_errors
     from dlirl.sim import simulate
     from dlirl.train import recalibrate, train_localized
 

@@ -7,7 +7,6 @@ fractions are nested: the vehicles of 1 % are a subset of those of 2 % for the s
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,7 +17,7 @@ import numpy as np
 from dlirl.data.dataset import Dataset
 from dlirl.errors import ConfigError, DataFormatError
 from dlirl.features.samples import Samples
-from dlirl.io import write_json
+from dlirl.io import read_json, write_json
 
 SPLITS = ("train", "val", "test")
 METHODS = ("vehicle", "recording")
@@ -116,13 +115,7 @@ class Split:
 
     @classmethod
     def load(cls, path: str | Path) -> Split:
-        path = Path(path)
-        try:
-            d = json.loads(path.read_text())
-        except OSError as exc:
-            raise DataFormatError(f"cannot read split manifest ({exc.strerror})", file=path) from None
-        except json.JSONDecodeError as exc:
-            raise DataFormatError(f"not valid JSON ({exc.msg}, line {exc.lineno})", file=path) from None
+        d = read_json(path, what="split manifest")
         if not isinstance(d, dict):
             raise DataFormatError("not a split manifest", file=path)
         return cls.from_json(d.get("split", d), file=path)

@@ -11,6 +11,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from dlirl.features.samples import Samples
 from dlirl.features.schema import FeatureSchema
 
 
@@ -36,3 +37,18 @@ class Policy(Protocol):
     ) -> np.ndarray:
         """Actions [B, 2] = (ax, ay) in m/s²: the expected action, or a sample if stochastic."""
         ...
+
+
+def one_step_errors(policy: Policy, samples: Samples, *, batch: int = 8192) -> dict[str, float]:
+    """RMSE (m/s²) of the policy's deterministic action against the recorded one, per axis
+    (NaN for no samples)."""
+    if len(samples) == 0:
+        return {"rmse_ax": float("nan"), "rmse_ay": float("nan")}
+    pred = np.concatenate([
+        policy.act(Observation(states=samples.states[i:i + batch], gaps=samples.gaps[i:i + batch],
+                               closing_speeds=samples.closing_speeds[i:i + batch]))
+        for i in range(0, len(samples), batch)
+    ])
+    err = pred.astype(np.float64) - samples.actions.astype(np.float64)
+    return {"rmse_ax": float(np.sqrt(np.mean(err[:, 0] ** 2))),
+            "rmse_ay": float(np.sqrt(np.mean(err[:, 1] ** 2)))}

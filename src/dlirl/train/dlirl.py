@@ -342,14 +342,6 @@ def _fit_w(model: DlirlModel, b: Batch, *, lr: float, max_steps: int, tol: float
 
 def one_step_error(model: Any, s: Samples) -> dict[str, float]:
     """RMSE (m/s²) of the deterministic action of ``model`` (anything with .policy()) on ``s``."""
-    from dlirl.models.policy import Observation
+    from dlirl.models.policy import one_step_errors
 
-    pol = model.policy()
-    pred = np.concatenate([
-        pol.act(Observation(s.states[i:i + EVAL_CHUNK], s.gaps[i:i + EVAL_CHUNK],
-                            s.closing_speeds[i:i + EVAL_CHUNK]))
-        for i in range(0, len(s), EVAL_CHUNK)
-    ]) if len(s) else np.zeros((0, 2), np.float32)
-    err = pred - s.actions
-    return {"rmse_ax": float(np.sqrt(np.mean(err[:, 0] ** 2))) if len(s) else float("nan"),
-            "rmse_ay": float(np.sqrt(np.mean(err[:, 1] ** 2))) if len(s) else float("nan")}
+    return one_step_errors(model.policy(), s)
