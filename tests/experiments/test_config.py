@@ -42,6 +42,8 @@ def test_good_config_plans_every_scheme_amount_and_seed() -> None:
     assert schemes.count("direct") == 1
     assert len(runs) == 1 + 2 * 10
     assert {r.seed for r in runs} == {0, 1}
+    assert cfg.train.recalibration_prior == "auto"  # the default of recalibrate
+    assert parse_config(_with(train={"recalibration_prior": 0})).train.recalibration_prior == 0.0
 
 
 @pytest.mark.parametrize(("changes", "key"), [
@@ -51,6 +53,8 @@ def test_good_config_plans_every_scheme_amount_and_seed() -> None:
     ({"schemes__localized": [0.0, 1.0]}, "schemes.localized[0]"),
     ({"seeds": []}, "seeds"),
     ({"schemes__cumulants": ["magic"]}, "schemes.cumulants"),
+    ({"train": {"recalibration_prior": -0.1}}, "train.recalibration_prior"),
+    ({"train": {"recalibration_prior": "strong"}}, "train.recalibration_prior"),
 ])
 def test_bad_values_name_their_key(changes: dict, key: str) -> None:
     with pytest.raises(ConfigError, match=key.replace("[", r"\[").replace("]", r"\]")):

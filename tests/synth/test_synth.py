@@ -13,7 +13,9 @@ import pytest
 import dlirl.synth.build as build
 from dlirl.cli import main
 from dlirl.data.dataset import Dataset
+from dlirl.errors import ConfigError
 from dlirl.synth import list_presets, synthesize
+from dlirl.synth.preset import load_preset, shift_preferences
 
 MINUTES = 1.0
 SEED = 7
@@ -186,8 +188,6 @@ def test_bad_preset_values_name_the_key(tmp_path: Path, capsys: pytest.CaptureFi
 
 
 def test_user_copy_of_a_preset_is_used(tmp_path: Path) -> None:
-    from dlirl.synth import load_preset
-
     p = load_preset(_preset_copy(tmp_path, "lanes = 3 ", "lanes = 4 "))
     assert p.name == "germany" and p.road["lanes"] == 4
     assert [d.name for d in p.drivers] == ["conservative", "moderate", "aggressive"]
@@ -225,7 +225,6 @@ def _net(tmp_path: Path, old: str, new: str) -> tuple[list[tuple[str, int, str, 
     between normal edges and each normal edge's speed."""
     import xml.etree.ElementTree as ET
 
-    from dlirl.synth import load_preset
     from dlirl.synth.sumo import run_tool
 
     preset = load_preset(_preset_copy(tmp_path, old, new))
@@ -269,3 +268,19 @@ def test_on_ramp_culture_runs(tmp_path: Path) -> None:
     ds = synthesize(path, 0.3, 1, progress=False)
     assert ds.tracks["track_id"].nunique() > 5
     assert ds.tracks["lane_id"].between(1, 3).all()
+
+
+def test_shift_preferences_scales_only_the_drivers_preferences() -> None:
+    base = load_preset("germany")
+    calm = shift_preferences(base, {"tau": 1.5, "speedFactor": 0.8}, name="germany-calm")
+    assert calm.name == "germany-calm"
+    for d0, d1 in zip(base.drivers, calm.drivers, strict=True):
+        assert d1.params["tau"] == pytest.approx(round(d0.params["tau"] * 1.5, 3))
+        assert d1.params["speedFactor"] == pytest.approx(round(d0.params["speedFactor"] * 0.8, 3))
+        assert d1.params["accel"] == d0.params["accel"] and d1.share == d0.share
+    assert calm.drivers[0].params["tau"] == 2.7  # conservative: 1.8 s x 1.5
+    assert (calm.road, calm.demand, calm.trucks) == (base.road, base.demand, base.trucks)
+    with pytest.raises(ConfigError, match="maxSpeedLat is not a preference"):
+        shift_preferences(base, {"maxSpeedLat": 2.0}, name="x")
+    with pytest.raises(ConfigError, match="speedFactor"):  # 1.15 x 3 is out of range
+        shift_preferences(base, {"speedFactor": 3.0}, name="x")

@@ -10,6 +10,7 @@ from trainkit import toy_dataset
 
 from dlirl.cli import main
 from dlirl.features.commands import write_features
+from dlirl.train import PRIOR_GRID
 
 
 @pytest.fixture(scope="module")
@@ -51,6 +52,8 @@ def test_recalibrate_reports_24_parameters(data: dict[str, Path], archetype: Pat
     r = json.loads(stdout)
     assert r["trainable_parameters"] == 24 and r["fraction"] == 0.2 and r["mode"] == "w"
     assert r["vehicles"]["train"] == 4  # 20 % of the 21 training vehicles of the 70/10/20 split
+    prior = json.loads((out / "model.json").read_text())["prior"]
+    assert prior["setting"] == "auto" and {prior["lon"], prior["lat"]} <= set(PRIOR_GRID)
     rc, stdout, _ = _run(["train", "recalibrate", str(archetype), str(data["tgt"]),
                           "--fraction", "0.2", "-o", str(out)], capsys)
     assert rc == 0 and "trainable parameters: 24" in stdout
@@ -67,6 +70,18 @@ def test_localized_on_a_features_folder(data: dict[str, Path],
     r = json.loads(stdout)
     assert r["kind"] == "localized" and r["test_error"]["rmse_ax"] > 0
     assert json.loads((out / "model.json").read_text())["fraction"] == 1.0
+
+
+@pytest.mark.parametrize("prior", ["-1", "nan", "strong"])
+def test_bad_prior_is_one_line(prior: str, data: dict[str, Path], archetype: Path,
+                               capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["train", "recalibrate", str(archetype), str(data["tgt"]), "--fraction", "0.5",
+              "--prior", prior, "-o", str(data["root"] / "never")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--prior" in err
+    assert not (data["root"] / "never").exists()
 
 
 @pytest.mark.parametrize("fraction", ["0", "1.5", "-0.1", "half"])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import math
 from pathlib import Path
 
 import numpy as np
@@ -11,10 +12,14 @@ import torch
 from trainkit import idm_samples, split_by_vehicle
 
 from dlirl.errors import ConfigError, SchemaError
+from dlirl.features.extract import extract_samples
 from dlirl.features.samples import Samples
 from dlirl.features.schema import FeatureSchema
+from dlirl.features.splits import make_split, select_fraction
 from dlirl.models.checkpoint import load_model
 from dlirl.models.dlirl import DlirlConfig, DlirlModel
+from dlirl.synth import synthesize
+from dlirl.synth.preset import load_preset, shift_preferences
 from dlirl.train import one_step_error, recalibrate, train_archetype, train_localized
 from dlirl.train.dlirl import dlirl_loss, make_batch
 
@@ -66,6 +71,46 @@ def test_recalibrated_w_beats_direct_deployment_on_a_preference_shift(
     direct = one_step_error(archetype, test)["rmse_ax"]
     recal = one_step_error(recalibrate(archetype, small, seed=0), test)["rmse_ax"]
     assert recal < 0.85 * direct, (recal, direct)
+
+
+def test_prior_keeps_w_near_the_archetype(archetype: DlirlModel) -> None:
+    target = idm_samples(22.0, 10, 40, seed=5)
+    w0 = archetype.lon.w.detach()
+    move = {p: float((recalibrate(archetype, target, prior=p).lon.w.detach() - w0).norm())
+            for p in (0.0, 0.03, 1e6)}
+    assert move[1e6] < 1e-3 < move[0.03] < move[0.0], move  # an infinite prior: w stays put
+    with pytest.raises(ConfigError, match="prior must be 'auto' or a number >= 0"):
+        recalibrate(archetype, target, prior=-1.0)
+
+
+def test_recalibrated_w_beats_direct_deployment_on_a_sumo_preference_shift() -> None:
+    """A germany archetype moved to a SUMO culture whose drivers differ only in preference:
+    w fitted on 2 % of the target's training vehicles (7), for each of three draws,
+    lowers the one-step action error (RMSE of the (ax, ay) vector) on the target's test split."""
+    source = extract_samples(synthesize("germany", 8, 0, progress=False))
+    # every driver type calmer: gentler acceleration and braking, longer desired headway,
+    # a lower desired speed
+    calm = shift_preferences(load_preset("germany"),
+                             {"accel": 0.6, "decel": 0.7, "tau": 1.5, "speedFactor": 0.8},
+                             name="germany-calm")
+    target = extract_samples(synthesize(calm, 16, 1, progress=False))
+    ss = make_split(source, test=0.2, val=0.1, seed=0)
+    archetype = train_archetype(ss.samples(source, "train"), ss.samples(source, "val"),
+                                epochs=8, seed=0, progress=False)
+    ts = make_split(target, test=0.3, val=0.1, seed=0)
+    train, test = ts.samples(target, "train"), ts.samples(target, "test")
+    keys = np.unique(train.vehicle_keys())
+
+    def action_error(model: DlirlModel) -> float:
+        e = one_step_error(model, test)
+        return math.hypot(e["rmse_ax"], e["rmse_ay"])
+
+    direct = action_error(archetype)
+    for seed in (0, 1, 2):
+        few = train.select(np.isin(train.vehicle_keys(), select_fraction(keys, 0.02, seed)))
+        assert len(np.unique(few.vehicle_keys())) == round(0.02 * len(keys)) == 7
+        recal = action_error(recalibrate(archetype, few, seed=seed))
+        assert recal < direct, (seed, recal, direct)
 
 
 def test_state_mode_recalibration_changes_only_w(state_archetype: DlirlModel) -> None:

@@ -55,6 +55,7 @@ class TrainSettings:
     localized_epochs: int = 10
     batch_size: int = 128
     archetype_seed: int = 0
+    recalibration_prior: float | str = "auto"  # dlirl.train.dlirl.recalibrate(prior=...)
 
 
 @dataclass(frozen=True)
@@ -197,6 +198,8 @@ def parse_config(doc: dict[str, Any], *, base_dir: Path = Path("."),
         localized_epochs=_positive_int(t.get("localized_epochs", 10), "train.localized_epochs"),
         batch_size=_positive_int(t.get("batch_size", 128), "train.batch_size"),
         archetype_seed=int(t.get("archetype_seed", 0)),
+        recalibration_prior=_prior(t.get("recalibration_prior", "auto"),
+                                   "train.recalibration_prior"),
     )
     m = doc.get("sim", {})
     agents = m.get("agents", "log")
@@ -215,6 +218,14 @@ def parse_config(doc: dict[str, Any], *, base_dir: Path = Path("."),
         split_seed=int(doc.get("split_seed", 0)), test_share=float(test_share),
         base_dir=str(base_dir),
     )
+
+
+def _prior(v: Any, key: str) -> float | str:
+    if v == "auto":
+        return v
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or not v >= 0:
+        raise ConfigError(f"{key}: expected \"auto\" or a number >= 0, got {v!r}")
+    return float(v)
 
 
 def _positive_int(v: Any, key: str) -> int:

@@ -272,6 +272,7 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
             assert spec.cumulants is not None and spec.mode is not None
             archetype = load_model(Path(ctx.archetypes[spec.cumulants]), kind="dlirl")
             model: Any = recalibrate(archetype, train, seed=spec.seed, mode=spec.mode,
+                                     prior=ctx.train["recalibration_prior"],
                                      culture=spec.target, fraction=spec.fraction)
         elif spec.scheme == "localized":
             model = train_localized(train, data.val_share(len(keys) / len(data.train_keys()),
@@ -414,8 +415,10 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True) -> Conte
                             Path(cultures["__source__"][1]), cfg.source.longitudinal_only)
     archetypes: dict[str, str] = {}
     for mode in cfg.schemes.cumulants:
+        # the recalibration prior does not change the archetype
+        train_key = {k: v for k, v in cfg.train.__dict__.items() if k != "recalibration_prior"}
         key = content_hash({"data": Path(cultures["__source__"][1]).name, "mode": mode,
-                            "train": cfg.train.__dict__, "v": CODE_VERSION})
+                            "train": train_key, "v": CODE_VERSION})
         path = cache / "archetypes" / key
         if not (path / "model.json").is_file():
             ckpt = cache / "archetypes" / f"{key}.checkpoints"

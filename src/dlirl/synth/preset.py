@@ -220,3 +220,27 @@ def parse_preset(data: dict[str, Any], *, source: str = "preset",
         raise ConfigError(f"{source}: description must be a string")
     return CulturePreset(name=name, description=description, road=road, demand=demand, sim=sim,
                          cars=cars, trucks=trucks, drivers=tuple(drivers), source=source, raw=data)
+
+
+#: Driver parameters that are preferences (what a driver wants, not what the vehicle can do):
+#: the keys shift_preferences may scale.
+PREFERENCE_KEYS = ("accel", "decel", "tau", "minGap", "speedFactor", "lcCooperative",
+                   "lcSpeedGain", "lcAssertive", "lcKeepRight")
+
+
+def shift_preferences(preset: CulturePreset, factors: dict[str, float], name: str) -> CulturePreset:
+    """The same road, traffic and vehicles with every driver type's preference parameters
+    multiplied by ``factors`` (for example ``{"tau": 1.5}``: longer desired headways), rounded to
+    3 decimals and checked like a preset file. Trucks keep their [trucks] overrides.
+
+    Such a pair of cultures differs only in preference: the test case of w-only recalibration.
+    """
+    unknown = sorted(set(factors) - set(PREFERENCE_KEYS))
+    if unknown:
+        raise ConfigError(f"{name}: {unknown[0]} is not a preference parameter "
+                          f"(known: {', '.join(PREFERENCE_KEYS)})")
+    data = dict(preset.raw, name=name)
+    data["drivers"] = {d: {k: round(v * factors[k], 3) if k in factors else v
+                           for k, v in table.items()}
+                       for d, table in preset.raw["drivers"].items()}
+    return parse_preset(data, source=f"{preset.source} ({name})", default_name=name)

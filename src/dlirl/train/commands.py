@@ -23,6 +23,18 @@ def _fraction(text: str) -> float:
     return f
 
 
+def _prior(text: str) -> float | str:
+    if text == "auto":
+        return text
+    try:
+        f = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--prior must be 'auto' or a number >= 0, got {text!r}") from None
+    if not f >= 0.0:
+        raise argparse.ArgumentTypeError(f"--prior must be 'auto' or a number >= 0, got {text}")
+    return f
+
+
 def _summary(model: Any, path: Path, started: float, **extra: Any) -> dict[str, Any]:
     hist = model.meta.get("history") or [{}]
     return {"model": str(path), "kind": model.kind, "culture": model.meta.get("culture"),
@@ -87,8 +99,8 @@ def _run_recalibrate(args: argparse.Namespace) -> int:
                               progress=not args.json)
     train, _, _ = data.fraction(args.fraction, args.seed, what="recalibration",
                                     min_samples=MIN_SAMPLES["recalibration"])
-    model = recalibrate(archetype, train, seed=args.seed, mode=args.mode, culture=data.culture,
-                        fraction=args.fraction, progress=not args.json)
+    model = recalibrate(archetype, train, seed=args.seed, mode=args.mode, prior=args.prior,
+                        culture=data.culture, fraction=args.fraction, progress=not args.json)
     model.save(args.output)
     emit(_summary(model, args.output, started, mode=args.mode,
                   test_error=one_step_error(model, data.test) if len(data.test) else None),
@@ -167,6 +179,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="share of the target's training vehicles to use, in (0, 1]")
     r.add_argument("--mode", choices=("w", "w+head", "full"), default="w",
                    help="w only (24 numbers), w and the Ψ output heads, or a full fine-tune")
+    r.add_argument("--prior", type=_prior, default="auto", metavar="auto|STRENGTH",
+                   help="mode w: weight of the prior keeping w near the archetype's, per target "
+                   "vehicle; 'auto' (default) picks one per axis by cross-validation over the "
+                   "target's vehicles; 0 = the paper's plain fit")
     _common(r)
     r.set_defaults(func=_run_recalibrate)
 

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import copy
-import sys
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from dlirl.errors import ConfigError
 from dlirl.features.samples import Samples
@@ -20,8 +19,9 @@ from dlirl.models.cumulants import (
     cumulant_statistics,
     state_cumulants,
 )
-from dlirl.models.dlirl import DlirlConfig, DlirlModel
+from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel
 from dlirl.models.transform import input_statistics
+from dlirl.train import CV_FOLDS, PRIOR_GRID, RECALIBRATION_PRIOR
 from dlirl.train.loop import fit
 
 EVAL_CHUNK = 4096
@@ -196,10 +196,13 @@ def train_archetype(
     tb = make_batch(model, train, group_ids)
     vb = make_batch(model, val)
     vb.group = None
-    # learned mode: w stays all-ones on the source (the paper); state mode learns it.
-    params = [p for n, p in model.named_parameters() if cfg.cumulants == "state" or not n.endswith(".w")]
+    # learned mode: w stays all-ones on the source (the paper); state mode learns it, and so
+    # does every mode with several driver groups (PsiPhi's w per demonstrator: equal w's could
+    # not tell the groups apart)
+    learn_w = cfg.cumulants == "state" or n_groups > 1
+    params = [p for n, p in model.named_parameters() if learn_w or not n.endswith(".w")]
     for n, p in model.named_parameters():
-        p.requires_grad_(cfg.cumulants == "state" or not n.endswith(".w"))
+        p.requires_grad_(learn_w or not n.endswith(".w"))
     identity = {"kind": "dlirl-archetype", "config": cfg.to_json(), "seed": seed, "lr": lr,
                 "batch_size": batch_size, "patience": patience,
                 "data": _meta(train, val)["samples_sha256"]}
@@ -227,6 +230,7 @@ def recalibrate(
     lr: float = 0.01,
     max_steps: int = 2000,
     tol: float = 1e-5,
+    prior: float | str = "auto",
     mode: str = "w",
     epochs: int = 10,
     finetune_lr: float = 1e-3,
@@ -238,13 +242,21 @@ def recalibrate(
 
     mode "w": every other parameter frozen (24 numbers for both axes); Ψ(s, a_grid) of the target
     computed once, then w fitted full-batch with Adam to convergence (relative loss change below
-    ``tol`` for 20 steps, or ``max_steps``) on cross-entropy + expected-action MSE. The archetype
-    is not modified. mode "w+head": w and both Ψ output heads, "full": everything (ablations;
-    minibatch epochs at ``finetune_lr`` with early stopping on a held-out tenth of the target
-    samples).
+    ``tol`` for 20 steps, or ``max_steps``) on cross-entropy + expected-action MSE, plus a
+    Gaussian prior around the archetype's w, ``prior / n_vehicles · ‖w − w_archetype‖²``. The
+    prior counts the target's evidence by vehicle, not by sample (a vehicle's samples are
+    strongly correlated): with a handful of vehicles, which may hold no lane change at all, it
+    keeps w from fitting their quirks; with many it fades. ``prior="auto"`` picks the strength
+    per axis by cross-validation over the target's vehicles (see _fit_w), a number fixes it,
+    ``prior=0`` is the paper's plain fit. The archetype is not modified.
+
+    mode "w+head": w and both Ψ output heads, "full": everything (ablations; minibatch epochs
+    at ``finetune_lr`` with early stopping on a held-out tenth of the target samples).
     """
     if mode not in ("w", "w+head", "full"):
         raise ConfigError(f"mode must be 'w', 'w+head' or 'full', not {mode!r}")
+    if prior != "auto" and not (isinstance(prior, int | float) and prior >= 0.0):
+        raise ConfigError(f"prior must be 'auto' or a number >= 0, not {prior!r}")
     archetype.schema.check_compatible(target_train.schema, what="target samples")
     if len(target_train) == 0:
         raise ConfigError("no target samples to recalibrate on")
@@ -261,7 +273,8 @@ def recalibrate(
     for p in model.parameters():
         p.requires_grad_(False)
     tb = make_batch(model, target_train)
-    history: list[dict[str, float]]
+    history: list[dict[str, Any]]
+    chosen: list[float] = []
     if mode == "w":
         params = [model.lon.w, model.lat.w]
         for p in params:
@@ -269,7 +282,8 @@ def recalibrate(
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # a tiny problem: thread barriers cost more than they give
         try:
-            history = _fit_w(model, tb, lr=lr, max_steps=max_steps, tol=tol, progress=progress)
+            history, chosen = _fit_w(model, tb, target_train.vehicle_keys(), prior, seed=seed,
+                                     lr=lr, max_steps=max_steps, tol=tol)
         finally:
             torch.set_num_threads(threads)
     else:
@@ -294,6 +308,8 @@ def recalibrate(
     base = {k: v for k, v in archetype.meta.items() if k not in ("history",)}
     model.meta = _meta(target_train, None, role="recalibrated", mode=mode, culture=culture,
                        fraction=fraction, seed=seed, history=history,
+                       prior=({"setting": prior, "lon": chosen[0], "lat": chosen[1]}
+                              if mode == "w" else None),
                        trainable_parameters=n_trainable,
                        archetype={"samples_sha256": base.get("samples_sha256"),
                                   "culture": base.get("culture"),
@@ -301,43 +317,126 @@ def recalibrate(
     return model.eval()
 
 
-def _fit_w(model: DlirlModel, b: Batch, *, lr: float, max_steps: int, tol: float,
-           progress: bool) -> list[dict[str, float]]:
-    """Full-batch Adam on w only, over Ψ computed once (no grad)."""
-    cfg = model.config
+def _psi_grids(model: DlirlModel, states: torch.Tensor) -> list[torch.Tensor]:
+    """Ψ over both grids of every sample, in chunks (no grad): [[N, A_lon, 12], [N, A_lat, 12]]."""
     with torch.no_grad():
-        psis: list[list[torch.Tensor]] = [[], []]
-        for i in range(0, len(b), EVAL_CHUNK):
-            pl, pa = model.psi_grids(b.states[i:i + EVAL_CHUNK])
-            psis[0].append(pl)
-            psis[1].append(pa)
-        psi = [torch.cat(p) for p in psis]
-        labels = [model.lon.two_hot(b.actions[:, 0]), model.lat.two_hot(b.actions[:, 1])]
-    nets = (model.lon, model.lat)
-    opt = torch.optim.Adam([model.lon.w, model.lat.w], lr=lr)
-    history: list[dict[str, float]] = []
-    prev, calm = float("inf"), 0
-    bar = tqdm(range(max_steps), desc="recalibrate w", file=sys.stderr, disable=not progress)
-    for step in bar:
-        loss = torch.zeros(())
-        for k, net in enumerate(nets):
-            logp = torch.log_softmax(net.q_values(psi[k], 0), dim=-1)
-            ce = -(labels[k] * logp).sum(-1).mean()
-            mse = ((logp.exp() @ net.grid - b.actions[:, k]) ** 2).mean()
-            loss = loss + cfg.ce_weight * ce + cfg.mse_weight * mse
+        parts = [model.psi_grids(states[i:i + EVAL_CHUNK]) for i in range(0, len(states), EVAL_CHUNK)]
+    return [torch.cat([p[k] for p in parts]) for k in range(2)]
+
+
+def _problem_losses(psi: torch.Tensor, labels: torch.Tensor, actions: torch.Tensor,
+                    grid: torch.Tensor, w: torch.Tensor, w0: torch.Tensor, fit_rows: torch.Tensor,
+                    prior_weights: torch.Tensor, ce_weight: float, mse_weight: float
+                    ) -> torch.Tensor:
+    """Recalibration loss [P] of P independent w's [P, 12] of one axis: cross-entropy +
+    expected-action MSE over the rows ``fit_rows[p]`` [P, N] (bool), plus the prior
+    ``prior_weights[p] · ‖w[p] − w0‖²``."""
+    m = fit_rows.to(psi.dtype)
+    logp = torch.log_softmax(torch.einsum("nak,pk->pna", psi, w), dim=-1)  # [P, N, A]
+    per_row = (ce_weight * -(labels * logp).sum(-1)
+               + mse_weight * (logp.exp() @ grid - actions) ** 2)  # [P, N]
+    return (per_row * m).sum(1) / m.sum(1).clamp(min=1.0) + prior_weights * ((w - w0) ** 2).sum(1)
+
+
+def _fit_w_adam(loss: Callable[[torch.Tensor], torch.Tensor], w0: torch.Tensor, *, lr: float,
+                max_steps: int, tol: float) -> tuple[torch.Tensor, int]:
+    """Full-batch Adam on one w [12] until the relative loss change stays below ``tol`` for 20
+    steps, or ``max_steps``; returns w and the steps taken."""
+    w = w0.clone()[None].requires_grad_(True)
+    opt = torch.optim.Adam([w], lr=lr)
+    prev, calm, steps = float("inf"), 0, 0
+    while steps < max_steps and calm < 20:
+        steps += 1
+        value = loss(w)[0]
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        value.backward()
         opt.step()
-        cur = float(loss.detach())
-        if step % 50 == 0:
-            history.append({"step": step, "loss": cur})
+        cur = float(value.detach())
         calm = calm + 1 if abs(prev - cur) <= tol * max(abs(cur), 1e-12) else 0
         prev = cur
-        if calm >= 20:
-            break
-    history.append({"step": step, "loss": prev})
-    bar.close()
-    return history
+    return w.detach()[0], steps
+
+
+def _fit_w_lbfgs(loss: Callable[[torch.Tensor], torch.Tensor], w0: torch.Tensor, n: int
+                 ) -> torch.Tensor:
+    """n independent w's [n, 12] to their optimum by L-BFGS on the summed loss (the problems
+    do not interact, so the joint optimum is every problem's own)."""
+    w = w0.expand(n, -1).clone().requires_grad_(True)
+    opt = torch.optim.LBFGS([w], lr=1.0, max_iter=200, history_size=20,
+                            line_search_fn="strong_wolfe", tolerance_grad=1e-7,
+                            tolerance_change=1e-9)
+
+    def closure() -> torch.Tensor:
+        opt.zero_grad(set_to_none=True)
+        value = loss(w).sum()
+        value.backward()
+        return value
+
+    opt.step(closure)  # type: ignore[no-untyped-call]
+    return w.detach()
+
+
+def _held_out_mse(psi: torch.Tensor, actions: torch.Tensor, grid: torch.Tensor, w: torch.Tensor,
+                  rows: torch.Tensor) -> torch.Tensor:
+    """Sum over ``rows[p]`` of the squared error of the expected action under w[p]: [P]."""
+    with torch.no_grad():
+        p = torch.softmax(torch.einsum("nak,pk->pna", psi, w), dim=-1)
+        return (((p @ grid - actions) ** 2) * rows.to(psi.dtype)).sum(1)
+
+
+def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float | str, *,
+           seed: int, lr: float, max_steps: int, tol: float
+           ) -> tuple[list[dict[str, Any]], list[float]]:
+    """Fit both axes' w (in place) on Ψ computed once with Adam; returns the history and the
+    prior used per axis. ``prior="auto"`` first picks, per axis, the entry of PRIOR_GRID with
+    the lowest expected-action error on held-out vehicles (CV_FOLDS folds by vehicle; every
+    fold and prior fitted at once, by L-BFGS to the optimum, for speed)."""
+    psi = _psi_grids(model, b.states)
+    keys, vehicle = np.unique(vehicle_keys, return_inverse=True)
+    n_veh = len(keys)
+    auto = prior == "auto"
+    priors = list(PRIOR_GRID) if auto and n_veh >= 2 else [
+        RECALIBRATION_PRIOR if auto else float(prior)]
+    folds = min(CV_FOLDS, n_veh) if len(priors) > 1 else 0
+    fold_of = np.random.default_rng(seed).permutation(n_veh)[vehicle] % max(folds, 1)
+    cv_rows = torch.from_numpy(np.stack([fold_of != k for k in range(folds) for _ in priors])
+                               if folds else np.zeros((0, len(b)), bool))
+    cv_weights = torch.tensor([g / len(np.unique(vehicle[fold_of != k]))
+                               for k in range(folds) for g in priors])
+    all_rows = torch.ones(1, len(b), dtype=torch.bool)
+    cfg = model.config
+    history: list[dict[str, Any]] = []
+    chosen: list[float] = []
+    for k, net in enumerate((model.lon, model.lat)):
+        a, w0 = b.actions[:, k], net.w.detach()[0]
+        labels = net.two_hot(a)
+
+        def loss(w: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+            return _problem_losses(psi[k], labels, a, net.grid, w, w0, rows, weights,  # noqa: B023
+                                   cfg.ce_weight, cfg.mse_weight)
+
+        cv: list[float] = []
+        best = priors[0]
+        if folds:
+            w_cv = _fit_w_lbfgs(lambda w: loss(w, cv_rows, cv_weights), w0, len(cv_rows))
+            held = _held_out_mse(psi[k], a, net.grid, w_cv, ~cv_rows).view(folds, len(priors))
+            per_fold = (held / (~cv_rows).sum(1).view(folds, len(priors))).numpy()
+            cv = (held.sum(0) / len(a)).tolist()
+            # the one-standard-error rule: the strongest prior whose CV error is within one
+            # standard error of the best; a handful of vehicles cannot tell the rest apart
+            lowest = int(np.argmin(cv))
+            se = float(per_fold[:, lowest].std(ddof=1) / np.sqrt(folds)) if folds > 1 else 0.0
+            best = max(g for g, e in zip(priors, cv, strict=True) if e <= cv[lowest] + se)
+        weight = torch.tensor([best / n_veh])
+        w, steps = _fit_w_adam(lambda w: loss(w, all_rows, weight), w0, lr=lr,  # noqa: B023
+                               max_steps=max_steps, tol=tol)
+        with torch.no_grad():
+            net.w[0] = w
+        chosen.append(best)
+        history.append({"axis": AXES[k], "steps": steps, "prior": best,
+                        "cv_mse": dict(zip([f"{g:g}" for g in priors], cv, strict=True))
+                        if cv else None})
+    return history, chosen
 
 
 def one_step_error(model: Any, s: Samples) -> dict[str, float]:
