@@ -1,10 +1,11 @@
 """Training throughput, recalibration time and policy inference speed (issue 5).
 
-    .venv/bin/python benchmarks/bench_train.py [--encoder paper|small|both] [--steps 60]
+    .venv/bin/python benchmarks/bench_train.py [--encoder paper|small|both] [--steps 60] [--no-training]
 
 Training: samples/s of archetype training steps (batch 128, both axis networks, all losses,
 Adam), learned cumulants. Recalibration: wall time of recalibrate(mode="w") on 2 % of a
-100,000-sample culture (2,000 samples), Ψ computation included. Inference: decisions/s of
+100,000-sample culture (2,000 samples of 40 vehicles), Ψ and the cross-validation of the
+prior included (prior="auto"). Inference: decisions/s of
 DlirlPolicy.act at batch 4096 (both axes, deterministic). torch uses 2 threads.
 """
 
@@ -68,13 +69,14 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--encoder", choices=("paper", "small", "both"), default="both")
     ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--no-training", action="store_true", help="skip the training figure")
     args = ap.parse_args()
     torch.set_num_threads(2)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
           f"load average {os.getloadavg()[0]:.2f}")
     data = synthetic_samples(20_000)
     encoders = ("paper", "small") if args.encoder == "both" else (args.encoder,)
-    for enc in encoders:
+    for enc in () if args.no_training else encoders:
         print(f"training  encoder={enc:5s}: {bench_training(enc, args.steps, data):8,.0f} samples/s"
               " (batch 128, both axes, CE + MSE + ITD, Adam)")
     torch.manual_seed(0)
@@ -86,9 +88,10 @@ def main() -> None:
             t0 = time.perf_counter()
             r = recalibrate(model, target, seed=0)
             times.append(time.perf_counter() - t0)
-        steps = r.meta["history"][-1]["step"] + 1
+        steps = "+".join(str(h["steps"]) for h in r.meta["history"])
         print(f"recalibrate encoder={enc:5s}: {min(times):6.2f} s wall for 2,000 samples "
-              f"({steps} Adam steps, {r.meta['trainable_parameters']} parameters)")
+              f"(40 vehicles; prior auto: cross-validation + {steps} Adam steps, "
+              f"{r.meta['trainable_parameters']} parameters)")
         pol = model.policy()
         s = synthetic_samples(4096, seed=2)
         obs = Observation(s.states, s.gaps, s.closing_speeds)

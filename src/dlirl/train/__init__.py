@@ -7,17 +7,22 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["CV_FOLDS", "PRIOR_GRID", "RECALIBRATION_PRIOR", "one_step_error", "recalibrate", "train_archetype",
+__all__ = ["AUTO_AXES", "CV_FOLDS", "PRIOR_GRID", "RECALIBRATION_PRIOR", "one_step_error", "recalibrate", "train_archetype",
            "train_localized"]
 
 #: Strengths of the prior that keeps a recalibrated w near the archetype's
-#: (dlirl.train.dlirl.recalibrate): ``prior="auto"`` picks one per axis by cross-validation over
-#: the target's vehicles in CV_FOLDS folds. 0 is the paper's plain fit; 0.03 won on SUMO
-#: preference shifts at 2 % of the target, 0 on the demo's large culture shifts
-#: (benchmarks/bench_preference_shift.py, BENCHMARKS.md).
+#: (dlirl.train.dlirl.recalibrate): ``prior="auto"`` picks one by cross-validation over the
+#: target's vehicles in CV_FOLDS folds, on the axes of AUTO_AXES. 0 is the paper's plain fit.
+#: Measured (benchmarks/bench_preference_shift.py, BENCHMARKS.md): 0 keeps the demo's large
+#: longitudinal gains, 0.03 is needed on small SUMO preference shifts.
 PRIOR_GRID = (0.0, 0.003, 0.03, 0.3)
 CV_FOLDS = 3
-#: The prior of "auto" when the target has a single vehicle (nothing to cross-validate on).
+#: Lateral error is dominated by lane changes, which a handful of vehicles rarely contain:
+#: cross-validating over them cannot see the cost of a weak prior (held-out errors equal within
+#: 0.001 m/s² while the test error doubles), so "auto" fixes the lateral prior instead.
+AUTO_AXES = ("lon",)
+#: The prior of "auto" off AUTO_AXES, and with a single target vehicle (nothing to
+#: cross-validate on).
 RECALIBRATION_PRIOR = 0.03
 
 

@@ -21,7 +21,7 @@ from dlirl.models.cumulants import (
 )
 from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel
 from dlirl.models.transform import input_statistics
-from dlirl.train import CV_FOLDS, PRIOR_GRID, RECALIBRATION_PRIOR
+from dlirl.train import AUTO_AXES, CV_FOLDS, PRIOR_GRID, RECALIBRATION_PRIOR
 from dlirl.train.loop import fit
 
 EVAL_CHUNK = 4096
@@ -388,9 +388,9 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
            seed: int, lr: float, max_steps: int, tol: float
            ) -> tuple[list[dict[str, Any]], list[float]]:
     """Fit both axes' w (in place) on Ψ computed once with Adam; returns the history and the
-    prior used per axis. ``prior="auto"`` first picks, per axis, the entry of PRIOR_GRID with
-    the lowest expected-action error on held-out vehicles (CV_FOLDS folds by vehicle; every
-    fold and prior fitted at once, by L-BFGS to the optimum, for speed)."""
+    prior used per axis. ``prior="auto"``: on the axes of AUTO_AXES the entry of PRIOR_GRID
+    chosen by cross-validation over the vehicles (CV_FOLDS folds; every fold and prior fitted
+    at once, by L-BFGS to the optimum, for speed), on the others RECALIBRATION_PRIOR."""
     psi = _psi_grids(model, b.states)
     keys, vehicle = np.unique(vehicle_keys, return_inverse=True)
     n_veh = len(keys)
@@ -416,17 +416,20 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
                                    cfg.ce_weight, cfg.mse_weight)
 
         cv: list[float] = []
-        best = priors[0]
-        if folds:
+        best = RECALIBRATION_PRIOR if auto else float(prior)
+        if folds and AXES[k] in AUTO_AXES:  # folds >= 2 here
             w_cv = _fit_w_lbfgs(lambda w: loss(w, cv_rows, cv_weights), w0, len(cv_rows))
             held = _held_out_mse(psi[k], a, net.grid, w_cv, ~cv_rows).view(folds, len(priors))
             per_fold = (held / (~cv_rows).sum(1).view(folds, len(priors))).numpy()
             cv = (held.sum(0) / len(a)).tolist()
-            # the one-standard-error rule: the strongest prior whose CV error is within one
-            # standard error of the best; a handful of vehicles cannot tell the rest apart
+            # the one-standard-error rule, paired over folds (the folds' vehicles differ far
+            # more than the priors do): the strongest prior whose excess error over the best
+            # is within one standard error of its fold-to-fold spread
             lowest = int(np.argmin(cv))
-            se = float(per_fold[:, lowest].std(ddof=1) / np.sqrt(folds)) if folds > 1 else 0.0
-            best = max(g for g, e in zip(priors, cv, strict=True) if e <= cv[lowest] + se)
+            excess = per_fold - per_fold[:, lowest:lowest + 1]  # [folds, priors]
+            se = excess.std(axis=0, ddof=1) / np.sqrt(folds)
+            best = max(g for g, m, e in zip(priors, excess.mean(axis=0), se, strict=True)
+                       if m <= e)
         weight = torch.tensor([best / n_veh])
         w, steps = _fit_w_adam(lambda w: loss(w, all_rows, weight), w0, lr=lr,  # noqa: B023
                                max_steps=max_steps, tol=tol)
