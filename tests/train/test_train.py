@@ -199,12 +199,13 @@ def test_localized_learns_the_target(source_split: tuple[Samples, Samples]) -> N
     assert 0.0 < res < constant
 
 
-def test_one_w_per_driver_group_over_a_shared_psi() -> None:
+@pytest.mark.parametrize("cumulants", ["state", "learned"])
+def test_one_w_per_driver_group_over_a_shared_psi(cumulants: str) -> None:
     fast = idm_samples(32.0, 10, 30, seed=3, recording="fast")
     slow = idm_samples(20.0, 10, 30, seed=4, recording="slow")
     both = Samples.concat([fast, slow])
     groups = np.r_[np.zeros(len(fast), np.int64), np.ones(len(slow), np.int64)]
-    m = train_archetype(both, both.select(np.arange(0, len(both), 5)), cumulants="state",
+    m = train_archetype(both, both.select(np.arange(0, len(both), 5)), cumulants=cumulants,
                         epochs=3, n_groups=2, group_ids=groups, config=SMALL, progress=False)
     assert m.lon.w.shape == (2, 12) and not torch.equal(m.lon.w[0], m.lon.w[1])
     probe = fast.select(np.arange(200))
