@@ -65,15 +65,15 @@ def main() -> None:
         ts = make_split(target, test=0.3, val=0.1, seed=0)
         train, test = ts.samples(target, "train"), ts.samples(target, "test")
         keys = np.unique(train.vehicle_keys())
+        draws = [train.select(np.isin(train.vehicle_keys(), select_fraction(keys, 0.02, seed)))
+                 for seed in range(args.draws)]
         row: dict[str, Any] = {"shift": label, "factors": factors, "train_vehicles": len(keys),
+                               "vehicles_2pct": len(np.unique(draws[0].vehicle_keys())),
                                "direct": action_error(archetype, test)}
         for prior in PRIORS:
-            errs = []
-            for seed in range(args.draws):
-                few = train.select(np.isin(train.vehicle_keys(), select_fraction(keys, 0.02, seed)))
-                row["vehicles_2pct"] = len(np.unique(few.vehicle_keys()))
-                errs.append(action_error(recalibrate(archetype, few, seed=seed, prior=prior), test))
-            row[f"recal_2pct_prior_{prior}"] = errs
+            row[f"recal_2pct_prior_{prior}"] = [
+                action_error(recalibrate(archetype, few, seed=seed, prior=prior), test)
+                for seed, few in enumerate(draws)]
         row["recal_100pct"] = action_error(recalibrate(archetype, train, seed=0), test)
         rows.append(row)
         print(f"{label:15s} direct {row['direct']:.4f}  2 % ({row['vehicles_2pct']} vehicles): "

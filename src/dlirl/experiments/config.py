@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from dlirl.errors import ConfigError
+from dlirl.train import check_prior
 
 #: The paper's fractions: cross-cultural at 1.33 % and 2.2 %, localized at 5 ... 100 %.
 PAPER_CROSS_FRACTIONS = (0.0133, 0.022)
@@ -198,7 +199,7 @@ def parse_config(doc: dict[str, Any], *, base_dir: Path = Path("."),
         localized_epochs=_positive_int(t.get("localized_epochs", 10), "train.localized_epochs"),
         batch_size=_positive_int(t.get("batch_size", 128), "train.batch_size"),
         archetype_seed=int(t.get("archetype_seed", 0)),
-        recalibration_prior=_prior(t.get("recalibration_prior", "auto"),
+        recalibration_prior=_keyed(check_prior, t.get("recalibration_prior", "auto"),
                                    "train.recalibration_prior"),
     )
     m = doc.get("sim", {})
@@ -220,12 +221,12 @@ def parse_config(doc: dict[str, Any], *, base_dir: Path = Path("."),
     )
 
 
-def _prior(v: Any, key: str) -> float | str:
-    if v == "auto":
-        return v
-    if not isinstance(v, (int, float)) or isinstance(v, bool) or not v >= 0:
-        raise ConfigError(f"{key}: expected \"auto\" or a number >= 0, got {v!r}")
-    return float(v)
+def _keyed(check: Any, v: Any, key: str) -> Any:
+    """``check(v)``, its ConfigError prefixed with the config key."""
+    try:
+        return check(v)
+    except ConfigError as exc:
+        raise ConfigError(f"{key}: {exc}") from None
 
 
 def _positive_int(v: Any, key: str) -> int:

@@ -7,8 +7,10 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["AUTO_AXES", "CV_FOLDS", "PRIOR_GRID", "RECALIBRATION_PRIOR", "one_step_error", "recalibrate", "train_archetype",
-           "train_localized"]
+from dlirl.errors import ConfigError
+
+__all__ = ["AUTO_AXES", "CV_FOLDS", "PRIOR_GRID", "RECALIBRATION_PRIOR", "check_prior",
+           "one_step_error", "recalibrate", "train_archetype", "train_localized"]
 
 #: Strengths of the prior that keeps a recalibrated w near the archetype's
 #: (dlirl.train.dlirl.recalibrate): ``prior="auto"`` picks one by cross-validation over the
@@ -24,6 +26,15 @@ AUTO_AXES = ("lon",)
 #: The prior of "auto" off AUTO_AXES, and with a single target vehicle (nothing to
 #: cross-validate on).
 RECALIBRATION_PRIOR = 0.03
+
+
+def check_prior(value: object) -> float | str:
+    """A recalibration prior setting: "auto" or a number >= 0 (as float); else ConfigError."""
+    if value == "auto":
+        return "auto"
+    if isinstance(value, bool) or not isinstance(value, int | float) or not value >= 0:
+        raise ConfigError(f"prior must be 'auto' or a number >= 0, not {value!r}")
+    return float(value)
 
 
 def __getattr__(name: str) -> Any:

@@ -24,15 +24,14 @@ def _fraction(text: str) -> float:
 
 
 def _prior(text: str) -> float | str:
-    if text == "auto":
-        return text
+    from dlirl.errors import ConfigError
+    from dlirl.train import check_prior
+
     try:
-        f = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--prior must be 'auto' or a number >= 0, got {text!r}") from None
-    if not f >= 0.0:
-        raise argparse.ArgumentTypeError(f"--prior must be 'auto' or a number >= 0, got {text}")
-    return f
+        return check_prior(text if text == "auto" else float(text))
+    except (ValueError, ConfigError):
+        raise argparse.ArgumentTypeError(
+            f"--prior must be 'auto' or a number >= 0, got {text!r}") from None
 
 
 def _summary(model: Any, path: Path, started: float, **extra: Any) -> dict[str, Any]:
@@ -146,6 +145,15 @@ def _epochs(p: argparse.ArgumentParser, default: int) -> None:
                    help="early stopping: epochs without a better validation loss (default 5)")
 
 
+def _trainer_flags(p: argparse.ArgumentParser, func: Any) -> None:
+    """The flags of the two commands that train networks from scratch."""
+    p.add_argument("--no-lane-state", action="store_true",
+                   help="the paper-exact 12-value state (no lane position)")
+    _common(p)
+    _epochs(p, 30)
+    p.set_defaults(func=func)
+
+
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Add ``dlirl train`` and its three subcommands."""
     p = sub.add_parser("train", help="train the DLIRL archetype, recalibrate w, or train the "
@@ -165,11 +173,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    "interruption does)")
     a.add_argument("--checkpoint-dir", type=Path, default=None,
                    help="where the per-epoch checkpoint goes (default MODEL.ckpt)")
-    a.add_argument("--no-lane-state", action="store_true",
-                   help="the paper-exact 12-value state (no lane position)")
-    _common(a)
-    _epochs(a, 30)
-    a.set_defaults(func=_run_archetype)
+    _trainer_flags(a, _run_archetype)
 
     r = tsub.add_parser("recalibrate", help="fit the culture vector w of an archetype on a "
                         "fraction of a target culture")
@@ -191,8 +195,4 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     loc.add_argument("dataset", metavar="DATASET", help="canonical dataset folder or features folder")
     loc.add_argument("--fraction", type=_fraction, required=True,
                      help="share of the training vehicles to use, in (0, 1]")
-    loc.add_argument("--no-lane-state", action="store_true",
-                     help="the paper-exact 12-value state (no lane position)")
-    _common(loc)
-    _epochs(loc, 30)
-    loc.set_defaults(func=_run_localized)
+    _trainer_flags(loc, _run_localized)

@@ -21,7 +21,7 @@ from dlirl.models.cumulants import (
 )
 from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel
 from dlirl.models.transform import input_statistics
-from dlirl.train import AUTO_AXES, CV_FOLDS, PRIOR_GRID, RECALIBRATION_PRIOR
+from dlirl.train import AUTO_AXES, CV_FOLDS, PRIOR_GRID, RECALIBRATION_PRIOR, check_prior
 from dlirl.train.loop import fit
 
 EVAL_CHUNK = 4096
@@ -255,8 +255,7 @@ def recalibrate(
     """
     if mode not in ("w", "w+head", "full"):
         raise ConfigError(f"mode must be 'w', 'w+head' or 'full', not {mode!r}")
-    if prior != "auto" and not (isinstance(prior, int | float) and prior >= 0.0):
-        raise ConfigError(f"prior must be 'auto' or a number >= 0, not {prior!r}")
+    prior = check_prior(prior)
     archetype.schema.check_compatible(target_train.schema, what="target samples")
     if len(target_train) == 0:
         raise ConfigError("no target samples to recalibrate on")
@@ -274,7 +273,6 @@ def recalibrate(
         p.requires_grad_(False)
     tb = make_batch(model, target_train)
     history: list[dict[str, Any]]
-    chosen: list[float] = []
     if mode == "w":
         params = [model.lon.w, model.lat.w]
         for p in params:
@@ -282,8 +280,8 @@ def recalibrate(
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # a tiny problem: thread barriers cost more than they give
         try:
-            history, chosen = _fit_w(model, tb, target_train.vehicle_keys(), prior, seed=seed,
-                                     lr=lr, max_steps=max_steps, tol=tol)
+            history = _fit_w(model, tb, target_train.vehicle_keys(), prior, seed=seed, lr=lr,
+                             max_steps=max_steps, tol=tol)
         finally:
             torch.set_num_threads(threads)
     else:
@@ -308,7 +306,7 @@ def recalibrate(
     base = {k: v for k, v in archetype.meta.items() if k not in ("history",)}
     model.meta = _meta(target_train, None, role="recalibrated", mode=mode, culture=culture,
                        fraction=fraction, seed=seed, history=history,
-                       prior=({"setting": prior, "lon": chosen[0], "lat": chosen[1]}
+                       prior=({"setting": prior, **{h["axis"]: h["prior"] for h in history}}
                               if mode == "w" else None),
                        trainable_parameters=n_trainable,
                        archetype={"samples_sha256": base.get("samples_sha256"),
@@ -324,6 +322,11 @@ def _psi_grids(model: DlirlModel, states: torch.Tensor) -> list[torch.Tensor]:
     return [torch.cat([p[k] for p in parts]) for k in range(2)]
 
 
+def _log_policy(psi: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """log π(a|s) [P, N, A] of P w's [P, 12] over Ψ [N, A, 12]."""
+    return torch.log_softmax(torch.einsum("nak,pk->pna", psi, w), dim=-1)
+
+
 def _problem_losses(psi: torch.Tensor, labels: torch.Tensor, actions: torch.Tensor,
                     grid: torch.Tensor, w: torch.Tensor, w0: torch.Tensor, fit_rows: torch.Tensor,
                     prior_weights: torch.Tensor, ce_weight: float, mse_weight: float
@@ -332,7 +335,7 @@ def _problem_losses(psi: torch.Tensor, labels: torch.Tensor, actions: torch.Tens
     expected-action MSE over the rows ``fit_rows[p]`` [P, N] (bool), plus the prior
     ``prior_weights[p] · ‖w[p] − w0‖²``."""
     m = fit_rows.to(psi.dtype)
-    logp = torch.log_softmax(torch.einsum("nak,pk->pna", psi, w), dim=-1)  # [P, N, A]
+    logp = _log_policy(psi, w)
     per_row = (ce_weight * -(labels * logp).sum(-1)
                + mse_weight * (logp.exp() @ grid - actions) ** 2)  # [P, N]
     return (per_row * m).sum(1) / m.sum(1).clamp(min=1.0) + prior_weights * ((w - w0) ** 2).sum(1)
@@ -380,24 +383,23 @@ def _held_out_mse(psi: torch.Tensor, actions: torch.Tensor, grid: torch.Tensor, 
                   rows: torch.Tensor) -> torch.Tensor:
     """Sum over ``rows[p]`` of the squared error of the expected action under w[p]: [P]."""
     with torch.no_grad():
-        p = torch.softmax(torch.einsum("nak,pk->pna", psi, w), dim=-1)
-        return (((p @ grid - actions) ** 2) * rows.to(psi.dtype)).sum(1)
+        return (((_log_policy(psi, w).exp() @ grid - actions) ** 2) * rows.to(psi.dtype)).sum(1)
 
 
 def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float | str, *,
            seed: int, lr: float, max_steps: int, tol: float
-           ) -> tuple[list[dict[str, Any]], list[float]]:
-    """Fit both axes' w (in place) on Ψ computed once with Adam; returns the history and the
-    prior used per axis. ``prior="auto"``: on the axes of AUTO_AXES the entry of PRIOR_GRID
+           ) -> list[dict[str, Any]]:
+    """Fit both axes' w (in place) on Ψ computed once with Adam; returns the history, one entry
+    per axis with the prior it used. ``prior="auto"``: on the axes of AUTO_AXES the entry of PRIOR_GRID
     chosen by cross-validation over the vehicles (CV_FOLDS folds; every fold and prior fitted
     at once, by L-BFGS to the optimum, for speed), on the others RECALIBRATION_PRIOR."""
     psi = _psi_grids(model, b.states)
     keys, vehicle = np.unique(vehicle_keys, return_inverse=True)
     n_veh = len(keys)
     auto = prior == "auto"
-    priors = list(PRIOR_GRID) if auto and n_veh >= 2 else [
-        RECALIBRATION_PRIOR if auto else float(prior)]
-    folds = min(CV_FOLDS, n_veh) if len(priors) > 1 else 0
+    fixed = RECALIBRATION_PRIOR if auto else float(prior)
+    priors = PRIOR_GRID
+    folds = min(CV_FOLDS, n_veh) if auto and n_veh >= 2 else 0
     fold_of = np.random.default_rng(seed).permutation(n_veh)[vehicle] % max(folds, 1)
     cv_rows = torch.from_numpy(np.stack([fold_of != k for k in range(folds) for _ in priors])
                                if folds else np.zeros((0, len(b)), bool))
@@ -406,7 +408,6 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
     all_rows = torch.ones(1, len(b), dtype=torch.bool)
     cfg = model.config
     history: list[dict[str, Any]] = []
-    chosen: list[float] = []
     for k, net in enumerate((model.lon, model.lat)):
         a, w0 = b.actions[:, k], net.w.detach()[0]
         labels = net.two_hot(a)
@@ -416,7 +417,7 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
                                    cfg.ce_weight, cfg.mse_weight)
 
         cv: list[float] = []
-        best = RECALIBRATION_PRIOR if auto else float(prior)
+        best = fixed
         if folds and AXES[k] in AUTO_AXES:  # folds >= 2 here
             w_cv = _fit_w_lbfgs(lambda w: loss(w, cv_rows, cv_weights), w0, len(cv_rows))
             held = _held_out_mse(psi[k], a, net.grid, w_cv, ~cv_rows).view(folds, len(priors))
@@ -435,11 +436,10 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
                                max_steps=max_steps, tol=tol)
         with torch.no_grad():
             net.w[0] = w
-        chosen.append(best)
         history.append({"axis": AXES[k], "steps": steps, "prior": best,
                         "cv_mse": dict(zip([f"{g:g}" for g in priors], cv, strict=True))
                         if cv else None})
-    return history, chosen
+    return history
 
 
 def one_step_error(model: Any, s: Samples) -> dict[str, float]:
