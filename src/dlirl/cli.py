@@ -20,6 +20,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "dlirl.train.commands",
     "dlirl.sim.commands",
     "dlirl.experiments.commands",
+    "dlirl.report.commands",
 )
 
 

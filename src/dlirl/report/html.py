@@ -1,372 +1,341 @@
-"""The experiment report: one self-contained HTML page (figures embedded as PNG) with the
-paper's figures, the data-efficiency curve, the culture vectors and plain statements of what
-the numbers show, including where cross-cultural deployment does not beat a baseline."""
+"""The experiment report: one self-contained HTML page (figures embedded as PNG) that says
+what happened. Per target: the verdict table (headline metrics x schemes at each amount, mean
+and interval, marked better / worse / not distinguishable against direct deployment, the
+calibrated IDM at the same amount and the localized LSTM with 100 % of the data), the
+data-dependence reduction in plain sentences, the findings, then the figures.
+
+Rendered from metrics.json (docs/experiments.md) with the Jinja2 template
+``templates/report.html.j2`` (autoescaped): no string from the data reaches the page
+unescaped, and no id or attribute is built from one."""
 
 from __future__ import annotations
 
-import base64
-import html
-import io
-import json
-from collections.abc import Callable
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import matplotlib
+import jinja2
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
-import numpy as np
-import pandas as pd
-from matplotlib.figure import Figure
-
-from dlirl.experiments.config import ExperimentConfig
-from dlirl.features.samples import Samples
-from dlirl.io import atomic_file
+from dlirl.errors import DataFormatError, DlirlError
+from dlirl.experiments.metric_registry import DEFAULT_HEADLINE
+from dlirl.io import atomic_file, read_json
+from dlirl.report import figures as F
 
 if TYPE_CHECKING:
+    from dlirl.experiments.config import ExperimentConfig
     from dlirl.experiments.runner import Context
 
 #: Figure ids, in page order; the tests check the report for every one.
 FIGURES = ("sample_case", "densities", "lane_change", "styles", "ttc", "data_efficiency",
            "culture_vectors")
 
-FigureMaker = Callable[["Context", dict[str, Any], str, list[dict[str, Any]]], Figure | None]
+#: Per-target figures: id, title, caption.
+TARGET_FIGURES = (
+    ("sample_case", "Sample case",
+     "paths of the original, cross-cultural and localized drives of one test vehicle, with TTC "
+     "ahead, ax and ay"),
+    ("densities", "Behaviour distributions",
+     "ax, ay, vx, vy densities of the logs and of the rollouts"),
+    ("lane_change", "Lane-change frequency",
+     "per scheme and fraction over seeds; dashed: the logs"),
+    ("styles", "Driving styles",
+     "per-vehicle speed and acceleration, three equal groups, centroids"),
+    ("ttc", "TTC densities", "TTC per direction, logs and rollouts"),
+    ("data_efficiency", "Data efficiency",
+     "the headline metrics against the kilometres of target data: mean and interval band per "
+     "scheme (the logged traffic where the experiment also ran reactive followers); dotted: "
+     "schemes without target data"),
+)
+CULTURE_VECTORS = ("culture_vectors", "Culture vectors w",
+                   "the archetype's w (source) and each target's recalibrated w")
 
-EFFICIENCY_METRICS = ("one_step.rmse_ax", "density_mse.vx", "density_mse.ax", "ttc.rmse")
+#: Verdict columns: key in metrics.json, letter on the page, what it compares with.
+VERDICT_KEYS = (("vs_direct", "D", "direct deployment"),
+                ("vs_idm", "I", "the calibrated IDM at the same amount"),
+                ("vs_localized_full", "L", "the localized LSTM with 100 % of the data"))
+VERDICT_MARKS = {"better": "+", "worse": "−", "indistinguishable": "≈"}
 
+#: Scheme rows in this order (by label prefix), then any others by name.
+SCHEME_ORDER = ("replay", "constant velocity", "direct", "cross-cultural", "ablation",
+                "localized LSTM", "calibrated IDM")
+AGENTS_TITLES = {"log": "Other traffic replayed from the logs",
+                 "idm": "Reactive IDM followers around the ego"}
 
-def _png(fig: Figure) -> str:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
-    plt.close(fig)
-    return base64.b64encode(buf.getvalue()).decode()
-
-
-def _figure(fid: str, title: str, fig: Figure | None, caption: str) -> str:
-    if fig is None:
-        body = f"<p class='missing'>Not available: {html.escape(caption)}</p>"
-    else:
-        body = (f"<img alt='{html.escape(title)}' src='data:image/png;base64,{_png(fig)}'/>"
-                f"<p class='caption'>{html.escape(caption)}</p>")
-    return f"<section class='figure' id='fig-{fid}'><h3>{html.escape(title)}</h3>{body}</section>"
-
-
-def _runs_by(ctx: Context, metrics: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
-    by: dict[str, list[dict[str, Any]]] = {}
-    for r in metrics["runs"]:
-        by.setdefault(r["run"]["target"], []).append(r)
-    return by
-
-
-def _pick(runs: list[dict[str, Any]], scheme: str, *, prefer_fraction: float | None = None,
-          cumulants: str | None = None) -> dict[str, Any] | None:
-    cand = [r for r in runs if r["run"]["scheme"] == scheme and r["run"]["vehicles"] is None
-            and (cumulants is None or r["run"]["cumulants"] == cumulants)]
-    if not cand:
-        return None
-    if prefer_fraction is None:
-        return min(cand, key=lambda r: (r["run"]["fraction"] or 0.0, r["run"]["seed"]))
-    return min(cand, key=lambda r: (abs((r["run"]["fraction"] or 0) - prefer_fraction),
-                                    r["run"]["seed"]))
+_TEMPLATE = "report.html.j2"
 
 
-def _rollouts(ctx: Context, run: dict[str, Any]) -> pd.DataFrame:
-    return pd.read_parquet(ctx.out / "runs" / run["key"] / "rollouts" / "tracks.parquet")
+@dataclass(frozen=True)
+class Drawn:
+    """A figure as the page shows it: a base64 PNG, or the reason it is not available."""
+
+    png: str | None
+    note: str
 
 
-def _profile(ctx: Context, run: dict[str, Any]) -> dict[str, Any]:
-    return dict(json.loads((ctx.out / "runs" / run["key"] / "profile.json").read_text()))
+# ------------------------------------------------------------------------ entry points
+def write_report(out: Path, cfg: ExperimentConfig, ctx: Context,
+                 metrics: dict[str, Any]) -> Path:
+    """Write OUT/report.html (self-contained) at the end of an experiment; return its path."""
+    return _write(Path(out), metrics, F.Sources(Path(out), dict(ctx.cultures)))
 
 
-def _reference(ctx: Context, target: str) -> dict[str, Any]:
-    return dict(json.loads((ctx.out / "cache" / "reference" / f"{target}.json").read_text()))
+def render_report(out: Path) -> Path:
+    """Re-render OUT/report.html from OUT/metrics.json and the run folders; return its path."""
+    out = Path(out)
+    path = out / "metrics.json"
+    if not path.is_file():
+        raise DlirlError(f"{out}: no metrics.json (not a finished experiment folder)")
+    doc = read_json(path, what="metrics.json")
+    if not isinstance(doc, dict) or not isinstance(doc.get("targets"), list):
+        raise DataFormatError("not a metrics.json: no 'targets' list", file=path)
+    try:
+        return _write(out, doc, F.Sources(out))
+    except (KeyError, TypeError, AttributeError) as exc:
+        raise DataFormatError(f"unexpected content ({type(exc).__name__}: {exc})",
+                              file=path) from None
 
 
-# ------------------------------------------------------------------------------ figures
-def fig_sample_case(ctx: Context, metrics: dict[str, Any], target: str,
-                    runs: list[dict[str, Any]]) -> Figure | None:
-    """Paths of the original, cross-cultural and localized drives of one ego, with TTC ahead,
-    ax and ay over time (the paper's sample case)."""
-    from dlirl.data.dataset import Dataset
-    from dlirl.experiments.runner import logged_egos
-
-    cross = _pick(runs, "cross")
-    loc = _pick(runs, "localized", prefer_fraction=0.3)
-    if cross is None or loc is None:
-        return None
-    dfc, dfl = _rollouts(ctx, cross), _rollouts(ctx, loc)
-    lengths = dfc.groupby(["recording_id", "track_id"]).size()
-    rec, track = (str(lengths.idxmax()[0]), int(lengths.idxmax()[1]))  # type: ignore[index]
-    ds = Dataset.open(ctx.cultures[target][0])
-    log = logged_egos(ds, [f"{rec}/{track}"], 5.0).tracks
-    # As for the rollouts: ax/ay = the action a_t, TTC ahead from the features of the logs.
-    log = log.assign(ax=log["action_ax"].fillna(log["ax_prev"]),
-                     ay=log["action_ay"].fillna(log["ay_prev"]))
-    test = Samples.load(Path(ctx.cultures[target][1]) / "test.npz")
-    mine = (test.recording_id == rec) & (test.track_id == track)
-    ttc = pd.Series(test.states[mine, -1, test.schema.index("ttc_front")], index=test.t[mine])
-    log["ttc_front"] = log["t"].map(ttc)
-    drives = {"original": log,
-              f"cross-cultural ({cross['run']['cumulants']}, {100 * cross['run']['fraction']:.3g} %)":
-                  dfc, f"localized ({100 * loc['run']['fraction']:.3g} %)": dfl}
-    fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=False)
-    for name, df in drives.items():
-        d = df[(df["recording_id"] == rec) & (df["track_id"] == track)].sort_values("t")
-        axes[0].plot(d["x"], d["y"], label=name)
-        if "ttc_front" in d:
-            ttc = d["ttc_front"].where(d["ttc_front"] >= 0)
-            axes[1].plot(d["t"], ttc, label=name)
-        axes[2].plot(d["t"], d["ax"], label=name)
-        axes[3].plot(d["t"], d["ay"], label=name)
-    axes[0].set(xlabel="x (m)", ylabel="y (m)", title=f"{target}: vehicle {rec}/{track}")
-    axes[1].set(xlabel="t (s)", ylabel="TTC ahead (s)", yscale="log")
-    axes[2].set(xlabel="t (s)", ylabel="ax (m/s²)")
-    axes[3].set(xlabel="t (s)", ylabel="ay (m/s²)")
-    axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    return fig
-
-
-def _compare_profiles(ctx: Context, target: str, runs: list[dict[str, Any]]
-                      ) -> tuple[list[dict[str, Any]], list[str]]:
-    profiles, labels = [_reference(ctx, target)], ["logs (test)"]
-    for scheme, pref in (("direct", None), ("cross", None), ("localized", 1.0)):
-        r = _pick(runs, scheme, prefer_fraction=pref)
-        if r is not None:
-            profiles.append(_profile(ctx, r))
-            frac = r["run"]["fraction"]
-            labels.append(r["label"] + (f" {100 * frac:.3g} %" if frac else ""))
-    return profiles, labels
-
-
-def _profile_figure(plot_name: str) -> FigureMaker:
-    """A per-target figure overlaying the logs' and the main schemes' profiles with one of
-    dlirl.culture.plots' functions (densities, styles, TTC)."""
-
-    def make(ctx: Context, metrics: dict[str, Any], target: str,
-             runs: list[dict[str, Any]]) -> Figure | None:
-        from dlirl.culture import plots
-
-        profiles, labels = _compare_profiles(ctx, target, runs)
-        fig: Figure | None = getattr(plots, plot_name)(profiles, labels)
-        return fig
-
-    return make
-
-
-fig_densities = _profile_figure("plot_densities")
-fig_styles = _profile_figure("plot_styles")
-fig_ttc = _profile_figure("plot_ttc")
-
-
-def fig_lane_change(ctx: Context, metrics: dict[str, Any], target: str,
-                    runs: list[dict[str, Any]]) -> Figure | None:
-    """Lane-change frequency of the rollouts over seeds, per scheme and fraction (box plots),
-    with the logs' frequency as a line."""
-    from dlirl.culture.profile import CultureProfile
-
-    groups: dict[str, list[float]] = {}
-    for r in runs:
-        if r["run"]["vehicles"] is not None:
-            continue
-        frac = r["run"]["fraction"]
-        key = r["label"] + (f"\n{100 * frac:.3g} %" if frac else "")
-        prof = CultureProfile.from_json(_profile(ctx, r))
-        groups.setdefault(key, []).append(float(prof.lane_change_frequency))
-    if not groups:
-        return None
-    ref = CultureProfile.from_json(_reference(ctx, target)).lane_change_frequency
-    fig, ax = plt.subplots(figsize=(max(8, 0.55 * len(groups)), 4))
-    ax.boxplot(list(groups.values()), tick_labels=list(groups.keys()))
-    ax.axhline(ref, color="k", ls="--", label=f"logs: {ref:.3f}")
-    ax.set(ylabel="lane-change frequency N_c/N_t", title=target)
-    ax.tick_params(axis="x", labelrotation=90, labelsize=7)
-    ax.legend()
-    fig.tight_layout()
-    return fig
-
-
-def fig_data_efficiency(ctx: Context, metrics: dict[str, Any], target: str,
-                        runs: list[dict[str, Any]]) -> Figure | None:
-    """Error against the amount of target data (km; vehicles on the top axis) per scheme, with
-    the direct deployment as a horizontal line and crossovers marked."""
-    agg = metrics["aggregates"].get(target, {})
-    names = [m for m in EFFICIENCY_METRICS
-             if any(m in v["metrics"] for by in agg.values() for v in by.values())]
-    if not names:
-        return None
-    fig, axes = plt.subplots(1, len(names), figsize=(4.6 * len(names), 3.8), squeeze=False)
-    for ax, m in zip(axes[0], names, strict=False):
-        for label, by_amount in sorted(agg.items()):
-            pts = sorted((v["km"], v["vehicles"], v["metrics"][m]["mean"], v["metrics"][m]["std"])
-                         for v in by_amount.values() if m in v["metrics"])
-            if not pts:
-                continue
-            km, _, mean, std = (np.array(c) for c in zip(*pts, strict=True))
-            if label.startswith("direct"):
-                ax.axhline(mean[0], ls=":", label=label)
-                continue
-            km = np.maximum(km, 1e-3)
-            ax.errorbar(km, mean, yerr=std, marker="o", ms=3, capsize=2, label=label)
-        ax.set(xscale="log", xlabel="target data (km driven by the training vehicles)",
-               ylabel=m, title=target)
-        cr = metrics.get("crossovers", {}).get(target, {})
-        for info in cr.values():
-            if info.get("metric") == m and info.get("localized_overtakes_at_km"):
-                ax.axvline(info["localized_overtakes_at_km"], color="grey", alpha=0.5)
-    axes[0][0].legend(fontsize=6)
-    fig.tight_layout()
-    return fig
-
-
-def fig_culture_vectors(metrics: dict[str, Any]) -> Figure | None:
-    """The source's and each target's culture vector w, side by side, per cumulant mode/axis."""
-    cv = metrics.get("culture_vectors", {})
-    panels: list[tuple[str, dict[str, list[float]]]] = []
-    for mode in sorted({*cv.get("source", {}), *(m for t in cv.get("targets", {}).values()
-                                                  for m in t)}):
-        src = cv.get("source", {}).get(mode, {})
-        for axis in sorted({*src, *(a for t in cv.get("targets", {}).values()
-                                    for a in t.get(mode, {}))}):
-            series = {}
-            if axis in src:
-                series["source"] = src[axis]
-            for tname, t in cv.get("targets", {}).items():
-                if axis in t.get(mode, {}):
-                    series[tname] = t[mode][axis]
-            panels.append((f"{mode} / {axis}", series))
-    if not panels:
-        return None
-    fig, axes = plt.subplots(len(panels), 1, figsize=(9, 2.6 * len(panels)), squeeze=False)
-    for ax, (title, series) in zip(axes[:, 0], panels, strict=True):
-        width = 0.8 / max(len(series), 1)
-        for i, (name, w) in enumerate(series.items()):
-            w_arr = np.asarray(w, dtype=float).reshape(-1)
-            ax.bar(np.arange(w_arr.size) + i * width, w_arr, width=width, label=name)
-        ax.set(title=f"culture vector w: {title}", xlabel="component", ylabel="w")
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    return fig
-
-
-# -------------------------------------------------------------------------------- text
-def _reduction_text(metrics: dict[str, Any], target: str) -> str:
-    ddr = metrics.get("data_dependence_reduction", {}).get(target, {})
-    if not ddr:
-        return "<p>No data-dependence reduction: the localized reference (100 %) is missing.</p>"
-    rows = []
-    for mode, per_metric in ddr.items():
-        for m, v in sorted(per_metric.items()):
-            if m not in EFFICIENCY_METRICS and not m.startswith(("density_mse", "lane_change",
-                                                                 "style", "ttc")):
-                continue
-            if v["reached"]:
-                txt = (f"reached at {100 * v['fraction']:.3g} % ({v['vehicles']:.0f} vehicles, "
-                       f"{v['km']:.2f} km): reduction {100 * v['reduction']:.1f} %")
-            else:
-                txt = ("<b>not reached</b> at the tested fractions "
-                       f"({', '.join(f'{100 * f:.3g} %' for f in v['tested_fractions'])})")
-            rows.append(f"<tr><td>{html.escape(mode)}</td><td>{html.escape(m)}</td>"
-                        f"<td>{v['reference_mean']:.4g} ± {v['reference_std']:.2g}</td>"
-                        f"<td>{txt}</td></tr>")
-    return ("<table><tr><th>cumulants</th><th>metric</th><th>localized 100 % (mean ± std)</th>"
-            "<th>cross-cultural within its seed spread</th></tr>" + "".join(rows) + "</table>")
-
-
-def _verdicts(metrics: dict[str, Any], target: str) -> str:
-    """Plain sentences: does cross-cultural deployment at its smallest fraction beat direct
-    deployment, the calibrated IDM at the same fraction, and the localized LSTM at its
-    smallest fraction and at 100 %?"""
-    agg = metrics["aggregates"].get(target, {})
-
-    def at(label: str, fraction: float | None) -> dict[str, Any] | None:
-        by = agg.get(label, {})
-        if fraction is None:
-            return by.get("none")
-        return next((v for v in by.values()
-                     if v["fraction"] is not None and abs(v["fraction"] - fraction) < 1e-9), None)
-
-    def pct(f: float | None) -> str:
-        return "" if f is None else f" at {100 * f:.3g} %"
-
-    out = []
-    loc_fracs = sorted(v["fraction"] for v in agg.get("localized LSTM", {}).values()
-                       if v["fraction"] is not None)
-    for label in sorted(lab for lab in agg if lab.startswith("cross-cultural")):
-        mode = label[label.index("(") + 1:-1]
-        fracs = sorted(v["fraction"] for v in agg[label].values() if v["fraction"] is not None)
-        if not fracs:
-            continue
-        f = fracs[0]
-        cross = at(label, f)
-        assert cross is not None
-        baselines = [(f"direct ({mode})", None), ("calibrated IDM", f)]
-        baselines += [("localized LSTM", lf) for lf in sorted({*loc_fracs[:1], *loc_fracs[-1:]})]
-        for m in EFFICIENCY_METRICS:
-            if m not in cross["metrics"]:
-                continue
-            err = cross["metrics"][m]["mean"]
-            for base, bf in baselines:
-                b = at(base, bf)
-                if b is None or m not in b["metrics"]:
-                    continue
-                ref = b["metrics"][m]["mean"]
-                word = "beats" if err < ref else "does <b>not</b> beat"
-                out.append(f"<li>{html.escape(m)}: {html.escape(label)}{pct(f)} ({err:.4g}) "
-                           f"{word} {html.escape(base)}{pct(bf)} ({ref:.4g}).</li>")
-    return "<ul>" + "".join(out) + "</ul>" if out else ""
-
-
-CSS = """body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}
-img{max-width:100%}table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;
-padding:3px 6px}.caption{color:#555;font-size:13px}.missing{color:#a00}"""
-
-
-def write_report(out: Path, cfg: ExperimentConfig, ctx: Context, metrics: dict[str, Any]) -> Path:
-    """Write OUT/report.html (self-contained) and return its path."""
-    by_target = _runs_by(ctx, metrics)
-    parts = [f"<h1>dlirl experiment: {html.escape(cfg.name)}</h1>",
-             f"<p>Source culture: <b>{html.escape(cfg.source.name)}</b>. Targets: "
-             f"{', '.join(html.escape(t.name) for t in cfg.targets)}. Seeds: {list(cfg.seeds)}. "
-             f"{len(metrics['runs'])} runs, every one driven in closed loop on the target's "
-             "test vehicles and compared with their logs. All metrics are errors: lower is "
-             "better.</p>"]
-    for target in metrics["targets"]:
-        runs = by_target.get(target, [])
-        figs: list[tuple[str, str, FigureMaker, str]]
-        parts.append(f"<h2>Target: {html.escape(target)}</h2>")
-        parts.append("<h3>What the numbers show</h3>" + _verdicts(metrics, target))
-        parts.append("<h3>Data-dependence reduction</h3>" + _reduction_text(metrics, target))
-        figs = [
-            ("sample_case", "Sample case", fig_sample_case,
-             "paths of the original, cross-cultural and localized drives of one test vehicle, "
-             "with TTC ahead, ax and ay"),
-            ("densities", "Behaviour distributions", fig_densities,
-             "ax, ay, vx, vy densities of the logs and of the rollouts"),
-            ("lane_change", "Lane-change frequency", fig_lane_change,
-             "per scheme and fraction over seeds; dashed: the logs"),
-            ("styles", "Driving styles", fig_styles,
-             "per-vehicle speed and acceleration, three equal groups, centroids"),
-            ("ttc", "TTC densities", fig_ttc,
-             "TTC per direction, logs and rollouts"),
-            ("data_efficiency", "Data efficiency", fig_data_efficiency,
-             "error against target data in km (mean ± std over seeds); grey lines: where the "
-             "localized model overtakes the best cross-cultural error"),
-        ]
-        for fid, title, make, caption in figs:
-            try:
-                fig = make(ctx, metrics, target, runs)
-            except (KeyError, ValueError, FileNotFoundError) as exc:
-                fig, caption = None, f"{caption} ({exc})"
-            parts.append(_figure(f"{fid}-{target}", title, fig, caption))
-    parts.append("<h2>Culture vectors</h2>")
-    parts.append(_figure("culture_vectors", "Culture vectors w", fig_culture_vectors(metrics),
-                         "the archetype's w (source) and each target's recalibrated w"))
-    page = (f"<!doctype html><html><head><meta charset='utf-8'><title>dlirl report: "
-            f"{html.escape(cfg.name)}</title><style>{CSS}</style></head><body>"
-            + "\n".join(parts) + "</body></html>")
+def _write(out: Path, metrics: dict[str, Any], src: F.Sources) -> Path:
+    page = render_html(metrics, draw_figures(metrics, src))
     path = out / "report.html"
     with atomic_file(path) as fh:
         fh.write(page)
     return path
+
+
+# ----------------------------------------------------------------------------- figures
+def figure_id(fid: str, target_index: int | None = None) -> str:
+    """The HTML id of a figure: from its fixed id and the target's index, never its name."""
+    return f"fig-{fid}" if target_index is None else f"fig-{fid}-{target_index}"
+
+
+def draw_figures(metrics: dict[str, Any], src: F.Sources) -> dict[str, Drawn]:
+    """Every figure of the report by its HTML id; those whose inputs are missing say why."""
+    by_target: dict[str, list[dict[str, Any]]] = {}
+    for r in metrics.get("runs", []):
+        by_target.setdefault(r["run"]["target"], []).append(r)
+    makers: dict[str, F.FigureMaker] = {
+        "sample_case": F.fig_sample_case, "densities": F.fig_densities,
+        "lane_change": F.fig_lane_change, "styles": F.fig_styles, "ttc": F.fig_ttc}
+    out: dict[str, Drawn] = {}
+    for i, target in enumerate(metrics["targets"]):
+        makers["data_efficiency"] = F.fig_data_efficiency(table_metrics(metrics, target))
+        for fid, _, caption in TARGET_FIGURES:
+            out[figure_id(fid, i)] = _draw(lambda fid=fid, target=target: makers[fid](
+                src, metrics, target, by_target.get(target, [])), caption)
+    out[figure_id(CULTURE_VECTORS[0])] = _draw(lambda: F.fig_culture_vectors(metrics),
+                                               CULTURE_VECTORS[2])
+    return out
+
+
+def _draw(make: Any, caption: str) -> Drawn:
+    try:
+        return Drawn(F.png(make()), caption)
+    except (F.Missing, DlirlError, OSError, KeyError, ValueError) as exc:
+        # a missing piece, or text matplotlib cannot lay out: say so, never crash
+        F.plt.close("all")
+        return Drawn(None, f"{caption} ({exc})")
+
+
+# ------------------------------------------------------------------------------ tables
+def table_metrics(metrics: dict[str, Any], target: str) -> list[str]:
+    """The metrics of a target's verdict table and data-efficiency figure: the applicable
+    headline metrics (all headline metrics that have a value where metrics.json does not say)."""
+    applicable = metrics.get("applicable_metrics", {}).get(target)
+    if applicable is not None:
+        return [str(m) for m in applicable]
+    agg = metrics.get("aggregates", {}).get(target, {})
+    present = {m for by in agg.values() for v in by.values()
+               for m, s in v.get("metrics", {}).items() if s and s.get("mean") is not None}
+    headline = metrics.get("headline_metrics") or DEFAULT_HEADLINE
+    return [m for m in headline if m in present]
+
+
+def _scheme_rank(label: str) -> tuple[int, str]:
+    base, _ = F.split_label(label)
+    rank = next((i for i, p in enumerate(SCHEME_ORDER) if base.startswith(p)), len(SCHEME_ORDER))
+    return rank, base
+
+
+def _amount_rank(key: str, entry: Mapping[str, Any]) -> tuple[int, float]:
+    if entry.get("fraction") is not None:
+        return 1, float(entry["fraction"])
+    m = re.fullmatch(r"n=(\d+)", key)
+    return (2, float(m.group(1))) if m else (0, 0.0)
+
+
+def amount_text(key: str, entry: Mapping[str, Any]) -> str:
+    """'1.33 %', '5 vehicles' or 'no target data'."""
+    if entry.get("fraction") is not None:
+        return f"{100 * float(entry['fraction']):.3g} %"
+    m = re.fullmatch(r"n=(\d+)", key)
+    return f"{m.group(1)} vehicles" if m else "no target data"
+
+
+def num(v: Any, digits: int = 4) -> str:
+    return "n/a" if v is None else f"{float(v):.{digits}g}"
+
+
+def _references(by_label: Mapping[str, Any], label: str, akey: str
+                ) -> dict[str, Mapping[str, Any] | None]:
+    """The amount entries each verdict compares with (None where the experiment has none)."""
+    base, agents = F.split_label(label)
+    suffix = F.IDM_AGENTS_SUFFIX if agents == "idm" else ""
+    mode = re.search(r"\(([^()]*)\)$", base)
+    direct = by_label.get(f"direct ({mode.group(1)}){suffix}") if mode else None
+    if direct is None:  # schemes without a cumulant mode: the first direct deployment
+        direct = next((by_label[lab] for lab in sorted(by_label)
+                       if lab.startswith("direct (") and F.split_label(lab)[1] == agents), None)
+    return {"vs_direct": (direct or {}).get("none"),
+            "vs_idm": by_label.get(f"calibrated IDM{suffix}", {}).get(akey),
+            "vs_localized_full": by_label.get(f"localized LSTM{suffix}", {}).get("f=1")}
+
+
+def judge(stated: str | None, cand: Mapping[str, Any] | None,
+          ref: Mapping[str, Any] | None) -> str | None:
+    """The verdict shown for a candidate stat against a reference stat: metrics.json's own,
+    except that equal values are never better or worse."""
+    if stated in ("better", "worse") and cand is not None and ref is not None \
+            and cand.get("mean") is not None and cand.get("mean") == ref.get("mean"):
+        return "indistinguishable"
+    return stated
+
+
+def verdict_tables(metrics: dict[str, Any], target: str) -> list[dict[str, Any]]:
+    """One table per agents setting: rows = scheme x amount, cells = the table metrics."""
+    names = table_metrics(metrics, target)
+    agg = metrics.get("aggregates", {}).get(target, {})
+    verdicts = metrics.get("verdicts", {}).get(target, {})
+    tables: dict[str, dict[str, Any]] = {}
+    for label in sorted(agg, key=_scheme_rank):
+        base, agents = F.split_label(label)
+        table = tables.setdefault(agents, {"title": AGENTS_TITLES.get(agents, agents),
+                                           "rows": []})
+        by_amount = agg[label]
+        for akey in sorted(by_amount, key=lambda k: _amount_rank(k, by_amount[k])):
+            entry = by_amount[akey]
+            refs = _references(agg, label, akey)
+            cells: list[dict[str, Any]] = []
+            for m in names:
+                stat = entry.get("metrics", {}).get(m)
+                if stat is None or stat.get("mean") is None:
+                    cells.append({"mean": "n/a", "interval": "", "marks": []})
+                    continue
+                lo, hi = F.interval(stat)
+                stated = verdicts.get(label, {}).get(akey, {}).get(m, {})
+                marks: list[dict[str, str]] = []
+                for key, letter, _ in VERDICT_KEYS:
+                    ref = refs[key]
+                    v = judge(stated.get(key), stat,
+                              None if ref is None else ref.get("metrics", {}).get(m))
+                    if v in VERDICT_MARKS:
+                        marks.append({"cls": v, "text": f"{VERDICT_MARKS[v]}{letter}"})
+                cells.append({"mean": num(stat["mean"]),
+                              "interval": f"[{num(lo, 3)}, {num(hi, 3)}]", "marks": marks})
+            table["rows"].append({
+                "scheme": base, "amount": amount_text(akey, entry),
+                "vehicles": num(entry.get("vehicles"), 3), "km": num(entry.get("km"), 3),
+                "cells": cells})
+    return [tables[a] for a in sorted(tables, key=lambda a: (a != "log", a))]
+
+
+def metric_legend(metrics: dict[str, Any], names: list[str]) -> list[dict[str, str]]:
+    info = metrics.get("metric_info", {})
+    out = []
+    for m in names:
+        i = info.get(m, {})
+        better = "lower is better" if i.get("lower_is_better", True) else "higher is better"
+        unit = f" ({i['unit']})" if i.get("unit") else ""
+        text = "; ".join(t for t in (f"{i.get('description', '')}{unit}".strip(), better) if t)
+        out.append({"name": m, "text": text})
+    return out
+
+
+# -------------------------------------------------------------------------------- text
+def reduction_sentences(metrics: dict[str, Any], target: str) -> list[str]:
+    """Per cumulant mode and table metric: where cross-cultural deployment reaches the
+    localized LSTM with 100 % of the data (within the margin), or plainly that it does not."""
+    ddr = metrics.get("data_dependence_reduction", {}).get(target, {})
+    names = table_metrics(metrics, target)
+    out = []
+    for mode, per_metric in ddr.items():
+        for m in [m for m in names if m in per_metric]:
+            v = per_metric[m]
+            margin = v.get("margin")
+            tol = "its seed spread" if margin is None else f"{100 * float(margin):.3g} %"
+            who = f"Cross-cultural deployment ({mode})"
+            if not v.get("reached"):
+                s = (f"{m}: not reached. {who} does not come within {tol} of the localized "
+                     "LSTM with 100 % of the data at any tested amount.")
+            else:
+                percent = v.get("percent")
+                if percent is None and v.get("reduction") is not None:
+                    percent = 100 * float(v["reduction"])
+                s = (f"{m}: reached. {who} comes within {tol} of the localized LSTM with 100 % "
+                     f"of the data from {_amount(v)} of the target data")
+                s += "." if percent is None else f": a data-dependence reduction of {num(percent, 3)} %."
+                need = v.get("localized_needed")
+                if need:
+                    s += f" The localized LSTM needs {_amount(need)} for the same."
+            if v.get("note"):
+                s += f" {v['note']}"
+            out.append(s)
+    return out
+
+
+def _amount(v: Mapping[str, Any]) -> str:
+    parts = []
+    if v.get("fraction") is not None:
+        parts.append(f"{100 * float(v['fraction']):.3g} %")
+    extra = []
+    if v.get("vehicles") is not None:
+        extra.append(f"{float(v['vehicles']):.0f} vehicles")
+    if v.get("km") is not None:
+        extra.append(f"{float(v['km']):.2f} km")
+    if extra:
+        parts.append(f"({', '.join(extra)})")
+    return " ".join(parts) or "an unknown amount"
+
+
+# -------------------------------------------------------------------------------- page
+def _environment() -> jinja2.Environment:
+    return jinja2.Environment(loader=jinja2.PackageLoader("dlirl.report", "templates"),
+                              autoescape=True, undefined=jinja2.StrictUndefined,
+                              trim_blocks=True, lstrip_blocks=True)
+
+
+def page_context(metrics: dict[str, Any], drawn: Mapping[str, Drawn]) -> dict[str, Any]:
+    """Everything the template shows, as plain strings and lists (escaped by the template)."""
+
+    def figure(fid: str, title: str, caption: str, index: int | None = None) -> dict[str, Any]:
+        hid = figure_id(fid, index)
+        d = drawn.get(hid, Drawn(None, f"{caption} (not drawn)"))
+        return {"id": hid, "title": title, "png": d.png, "note": d.note}
+
+    cfg = metrics.get("config", {})
+    targets = []
+    for i, target in enumerate(metrics["targets"]):
+        names = table_metrics(metrics, target)
+        targets.append({
+            "index": i, "name": str(target), "metrics": names,
+            "tables": verdict_tables(metrics, target),
+            "legend": metric_legend(metrics, names),
+            "reductions": reduction_sentences(metrics, target),
+            "findings": [str(s) for s in metrics.get("findings", {}).get(target, [])],
+            "figures": [figure(fid, title, cap, i) for fid, title, cap in TARGET_FIGURES]})
+    return {
+        "name": str(cfg.get("name", "")),
+        "source": str(cfg.get("source", {}).get("name", "")),
+        "seeds": ", ".join(str(s) for s in cfg.get("seeds", [])),
+        "n_runs": len(metrics.get("runs", [])),
+        "targets": targets,
+        "verdict_keys": [{"letter": letter, "what": what} for _, letter, what in VERDICT_KEYS],
+        "culture_vectors": figure(*CULTURE_VECTORS),
+    }
+
+
+def render_html(metrics: dict[str, Any], drawn: Mapping[str, Drawn]) -> str:
+    """The report page for ``metrics`` with the figures ``drawn`` (by HTML id)."""
+    return _environment().get_template(_TEMPLATE).render(page_context(metrics, drawn))
