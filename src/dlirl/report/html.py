@@ -10,6 +10,7 @@ unescaped, and no id or attribute is built from one."""
 
 from __future__ import annotations
 
+import functools
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -300,6 +301,7 @@ def _amount(v: Mapping[str, Any]) -> str:
 
 
 # -------------------------------------------------------------------------------- page
+@functools.cache
 def _environment() -> jinja2.Environment:
     return jinja2.Environment(loader=jinja2.PackageLoader("dlirl.report", "templates"),
                               autoescape=True, undefined=jinja2.StrictUndefined,
