@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import functools
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import jinja2
+from matplotlib.figure import Figure
 
 from dlirl.errors import DataFormatError, DlirlError
 from dlirl.experiments.metric_registry import DEFAULT_HEADLINE
@@ -78,7 +79,9 @@ class Drawn:
 # ------------------------------------------------------------------------ entry points
 def write_report(out: Path, cfg: ExperimentConfig, ctx: Context,
                  metrics: dict[str, Any]) -> Path:
-    """Write OUT/report.html (self-contained) at the end of an experiment; return its path."""
+    """Write OUT/report.html (self-contained) at the end of an experiment; return its path.
+    Everything shown comes from ``metrics`` (its ``config`` too) and the experiment folder;
+    ``ctx`` adds where the targets' datasets are (the sample case's logs)."""
     return _write(Path(out), metrics, F.Sources(Path(out), dict(ctx.cultures)))
 
 
@@ -123,21 +126,24 @@ def draw_figures(metrics: dict[str, Any], src: F.Sources) -> dict[str, Drawn]:
     out: dict[str, Drawn] = {}
     for i, target in enumerate(metrics["targets"]):
         makers["data_efficiency"] = F.fig_data_efficiency(table_metrics(metrics, target))
+        args = (src, metrics, target, by_target.get(target, []))
         for fid, _, caption in TARGET_FIGURES:
-            out[figure_id(fid, i)] = _draw(lambda fid=fid, target=target: makers[fid](
-                src, metrics, target, by_target.get(target, [])), caption)
-    out[figure_id(CULTURE_VECTORS[0])] = _draw(lambda: F.fig_culture_vectors(metrics),
+            out[figure_id(fid, i)] = _draw(makers[fid], args, caption)
+    out[figure_id(CULTURE_VECTORS[0])] = _draw(F.fig_culture_vectors, (metrics,),
                                                CULTURE_VECTORS[2])
     return out
 
 
-def _draw(make: Any, caption: str) -> Drawn:
+def _draw(make: Callable[..., Figure], args: tuple[Any, ...], caption: str) -> Drawn:
     try:
-        return Drawn(F.png(make()), caption)
-    except (F.Missing, DlirlError, OSError, KeyError, ValueError) as exc:
-        # a missing piece, or text matplotlib cannot lay out: say so, never crash
+        return Drawn(F.png(make(*args)), caption)
+    except Exception as exc:
+        # A missing piece, an older metrics.json, text matplotlib cannot lay out: the page
+        # says so; one figure never costs the report written at the end of an experiment.
         F.plt.close("all")
-        return Drawn(None, f"{caption} ({exc})")
+        reason = str(exc) if isinstance(exc, F.Missing | DlirlError | OSError) else \
+            f"{type(exc).__name__}: {exc}"
+        return Drawn(None, f"{caption} ({reason})")
 
 
 # ------------------------------------------------------------------------------ tables
