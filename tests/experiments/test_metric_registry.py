@@ -181,3 +181,11 @@ def test_realism_is_high_for_the_log_and_low_for_a_far_off_rollout() -> None:
     assert good["realism.composite"] == pytest.approx(
         sum(good[f"realism.{f}"] * wt for f, wt in w.items()) / sum(w.values()))
     assert bad["realism.composite"] < good["realism.composite"]
+
+
+def test_the_docs_table_lists_every_registered_metric() -> None:
+    from pathlib import Path
+
+    doc = (Path(__file__).parents[2] / "docs" / "experiments.md").read_text()
+    table = doc[doc.index("## Metrics"):]
+    assert all(f"| `{m.name}` | {m.unit} | {m.kind} |" in table for m in METRICS)

@@ -10,17 +10,12 @@ from typing import Any
 
 from dlirl.cliutil import add_json_flag, emit
 from dlirl.experiments.config import load_config
+from dlirl.experiments.metric_registry import DEFAULT_HEADLINE, REGISTRY
 
 DEMO_CONFIG = "demo.toml"
 
-#: Columns of the summary table (shown where the experiment has them).
-SUMMARY_METRICS = (
-    ("one_step.rmse_ax", "RMSE ax"),
-    ("density_mse.vx", "MSE vx dens"),
-    ("lane_change.abs_diff", "LC freq err"),
-    ("ttc.rmse", "TTC RMSE"),
-    ("sim.collision_rate", "collisions"),
-)
+#: Diagnostics shown after the headline set in the summary table.
+SUMMARY_DIAGNOSTICS = ("one_step.rmse_ax", "one_step.rmse_ay")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -67,30 +62,45 @@ def _demo(args: argparse.Namespace) -> int:
         return _run(Path(p), args)
 
 
+def summary_columns(metrics: dict[str, Any]) -> list[str]:
+    """The metric columns of the summary: the headline set first, then the diagnostics."""
+    head = list(metrics.get("headline_metrics") or DEFAULT_HEADLINE)
+    return head + [m for m in SUMMARY_DIAGNOSTICS if m not in head]
+
+
 def summary_rows(metrics: dict[str, Any]) -> list[dict[str, Any]]:
-    """One row per target x scheme x amount, with the summary metrics' means."""
+    """One row per target x scheme x amount: the headline metrics' means (None where a metric
+    does not apply), the diagnostics, then the amount of target data."""
+    cols = summary_columns(metrics)
     rows = []
     for target, by_label in metrics["aggregates"].items():
         for label, by_amount in by_label.items():
             for akey, v in by_amount.items():
-                row: dict[str, Any] = {"target": target, "scheme": label, "amount": akey,
-                                       "vehicles": v["vehicles"], "km": v["km"]}
-                for m, _ in SUMMARY_METRICS:
-                    if m in v["metrics"]:
-                        row[m] = v["metrics"][m]["mean"]
+                row: dict[str, Any] = {"target": target, "scheme": label, "amount": akey}
+                for m in cols:
+                    stat = v["metrics"].get(m)
+                    row[m] = None if stat is None else stat["mean"]
+                row["vehicles"], row["km"] = v["vehicles"], v["km"]
                 rows.append(row)
     return rows
 
 
 def _human(out: dict[str, Any]) -> str:
-    cols = [(m, h) for m, h in SUMMARY_METRICS if any(m in r for r in out["summary"])]
-    head = f"{'target':<10} {'scheme':<28} {'amount':<9} {'veh':>5} {'km':>7} " + " ".join(
-        f"{h:>11}" for _, h in cols)
+    rows = out["summary"]
+    cols = [c for c in (rows[0] if rows else {}) if c not in
+            ("target", "scheme", "amount", "vehicles", "km")]
+    cols = [c for c in cols if any(r[c] is not None for r in rows)]
+    heads = [REGISTRY[c].short if c in REGISTRY and REGISTRY[c].short else c for c in cols]
+    width = max([10, *(len(h) for h in heads)])
+    head = f"{'target':<10} {'scheme':<28} {'amount':<9} " + " ".join(
+        f"{h:>{width}}" for h in heads) + f" {'veh':>5} {'km':>7}"
     lines = [head, "-" * len(head)]
-    for r in out["summary"]:
-        vals = " ".join(f"{r[m]:>11.4g}" if m in r else f"{'':>11}" for m, _ in cols)
-        lines.append(f"{r['target']:<10} {r['scheme']:<28} {r['amount']:<9} "
-                     f"{r['vehicles']:>5.0f} {r['km']:>7.2f} {vals}")
-    lines += ["", f"{out['runs']} runs in {out['wall_s']} s",
+    for r in rows:
+        vals = " ".join(f"{r[c]:>{width}.4g}" if r[c] is not None else f"{'-':>{width}}"
+                        for c in cols)
+        lines.append(f"{r['target']:<10} {r['scheme']:<28} {r['amount']:<9} {vals} "
+                     f"{r['vehicles']:>5.0f} {r['km']:>7.2f}")
+    lines += ["", "columns: " + ", ".join(cols) + " (lower is better; signed: closer to 0)",
+              f"{out['runs']} runs in {out['wall_s']} s",
               f"metrics: {out['metrics']}", f"report:  {out['report']}"]
     return "\n".join(lines)

@@ -149,13 +149,16 @@ def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
         return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
 
 
-def hist_wasserstein(ha: np.ndarray, hb: np.ndarray, width: float) -> np.ndarray:
+def hist_wasserstein(ha: np.ndarray, hb: np.ndarray, width: float,
+                     gaps: np.ndarray | None = None) -> np.ndarray:
     """1-Wasserstein distance between histograms on the same bins, row by row [B, bins] -> [B]:
-    the area between the two CDFs (NaN where a side is empty)."""
+    the area between the two CDFs (NaN where a side is empty). ``gaps``: the bins' distance to
+    the next given bin, in bins, where empty bins have been dropped (the CDFs are flat there)."""
     na, nb = ha.sum(axis=1, keepdims=True), hb.sum(axis=1, keepdims=True)
     ca = np.cumsum(ha, axis=1) / np.where(na > 0, na, 1.0)
     cb = np.cumsum(hb, axis=1) / np.where(nb > 0, nb, 1.0)
-    d = np.abs(ca - cb).sum(axis=1) * width
+    diff = np.abs(ca - cb)
+    d = (diff @ gaps if gaps is not None else diff.sum(axis=1)) * width
     return np.where((na[:, 0] > 0) & (nb[:, 0] > 0), d, np.nan)
 
 
@@ -170,7 +173,12 @@ def hist_median(h: np.ndarray, q: str) -> np.ndarray:
 
 def _w1(q: str) -> Callable[[Pooled], np.ndarray]:
     def f(p: Pooled) -> np.ndarray:
-        return hist_wasserstein(p.hist(f"{q}_ref"), p.hist(f"{q}_cand"), HIST_BINS[q][2])
+        ha, hb = p.stats.hists[f"{q}_ref"], p.stats.hists[f"{q}_cand"]
+        keep = np.flatnonzero((ha.sum(axis=0) + hb.sum(axis=0)) > 0)  # bins with data only
+        if keep.size == 0:
+            return np.full(p.w.shape[0], np.nan)
+        gaps = np.append(np.diff(keep), 0).astype(np.float64)
+        return hist_wasserstein(p.w @ ha[:, keep], p.w @ hb[:, keep], HIST_BINS[q][2], gaps)
     return f
 
 
