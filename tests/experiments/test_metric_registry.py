@@ -42,8 +42,8 @@ def test_the_log_itself_scores_zero_on_every_distance_rate_and_signed_metric() -
 
 
 def test_w1_of_two_known_speed_sets() -> None:
-    # speeds on bin centres: {10.05, 20.05} against {11.05, 20.05} -> W1 = (1 + 0) / 2 = 0.5
-    got = evaluate(drive([10.05, 20.05]), drive([11.05, 20.05]))["metrics"]
+    # speeds on bin centres: {10.125, 20.125} against {11.125, 20.125} -> W1 = (1 + 0) / 2
+    got = evaluate(drive([10.125, 20.125]), drive([11.125, 20.125]))["metrics"]
     assert got["wasserstein.vx"] == pytest.approx(0.5)
     # any speeds: within one bin width of the exact W1 of the values
     ref, cand = drive([13.0, 17.3, 25.91], noise=1.0), drive([14.2, 16.0, 29.0], noise=1.0,

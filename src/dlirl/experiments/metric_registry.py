@@ -51,14 +51,14 @@ KINDS = ("distance", "rate", "signed", "realism", "diagnostic")
 #: Histogram bins (lo, hi, width) of the distributions, SI units. Values outside [lo, hi) are
 #: counted in the first or last bin, so every value weighs in the distance.
 HIST_BINS: dict[str, tuple[float, float, float]] = {
-    "vx": (0.0, 60.0, 0.1),  # m/s
-    "vy": (-3.0, 3.0, 0.02),  # m/s
-    "ax": (-8.0, 8.0, 0.05),  # m/s²
-    "ay": (-3.0, 3.0, 0.02),  # m/s²
-    "thw": (0.0, 10.0, 0.05),  # s
-    "ttc": (0.0, TTC_CAP + 1.0, 0.5),  # s; not closing = TTC_CAP, in its own bin
-    "ttc_front": (0.0, TTC_CAP + 1.0, 0.5),
-    "ttc_lateral": (0.0, TTC_CAP + 1.0, 0.5),
+    "vx": (0.0, 60.0, 0.25),  # m/s
+    "vy": (-3.0, 3.0, 0.05),  # m/s
+    "ax": (-8.0, 8.0, 0.1),  # m/s²
+    "ay": (-3.0, 3.0, 0.05),  # m/s²
+    "thw": (0.0, 10.0, 0.1),  # s
+    "ttc": (0.0, TTC_CAP + 1.0, 1.0),  # s; not closing = TTC_CAP, in its own bin
+    "ttc_front": (0.0, TTC_CAP + 1.0, 1.0),
+    "ttc_lateral": (0.0, TTC_CAP + 1.0, 1.0),
 }
 LATERAL_DIRECTIONS = tuple(d for d in DIRECTIONS if d.startswith(("left", "right")))
 
@@ -150,14 +150,15 @@ def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
 
 
 def hist_wasserstein(ha: np.ndarray, hb: np.ndarray, width: float,
-                     gaps: np.ndarray | None = None) -> np.ndarray:
+                     gaps: np.ndarray | None = None, *, cumulative: bool = False) -> np.ndarray:
     """1-Wasserstein distance between histograms on the same bins, row by row [B, bins] -> [B]:
     the area between the two CDFs (NaN where a side is empty). ``gaps``: the bins' distance to
-    the next given bin, in bins, where empty bins have been dropped (the CDFs are flat there)."""
-    na, nb = ha.sum(axis=1, keepdims=True), hb.sum(axis=1, keepdims=True)
-    ca = np.cumsum(ha, axis=1) / np.where(na > 0, na, 1.0)
-    cb = np.cumsum(hb, axis=1) / np.where(nb > 0, nb, 1.0)
-    diff = np.abs(ca - cb)
+    the next given bin, in bins, where empty bins have been dropped (the CDFs are flat there);
+    ``cumulative``: ha and hb are already cumulative counts."""
+    if not cumulative:
+        ha, hb = np.cumsum(ha, axis=1), np.cumsum(hb, axis=1)
+    na, nb = ha[:, -1:], hb[:, -1:]
+    diff = np.abs(ha / np.where(na > 0, na, 1.0) - hb / np.where(nb > 0, nb, 1.0))
     d = (diff @ gaps if gaps is not None else diff.sum(axis=1)) * width
     return np.where((na[:, 0] > 0) & (nb[:, 0] > 0), d, np.nan)
 
@@ -178,7 +179,9 @@ def _w1(q: str) -> Callable[[Pooled], np.ndarray]:
         if keep.size == 0:
             return np.full(p.w.shape[0], np.nan)
         gaps = np.append(np.diff(keep), 0).astype(np.float64)
-        return hist_wasserstein(p.w @ ha[:, keep], p.w @ hb[:, keep], HIST_BINS[q][2], gaps)
+        # the weighted sum of per-ego cumulative counts is the resample's cumulative count
+        ca, cb = np.cumsum(ha[:, keep], axis=1), np.cumsum(hb[:, keep], axis=1)
+        return hist_wasserstein(p.w @ ca, p.w @ cb, HIST_BINS[q][2], gaps, cumulative=True)
     return f
 
 

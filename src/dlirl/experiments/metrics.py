@@ -101,6 +101,7 @@ class Bootstrap:
                 self._egos[r["run"]["target"]] = sorted(set(self._egos[r["run"]["target"]])
                                                         | set(st.egos))
         self._w: dict[tuple[str, int], np.ndarray] = {}
+        self._v: dict[int, np.ndarray] = {}
         self._cache: dict[tuple[GroupKey, str], tuple[np.ndarray, bool] | None] = {}
 
     def stats(self, run: dict[str, Any]) -> EgoStats | None:
@@ -120,10 +121,12 @@ class Bootstrap:
         return self._w[key]
 
     def seed_weights(self, s: int) -> np.ndarray:
-        if s == 1:
-            return np.ones((self.n, 1))
-        rng = np.random.default_rng([s, 7])
-        return rng.multinomial(s, np.full(s, 1.0 / s), size=self.n).astype(np.float64)
+        """V [B, s]: the same for every group with s seeds (paired)."""
+        if s not in self._v:
+            rng = np.random.default_rng([s, 7])
+            self._v[s] = (np.ones((self.n, 1)) if s == 1 else rng.multinomial(
+                s, np.full(s, 1.0 / s), size=self.n).astype(np.float64))
+        return self._v[s]
 
     def plan(self, key: GroupKey) -> list[tuple[int, dict[str, Any]]]:
         """(seed, run) pairs: a scheme with one run stands for itself under every seed."""
