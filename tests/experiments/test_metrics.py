@@ -68,7 +68,7 @@ def _results(direct: float, cross: dict[float, float], localized: dict[float, fl
 def _doc(results: list[dict[str, Any]], **kw: Any) -> dict[str, Any]:
     doc = {"metrics_version": 2, "dlirl_version": "test", "config": {}, "targets": ["china"],
            "culture_vectors": {"source": {}, "targets": {}}}
-    doc.update(assemble(results, Settings(bootstrap=400, **kw), SEEDS))
+    doc.update(assemble(results, Settings(bootstrap=400, **kw)))
     return doc
 
 
@@ -89,7 +89,7 @@ def test_intervals_shrink_with_more_egos() -> None:
         ref = _ref(n_egos)
         rs = [result("china", "direct", "direct (learned)", 0,
                      evaluate(ref, _cand(1.0, 5, n_egos, spread=1.5)), cumulants="learned")]
-        boot = Bootstrap(rs, (0,), n=400, confidence=0.9)
+        boot = Bootstrap(rs, n=400, confidence=0.9)
         iv = boot.interval(("china", "direct (learned)", "none"), REGISTRY["speed.mean_diff"])
         assert iv is not None
         return iv[1] - iv[0]
@@ -150,7 +150,7 @@ def test_a_metric_constant_across_all_schemes_is_left_out() -> None:
     # one lane and no lane changes anywhere: lane-change metrics are 0 for every scheme
     headline = (*DEFAULT_HEADLINE, "lane_change.per_km_diff")
     res = _results(3.0, {0.02: 0.5}, {1.0: 0.5})
-    agg = aggregate(Bootstrap(res, SEEDS, n=100, confidence=0.9))
+    agg = aggregate(Bootstrap(res, n=100, confidence=0.9))
     assert all(agg["china"][lab][a]["metrics"]["lane_change.per_km_abs_diff"]["mean"] == 0.0
                for lab in agg["china"] for a in agg["china"][lab])
     app = applicable_metrics(agg, headline)["china"]
@@ -167,7 +167,7 @@ def test_one_lane_target_metrics_that_do_not_apply_are_absent() -> None:
     rs = [result("i80", "direct", "direct (learned)", 0,
                  evaluate(ref, _cand(1.0, 1), target=ONE_LANE), cumulants="learned"),
           result("i80", "replay", "replay", 0, evaluate(ref, ref.copy(), target=ONE_LANE))]
-    agg = aggregate(Bootstrap(rs, (0,), n=100, confidence=0.9))
+    agg = aggregate(Bootstrap(rs, n=100, confidence=0.9))
     assert "lane_change.per_km_abs_diff" not in agg["i80"]["replay"]["none"]["metrics"]
     assert "lane_change.per_km_abs_diff" not in applicable_metrics(agg, DEFAULT_HEADLINE)["i80"]
 

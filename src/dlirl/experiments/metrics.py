@@ -2,11 +2,12 @@
 verdicts against the reference schemes, the data-dependence reduction and plain findings
 (docs/experiments.md, "Metrics" and "Results").
 
-Intervals: a two-level bootstrap. Per target and seed, ego weights W [B, E] are drawn once
-(multinomial) and shared by every scheme, so that two schemes are compared on the same
-resampled egos (paired); seeds are resampled with weights V [B, S]. A run's metric under W
-comes from its per-ego statistics with one matrix product (``metric_registry.Pooled``). A
-scheme with one run (direct, replay, constant velocity) gets intervals over egos alone.
+Intervals: a two-level bootstrap. Per target, ego weights W [B, E] are drawn once
+(multinomial) and shared by every scheme and seed (every run drives the same test egos), so
+that two schemes are compared on the same resampled egos (paired); a scheme's seeds are
+resampled on top with weights V [B, S]. A run's metric under W comes from its per-ego
+statistics with one matrix product (``metric_registry.Pooled``). A scheme with one run
+(direct, replay, constant velocity) gets intervals over egos alone.
 """
 
 from __future__ import annotations
@@ -86,10 +87,8 @@ GroupKey = tuple[str, str, str]  # target, label, amount key
 class Bootstrap:
     """Paired bootstrap draws of every metric of every (target, label, amount) group."""
 
-    def __init__(self, results: list[dict[str, Any]], seeds: tuple[int, ...], *, n: int,
-                 confidence: float) -> None:
+    def __init__(self, results: list[dict[str, Any]], *, n: int, confidence: float) -> None:
         self.n, self.confidence = n, confidence
-        self.seeds = tuple(seeds) or tuple(sorted({r["run"]["seed"] for r in results}))
         self.groups: dict[GroupKey, list[dict[str, Any]]] = defaultdict(list)
         for r in results:
             self.groups[(r["run"]["target"], r["label"], amount_key(r))].append(r)
@@ -100,7 +99,7 @@ class Bootstrap:
             if st is not None:
                 self._egos[r["run"]["target"]] = sorted(set(self._egos[r["run"]["target"]])
                                                         | set(st.egos))
-        self._w: dict[tuple[str, int], np.ndarray] = {}
+        self._w: dict[str, np.ndarray] = {}
         self._v: dict[int, np.ndarray] = {}
         self._cache: dict[tuple[GroupKey, str], tuple[np.ndarray, bool] | None] = {}
 
@@ -110,15 +109,15 @@ class Bootstrap:
             self._stats[id(run)] = EgoStats.from_json(es) if es else None
         return self._stats[id(run)]
 
-    def ego_weights(self, target: str, seed: int) -> np.ndarray:
-        """W [B, E] over the target's egos: the same for every scheme of the target."""
-        key = (target, seed)
-        if key not in self._w:
+    def ego_weights(self, target: str) -> np.ndarray:
+        """W [B, E] over the target's egos: the same for every scheme and seed of the target,
+        since every run drives the same test egos."""
+        if target not in self._w:
             e = len(self._egos[target])
-            rng = np.random.default_rng([zlib.crc32(target.encode()), seed + 2 ** 31])
-            self._w[key] = rng.multinomial(e, np.full(e, 1.0 / e), size=self.n).astype(
+            rng = np.random.default_rng([zlib.crc32(target.encode()), 11])
+            self._w[target] = rng.multinomial(e, np.full(e, 1.0 / e), size=self.n).astype(
                 np.float64) if e else np.zeros((self.n, 0))
-        return self._w[key]
+        return self._w[target]
 
     def seed_weights(self, s: int) -> np.ndarray:
         """V [B, s]: the same for every group with s seeds (paired)."""
@@ -128,12 +127,9 @@ class Bootstrap:
                 s, np.full(s, 1.0 / s), size=self.n).astype(np.float64))
         return self._v[s]
 
-    def plan(self, key: GroupKey) -> list[tuple[int, dict[str, Any]]]:
-        """(seed, run) pairs: a scheme with one run stands for itself under every seed."""
-        runs = self.groups[key]
-        if len(runs) == 1:
-            return [(s, runs[0]) for s in self.seeds]
-        return sorted(((r["run"]["seed"], r) for r in runs), key=lambda p: p[0])
+    def plan(self, key: GroupKey) -> list[dict[str, Any]]:
+        """The group's runs by seed."""
+        return sorted(self.groups[key], key=lambda r: r["run"]["seed"])
 
     def draws(self, key: GroupKey, m: Metric) -> tuple[np.ndarray, bool] | None:
         """B resampled values of metric m for a group, and whether they carry a spread (egos
@@ -141,25 +137,23 @@ class Bootstrap:
         ck = (key, m.name)
         if ck in self._cache:
             return self._cache[ck]
-        runs = self.groups[key]
-        plan = self.plan(key)
+        runs = self.plan(key)
         out: tuple[np.ndarray, bool] | None = None
-        stats = [self.stats(r) for _, r in plan]
+        stats = [self.stats(r) for r in runs]
         if m.compute is not None and all(st is not None for st in stats) and any(
                 _value(r, m.name) is not None for r in runs):
-            universe = self._egos[key[0]]
+            universe, w = self._egos[key[0]], self.ego_weights(key[0])
             rows = []
-            for (seed, _), st in zip(plan, stats, strict=True):
+            for st in stats:
                 assert st is not None
-                idx = np.searchsorted(universe, st.egos)
-                rows.append(m.compute(Pooled(st, self.ego_weights(key[0], seed)[:, idx])))
-            v = self.seed_weights(len(plan))
-            out = ((v * np.stack(rows, axis=1)).sum(axis=1) / len(plan), True)
+                rows.append(m.compute(Pooled(st, w[:, np.searchsorted(universe, st.egos)])))
+            v = self.seed_weights(len(runs))
+            out = ((v * np.stack(rows, axis=1)).sum(axis=1) / len(runs), True)
         else:
-            vals = [_value(r, m.name) for _, r in plan]
+            vals = [_value(r, m.name) for r in runs]
             if all(x is not None for x in vals):
                 arr = np.asarray(vals, dtype=np.float64)
-                out = (self.seed_weights(len(plan)) @ arr / len(plan), len(runs) > 1)
+                out = (self.seed_weights(len(runs)) @ arr / len(runs), len(runs) > 1)
         self._cache[ck] = out
         return out
 
@@ -483,10 +477,9 @@ def culture_vectors(ctx: Context, results: list[dict[str, Any]]) -> dict[str, An
     return out
 
 
-def assemble(results: list[dict[str, Any]], s: Settings, seeds: tuple[int, ...]
-             ) -> dict[str, Any]:
+def assemble(results: list[dict[str, Any]], s: Settings) -> dict[str, Any]:
     """Everything of metrics.json that comes from the results alone."""
-    boot = Bootstrap(results, seeds, n=s.bootstrap, confidence=s.confidence)
+    boot = Bootstrap(results, n=s.bootstrap, confidence=s.confidence)
     agg = aggregate(boot)
     app = applicable_metrics(agg, s.headline)
     names = tuple(dict.fromkeys((*s.headline, *sorted(
@@ -513,6 +506,6 @@ def build_metrics(cfg: ExperimentConfig, ctx: Context,
                   results: list[dict[str, Any]]) -> dict[str, Any]:
     doc = {"metrics_version": METRICS_VERSION, "dlirl_version": __version__,
            "config": cfg.to_json(), "targets": [t.name for t in cfg.targets]}
-    doc.update(assemble(results, settings(cfg), tuple(cfg.seeds)))
+    doc.update(assemble(results, settings(cfg)))
     doc["culture_vectors"] = culture_vectors(ctx, results)
     return doc
