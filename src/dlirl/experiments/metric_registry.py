@@ -391,13 +391,6 @@ def metric_names() -> tuple[str, ...]:
     return tuple(REGISTRY)
 
 
-def get_metric(name: str) -> Metric:
-    try:
-        return REGISTRY[name]
-    except KeyError:
-        raise DataFormatError(f"unknown metric {name!r}") from None
-
-
 def metric_info() -> dict[str, dict[str, Any]]:
     return {m.name: m.info() for m in METRICS}
 
@@ -493,11 +486,11 @@ def _side_stats(df: pd.DataFrame, ego: np.ndarray, n: int, side: str,
     sums[f"km_{side}"] = per_ego(np.where(same, step, 0.0)) / 1000.0
     runs_u, first = np.unique(run, return_index=True)
     lc = lane_changes(np.zeros(len(df), dtype=np.int64), run, lane)
-    sums[f"lc_{side}"] = per_ego_runs(ego[first], lc, n)
+    sums[f"lc_{side}"] = _per_ego_runs(ego[first], lc, n)
     off = np.bincount(np.searchsorted(runs_u, run), weights=(lane == 0).astype(float),
                       minlength=runs_u.size) > 0
-    sums[f"off_{side}"] = per_ego_runs(ego[first], off.astype(float), n)
-    sums[f"runs_{side}"] = per_ego_runs(ego[first], np.ones(runs_u.size), n)
+    sums[f"off_{side}"] = _per_ego_runs(ego[first], off.astype(float), n)
+    sums[f"runs_{side}"] = _per_ego_runs(ego[first], np.ones(runs_u.size), n)
     cnt = np.maximum(sums[f"n_{side}"], 1.0)
     sums[f"v_{side}"] = per_ego(np.hypot(vx, vy)) / cnt
     acc = np.hypot(ax, ay)
@@ -511,7 +504,8 @@ def _side_stats(df: pd.DataFrame, ego: np.ndarray, n: int, side: str,
                                          "ttc_lateral", n)
 
 
-def per_ego_runs(ego_of_run: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+def _per_ego_runs(ego_of_run: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """Per-run values summed per ego."""
     return np.bincount(ego_of_run, weights=np.asarray(values, dtype=np.float64),
                        minlength=n).astype(np.float64)
 
@@ -646,9 +640,10 @@ def realism_score(reference: pd.DataFrame, rollouts: pd.DataFrame,
         else:
             # binary per-run outcome: the smoothed share of rollouts with the log's outcome
             if col == "offroad":
-                off_c = np.bincount(ci * k_runs + runs_c, weights=(cand["lane_id"] == 0),
+                off_c = np.bincount(ci * k_runs + runs_c, weights=(cand["lane_id"] == 0).to_numpy(float),
                                     minlength=n * k_runs).reshape(n, k_runs) > 0
-                log_out = np.bincount(ri, weights=(ref["lane_id"] == 0), minlength=n) > 0
+                log_out = np.bincount(ri, weights=(ref["lane_id"] == 0).to_numpy(float),
+                                  minlength=n) > 0
                 outcome = off_c
             else:
                 pe = rollouts_per_ego
