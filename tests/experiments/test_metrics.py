@@ -8,10 +8,15 @@ from typing import Any
 import jsonschema
 import numpy as np
 import pytest
-from drivekit import ONE_LANE, drive, evaluate, result
+from drivekit import MULTI, ONE_LANE, drive, evaluate, per_ego, result
 
 from dlirl.experiments.commands import _human, summary_rows
-from dlirl.experiments.metric_registry import DEFAULT_HEADLINE, REGISTRY
+from dlirl.experiments.metric_registry import (
+    DEFAULT_HEADLINE,
+    REGISTRY,
+    evaluate_run,
+    poisson_interval,
+)
 from dlirl.experiments.metrics import (
     Bootstrap,
     Settings,
@@ -204,3 +209,16 @@ def test_summary_first_columns_are_the_headline_set() -> None:
     header = text.splitlines()[0]
     pos = [header.index(REGISTRY[m].short) for m in headline]
     assert header.index("amount") < pos[0] and pos == sorted(pos)
+
+
+def test_collision_interval_is_the_exact_poisson_one_of_the_pooled_count() -> None:
+    # 4 egos at 10..40 m/s over 24 steps of 0.2 s: 4.8 s x 100 m/s = 0.48 km; 3 at fault
+    ref = drive([10.0, 20.0, 30.0, 40.0])
+    run = evaluate_run(ref, ref, per_ego(ref, at_fault=[True, True, True, False]),
+                       target=MULTI, one_step=None)
+    doc = _doc([result("china", "direct", "direct (learned)", 0, run, cumulants="learned")])
+    stat = doc["aggregates"]["china"]["direct (learned)"]["none"]["metrics"][
+        "at_fault_collisions_per_100km"]
+    lo, hi = poisson_interval(3, 0.9)
+    assert stat["mean"] == pytest.approx(300 / 0.48)
+    assert (stat["lo"], stat["hi"]) == pytest.approx((100 * lo / 0.48, 100 * hi / 0.48))
