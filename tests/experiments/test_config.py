@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import copy
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from dlirl.errors import ConfigError
-from dlirl.experiments.config import load_config, parse_config
+from dlirl.experiments.config import SEED_MAX, load_config, parse_config
 from dlirl.experiments.runner import plan_runs
+from dlirl.names import is_safe_name
 
 GOOD = {
     "name": "t",
@@ -76,3 +81,281 @@ def test_cli_bad_config_exits_2_with_one_line_before_any_run(tmp_path: Path) -> 
 def test_missing_config_file(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="no such config file"):
         load_config(tmp_path / "nope.toml")
+
+
+# ------------------------------------------------------------------ strictness and new keys
+@pytest.mark.parametrize(("changes", "message"), [
+    ({"sim": {"ego": 2}}, "sim.ego: unknown key (did you mean 'egos'?)"),
+    ({"sedes": [0]}, "sedes: unknown key (did you mean 'seeds'?)"),
+    ({"schemes__crosscultural": [0.1]},
+     "schemes.crosscultural: unknown key (did you mean 'cross_cultural'?)"),
+    ({"train": {"archetype_epoch": 2}},
+     "train.archetype_epoch: unknown key (did you mean 'archetype_epochs'?)"),
+    ({"source__minute": 2}, "source.minute: unknown key (did you mean 'minutes'?)"),
+    ({"base_dir": "/etc"}, "base_dir: unknown key"),  # set by the program, not the file
+])
+def test_unknown_keys_name_the_nearest_known_one(changes: dict, message: str) -> None:
+    with pytest.raises(ConfigError) as exc:
+        parse_config(_with(**changes))
+    assert str(exc.value).startswith(message)
+
+
+@pytest.mark.parametrize(("changes", "message"), [
+    ({"schemes__direct": "no"}, "schemes.direct: must be true or false, got 'no'"),
+    ({"sim": {"stochastic": "false"}}, "sim.stochastic: must be true or false, got 'false'"),
+    ({"targets": [{"preset": "china", "longitudinal_only": "false"}]},
+     "targets[0].longitudinal_only: must be true or false, got 'false'"),
+    ({"source__seed": "abc"}, "source.seed: must be an integer, got 'abc'"),
+    ({"split_seed": 1.5}, "split_seed: must be an integer, got 1.5"),
+    ({"train": {"archetype_seed": "x"}}, "train.archetype_seed: must be an integer, got 'x'"),
+    ({"schemes__cumulants": "learned"}, "schemes.cumulants: must be a list, got 'learned'"),
+    ({"seeds": [0, True]}, "seeds[1]: must be an integer, got True"),
+    ({"seeds": [-1]}, "seeds[0]: must be greater than or equal to 0, got -1"),
+    ({"source__minutes": float("inf")}, "source.minutes: must be a finite number, got inf"),
+    ({"test_share": float("nan")}, "test_share: must be a finite number, got nan"),
+    ({"train": {"recalibration_prior": float("inf")}}, "train.recalibration_prior: prior must"),
+    ({"schemes": "all"}, "schemes: must be a table, got 'all'"),
+])
+def test_no_coercion_wrong_types_are_errors(changes: dict, message: str) -> None:
+    with pytest.raises(ConfigError) as exc:
+        parse_config(_with(**changes))
+    assert str(exc.value).startswith(message)
+
+
+def test_floats_accept_integers() -> None:
+    cfg = parse_config(_with(source__minutes=2, schemes__cross_cultural=[1],
+                             train={"recalibration_prior": 1}))
+    assert cfg.source.minutes == 2.0 and isinstance(cfg.source.minutes, float)
+    assert cfg.schemes.cross_fractions == (1.0,) and isinstance(cfg.schemes.cross_fractions[0], float)
+    assert cfg.train.recalibration_prior == 1.0
+
+
+@pytest.mark.parametrize(("changes", "message"), [
+    ({"seeds": [0, 0]}, "seeds: 0 is given twice"),
+    ({"schemes__cross_cultural": [0.022, 0.022]}, "schemes.cross_cultural: 0.022 is given twice"),
+    ({"schemes__vehicles": [2, 2]}, "schemes.vehicles: 2 is given twice"),
+    ({"schemes__cumulants": ["state", "state"]}, "schemes.cumulants: 'state' is given twice"),
+    ({"sim": {"agents": ["idm", "idm"]}}, "sim.agents: 'idm' is given twice"),
+])
+def test_duplicates_are_refused(changes: dict, message: str) -> None:
+    with pytest.raises(ConfigError) as exc:
+        parse_config(_with(**changes))
+    assert str(exc.value) == message
+
+
+def test_sources_are_checked_before_any_work(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"^targets\[0\]\.format: unknown format 'foo' \(known: "
+                                          r"highd, ad4che, ngsim, sumo-fcd\)$"):
+        parse_config(_with(targets=[{"raw": str(tmp_path), "format": "foo"}]))
+    with pytest.raises(ConfigError, match=r"^targets\[0\]\.series: unknown series 'bogus' of "
+                                          r"'ngsim-i80-lane1' \(known: reconstructed, "):
+        parse_config(_with(targets=[{"builtin": "ngsim-i80-lane1", "series": "bogus"}]))
+    with pytest.raises(ConfigError, match=r"^targets\[0\]\.format: only a raw source"):
+        parse_config(_with(targets=[{"preset": "china", "format": "highd"}]))
+    ok = parse_config(_with(targets=[{"builtin": "ngsim-i80-lane1", "series": "ngsim_original"}]))
+    assert ok.targets[0].series == "ngsim_original" and ok.targets[0].name == "ngsim-i80-lane1"
+
+
+@pytest.mark.parametrize("name", ["../../ESC", "/abs/dir/X", "..", ".", "", "a b", "x" * 65])
+def test_names_that_would_escape_the_output_folder_are_refused(name: str) -> None:
+    with pytest.raises(ConfigError, match=r"^targets\[0\]\.name: culture name .* is not a safe name"):
+        parse_config(_with(targets=[{"preset": "china", "name": name}]))
+    with pytest.raises(ConfigError, match=r"^source\.name: "):
+        parse_config(_with(source={"preset": "germany", "name": name}))
+
+
+def test_names_taken_from_paths_are_checked_too(tmp_path: Path) -> None:
+    (tmp_path / "highd-01").mkdir()
+    (tmp_path / "my data").mkdir()
+    (tmp_path / "mine.toml").write_text("")
+    cfg = parse_config(_with(targets=[{"dataset": "highd-01"}, {"preset": "mine.toml"}]),
+                       base_dir=tmp_path)
+    assert [t.name for t in cfg.targets] == ["highd-01", "mine"]
+    assert cfg.targets[0].dataset == str(tmp_path / "highd-01")  # resolved against the config
+    with pytest.raises(ConfigError, match=r"^targets\[0\]\.name: the name taken from dataset "
+                                          r"'my data' is not a safe name .*give one with name"):
+        parse_config(_with(targets=[{"dataset": "my data"}]), base_dir=tmp_path)
+    named = parse_config(_with(targets=[{"dataset": "my data", "name": "mine"}]), base_dir=tmp_path)
+    assert named.targets[0].name == "mine"
+
+
+def test_new_keys_defaults_and_values() -> None:
+    from dlirl.experiments.metric_registry import DEFAULT_HEADLINE
+
+    cfg = parse_config(GOOD)
+    assert cfg.schemes.replay is True and cfg.schemes.constant_velocity is True
+    assert cfg.sim.agents == ("log",) and cfg.sim.stochastic is False
+    m = cfg.metrics
+    assert (m.headline, m.margin, m.bootstrap, m.confidence, m.realism_rollouts) == (
+        DEFAULT_HEADLINE, 0.1, 1000, 0.9, 8)
+    cfg = parse_config(_with(schemes__replay=False, sim={"agents": "idm"},
+                             metrics={"headline": ["ade", "wasserstein.vx"], "margin": 0,
+                                      "bootstrap": 100, "confidence": 0.95,
+                                      "realism_rollouts": 0}))
+    assert cfg.schemes.replay is False and cfg.sim.agents == ("idm",)
+    assert cfg.metrics.headline == ("ade", "wasserstein.vx") and cfg.metrics.margin == 0.0
+    assert parse_config(_with(sim={"agents": ["log", "idm"]})).sim.agents == ("log", "idm")
+    doc = parse_config(_with(sim={"agents": ["log", "idm"]})).to_json()
+    assert doc["sim"]["agents"] == ["log", "idm"] and doc["metrics"]["bootstrap"] == 1000
+    assert doc["schemes"]["cross_fractions"] == [0.0133, 0.022] and "base_dir" not in doc
+
+
+@pytest.mark.parametrize(("metrics", "message"), [
+    ({"headline": ["wasserstein.v"]},
+     "metrics.headline[0]: unknown metric 'wasserstein.v' (did you mean 'wasserstein.vx'?)"),
+    ({"headline": []}, "metrics.headline: must not be empty, got []"),
+    ({"margin": -0.1}, "metrics.margin: must be greater than or equal to 0, got -0.1"),
+    ({"bootstrap": 99}, "metrics.bootstrap: must be greater than or equal to 100, got 99"),
+    ({"confidence": 1}, "metrics.confidence: must be less than 1, got 1"),
+    ({"realism_rollouts": 4}, "metrics.realism_rollouts: must be 0 (off) or at least 8 "
+                              "rollouts, got 4"),
+    ({"headlines": []}, "metrics.headlines: unknown key (did you mean 'headline'?)"),
+])
+def test_metrics_table_is_checked(metrics: dict, message: str) -> None:
+    with pytest.raises(ConfigError) as exc:
+        parse_config(_with(metrics=metrics))
+    assert str(exc.value) == message
+
+
+def test_config_is_immutable_and_picklable() -> None:
+    import pickle
+
+    from pydantic import ValidationError
+
+    cfg = parse_config(GOOD)
+    with pytest.raises(ValidationError):
+        cfg.seeds = (5,)  # type: ignore[misc]
+    with pytest.raises(ValidationError):
+        cfg.targets[0].name = "x"  # type: ignore[misc]
+    back = pickle.loads(pickle.dumps(cfg))
+    assert back == cfg and back.to_json() == cfg.to_json()
+
+
+def test_demo_config_is_valid() -> None:
+    from dlirl.experiments import config
+
+    demo = Path(config.__file__).parent / "configs" / "demo.toml"
+    cfg = load_config(demo)
+    assert [t.name for t in cfg.targets] == ["china", "usa", "usa-i80"]
+    assert cfg.targets[2].longitudinal_only is True and cfg.sim.agents == ("log",)
+
+
+def test_load_config_names_the_file_and_the_key(tmp_path: Path) -> None:
+    cfg = tmp_path / "typo.toml"
+    cfg.write_text('[source]\npreset = "germany"\n[[targets]]\npreset = "china"\n[sim]\nego = 2\n')
+    with pytest.raises(ConfigError) as exc:
+        load_config(cfg)
+    assert str(exc.value) == f"{cfg}: sim.ego: unknown key (did you mean 'egos'?)"
+
+
+def test_too_many_vehicles_fail_before_any_training(tmp_path: Path) -> None:
+    # known only once a target's features exist: runner.prepare checks it right then
+    sys.path.insert(0, str(Path(__file__).parents[1] / "train"))
+    from trainkit import toy_dataset
+
+    from dlirl.experiments.runner import prepare
+
+    toy_dataset(12, 20.0, seed=0).write(tmp_path / "src")
+    toy_dataset(10, 20.0, seed=1).write(tmp_path / "tgt")
+    # 10 target vehicles: 3 test (30 %), 1 validation (10 %), 6 training
+    doc = _with(source={"dataset": "src"}, targets=[{"dataset": "tgt", "name": "few"}],
+                schemes__vehicles=[2, 1000])
+    cfg = parse_config(doc, base_dir=tmp_path)
+    out = tmp_path / "out"
+    with pytest.raises(ConfigError, match=r"^schemes\.vehicles: 1000 vehicles asked for, but "
+                                          r"target 'few' has 6 training vehicles$"):
+        prepare(cfg, out, progress=False)
+    assert not (out / "cache" / "archetypes").exists()
+
+
+# ----------------------------------------------------------------------- property-based
+PATH_LIKE = ["../../ESC", "/abs/dir/X", "..", ".", "", "a/b", "C:\\x", "x\x00y", "china",
+             "ok-name", "mine.toml", "~/data", " china", "é", "a\nb", "x" * 65]
+
+
+def _documents() -> st.SearchStrategy[tuple[dict, bool]]:
+    """GOOD with a few keys replaced by hostile values: wrong types, unknown keys, non-finite
+    and huge numbers, path-like names."""
+    paths = st.sampled_from(PATH_LIKE)
+    leaves = st.one_of(
+        st.booleans(), st.integers(), st.integers(min_value=-2**80, max_value=2**80),
+        st.floats(), st.sampled_from([float("inf"), float("-inf"), float("nan"), 1e308, 0.0]),
+        st.text(max_size=12), paths,
+    )
+    values = st.recursive(leaves, lambda inner: st.one_of(
+        st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=8), inner, max_size=3)),
+        max_leaves=6)
+    key_paths = st.sampled_from([
+        ("name",), ("seeds",), ("split_seed",), ("test_share",), ("source",), ("targets",),
+        ("source", "preset"), ("source", "minutes"), ("source", "seed"), ("source", "name"),
+        ("targets", 0, "name"), ("targets", 0, "preset"), ("targets", 0, "builtin"),
+        ("targets", 0, "dataset"), ("targets", 0, "raw"), ("targets", 0, "format"),
+        ("targets", 0, "series"), ("targets", 0, "longitudinal_only"),
+        ("schemes", "direct"), ("schemes", "cross_cultural"), ("schemes", "localized"),
+        ("schemes", "idm"), ("schemes", "cumulants"), ("schemes", "ablations"),
+        ("schemes", "vehicles"), ("schemes", "replay"), ("train", "archetype_epochs"),
+        ("train", "recalibration_prior"), ("train", "archetype_seed"), ("sim", "egos"),
+        ("sim", "agents"), ("sim", "stochastic"), ("metrics", "headline"),
+        ("metrics", "margin"), ("metrics", "bootstrap"), ("metrics", "confidence"),
+        ("metrics", "realism_rollouts"), ("schemes", "unknown"), ("sim", "ego"), ("sedes",),
+        ("targets", 0, "nam"),
+    ])
+    # values a key could take, so that a fair share of the documents is accepted
+    plausible = st.one_of(
+        st.integers(0, 20), st.floats(0.01, 1.0), st.booleans(),
+        st.sampled_from(["china", "usa", "auto", "ngsim-i80-lane1", "ngsim", "reconstructed"]),
+        st.lists(st.sampled_from([0.05, 0.5, 1.0]), min_size=1, max_size=3, unique=True),
+        st.sampled_from([["learned"], ["log", "idm"], "idm", ["ade"], [3, 7]]),
+    )
+    edits = st.lists(st.tuples(key_paths, st.one_of(values, paths, *[plausible] * 4)),
+                     min_size=1, max_size=3)
+    return st.tuples(edits, st.booleans()).map(lambda e: (_apply(e[0]), e[1]))
+
+
+def _apply(edits: list[tuple[tuple, object]]) -> dict:
+    doc = copy.deepcopy(GOOD)
+    doc["targets"] = [{"preset": "china", "minutes": 2}]
+    for path, value in edits:
+        node: Any = doc
+        for part in path[:-1]:
+            if isinstance(part, int):
+                if not (isinstance(node, list) and node and isinstance(node[0], dict)):
+                    break
+                node = node[part]
+            else:
+                if not isinstance(node, dict):
+                    break
+                node = node.setdefault(part, {})
+        else:
+            if isinstance(node, dict):
+                node[path[-1]] = value
+    return doc
+
+
+@settings(max_examples=800, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(_documents())
+def test_any_document_is_a_config_or_one_config_error(case: tuple[dict, bool]) -> None:
+    doc, check_paths = case
+    try:
+        cfg = parse_config(doc, check_paths=check_paths)
+    except ConfigError as exc:
+        message = str(exc)
+        assert message and "\n" not in message and "validation error" not in message
+        return
+    names = [cfg.source.name, *(t.name for t in cfg.targets)]
+    assert all(is_safe_name(n) for n in names), names
+    assert all(0 <= s <= SEED_MAX for s in (*cfg.seeds, cfg.split_seed))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.one_of(st.text(max_size=70), st.sampled_from(PATH_LIKE),
+                 st.from_regex(r"[A-Za-z0-9][A-Za-z0-9._-]{0,70}", fullmatch=True)))
+def test_a_target_name_is_accepted_exactly_when_it_is_a_safe_slug(name: str) -> None:
+    doc = _with(targets=[{"preset": "china", "name": name}])
+    safe = (len(name) <= 64 and name[:1].isascii() and name[:1].isalnum()
+            and all(c.isascii() and (c.isalnum() or c in "._-") for c in name))
+    if safe:
+        assert parse_config(doc).targets[0].name == name
+    else:
+        with pytest.raises(ConfigError, match=r"^targets\[0\]\.name: culture name .* is not a safe"):
+            parse_config(doc)

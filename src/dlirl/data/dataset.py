@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,7 @@ import pyarrow.parquet as pq
 
 from dlirl.errors import DataFormatError
 from dlirl.io import atomic_dir, read_json
+from dlirl.names import check_name
 
 FORMAT_VERSION = 1
 TRACKS_FILE = "tracks.parquet"
@@ -240,6 +242,9 @@ class Dataset:
         if len(df) == 0:
             raise DataFormatError("dataset has no rows", file=file)
         rec_codes, rec_names = pd.factorize(df["recording_id"])
+        for code, rec in enumerate(rec_names):  # ids become path parts and 'recording/track' keys
+            check_name(rec, "recording id", partial(DataFormatError, file=file, column="recording_id",
+                                                    row=int(np.argmax(rec_codes == code)) + 1))
         unknown = set(rec_names) - set(self.meta.recordings)
         if unknown:
             raise DataFormatError(

@@ -1,238 +1,401 @@
 """Experiment configuration: a TOML file naming the source, the targets, the schemes, the
-amounts of target data and the seeds. Everything is validated before any run starts; a bad
-value is a ConfigError naming its key."""
+amounts of target data, the seeds and the headline metrics (see docs/experiments.md).
+
+The file is validated as data by pydantic models, the one place where config keys are
+declared: every table forbids unknown keys (the error names the closest known one), every value
+has a strict type (``"false"`` is not a bool, ``1.5`` is not an integer; only an integer may
+stand for a float), numbers are finite, lists hold no duplicates, and names that become path
+components are safe slugs (``dlirl.names``). Everything is checked before any run starts; a bad
+value is one ConfigError line naming its key path (``schemes.cross_cultural[1]: ...``).
+"""
 
 from __future__ import annotations
 
+import difflib
+import math
 import tomllib
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, ClassVar, Literal
+
+from pydantic import (
+    AfterValidator,
+    AliasChoices,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    StrictBool,
+    StrictFloat,
+    StrictInt,
+    StrictStr,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
 
 from dlirl.errors import ConfigError
+from dlirl.experiments.metric_registry import DEFAULT_HEADLINE, metric_names
+from dlirl.names import check_name
 from dlirl.train import check_prior
 
 #: The paper's fractions: cross-cultural at 1.33 % and 2.2 %, localized at 5 ... 100 %.
 PAPER_CROSS_FRACTIONS = (0.0133, 0.022)
 PAPER_LOCALIZED_FRACTIONS = (0.05, 0.2, 0.3, 0.5, 0.8, 1.0)
-CUMULANT_MODES = ("learned", "state")
-ABLATIONS = ("w+head", "full")
-AGENTS = ("log", "idm")
+Cumulants = Literal["learned", "state"]
+Ablation = Literal["w+head", "full"]
+Agents = Literal["log", "idm"]
+CUMULANT_MODES: tuple[Cumulants, ...] = ("learned", "state")
+ABLATIONS: tuple[Ablation, ...] = ("w+head", "full")
+AGENTS: tuple[Agents, ...] = ("log", "idm")
+#: Seeds go to numpy, torch and SUMO; SUMO's is a signed 32-bit integer.
+SEED_MAX = 2**31 - 1
 
 
-@dataclass(frozen=True)
-class CultureSpec:
+# ------------------------------------------------------------------------------ value types
+def _key_error(key: str, message: str) -> PydanticCustomError:
+    """An error about ``key`` inside the table being validated (its path gets ``.key``)."""
+    return PydanticCustomError("key_error", "{message}", {"key": key, "message": message})
+
+
+def _unique(values: tuple[Any, ...]) -> tuple[Any, ...]:
+    seen: set[Any] = set()
+    for v in values:
+        if v in seen:  # a repeated seed would fake a seed spread of 0, a repeated amount a run
+            raise ValueError(f"{v!r} is given twice")
+        seen.add(v)
+    return values
+
+
+def _fraction(value: float) -> float:
+    if not 0.0 < value <= 1.0:
+        raise ValueError(f"fraction {value!r} is outside (0, 1]")
+    return value
+
+
+def _metric(name: str) -> str:
+    known = metric_names()
+    if name not in known:
+        close = difflib.get_close_matches(name, known, n=1)
+        hint = f"did you mean {close[0]!r}?" if close else "see metric_names() in " \
+            "src/dlirl/experiments/metric_registry.py"
+        raise ValueError(f"unknown metric {name!r} ({hint})")
+    return name
+
+
+def _rollouts(k: int) -> int:
+    if k != 0 and k < 8:
+        raise ValueError(f"must be 0 (off) or at least 8 rollouts, got {k}")
+    return k
+
+
+def _one_or_list(value: Any) -> Any:
+    return [value] if isinstance(value, str) else value
+
+
+Seed = Annotated[StrictInt, Field(ge=0, le=SEED_MAX)]
+PositiveInt = Annotated[StrictInt, Field(ge=1)]
+Fraction = Annotated[StrictFloat, AfterValidator(_fraction)]
+Fractions = Annotated[tuple[Fraction, ...], AfterValidator(_unique)]
+Seeds = Annotated[tuple[Seed, ...], Field(min_length=1), AfterValidator(_unique)]
+
+
+class _Table(BaseModel):
+    """A TOML table: unknown keys, wrong types and non-finite numbers are errors; immutable."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    #: fields set by the program, not keys of the file
+    internal_keys: ClassVar[frozenset[str]] = frozenset()
+
+    @classmethod
+    def keys(cls) -> list[str]:
+        """The keys this table accepts in a config file."""
+        out: list[str] = []
+        for name, f in cls.model_fields.items():
+            if name in cls.internal_keys:
+                continue
+            if isinstance(f.validation_alias, AliasChoices):
+                out += [c for c in f.validation_alias.choices if isinstance(c, str)]
+            else:
+                out.append(f.alias or name)
+        return out
+
+    @model_validator(mode="before")
+    @classmethod
+    def _known_keys(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            known = cls.keys()
+            for key in data:
+                if key not in known:
+                    close = difflib.get_close_matches(str(key), known, n=1)
+                    hint = f"did you mean {close[0]!r}?" if close else f"known: {', '.join(known)}"
+                    raise _key_error(str(key), f"unknown key ({hint})")
+        return data
+
+
+# ---------------------------------------------------------------------------------- cultures
+def _resolve(value: str, info: ValidationInfo) -> str:
+    """A file or folder path, relative ones against the config's folder; must exist unless the
+    caller turned path checks off."""
+    ctx = info.context or {}
+    p = Path(value)
+    if not p.is_absolute():
+        p = Path(ctx.get("base_dir", ".")) / p
+    if ctx.get("check_paths", True):
+        try:
+            exists = p.exists()
+        except (OSError, ValueError) as exc:  # a name too long, a NUL byte
+            raise ValueError(f"{str(p)[:80]!r} cannot be a path ({exc})") from None
+        if not exists:
+            raise ValueError(f"{p} does not exist")
+    return str(p)
+
+
+class CultureSpec(_Table):
     """Where a culture's data comes from: exactly one of preset, builtin, dataset, raw."""
 
-    name: str
-    preset: str | None = None  # synthetic SUMO culture: preset name or TOML path
-    minutes: float = 10.0  # simulated minutes of a synthetic culture
-    seed: int = 0  # SUMO seed of a synthetic culture
-    builtin: str | None = None  # a built-in dataset (dlirl data list)
-    series: str | None = None  # series of a built-in dataset that has several
-    dataset: str | None = None  # a canonical dataset folder
-    raw: str | None = None  # a raw file/folder, ingested with ``format``
-    format: str | None = None
-    longitudinal_only: bool = False  # the data has no lateral motion (e.g. NGSIM I-80 lane 1)
+    name: StrictStr = ""  # default: the preset or built-in name, else the path's last part
+    preset: StrictStr | None = None  # synthetic SUMO culture: preset name or TOML path
+    minutes: Annotated[StrictFloat, Field(gt=0)] = 10.0  # simulated minutes of a synthetic culture
+    seed: Seed = 0  # SUMO seed of a synthetic culture
+    builtin: StrictStr | None = None  # a built-in dataset (dlirl data list)
+    series: StrictStr | None = None  # series of a built-in dataset that has several
+    dataset: StrictStr | None = None  # a canonical dataset folder
+    raw: StrictStr | None = None  # a raw file/folder, ingested with ``format``
+    format: StrictStr | None = None  # a reader of dlirl.data.readers
+    longitudinal_only: StrictBool = False  # the data has no lateral motion (e.g. NGSIM I-80 lane 1)
+
+    @field_validator("preset")
+    @classmethod
+    def _preset(cls, value: str, info: ValidationInfo) -> str:
+        from dlirl.synth.presets import list_presets
+
+        if value.endswith(".toml"):
+            return _resolve(value, info)
+        check_name(value, "culture", ValueError)
+        if value not in list_presets():
+            raise ValueError(f"unknown culture {value!r} "
+                             f"(known: {', '.join(list_presets())}, or a .toml file)")
+        return value
+
+    @field_validator("builtin")
+    @classmethod
+    def _builtin(cls, value: str) -> str:
+        from dlirl.data.builtin import list_builtin
+
+        known = [b["name"] for b in list_builtin()]
+        if value not in known:
+            raise ValueError(f"unknown built-in dataset {value!r} (known: {', '.join(known)})")
+        return value
+
+    @field_validator("dataset", "raw")
+    @classmethod
+    def _path(cls, value: str, info: ValidationInfo) -> str:
+        return _resolve(value, info)
+
+    @field_validator("format")
+    @classmethod
+    def _format(cls, value: str) -> str:
+        from dlirl.data.readers import READERS
+
+        if value not in READERS:
+            raise ValueError(f"unknown format {value!r} (known: {', '.join(READERS)})")
+        return value
+
+    @model_validator(mode="after")
+    def _one_source(self) -> CultureSpec:
+        from dlirl.data.builtin import list_builtin
+
+        sources = [k for k in ("preset", "builtin", "dataset", "raw") if getattr(self, k) is not None]
+        if len(sources) != 1:
+            raise ValueError("give exactly one of preset, builtin, dataset, raw")
+        if self.raw is not None and self.format is None:
+            raise _key_error("format", "a raw source needs a format (highd, ad4che, ngsim, sumo-fcd)")
+        if self.raw is None and self.format is not None:
+            raise _key_error("format", "only a raw source has a format")
+        if self.series is not None:
+            if self.builtin is None:
+                raise _key_error("series", "only a built-in dataset has series")
+            known = next(b["series"] for b in list_builtin() if b["name"] == self.builtin)
+            if self.series not in known:
+                raise _key_error("series", f"unknown series {self.series!r} of {self.builtin!r} "
+                                           f"(known: {', '.join(known)})")
+        if "name" in self.model_fields_set:
+            check_name(self.name, "culture name", lambda m: _key_error("name", m))
+            return self
+        # the default name comes from the source; a path's last part must be a safe name too
+        value = getattr(self, sources[0])
+        derived = Path(value).stem if sources[0] == "preset" else (
+            value if sources[0] == "builtin" else Path(value).name)
+        check_name(derived, f"the name taken from {sources[0]}",
+                   lambda m: _key_error("name", f"{m}; give one with name = ..."))
+        return self.model_copy(update={"name": derived})
 
     def to_json(self) -> dict[str, Any]:
-        return {k: v for k, v in self.__dict__.items() if v is not None}
+        return self.model_dump(exclude_none=True)
 
 
-@dataclass(frozen=True)
-class Schemes:
-    direct: bool = True
-    cross_fractions: tuple[float, ...] = PAPER_CROSS_FRACTIONS
-    cumulants: tuple[str, ...] = CUMULANT_MODES
-    localized_fractions: tuple[float, ...] = PAPER_LOCALIZED_FRACTIONS
-    idm_fractions: tuple[float, ...] = PAPER_CROSS_FRACTIONS + (1.0,)
-    ablations: tuple[str, ...] = ABLATIONS
-    vehicles: tuple[int, ...] = ()  # absolute amounts of target vehicles, for every scheme
+# ----------------------------------------------------------------------------------- tables
+class Schemes(_Table):
+    direct: StrictBool = True
+    replay: StrictBool = True  # reference: the logged drive replayed
+    constant_velocity: StrictBool = True  # reference: every ego keeps its speed
+    cross_fractions: Fractions = Field(PAPER_CROSS_FRACTIONS, alias="cross_cultural")
+    cumulants: Annotated[tuple[Cumulants, ...], AfterValidator(_unique)] = CUMULANT_MODES
+    localized_fractions: Fractions = Field(PAPER_LOCALIZED_FRACTIONS, alias="localized")
+    idm_fractions: Fractions = Field(PAPER_CROSS_FRACTIONS + (1.0,), alias="idm")
+    ablations: Annotated[tuple[Ablation, ...], AfterValidator(_unique)] = ABLATIONS
+    # absolute amounts of target vehicles, for every scheme (checked against each target's
+    # training vehicles once its features exist: dlirl.experiments.runner.prepare)
+    vehicles: Annotated[tuple[PositiveInt, ...], AfterValidator(_unique)] = ()
+
+    @model_validator(mode="after")
+    def _reference(self) -> Schemes:
+        if 1.0 not in self.localized_fractions:
+            raise _key_error("localized", "must include 1.0 (the reference of the "
+                                          "data-dependence reduction)")
+        return self
 
 
-@dataclass(frozen=True)
-class TrainSettings:
-    archetype_epochs: int = 10
-    localized_epochs: int = 10
-    batch_size: int = 128
-    archetype_seed: int = 0
+class TrainSettings(_Table):
+    archetype_epochs: PositiveInt = 10
+    localized_epochs: PositiveInt = 10
+    batch_size: PositiveInt = 128
+    archetype_seed: Seed = 0
     recalibration_prior: float | str = "auto"  # dlirl.train.dlirl.recalibrate(prior=...)
 
+    @field_validator("recalibration_prior", mode="before")
+    @classmethod
+    def _prior(cls, value: Any) -> float | str:
+        try:
+            prior = check_prior(value)
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+        if prior != "auto" and not math.isfinite(float(prior)):
+            raise ValueError(f"prior must be 'auto' or a finite number >= 0, not {value!r}")
+        return prior
 
-@dataclass(frozen=True)
-class SimSettings:
-    egos: int = 100  # test vehicles driven per run (seeded choice); 0 = every test vehicle
-    agents: str = "log"
-    stochastic: bool = False
+
+class SimSettings(_Table):
+    egos: Annotated[StrictInt, Field(ge=0)] = 100  # test vehicles per run; 0 = every one
+    # every scheme runs under each setting: "log" replays the others, "idm" makes followers react
+    agents: Annotated[tuple[Agents, ...], BeforeValidator(_one_or_list),
+                      Field(min_length=1), AfterValidator(_unique)] = ("log",)
+    stochastic: StrictBool = False
 
 
-@dataclass(frozen=True)
-class ExperimentConfig:
-    name: str
+class MetricsSettings(_Table):
+    headline: Annotated[tuple[Annotated[StrictStr, AfterValidator(_metric)], ...],
+                        Field(min_length=1), AfterValidator(_unique)] = DEFAULT_HEADLINE
+    margin: Annotated[StrictFloat, Field(ge=0)] = 0.1  # relative non-inferiority margin
+    bootstrap: Annotated[StrictInt, Field(ge=100)] = 1000  # resamples
+    confidence: Annotated[StrictFloat, Field(gt=0, lt=1)] = 0.9
+    realism_rollouts: Annotated[StrictInt, AfterValidator(_rollouts)] = 8  # K; 0 = off
+
+
+class ExperimentConfig(_Table):
+    internal_keys: ClassVar[frozenset[str]] = frozenset({"base_dir"})
+
+    name: StrictStr = "experiment"
     source: CultureSpec
-    targets: tuple[CultureSpec, ...]
-    seeds: tuple[int, ...]
-    schemes: Schemes = field(default_factory=Schemes)
-    train: TrainSettings = field(default_factory=TrainSettings)
-    sim: SimSettings = field(default_factory=SimSettings)
-    split_seed: int = 0
-    test_share: float = 0.3
+    targets: Annotated[tuple[CultureSpec, ...], Field(
+        min_length=1, validation_alias=AliasChoices("targets", "target"))]
+    seeds: Seeds = (0,)
+    # the defaults are immutable, so one instance each serves every config
+    schemes: Schemes = Schemes.model_validate({})
+    train: TrainSettings = TrainSettings()
+    sim: SimSettings = SimSettings()
+    metrics: MetricsSettings = MetricsSettings()
+    split_seed: Seed = 0
+    test_share: Annotated[StrictFloat, Field(gt=0, lt=1)] = 0.3
     base_dir: str = "."  # relative dataset paths are resolved against the config's folder
+
+    @model_validator(mode="after")
+    def _unique_targets(self) -> ExperimentConfig:
+        names = [t.name for t in self.targets]
+        for i, n in enumerate(names):
+            if n in names[:i]:
+                raise _key_error("targets", f"names must be unique, {n!r} is given twice")
+        return self
 
     def to_json(self) -> dict[str, Any]:
         return {
             "name": self.name,
             "source": self.source.to_json(),
             "targets": [t.to_json() for t in self.targets],
-            "seeds": list(self.seeds),
-            "schemes": {k: (list(v) if isinstance(v, tuple) else v)
-                        for k, v in self.schemes.__dict__.items()},
-            "train": dict(self.train.__dict__),
-            "sim": dict(self.sim.__dict__),
-            "split_seed": self.split_seed,
-            "test_share": self.test_share,
+            **self.model_dump(mode="json", include={"seeds", "schemes", "train", "sim", "metrics",
+                                                    "split_seed", "test_share"}),
         }
 
 
-def _fraction_list(value: Any, key: str) -> tuple[float, ...]:
-    if not isinstance(value, list):
-        raise ConfigError(f"{key}: expected a list of fractions, got {value!r}")
-    out = []
-    for i, f in enumerate(value):
-        if isinstance(f, bool) or not isinstance(f, int | float) or not (0.0 < float(f) <= 1.0):
-            raise ConfigError(f"{key}[{i}]: fraction {f!r} is outside (0, 1]")
-        out.append(float(f))
-    return tuple(out)
+# ----------------------------------------------------------------------------------- errors
+#: One message per pydantic error type a config can meet.
+_MESSAGES = {
+    "bool_type": "must be true or false",
+    "int_type": "must be an integer",
+    "int_from_float": "must be an integer",
+    "float_type": "must be a number",
+    "string_type": "must be a string",
+    "tuple_type": "must be a list",
+    "list_type": "must be a list",
+    "model_type": "must be a table",
+    "model_attributes_type": "must be a table",
+    "dict_type": "must be a table",
+    "finite_number": "must be a finite number",
+}
+#: What a missing required key is for.
+_MISSING = {"source": "the culture the archetype is learned on, a [source] table",
+            "targets": "give at least one [[targets]] table"}
 
 
-def _culture(d: Any, key: str, base: Path, *, check_paths: bool = True) -> CultureSpec:
-    from dlirl.data.builtin import list_builtin
-    from dlirl.synth.presets import list_presets
-
-    if not isinstance(d, dict):
-        raise ConfigError(f"{key}: expected a table")
-    known = {"name", "preset", "minutes", "seed", "builtin", "series", "dataset", "raw", "format",
-             "longitudinal_only"}
-    extra = set(d) - known
-    if extra:
-        raise ConfigError(f"{key}.{sorted(extra)[0]}: unknown key (known: {', '.join(sorted(known))})")
-    sources = [k for k in ("preset", "builtin", "dataset", "raw") if k in d]
-    if len(sources) != 1:
-        raise ConfigError(f"{key}: give exactly one of preset, builtin, dataset, raw")
-    kind = sources[0]
-    value = str(d[kind])
-    if kind == "preset" and not value.endswith(".toml") and value not in list_presets():
-        raise ConfigError(f"{key}.preset: unknown culture {value!r} "
-                          f"(known: {', '.join(list_presets())}, or a .toml file)")
-    if kind == "builtin" and value not in [b["name"] for b in list_builtin()]:
-        raise ConfigError(f"{key}.builtin: unknown built-in dataset {value!r}")
-    if kind in ("dataset", "raw") or (kind == "preset" and value.endswith(".toml")):
-        p = Path(value) if Path(value).is_absolute() else base / value
-        if check_paths and not p.exists():
-            raise ConfigError(f"{key}.{kind}: {p} does not exist")
-        value = str(p)
-    if kind == "raw" and "format" not in d:
-        raise ConfigError(f"{key}.format: a raw source needs a format (highd, ad4che, ngsim, sumo-fcd)")
-    minutes = d.get("minutes", 10.0)
-    if not isinstance(minutes, int | float) or minutes <= 0:
-        raise ConfigError(f"{key}.minutes: must be a positive number, got {minutes!r}")
-    name = str(d.get("name", d.get("preset", d.get("builtin", Path(value).name))))
-    return CultureSpec(
-        name=name, minutes=float(minutes), seed=int(d.get("seed", 0)),
-        series=d.get("series"), format=d.get("format"),
-        longitudinal_only=bool(d.get("longitudinal_only", False)),
-        **{kind: value},
-    )
+def _show(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
+def _path(loc: tuple[int | str, ...]) -> str:
+    """``("schemes", "cross_cultural", 1)`` -> ``schemes.cross_cultural[1]``."""
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            text = part if part.isprintable() and part.strip() == part and part else repr(part)
+            out += f".{text}" if out else text
+    return out or "config"
+
+
+def _one_line(exc: ValidationError) -> str:
+    """The first error of ``exc`` as ``key.path: message``."""
+    err = exc.errors(include_url=False)[0]
+    loc, kind, ctx = tuple(err["loc"]), err["type"], err.get("ctx") or {}
+    if "key" in ctx:
+        loc, message = (*loc, ctx["key"]), str(ctx["message"])
+    elif kind == "value_error":
+        message = str(ctx.get("error", err["msg"]))
+    elif kind == "missing":
+        message = f"missing ({_MISSING[str(loc[-1])]})" if str(loc[-1]) in _MISSING else "missing"
+    elif kind == "too_short":
+        message = f"must not be empty, got {_show(err['input'])}"
+    elif kind in _MESSAGES:
+        message = f"{_MESSAGES[kind]}, got {_show(err['input'])}"
+    else:
+        message = f"{err['msg'].replace('Input should be', 'must be')}, got {_show(err['input'])}"
+    return " ".join(f"{_path(loc)}: {message}".split())
+
+
+# ----------------------------------------------------------------------------------- entry
 def parse_config(doc: dict[str, Any], *, base_dir: Path = Path("."),
                  check_paths: bool = True) -> ExperimentConfig:
-    """Validate a config document (the parsed TOML) into an ExperimentConfig."""
-    if "source" not in doc:
-        raise ConfigError("source: missing (the culture the archetype is learned on)")
-    source = _culture(doc["source"], "source", base_dir, check_paths=check_paths)
-    targets_doc = doc.get("targets", doc.get("target"))
-    if not isinstance(targets_doc, list) or not targets_doc:
-        raise ConfigError("targets: give at least one [[targets]] table")
-    targets = tuple(_culture(t, f"targets[{i}]", base_dir, check_paths=check_paths)
-                    for i, t in enumerate(targets_doc))
-    names = [t.name for t in targets]
-    if len(set(names)) != len(names):
-        raise ConfigError(f"targets: names must be unique, got {names}")
-    seeds = doc.get("seeds", [0])
-    if not isinstance(seeds, list) or not seeds:
-        raise ConfigError("seeds: give at least one seed (a non-empty list of integers)")
-    if not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
-        raise ConfigError(f"seeds: expected integers, got {seeds!r}")
-    s = doc.get("schemes", {})
-    if not isinstance(s, dict):
-        raise ConfigError("schemes: expected a table")
-    cum = tuple(s.get("cumulants", CUMULANT_MODES))
-    for c in cum:
-        if c not in CUMULANT_MODES:
-            raise ConfigError(f"schemes.cumulants: unknown mode {c!r} (known: learned, state)")
-    abl = tuple(s.get("ablations", ABLATIONS))
-    for a in abl:
-        if a not in ABLATIONS:
-            raise ConfigError(f"schemes.ablations: unknown ablation {a!r} (known: w+head, full)")
-    vehicles = s.get("vehicles", [])
-    if not isinstance(vehicles, list) or any(
-            not isinstance(v, int) or isinstance(v, bool) or v < 1 for v in vehicles):
-        raise ConfigError(f"schemes.vehicles: expected positive integers, got {vehicles!r}")
-    schemes = Schemes(
-        direct=bool(s.get("direct", True)),
-        cross_fractions=_fraction_list(s.get("cross_cultural", list(PAPER_CROSS_FRACTIONS)),
-                                       "schemes.cross_cultural"),
-        cumulants=cum,
-        localized_fractions=_fraction_list(s.get("localized", list(PAPER_LOCALIZED_FRACTIONS)),
-                                           "schemes.localized"),
-        idm_fractions=_fraction_list(s.get("idm", [*PAPER_CROSS_FRACTIONS, 1.0]), "schemes.idm"),
-        ablations=abl,
-        vehicles=tuple(int(v) for v in vehicles),
-    )
-    if 1.0 not in schemes.localized_fractions:
-        raise ConfigError("schemes.localized: must include 1.0 (the reference of the "
-                          "data-dependence reduction)")
-    t = doc.get("train", {})
-    train = TrainSettings(
-        archetype_epochs=_positive_int(t.get("archetype_epochs", 10), "train.archetype_epochs"),
-        localized_epochs=_positive_int(t.get("localized_epochs", 10), "train.localized_epochs"),
-        batch_size=_positive_int(t.get("batch_size", 128), "train.batch_size"),
-        archetype_seed=int(t.get("archetype_seed", 0)),
-        recalibration_prior=_keyed(check_prior, t.get("recalibration_prior", "auto"),
-                                   "train.recalibration_prior"),
-    )
-    m = doc.get("sim", {})
-    agents = m.get("agents", "log")
-    if agents not in AGENTS:
-        raise ConfigError(f"sim.agents: unknown value {agents!r} (known: log, idm)")
-    egos = m.get("egos", 100)
-    if not isinstance(egos, int) or egos < 0:
-        raise ConfigError(f"sim.egos: expected a non-negative integer, got {egos!r}")
-    sim = SimSettings(egos=egos, agents=agents, stochastic=bool(m.get("stochastic", False)))
-    test_share = doc.get("test_share", 0.3)
-    if not isinstance(test_share, int | float) or not (0.0 < test_share < 1.0):
-        raise ConfigError(f"test_share: must lie in (0, 1), got {test_share!r}")
-    return ExperimentConfig(
-        name=str(doc.get("name", "experiment")), source=source, targets=targets,
-        seeds=tuple(int(x) for x in seeds), schemes=schemes, train=train, sim=sim,
-        split_seed=int(doc.get("split_seed", 0)), test_share=float(test_share),
-        base_dir=str(base_dir),
-    )
-
-
-def _keyed(check: Any, v: Any, key: str) -> Any:
-    """``check(v)``, its ConfigError prefixed with the config key."""
+    """Validate a config document (the parsed TOML) into an ExperimentConfig; ConfigError names
+    the key path of the first bad value."""
     try:
-        return check(v)
-    except ConfigError as exc:
-        raise ConfigError(f"{key}: {exc}") from None
-
-
-def _positive_int(v: Any, key: str) -> int:
-    if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-        raise ConfigError(f"{key}: expected a positive integer, got {v!r}")
-    return v
+        cfg = ExperimentConfig.model_validate(
+            doc, context={"base_dir": Path(base_dir), "check_paths": check_paths})
+    except ValidationError as exc:
+        raise ConfigError(_one_line(exc)) from None
+    return cfg.model_copy(update={"base_dir": str(base_dir)})
 
 
 def load_config(path: str | Path) -> ExperimentConfig:
@@ -244,4 +407,7 @@ def load_config(path: str | Path) -> ExperimentConfig:
         doc = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    return parse_config(doc, base_dir=path.parent.resolve())
+    try:
+        return parse_config(doc, base_dir=path.parent.resolve())
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None

@@ -409,6 +409,11 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True) -> Conte
         ds_path = prepare_culture(spec, cache, progress=False)
         feat_path = prepare_features(ds_path, cache, schema=schema, split_seed=cfg.split_seed,
                                      test_share=cfg.test_share)
+        if spec is not cfg.source and cfg.schemes.vehicles:  # checkable only now, before any run
+            have = len(set(Samples.load(feat_path / "train.npz").vehicle_keys().tolist()))
+            if max(cfg.schemes.vehicles) > have:
+                raise ConfigError(f"schemes.vehicles: {max(cfg.schemes.vehicles)} vehicles asked "
+                                  f"for, but target {spec.name!r} has {have} training vehicles")
         cultures["__source__" if spec is cfg.source else spec.name] = (
             str(ds_path), str(feat_path), spec.longitudinal_only)
     src = load_culture_data(cfg.source.name, Path(cultures["__source__"][0]),
