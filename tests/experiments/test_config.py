@@ -78,6 +78,15 @@ def test_cli_bad_config_exits_2_with_one_line_before_any_run(tmp_path: Path) -> 
     assert not out.exists()
 
 
+def test_missing_tables_say_what_they_are_for() -> None:
+    with pytest.raises(ConfigError, match=r"^source: missing \(the culture the archetype is "
+                                          r"learned on, a \[source\] table\)$"):
+        parse_config({"targets": [{"preset": "china"}]})
+    with pytest.raises(ConfigError, match=r"^targets: missing \(give at least one \[\[targets\]\]"):
+        parse_config({"source": {"preset": "germany"}})
+    assert parse_config({"source": {"preset": "germany"}, "target": [{"preset": "china"}]})
+
+
 def test_missing_config_file(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="no such config file"):
         load_config(tmp_path / "nope.toml")

@@ -172,19 +172,21 @@ def test_bad_minutes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
 @pytest.mark.parametrize(
     ("old", "new", "needle"),
     [
-        ("tau = 1.5\n", "tau = -1.5\n", "drivers.moderate.tau = -1.5 is out of range"),
-        ("lanes = 3 ", "lanes = 0 ", "road.lanes = 0 is out of range"),
-        ("tau = 1.5\n", "\n", "missing key drivers.moderate.tau"),
-        ("truck_share = 0.2", "truck_share = 'many'", "demand.truck_share must be a number"),
-        ("share = 0.5\n", "share = 0.6\n", "shares must sum to 1"),
-        ("lcKeepRight = 4.0", "lcKepRight = 4.0", "unknown key drivers.moderate.lcKepRight"),
+        ("tau = 1.5\n", "tau = -1.5\n", "drivers.moderate.tau: -1.5 is out of range (0, 10]"),
+        ("lanes = 3 ", "lanes = 0 ", "road.lanes: 0 is out of range [1, 8]"),
+        ("tau = 1.5\n", "\n", "drivers.moderate.tau: missing"),
+        ("truck_share = 0.2", "truck_share = 'many'",
+         "demand.truck_share: must be a number, got 'many'"),
+        ("share = 0.5\n", "share = 0.6\n", "drivers.*.share: must sum to 1, got 1.1"),
+        ("lcKeepRight = 4.0", "lcKepRight = 4.0",
+         "drivers.moderate.lcKepRight: unknown key (did you mean 'lcKeepRight'?)"),
     ],
 )
 def test_bad_preset_values_name_the_key(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                         old: str, new: str, needle: str) -> None:
     path = _preset_copy(tmp_path, old, new)
     msg = _fails(["--culture", str(path)], capsys, tmp_path / "o")
-    assert needle.replace("shares", "drivers.*.share") in msg and "mine.toml" in msg
+    assert msg.strip().endswith(f"mine.toml: {needle}")
 
 
 def test_user_copy_of_a_preset_is_used(tmp_path: Path) -> None:

@@ -1,12 +1,11 @@
 """Experiment configuration: a TOML file naming the source, the targets, the schemes, the
 amounts of target data, the seeds and the headline metrics (see docs/experiments.md).
 
-The file is validated as data by pydantic models, the one place where config keys are
-declared: every table forbids unknown keys (the error names the closest known one), every value
-has a strict type (``"false"`` is not a bool, ``1.5`` is not an integer; only an integer may
-stand for a float), numbers are finite, lists hold no duplicates, and names that become path
-components are safe slugs (``dlirl.names``). Everything is checked before any run starts; a bad
-value is one ConfigError line naming its key path (``schemes.cross_cultural[1]: ...``).
+The models below are the one place where its keys are declared; ``dlirl.validation`` makes
+them strict (unknown keys, wrong types, non-finite numbers are errors), lists hold no
+duplicates, and names that become path components are safe slugs (``dlirl.names``).
+Everything is checked before any run starts; a bad value is one ConfigError line naming its
+key path (``schemes.cross_cultural[1]: fraction 1.5 is outside (0, 1]``).
 """
 
 from __future__ import annotations
@@ -20,25 +19,22 @@ from typing import Annotated, Any, ClassVar, Literal
 from pydantic import (
     AfterValidator,
     AliasChoices,
-    BaseModel,
     BeforeValidator,
-    ConfigDict,
     Field,
     StrictBool,
     StrictFloat,
     StrictInt,
     StrictStr,
-    ValidationError,
     ValidationInfo,
     field_validator,
     model_validator,
 )
-from pydantic_core import PydanticCustomError
 
 from dlirl.errors import ConfigError
 from dlirl.experiments.metric_registry import DEFAULT_HEADLINE, metric_names
 from dlirl.names import check_name
 from dlirl.train import check_prior
+from dlirl.validation import Table, key_error, unique, validate
 
 #: The paper's fractions: cross-cultural at 1.33 % and 2.2 %, localized at 5 ... 100 %.
 PAPER_CROSS_FRACTIONS = (0.0133, 0.022)
@@ -54,20 +50,6 @@ SEED_MAX = 2**31 - 1
 
 
 # ------------------------------------------------------------------------------ value types
-def _key_error(key: str, message: str) -> PydanticCustomError:
-    """An error about ``key`` inside the table being validated (its path gets ``.key``)."""
-    return PydanticCustomError("key_error", "{message}", {"key": key, "message": message})
-
-
-def _unique(values: tuple[Any, ...]) -> tuple[Any, ...]:
-    seen: set[Any] = set()
-    for v in values:
-        if v in seen:  # a repeated seed would fake a seed spread of 0, a repeated amount a run
-            raise ValueError(f"{v!r} is given twice")
-        seen.add(v)
-    return values
-
-
 def _fraction(value: float) -> float:
     if not 0.0 < value <= 1.0:
         raise ValueError(f"fraction {value!r} is outside (0, 1]")
@@ -97,41 +79,8 @@ def _one_or_list(value: Any) -> Any:
 Seed = Annotated[StrictInt, Field(ge=0, le=SEED_MAX)]
 PositiveInt = Annotated[StrictInt, Field(ge=1)]
 Fraction = Annotated[StrictFloat, AfterValidator(_fraction)]
-Fractions = Annotated[tuple[Fraction, ...], AfterValidator(_unique)]
-Seeds = Annotated[tuple[Seed, ...], Field(min_length=1), AfterValidator(_unique)]
-
-
-class _Table(BaseModel):
-    """A TOML table: unknown keys, wrong types and non-finite numbers are errors; immutable."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
-    #: fields set by the program, not keys of the file
-    internal_keys: ClassVar[frozenset[str]] = frozenset()
-
-    @classmethod
-    def keys(cls) -> list[str]:
-        """The keys this table accepts in a config file."""
-        out: list[str] = []
-        for name, f in cls.model_fields.items():
-            if name in cls.internal_keys:
-                continue
-            if isinstance(f.validation_alias, AliasChoices):
-                out += [c for c in f.validation_alias.choices if isinstance(c, str)]
-            else:
-                out.append(f.alias or name)
-        return out
-
-    @model_validator(mode="before")
-    @classmethod
-    def _known_keys(cls, data: Any) -> Any:
-        if isinstance(data, dict):
-            known = cls.keys()
-            for key in data:
-                if key not in known:
-                    close = difflib.get_close_matches(str(key), known, n=1)
-                    hint = f"did you mean {close[0]!r}?" if close else f"known: {', '.join(known)}"
-                    raise _key_error(str(key), f"unknown key ({hint})")
-        return data
+Fractions = Annotated[tuple[Fraction, ...], AfterValidator(unique)]
+Seeds = Annotated[tuple[Seed, ...], Field(min_length=1), AfterValidator(unique)]
 
 
 # ---------------------------------------------------------------------------------- cultures
@@ -152,7 +101,7 @@ def _resolve(value: str, info: ValidationInfo) -> str:
     return str(p)
 
 
-class CultureSpec(_Table):
+class CultureSpec(Table):
     """Where a culture's data comes from: exactly one of preset, builtin, dataset, raw."""
 
     name: StrictStr = ""  # default: the preset or built-in name, else the path's last part
@@ -211,25 +160,25 @@ class CultureSpec(_Table):
         if len(sources) != 1:
             raise ValueError("give exactly one of preset, builtin, dataset, raw")
         if self.raw is not None and self.format is None:
-            raise _key_error("format", "a raw source needs a format (highd, ad4che, ngsim, sumo-fcd)")
+            raise key_error("format", "a raw source needs a format (highd, ad4che, ngsim, sumo-fcd)")
         if self.raw is None and self.format is not None:
-            raise _key_error("format", "only a raw source has a format")
+            raise key_error("format", "only a raw source has a format")
         if self.series is not None:
             if self.builtin is None:
-                raise _key_error("series", "only a built-in dataset has series")
+                raise key_error("series", "only a built-in dataset has series")
             known = next(b["series"] for b in list_builtin() if b["name"] == self.builtin)
             if self.series not in known:
-                raise _key_error("series", f"unknown series {self.series!r} of {self.builtin!r} "
+                raise key_error("series", f"unknown series {self.series!r} of {self.builtin!r} "
                                            f"(known: {', '.join(known)})")
         if "name" in self.model_fields_set:
-            check_name(self.name, "culture name", lambda m: _key_error("name", m))
+            check_name(self.name, "culture name", lambda m: key_error("name", m))
             return self
         # the default name comes from the source; a path's last part must be a safe name too
         value = getattr(self, sources[0])
         derived = Path(value).stem if sources[0] == "preset" else (
             value if sources[0] == "builtin" else Path(value).name)
         check_name(derived, f"the name taken from {sources[0]}",
-                   lambda m: _key_error("name", f"{m}; give one with name = ..."))
+                   lambda m: key_error("name", f"{m}; give one with name = ..."))
         return self.model_copy(update={"name": derived})
 
     def to_json(self) -> dict[str, Any]:
@@ -237,28 +186,28 @@ class CultureSpec(_Table):
 
 
 # ----------------------------------------------------------------------------------- tables
-class Schemes(_Table):
+class Schemes(Table):
     direct: StrictBool = True
     replay: StrictBool = True  # reference: the logged drive replayed
     constant_velocity: StrictBool = True  # reference: every ego keeps its speed
     cross_fractions: Fractions = Field(PAPER_CROSS_FRACTIONS, alias="cross_cultural")
-    cumulants: Annotated[tuple[Cumulants, ...], AfterValidator(_unique)] = CUMULANT_MODES
+    cumulants: Annotated[tuple[Cumulants, ...], AfterValidator(unique)] = CUMULANT_MODES
     localized_fractions: Fractions = Field(PAPER_LOCALIZED_FRACTIONS, alias="localized")
     idm_fractions: Fractions = Field(PAPER_CROSS_FRACTIONS + (1.0,), alias="idm")
-    ablations: Annotated[tuple[Ablation, ...], AfterValidator(_unique)] = ABLATIONS
+    ablations: Annotated[tuple[Ablation, ...], AfterValidator(unique)] = ABLATIONS
     # absolute amounts of target vehicles, for every scheme (checked against each target's
     # training vehicles once its features exist: dlirl.experiments.runner.prepare)
-    vehicles: Annotated[tuple[PositiveInt, ...], AfterValidator(_unique)] = ()
+    vehicles: Annotated[tuple[PositiveInt, ...], AfterValidator(unique)] = ()
 
     @model_validator(mode="after")
     def _reference(self) -> Schemes:
         if 1.0 not in self.localized_fractions:
-            raise _key_error("localized", "must include 1.0 (the reference of the "
+            raise key_error("localized", "must include 1.0 (the reference of the "
                                           "data-dependence reduction)")
         return self
 
 
-class TrainSettings(_Table):
+class TrainSettings(Table):
     archetype_epochs: PositiveInt = 10
     localized_epochs: PositiveInt = 10
     batch_size: PositiveInt = 128
@@ -277,30 +226,32 @@ class TrainSettings(_Table):
         return prior
 
 
-class SimSettings(_Table):
+class SimSettings(Table):
     egos: Annotated[StrictInt, Field(ge=0)] = 100  # test vehicles per run; 0 = every one
     # every scheme runs under each setting: "log" replays the others, "idm" makes followers react
     agents: Annotated[tuple[Agents, ...], BeforeValidator(_one_or_list),
-                      Field(min_length=1), AfterValidator(_unique)] = ("log",)
+                      Field(min_length=1), AfterValidator(unique)] = ("log",)
     stochastic: StrictBool = False
 
 
-class MetricsSettings(_Table):
+class MetricsSettings(Table):
     headline: Annotated[tuple[Annotated[StrictStr, AfterValidator(_metric)], ...],
-                        Field(min_length=1), AfterValidator(_unique)] = DEFAULT_HEADLINE
+                        Field(min_length=1), AfterValidator(unique)] = DEFAULT_HEADLINE
     margin: Annotated[StrictFloat, Field(ge=0)] = 0.1  # relative non-inferiority margin
     bootstrap: Annotated[StrictInt, Field(ge=100)] = 1000  # resamples
     confidence: Annotated[StrictFloat, Field(gt=0, lt=1)] = 0.9
     realism_rollouts: Annotated[StrictInt, AfterValidator(_rollouts)] = 8  # K; 0 = off
 
 
-class ExperimentConfig(_Table):
+class ExperimentConfig(Table):
     internal_keys: ClassVar[frozenset[str]] = frozenset({"base_dir"})
 
     name: StrictStr = "experiment"
-    source: CultureSpec
+    source: CultureSpec = Field(description="the culture the archetype is learned on, a "
+                                            "[source] table")
     targets: Annotated[tuple[CultureSpec, ...], Field(
-        min_length=1, validation_alias=AliasChoices("targets", "target"))]
+        min_length=1, validation_alias=AliasChoices("targets", "target"),
+        description="give at least one [[targets]] table")]
     seeds: Seeds = (0,)
     # the defaults are immutable, so one instance each serves every config
     schemes: Schemes = Schemes.model_validate({})
@@ -316,7 +267,7 @@ class ExperimentConfig(_Table):
         names = [t.name for t in self.targets]
         for i, n in enumerate(names):
             if n in names[:i]:
-                raise _key_error("targets", f"names must be unique, {n!r} is given twice")
+                raise key_error("targets", f"names must be unique, {n!r} is given twice")
         return self
 
     def to_json(self) -> dict[str, Any]:
@@ -329,72 +280,13 @@ class ExperimentConfig(_Table):
         }
 
 
-# ----------------------------------------------------------------------------------- errors
-#: One message per pydantic error type a config can meet.
-_MESSAGES = {
-    "bool_type": "must be true or false",
-    "int_type": "must be an integer",
-    "int_from_float": "must be an integer",
-    "float_type": "must be a number",
-    "string_type": "must be a string",
-    "tuple_type": "must be a list",
-    "list_type": "must be a list",
-    "model_type": "must be a table",
-    "model_attributes_type": "must be a table",
-    "dict_type": "must be a table",
-    "finite_number": "must be a finite number",
-}
-#: What a missing required key is for.
-_MISSING = {"source": "the culture the archetype is learned on, a [source] table",
-            "targets": "give at least one [[targets]] table"}
-
-
-def _show(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= 60 else text[:57] + "..."
-
-
-def _path(loc: tuple[int | str, ...]) -> str:
-    """``("schemes", "cross_cultural", 1)`` -> ``schemes.cross_cultural[1]``."""
-    out = ""
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        else:
-            text = part if part.isprintable() and part.strip() == part and part else repr(part)
-            out += f".{text}" if out else text
-    return out or "config"
-
-
-def _one_line(exc: ValidationError) -> str:
-    """The first error of ``exc`` as ``key.path: message``."""
-    err = exc.errors(include_url=False)[0]
-    loc, kind, ctx = tuple(err["loc"]), err["type"], err.get("ctx") or {}
-    if "key" in ctx:
-        loc, message = (*loc, ctx["key"]), str(ctx["message"])
-    elif kind == "value_error":
-        message = str(ctx.get("error", err["msg"]))
-    elif kind == "missing":
-        message = f"missing ({_MISSING[str(loc[-1])]})" if str(loc[-1]) in _MISSING else "missing"
-    elif kind == "too_short":
-        message = f"must not be empty, got {_show(err['input'])}"
-    elif kind in _MESSAGES:
-        message = f"{_MESSAGES[kind]}, got {_show(err['input'])}"
-    else:
-        message = f"{err['msg'].replace('Input should be', 'must be')}, got {_show(err['input'])}"
-    return " ".join(f"{_path(loc)}: {message}".split())
-
-
 # ----------------------------------------------------------------------------------- entry
 def parse_config(doc: dict[str, Any], *, base_dir: Path = Path("."),
                  check_paths: bool = True) -> ExperimentConfig:
     """Validate a config document (the parsed TOML) into an ExperimentConfig; ConfigError names
     the key path of the first bad value."""
-    try:
-        cfg = ExperimentConfig.model_validate(
-            doc, context={"base_dir": Path(base_dir), "check_paths": check_paths})
-    except ValidationError as exc:
-        raise ConfigError(_one_line(exc)) from None
+    cfg = validate(ExperimentConfig, doc,
+                   context={"base_dir": Path(base_dir), "check_paths": check_paths})
     return cfg.model_copy(update={"base_dir": str(base_dir)})
 
 

@@ -6,22 +6,35 @@ styles) with its share of the traffic. Driver parameters use SUMO's own vType at
 (IDM ``accel, decel, tau, minGap, delta``; ``speedFactor, speedDev``; SL2015 ``lcCooperative,
 lcSpeedGain, lcAssertive, lcKeepRight, lcImpatience``; ``maxSpeedLat``), so a SUMO user reads
 them as they are. Built-in presets live in ``dlirl/synth/presets/``; copy one, change it and
-pass its path. Every value is checked: a missing, unknown or out-of-range key is a ConfigError
-naming the file and the key.
+pass its path. Every value is checked (``dlirl.validation``): a missing, unknown, mistyped or
+out-of-range key is one ConfigError line naming the file and the key.
 """
 
 from __future__ import annotations
 
-import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    AfterValidator,
+    Field,
+    StrictFloat,
+    StrictInt,
+    StrictStr,
+    create_model,
+    model_validator,
+)
 
 from dlirl.errors import ConfigError
+from dlirl.names import check_name
+from dlirl.validation import Table, key_error, validate
 
-BOTTLENECKS = ("none", "lane_drop", "on_ramp", "slow_zone")
+Bottleneck = Literal["none", "lane_drop", "on_ramp", "slow_zone"]
+BOTTLENECKS: tuple[Bottleneck, ...] = ("none", "lane_drop", "on_ramp", "slow_zone")
 
 #: (key, lower, upper, lower inclusive, upper inclusive, integer) per section.
 _Range = tuple[float, float, bool, bool, bool]
@@ -77,9 +90,9 @@ CAR_KEYS: dict[str, _Range] = {
 }
 #: Keys that may be left out, with their defaults.
 OPTIONAL_DEFAULTS: dict[str, dict[str, Any]] = {
-    "road": {"bottleneck": "none", "bottleneck_length": 300.0, "ramp_vehicles_per_hour": 0.0,
-             "entry_length": 300.0, "bottleneck_lanes": 1, "truck_lanes": 1,
-             "bottleneck_speed": 1.0},
+    "road": {"bottleneck_length": 300.0, "ramp_vehicles_per_hour": 0.0, "entry_length": 300.0,
+             # None: follows other keys (lanes - 1, lanes, speed_limit)
+             "bottleneck_lanes": None, "truck_lanes": None, "bottleneck_speed": None},
     "sim": {"step_length": 0.1, "lateral_resolution": 0.8, "warmup": 120.0},
     "cars": {"length": 4.6, "width": 1.8},
 }
@@ -141,85 +154,97 @@ def load_preset(name_or_path: str | Path) -> CulturePreset:
     return parse_preset(data, source=source, default_name=default_name)
 
 
-def _check_table(table: Any, section: str, keys: dict[str, _Range], source: str,
-                 *, extra: tuple[str, ...] = ()) -> dict[str, Any]:
-    if not isinstance(table, dict):
-        raise ConfigError(f"{source}: missing section [{section}]")
-    defaults = OPTIONAL_DEFAULTS.get(section.split(".")[0], {})
-    unknown = sorted(set(table) - set(keys) - set(extra))
-    if unknown:
-        raise ConfigError(f"{source}: unknown key {section}.{unknown[0]} (known: "
-                          f"{', '.join(sorted(keys))})")
-    out: dict[str, Any] = {}
+def _in_range(lo: float, hi: float, lo_inc: bool, hi_inc: bool) -> Callable[[float], float]:
+    interval = f"{'[' if lo_inc else '('}{lo:g}, {hi:g}{']' if hi_inc else ')'}"
+
+    def check(value: float) -> float:
+        if not ((value >= lo if lo_inc else value > lo) and (value <= hi if hi_inc else value < hi)):
+            raise ValueError(f"{value!r} is out of range {interval}")
+        return value
+
+    return check
+
+
+def _section(section: str, keys: dict[str, _Range], base: type[Table] = Table) -> type[Table]:
+    """The model of one section: a strict number per key of ``keys``, within its range."""
+    defaults = OPTIONAL_DEFAULTS.get(section, {})
+    fields: dict[str, Any] = {}
     for key, (lo, hi, lo_inc, hi_inc, integer) in keys.items():
-        if key not in table:
-            if key in defaults:
-                out[key] = defaults[key]
-                continue
-            raise ConfigError(f"{source}: missing key {section}.{key}")
-        value = table[key]
-        if isinstance(value, bool) or not isinstance(value, int | float) or (
-                integer and not isinstance(value, int)) or not math.isfinite(value):
-            kind = "an integer" if integer else "a number"
-            raise ConfigError(f"{source}: {section}.{key} must be {kind}, got {value!r}")
-        ok = (value >= lo if lo_inc else value > lo) and (value <= hi if hi_inc else value < hi)
-        if not ok:
-            interval = f"{'[' if lo_inc else '('}{lo:g}, {hi:g}{']' if hi_inc else ')'}"
-            raise ConfigError(f"{source}: {section}.{key} = {value!r} is out of range {interval}")
-        out[key] = int(value) if integer else float(value)
-    return out
+        kind: Any = Annotated[StrictInt if integer else StrictFloat,
+                              AfterValidator(_in_range(lo, hi, lo_inc, hi_inc))]
+        fields[key] = (kind, defaults[key] if key in defaults else ...)
+    return create_model(f"Preset_{section}", __base__=base, **fields)
+
+
+class _RoadChecks(Table):
+    """The checks of [road] that tie keys together, and the defaults that follow other keys."""
+
+    bottleneck: Bottleneck = "none"
+
+    @model_validator(mode="after")
+    def _lanes(self) -> _RoadChecks:
+        r = self.model_dump()
+        lanes = r["lanes"]
+        fill = {k: v for k, v in {"bottleneck_lanes": max(lanes - 1, 1), "truck_lanes": lanes,
+                                  "bottleneck_speed": r["speed_limit"]}.items()
+                if k not in self.model_fields_set}
+        r.update(fill)
+        if r["bottleneck"] == "lane_drop" and lanes < 2:
+            raise key_error("lanes", f"{lanes} is too few for a lane_drop bottleneck (at least 2)")
+        if r["bottleneck"] == "lane_drop" and r["bottleneck_lanes"] >= lanes:
+            raise key_error("bottleneck_lanes", f"{r['bottleneck_lanes']} must be below road.lanes "
+                                                f"= {lanes} for a lane_drop")
+        if r["truck_lanes"] > lanes:
+            raise key_error("truck_lanes", f"{r['truck_lanes']} is more than road.lanes = {lanes}")
+        return self.model_copy(update=fill)
+
+
+def _driver_name(name: str) -> str:
+    return check_name(name, "driver type", ValueError)  # becomes a SUMO vType id
+
+
+class _SharesSumToOne(Table):
+    @model_validator(mode="after")
+    def _shares(self) -> _SharesSumToOne:
+        total = sum(d.share for d in getattr(self, "drivers").values())  # noqa: B009
+        if abs(total - 1.0) > 1e-6:
+            raise key_error("drivers.*.share", f"must sum to 1, got {total:g}")
+        return self
+
+
+_Sim = _section("sim", SIM_KEYS)
+_Cars = _section("cars", CAR_KEYS)
+_Driver = _section("drivers", DRIVER_KEYS)
+_DriverName = Annotated[StrictStr, AfterValidator(_driver_name)]
+#: A preset file: the sections and their keys come from the range tables above.
+_PresetFile = create_model(
+    "PresetFile", __base__=_SharesSumToOne,
+    name=(StrictStr | None, None),
+    description=(StrictStr, ""),
+    road=(_section("road", ROAD_KEYS, _RoadChecks), Field(description="a [road] table")),
+    demand=(_section("demand", DEMAND_KEYS), Field(description="a [demand] table")),
+    sim=(_Sim, _Sim.model_validate({})),
+    cars=(_Cars, _Cars.model_validate({})),
+    trucks=(_section("trucks", TRUCK_KEYS), Field(description="a [trucks] table")),
+    drivers=(dict[_DriverName, _Driver],  # type: ignore[valid-type]  # a model made at run time
+             Field(min_length=1, description="[drivers.NAME] tables, at least one driver type")),
+)
 
 
 def parse_preset(data: dict[str, Any], *, source: str = "preset",
                  default_name: str = "custom") -> CulturePreset:
-    """Validate a parsed preset TOML (a dict) into a CulturePreset; ConfigError names the key."""
-    allowed = {"name", "description", "road", "demand", "sim", "cars", "trucks", "drivers"}
-    unknown = sorted(set(data) - allowed)
-    if unknown:
-        raise ConfigError(f"{source}: unknown key {unknown[0]} (sections: road, demand, sim, "
-                          "cars, trucks, drivers)")
-    name = data.get("name", default_name)
-    if not isinstance(name, str) or not name or not name.replace("-", "").replace("_", "").isalnum():
-        raise ConfigError(f"{source}: name must be a word of letters, digits, - or _, got {name!r}")
-    road = _check_table(data.get("road"), "road", ROAD_KEYS, source, extra=("bottleneck",))
-    bottleneck = data["road"].get("bottleneck", "none")
-    if bottleneck not in BOTTLENECKS:
-        raise ConfigError(f"{source}: road.bottleneck must be one of {', '.join(BOTTLENECKS)}, "
-                          f"got {bottleneck!r}")
-    road["bottleneck"] = bottleneck
-    lanes = road["lanes"]
-    if bottleneck == "lane_drop" and lanes < 2:
-        raise ConfigError(f"{source}: road.lanes must be >= 2 for a lane_drop bottleneck")
-    raw_road = data["road"]
-    road["bottleneck_lanes"] = raw_road.get("bottleneck_lanes", max(lanes - 1, 1))
-    if bottleneck == "lane_drop" and road["bottleneck_lanes"] >= lanes:
-        raise ConfigError(f"{source}: road.bottleneck_lanes = {road['bottleneck_lanes']} must be "
-                          f"below road.lanes = {lanes} for a lane_drop")
-    road["truck_lanes"] = raw_road.get("truck_lanes", lanes)
-    road["bottleneck_speed"] = float(raw_road.get("bottleneck_speed", road["speed_limit"]))
-    if road["truck_lanes"] > lanes:
-        raise ConfigError(f"{source}: road.truck_lanes = {road['truck_lanes']} is more than "
-                          f"road.lanes = {lanes}")
-    demand = _check_table(data.get("demand"), "demand", DEMAND_KEYS, source)
-    sim = _check_table(data.get("sim", {}), "sim", SIM_KEYS, source)
-    cars = _check_table(data.get("cars", {}), "cars", CAR_KEYS, source)
-    trucks = _check_table(data.get("trucks"), "trucks", TRUCK_KEYS, source)
-    drivers_raw = data.get("drivers")
-    if not isinstance(drivers_raw, dict) or not drivers_raw:
-        raise ConfigError(f"{source}: missing section [drivers.NAME] (at least one driver type)")
-    drivers = []
-    for dname in drivers_raw:
-        params = _check_table(drivers_raw[dname], f"drivers.{dname}", DRIVER_KEYS, source)
-        share = params.pop("share")
-        drivers.append(DriverType(name=dname, share=share, params=params))
-    total = sum(d.share for d in drivers)
-    if abs(total - 1.0) > 1e-6:
-        raise ConfigError(f"{source}: drivers.*.share must sum to 1, got {total:g}")
-    description = data.get("description", "")
-    if not isinstance(description, str):
-        raise ConfigError(f"{source}: description must be a string")
-    return CulturePreset(name=name, description=description, road=road, demand=demand, sim=sim,
-                         cars=cars, trucks=trucks, drivers=tuple(drivers), source=source, raw=data)
+    """Validate a parsed preset TOML (a dict) into a CulturePreset; ConfigError names the file
+    and the key. The name (the ``name`` key, else ``default_name``: the file's) becomes the
+    culture label and the recording id, so it must be a safe name (``dlirl.names``)."""
+    d = validate(_PresetFile, data, where=source).model_dump()
+    name = check_name(d["name"] if d["name"] is not None else default_name,
+                      f"{source}: name: preset name" if d["name"] is not None
+                      else f"{source}: name: the preset name taken from the file name")
+    drivers = tuple(DriverType(name=k, share=v.pop("share"), params=v)
+                    for k, v in d["drivers"].items())
+    return CulturePreset(name=name, description=d["description"], road=d["road"],
+                         demand=d["demand"], sim=d["sim"], cars=d["cars"], trucks=d["trucks"],
+                         drivers=drivers, source=source, raw=data)
 
 
 #: Driver parameters that are preferences (what a driver wants, not what the vehicle can do):
