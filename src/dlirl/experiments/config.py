@@ -160,7 +160,9 @@ class CultureSpec(Table):
         if len(sources) != 1:
             raise ValueError("give exactly one of preset, builtin, dataset, raw")
         if self.raw is not None and self.format is None:
-            raise key_error("format", "a raw source needs a format (highd, ad4che, ngsim, sumo-fcd)")
+            from dlirl.data.readers import READERS
+
+            raise key_error("format", f"a raw source needs a format ({', '.join(READERS)})")
         if self.raw is None and self.format is not None:
             raise key_error("format", "only a raw source has a format")
         if self.series is not None:
