@@ -294,30 +294,38 @@ def _documents() -> st.SearchStrategy[tuple[dict, bool]]:
     values = st.recursive(leaves, lambda inner: st.one_of(
         st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=8), inner, max_size=3)),
         max_leaves=6)
-    key_paths = st.sampled_from([
-        ("name",), ("seeds",), ("split_seed",), ("test_share",), ("source",), ("targets",),
-        ("source", "preset"), ("source", "minutes"), ("source", "seed"), ("source", "name"),
-        ("targets", 0, "name"), ("targets", 0, "preset"), ("targets", 0, "builtin"),
-        ("targets", 0, "dataset"), ("targets", 0, "raw"), ("targets", 0, "format"),
-        ("targets", 0, "series"), ("targets", 0, "longitudinal_only"),
-        ("schemes", "direct"), ("schemes", "cross_cultural"), ("schemes", "localized"),
-        ("schemes", "idm"), ("schemes", "cumulants"), ("schemes", "ablations"),
-        ("schemes", "vehicles"), ("schemes", "replay"), ("train", "archetype_epochs"),
-        ("train", "recalibration_prior"), ("train", "archetype_seed"), ("sim", "egos"),
-        ("sim", "agents"), ("sim", "stochastic"), ("metrics", "headline"),
-        ("metrics", "margin"), ("metrics", "bootstrap"), ("metrics", "confidence"),
-        ("metrics", "realism_rollouts"), ("schemes", "unknown"), ("sim", "ego"), ("sedes",),
-        ("targets", 0, "nam"),
-    ])
-    # values a key could take, so that a fair share of the documents is accepted
-    plausible = st.one_of(
-        st.integers(0, 20), st.floats(0.01, 1.0), st.booleans(),
-        st.sampled_from(["china", "usa", "auto", "ngsim-i80-lane1", "ngsim", "reconstructed"]),
-        st.lists(st.sampled_from([0.05, 0.5, 1.0]), min_size=1, max_size=3, unique=True),
-        st.sampled_from([["learned"], ["log", "idm"], "idm", ["ade"], [3, 7]]),
-    )
-    edits = st.lists(st.tuples(key_paths, st.one_of(values, paths, *[plausible] * 4)),
-                     min_size=1, max_size=3)
+    small, share = st.integers(0, 20), st.floats(0.01, 1.0)
+    fractions = st.lists(st.sampled_from([0.05, 0.5, 1.0]), min_size=1, max_size=3, unique=True)
+    names = st.one_of(paths, st.from_regex(r"[a-z][a-z0-9-]{0,8}", fullmatch=True))
+    # each key with values it could take, so that a fair share of the documents is accepted
+    keys: dict[tuple, st.SearchStrategy[Any]] = {
+        ("name",): names, ("seeds",): st.lists(small, min_size=1, max_size=3),
+        ("split_seed",): small, ("test_share",): share, ("source",): st.just({"preset": "usa"}),
+        ("targets",): st.just([{"builtin": "ngsim-i80-lane1"}]),
+        ("source", "preset"): st.sampled_from(["usa", "china", "mine.toml"]),
+        ("source", "minutes"): share, ("source", "seed"): small, ("source", "name"): names,
+        ("targets", 0, "name"): names, ("targets", 0, "preset"): names,
+        ("targets", 0, "builtin"): st.just("ngsim-i80-lane1"), ("targets", 0, "dataset"): paths,
+        ("targets", 0, "raw"): paths, ("targets", 0, "format"): st.just("ngsim"),
+        ("targets", 0, "series"): st.just("reconstructed"),
+        ("targets", 0, "longitudinal_only"): st.booleans(), ("schemes", "direct"): st.booleans(),
+        ("schemes", "cross_cultural"): fractions, ("schemes", "localized"): fractions,
+        ("schemes", "idm"): fractions, ("schemes", "cumulants"): st.just(["state"]),
+        ("schemes", "ablations"): st.just(["w+head"]),
+        ("schemes", "vehicles"): st.lists(st.integers(1, 9), max_size=3, unique=True),
+        ("schemes", "replay"): st.booleans(), ("train", "archetype_epochs"): small,
+        ("train", "recalibration_prior"): st.one_of(st.just("auto"), share),
+        ("train", "archetype_seed"): small, ("sim", "egos"): small,
+        ("sim", "agents"): st.sampled_from(["idm", ["log", "idm"]]),
+        ("sim", "stochastic"): st.booleans(), ("metrics", "headline"): st.just(["ade"]),
+        ("metrics", "margin"): share, ("metrics", "bootstrap"): st.integers(100, 5000),
+        ("metrics", "confidence"): share, ("metrics", "realism_rollouts"): st.integers(8, 16),
+        ("schemes", "unknown"): values, ("sim", "ego"): small, ("sedes",): small,
+        ("targets", 0, "nam"): names,
+    }
+    edit = st.sampled_from(sorted(keys, key=str)).flatmap(
+        lambda k: st.tuples(st.just(k), st.one_of(values, keys[k], keys[k])))
+    edits = st.lists(edit, min_size=1, max_size=3)
     return st.tuples(edits, st.booleans()).map(lambda e: (_apply(e[0]), e[1]))
 
 
