@@ -54,5 +54,5 @@ def test_dataset_recording_ids_are_checked() -> None:
     with pytest.raises(DataFormatError) as exc:
         _two_tracks("../up").validate(file="tracks.parquet")
     assert str(exc.value).startswith(
-        "tracks.parquet, column 'recording_id', row 2: recording id '../up' is not a safe name")
+        "tracks.parquet, column 'recording_id': recording id '../up' is not a safe name")
     _two_tracks("up").validate()  # the same rows with a safe id pass

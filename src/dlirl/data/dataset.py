@@ -242,9 +242,8 @@ class Dataset:
         if len(df) == 0:
             raise DataFormatError("dataset has no rows", file=file)
         rec_codes, rec_names = pd.factorize(df["recording_id"])
-        for code, rec in enumerate(rec_names):  # ids become path parts and 'recording/track' keys
-            check_name(rec, "recording id", partial(DataFormatError, file=file, column="recording_id",
-                                                    row=int(np.argmax(rec_codes == code)) + 1))
+        for rec in rec_names:  # ids become path parts and 'recording/track' keys
+            check_name(rec, "recording id", partial(DataFormatError, file=file, column="recording_id"))
         unknown = set(rec_names) - set(self.meta.recordings)
         if unknown:
             raise DataFormatError(
