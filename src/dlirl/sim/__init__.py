@@ -12,7 +12,17 @@ from __future__ import annotations
 
 import gymnasium
 
-from dlirl.sim.engine import DEFAULT_WORLD_RANGE, BatchSim, SimResult, check_schema, simulate
+from dlirl.sim.engine import (
+    ACTION_HIGH,
+    ACTION_LOW,
+    DEFAULT_WORLD_RANGE,
+    JERK_MAX,
+    BatchSim,
+    MotionLimits,
+    SimResult,
+    check_schema,
+    simulate,
+)
 from dlirl.sim.idm import IDMParams
 from dlirl.sim.references import (
     REFERENCE_NAMES,
@@ -28,13 +38,17 @@ if ENV_ID not in gymnasium.registry:
     gymnasium.register(id=ENV_ID, entry_point="dlirl.sim.env:HighwayReplayEnv")
 
 __all__ = [
+    "ACTION_HIGH",
+    "ACTION_LOW",
     "DEFAULT_WORLD_RANGE",
     "ENV_ID",
+    "JERK_MAX",
     "REFERENCE_NAMES",
     "BatchSim",
     "ConstantVelocityPolicy",
     "IDMParams",
     "LogAware",
+    "MotionLimits",
     "ReplayPolicy",
     "SimResult",
     "check_schema",

@@ -11,8 +11,12 @@ worlds (group = ego) and one ``policy.act`` call all egos.
 
 Integration is semi-implicit Euler at dt = 1 / decision rate on both axes, v += a·dt then
 x += v·dt, which reproduces the resampled log exactly when the actions are the log's
-a_t = (v_{t+1} - v_t) / dt. Nothing about the ego is clipped: NaN or infinite actions are an
-error. IDM followers clip their braking at ``IDMParams.max_decel`` and their speed at 0.
+a_t = (v_{t+1} - v_t) / dt. The ego's motion is kept physically possible (``MotionLimits``,
+docs/simulator.md "Motion limits"): each action is held within the action box and a jerk limit
+of the previous action, and braking never takes the speed below 0. A policy with
+``clip_exempt = True`` (the replay reference) is not clipped, only counted. Every clipped
+action is counted per ego. NaN or infinite actions are an error. IDM followers clip their
+braking at ``IDMParams.max_decel`` and their speed at 0.
 
 Per ego the simulator records: collisions (axis-aligned box overlap with any vehicle of its
 world at a simulated frame; every (frame, partner) event is kept), off-road (the ego's centre
@@ -55,6 +59,38 @@ TTC_COLUMNS: tuple[str, ...] = tuple(f"ttc_{d}" for d in DIRECTIONS)
 ROLLOUT_EXTRA_COLUMNS: tuple[str, ...] = ("rollout", "simulated", *TTC_COLUMNS)
 
 DEFAULT_WORLD_RANGE = 150.0  # m ahead and behind the ego
+
+#: The action box (ax, ay) in m/s², shared by the simulator's limits and the gymnasium env.
+ACTION_LOW: tuple[float, float] = (-8.0, -3.0)
+ACTION_HIGH: tuple[float, float] = (5.0, 3.0)
+#: m/s³ per axis: hard human braking builds up at about this rate (docs/simulator.md).
+JERK_MAX = 10.0
+#: An action that moved by more than this (m/s²) when limited counts as clipped.
+CLIP_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class MotionLimits:
+    """What an ego's action may be: within [low, high] (ax, ay) m/s², within ``jerk_max``·dt of
+    the previous action per axis, and never braking below zero speed."""
+
+    low: tuple[float, float] = ACTION_LOW
+    high: tuple[float, float] = ACTION_HIGH
+    jerk_max: float = JERK_MAX
+
+    def apply(self, act: np.ndarray, prev: np.ndarray, vx: np.ndarray, dt: float) -> np.ndarray:
+        """The limited actions [B, 2] for requested ``act``, previous actions ``prev`` [B, 2] and
+        speeds ``vx`` [B]. The box wins over the jerk band (a previous action outside the box
+        is pulled back in), and the speed floor over both: an ego about to stop gets exactly
+        the braking that stops it."""
+        step = self.jerk_max * dt
+        out = np.clip(act, prev - step, prev + step)
+        out = np.clip(out, self.low, self.high)
+        out[:, 0] = np.maximum(out[:, 0], -vx / dt)
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        return {"low": list(self.low), "high": list(self.high), "jerk_max": self.jerk_max}
 
 
 def check_schema(schema: FeatureSchema, dataset: Dataset) -> None:
@@ -103,8 +139,11 @@ class BatchSim:
 
     def __init__(self, log: LogIndex, segs: np.ndarray, schema: FeatureSchema, *,
                  agents: Agents = "log", idm: IDMParams | None = None,
-                 world_range: float | None = DEFAULT_WORLD_RANGE) -> None:
+                 world_range: float | None = DEFAULT_WORLD_RANGE,
+                 limits: MotionLimits | None = None, clip_exempt: bool = False) -> None:
         self.log, self.schema = log, schema
+        self.limits = limits if limits is not None else MotionLimits()
+        self.clip_exempt = clip_exempt  # count the actions the limits would change, apply them raw
         self.dt = schema.dt
         self.idm = idm if idm is not None else IDMParams()
         self.world_range = world_range
@@ -148,6 +187,7 @@ class BatchSim:
         self.offroad_t = np.full(b, np.nan)
         self.offroad_frames = np.zeros(b, dtype=np.int64)
         self.lane_changes = np.zeros(b, dtype=np.int64)
+        self.clipped = np.zeros(b, dtype=np.int64)  # actions the motion limits changed
         self.end_reason = np.full(b, "", dtype=object)
         self.last_collided = np.zeros(b, dtype=bool)  # collided at the latest observed frame
         self.last_offroad = np.zeros(b, dtype=bool)
@@ -382,9 +422,14 @@ class BatchSim:
             raise ValueError(f"policy returned actions of shape {act.shape}, expected ({a.size}, 2)")
         if not np.isfinite(act).all():
             raise ValueError("policy returned NaN or infinite actions")
+        dt = self.dt
+        prev = np.stack([self.ax_prev[a], self.ay_prev[a]], axis=1)
+        limited = self.limits.apply(act, prev, self.vx[a], dt)
+        clipped: np.ndarray = np.any(np.abs(limited - act) > CLIP_TOL, axis=1)
+        if not self.clip_exempt:
+            act = limited
         last = self.frames[-1]
         last.action[np.searchsorted(last.ego, a)] = act
-        dt = self.dt
         if self.fol_seg.shape[1]:
             fs = self.fol_seg[a]
             live = fs >= 0
@@ -395,6 +440,8 @@ class BatchSim:
             self.fol_vx[a] = np.where(live, v_new, v)
             self.fol_x[a] = np.where(live, self.fol_x[a] + v_new * dt, self.fol_x[a])
         vx = self.vx[a] + act[:, 0] * dt
+        if not self.clip_exempt:
+            vx = np.maximum(vx, 0.0)  # v + (-v/dt)·dt may round to -1e-16
         vy = self.vy[a] + act[:, 1] * dt
         x = self.x[a] + vx * dt
         y = self.y[a] + vy * dt
@@ -403,6 +450,7 @@ class BatchSim:
         self.alive[a[beyond]] = False
         self.end_reason[a[beyond]] = "road_end"
         s = a[stay]
+        self.clipped[s] += clipped[stay]  # counted like ``steps``: the actions that moved the ego
         self.distance[s] += np.hypot(x[stay] - self.x[s], y[stay] - self.y[s])
         self.x[s], self.y[s], self.vx[s], self.vy[s] = x[stay], y[stay], vx[stay], vy[stay]
         self.ax_prev[s], self.ay_prev[s] = act[stay, 0], act[stay, 1]
@@ -562,12 +610,13 @@ def simulate(
     bar = tqdm(total=int(n_steps.sum()), desc="simulate", unit="step", disable=not progress,
                file=None, leave=False)
     ask = _Asker(policy, stochastic, rng)
+    exempt = bool(getattr(policy, "clip_exempt", False))
     parts: list[tuple[np.ndarray, BatchSim]] = []
     for start in range(0, order.size, batch_size):
         idx = order[start:start + batch_size]
         halves = [idx[0::2], idx[1::2]] if pipeline and idx.size >= 2 else [idx]
-        sims = [BatchSim(log, segs[h], schema, agents=agents, idm=idm, world_range=world_range)
-                for h in halves]
+        sims = [BatchSim(log, segs[h], schema, agents=agents, idm=idm, world_range=world_range,
+                         clip_exempt=exempt) for h in halves]
         for sim in sims:
             sim.warmup()
         if len(sims) == 1:
@@ -660,6 +709,7 @@ def _assemble(parts: list[tuple[np.ndarray, BatchSim]], log: LogIndex, meta: Dat
             "collision_ahead": sim.collision_ahead,
             "offroad": ~np.isnan(sim.offroad_t), "offroad_t": sim.offroad_t,
             "offroad_frames": sim.offroad_frames, "lane_changes": sim.lane_changes,
+            "clipped_actions": sim.clipped,
             "idm_followers": sim.followers_captured, "end_reason": sim.end_reason.astype(str),
         }))
         for ev_e, ev_t, ev_p in sim.events:
@@ -687,6 +737,8 @@ def _assemble(parts: list[tuple[np.ndarray, BatchSim]], log: LogIndex, meta: Dat
             "rollouts": rollouts, "seed": info["seed"], "world_range_m": info["world_range"],
             "idm": info["idm"].to_json() if info["agents"] == "idm" else None,
             "policy": type(info["policy"]).__name__, "source": meta.source_format,
+            "motion_limits": MotionLimits().to_json(),
+            "clip_exempt": bool(getattr(info["policy"], "clip_exempt", False)),
             "columns": {"ax/ay": "action taken at the frame, a_t = (v_{t+1} - v_t)/dt",
                         "simulated": "False for the W logged frames the ego started from",
                         "ttc_*": "TTC per direction in the ego's simulated world (s, -1 none)"},
@@ -719,6 +771,8 @@ def _totals(per_ego: pd.DataFrame, wall: float, rollouts: int, info: dict[str, A
         "offroad": off, "offroad_rate": off / n if n else 0.0,
         "lane_change_share": float((per_ego["lane_changes"] > 0).mean()) if n else 0.0,
         "lane_changes_per_km": float(per_ego["lane_changes"].sum() / km) if km > 0 else None,
+        "clipped_actions": int(per_ego["clipped_actions"].sum()),
+        "clipped_share": float(per_ego["clipped_actions"].sum() / steps) if steps else 0.0,
         "ade_mean": float(per_ego.loc[sim_ok, "ade_m"].mean()) if sim_ok.any() else None,
         "fde_mean": float(per_ego.loc[sim_ok, "fde_m"].mean()) if sim_ok.any() else None,
         "agents": info["agents"], "stochastic": bool(info["stochastic"]),

@@ -5,8 +5,10 @@ Make it with ``gymnasium.make("dlirl/HighwayReplay-v0", dataset=DATASET)`` after
 
 * Observation: the ego's last W state frames, ``Box(-inf, inf, (W, F), float32)`` in the
   columns of the feature schema (default: the paper's 12 values plus the lane state).
-* Action: ``Box([ax_min, ay_min], [ax_max, ay_max], (2,), float32)``, m/s²; actions outside
-  the box are clipped to it (default ax in [-8, 5], ay in [-3, 3]).
+* Action: ``Box([ax_min, ay_min], [ax_max, ay_max], (2,), float32)``, m/s² (default the
+  simulator's ``ACTION_LOW``/``ACTION_HIGH``: ax in [-8, 5], ay in [-3, 3]). The simulator
+  holds every action within the box, the jerk limit and zero speed (``MotionLimits``, the
+  same step as ``simulate``); ``info["clipped_actions"]`` counts the actions it changed.
 * Episode: ``reset`` picks an ego (seeded by ``np_random``; ``options={"ego": (rec, track)}``
   picks one) and replays its first W logged frames; each ``step`` advances one decision step
   (dt = 1 / decision rate) in the same code as ``simulate``.
@@ -29,7 +31,15 @@ from dlirl.data.dataset import Dataset
 from dlirl.errors import ConfigError, DataFormatError
 from dlirl.features.resample import resample
 from dlirl.features.schema import FeatureSchema
-from dlirl.sim.engine import DEFAULT_WORLD_RANGE, Agents, BatchSim, check_schema
+from dlirl.sim.engine import (
+    ACTION_HIGH,
+    ACTION_LOW,
+    DEFAULT_WORLD_RANGE,
+    Agents,
+    BatchSim,
+    MotionLimits,
+    check_schema,
+)
 from dlirl.sim.idm import IDMParams
 from dlirl.sim.log import LogIndex
 
@@ -44,8 +54,8 @@ class HighwayReplayEnv(gymnasium.Env[np.ndarray, np.ndarray]):
                  world_range: float | None = DEFAULT_WORLD_RANGE, idm: IDMParams | None = None,
                  progress_weight: float = 0.1, collision_penalty: float = 10.0,
                  offroad_penalty: float = 10.0,
-                 action_low: tuple[float, float] = (-8.0, -3.0),
-                 action_high: tuple[float, float] = (5.0, 3.0)) -> None:
+                 action_low: tuple[float, float] = ACTION_LOW,
+                 action_high: tuple[float, float] = ACTION_HIGH) -> None:
         super().__init__()
         ds = dataset if isinstance(dataset, Dataset) else Dataset.open(dataset)
         if agents not in ("log", "idm"):
@@ -72,6 +82,8 @@ class HighwayReplayEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self._low = np.asarray(action_low, np.float32)
         self._high = np.asarray(action_high, np.float32)
         self.action_space = spaces.Box(self._low, self._high, dtype=np.float32)
+        self.limits = MotionLimits(low=(float(action_low[0]), float(action_low[1])),
+                                   high=(float(action_high[0]), float(action_high[1])))
         self._sim: BatchSim | None = None
 
     def _info(self) -> dict[str, Any]:
@@ -81,7 +93,8 @@ class HighwayReplayEnv(gymnasium.Env[np.ndarray, np.ndarray]):
                 "t": float(self.log.t[sim.row0[0] + sim.j]), "x": float(sim.x[0]),
                 "y": float(sim.y[0]), "lane_id": int(sim.lane[0]),
                 "collided": bool(sim.last_collided[0]), "offroad": bool(sim.last_offroad[0]),
-                "distance_m": float(sim.distance[0]), "end_reason": str(sim.end_reason[0])}
+                "distance_m": float(sim.distance[0]), "end_reason": str(sim.end_reason[0]),
+                "clipped_actions": int(sim.clipped[0])}
 
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
@@ -98,7 +111,7 @@ class HighwayReplayEnv(gymnasium.Env[np.ndarray, np.ndarray]):
             i = int(self.np_random.integers(len(cands)))
         seg = np.array([cands["seg"].iloc[i]], dtype=np.int64)
         self._sim = BatchSim(self.log, seg, self.schema, agents=self.agents, idm=self.idm,
-                             world_range=self.world_range)
+                             world_range=self.world_range, limits=self.limits)
         self._sim.warmup()
         return self._sim.window[0].copy(), self._info()
 
@@ -106,8 +119,7 @@ class HighwayReplayEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         sim = self._sim
         if sim is None or not sim.alive[0]:
             raise RuntimeError("step() called before reset() or after the episode ended")
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(1, 2),
-                    self._low, self._high)
+        a = np.asarray(action, dtype=np.float64).reshape(1, 2)  # the simulator limits it
         x0 = float(sim.x[0])
         sim.step(a)
         collided = bool(sim.last_collided[0])

@@ -45,7 +45,11 @@ class ReplayPolicy:
 
     Integrated with the simulator's semi-implicit Euler step it reproduces the resampled log
     to rounding error. Actions stay float64 so that no float32 rounding accumulates.
+    ``clip_exempt``: the simulator counts, but does not clip, the logged actions its motion
+    limits would change (the log is the reference, whatever its noise).
     """
+
+    clip_exempt = True
 
     def __init__(self, schema: FeatureSchema | None = None) -> None:
         self.schema = schema if schema is not None else FeatureSchema()
