@@ -3,9 +3,13 @@
 Longitudinal: the Intelligent Driver Model (Treiber, Hennecke & Helbing 2000),
     a = a_max [1 - (v / v0)^delta - (s* / s)^2],  s* = s0 + v T + v dv / (2 sqrt(a_max b)),
 with s the bumper gap to the leader and dv the closing speed. Its five parameters
-(v0, T, s0, a_max, b; delta fixed at 4 as usual) are fitted to the recorded actions of the
-target's training vehicles by bounded least squares: what a traffic engineer would try first
-(published calibration errors on NGSIM-type data: 11-29 %).
+(v0, T, s0, a_max, b; delta fixed at 4 as usual) are fitted to the target's training vehicles
+by bounded least squares, in one of two ways (docs/models.md, "Calibrated IDM"):
+
+* ``one-step``: on the recorded actions, what a regression on the samples gives;
+* ``spacing``: on the spacing of the follower simulated in closed loop behind its logged leader
+  (Kesting & Treiber 2008), as traffic engineers calibrate car-following models (published
+  calibration errors on NGSIM-type data: 11-29 %).
 
 Lateral: lane keeping, a PD law towards the lane centre, ay = -k_p offset - k_d vy, with its two
 gains fitted the same way when the schema has the lane state (0 otherwise).
@@ -128,11 +132,93 @@ def load_idm(path: Path, doc: dict[str, Any]) -> IDMPolicy:
     return IDMPolicy(params, schema, meta)
 
 
-def calibrate_idm(train: Samples, *, lateral: bool = True) -> IDMPolicy:
-    """Fit IDM (and the lane-keeping gains) to the recorded actions of ``train``.
+CALIBRATION_METHODS = ("one-step", "spacing")
+MIN_EPISODE_STEPS = 10  # decision steps behind one leader for a spacing-calibration episode
+LEADER_JUMP = 0.5  # m: a gap that jumps by more than its closing speed explains = a new leader
 
-    Bounded least squares (scipy's trust-region reflective) on the one-step action error.
+
+@dataclass
+class Episodes:
+    """Car-following episodes padded to [E, T]: the follower's logged speed ``v``, the bumper
+    gap ``gap`` and the leader's speed ``v_lead`` per decision step, ``valid`` where the
+    episode has the step. Rebuilt from samples alone: in the resampled log a vehicle moves
+    v_{k+1}·dt per step, so the leader's position is the follower's plus the gap."""
+
+    v: np.ndarray
+    gap: np.ndarray
+    v_lead: np.ndarray
+    valid: np.ndarray
+    dt: float
+
+    def __len__(self) -> int:
+        return int(self.v.shape[0])
+
+
+def car_following_episodes(samples: Samples, *, min_steps: int = MIN_EPISODE_STEPS) -> Episodes:
+    """The runs of consecutive decision steps of one vehicle behind one leader, at least
+    ``min_steps`` steps long. A run ends where the vehicle's samples skip a step, the leader
+    is absent, or the gap jumps by more than ``LEADER_JUMP`` beyond what the closing speed
+    explains (a cut-in or the leader leaving)."""
+    schema = samples.schema
+    dt = schema.dt
+    order = np.lexsort((samples.t, samples.track_id, samples.recording_id))
+    v = samples.states[order, -1, schema.index("vx")].astype(np.float64)
+    gap = samples.gaps[order, 0].astype(np.float64)
+    v_lead = v - samples.closing_speeds[order, 0].astype(np.float64)
+    t = samples.t[order]
+    key = samples.vehicle_keys()[order]
+    ok = np.isfinite(gap) & np.isfinite(v_lead)
+    same = (key[1:] == key[:-1]) & (np.abs(np.diff(t) - dt) < 1e-3 * dt)
+    expected = gap[:-1] + (v_lead[1:] - v[1:]) * dt
+    cont = same & ok[1:] & ok[:-1] & (np.abs(gap[1:] - expected) <= LEADER_JUMP)
+    start = np.flatnonzero(np.r_[True, ~cont])
+    length = np.diff(np.r_[start, v.size])
+    keep = ok[start] & (length >= min_steps + 1)  # min_steps steps need min_steps + 1 frames
+    start, length = start[keep], length[keep]
+    n_max = int(length.max()) if length.size else 0
+    idx = start[:, None] + np.arange(n_max)[None, :]
+    valid = np.arange(n_max)[None, :] < length[:, None]
+    idx = np.where(valid, idx, 0)
+    return Episodes(v=np.where(valid, v[idx], 0.0), gap=np.where(valid, gap[idx], 0.0),
+                    v_lead=np.where(valid, v_lead[idx], 0.0), valid=valid, dt=dt)
+
+
+def spacing_errors(ep: Episodes, p: IDMParams) -> np.ndarray:
+    """Simulated minus logged gap [E, T] (m, 0 outside the episodes) of IDM ``p`` driving each
+    episode's follower from its logged start behind its logged leader. The integrator is the
+    simulator's: v += a·dt (not below 0), then x += v·dt; it loops over time steps only."""
+    n_e, n_t = ep.v.shape
+    err = np.zeros((n_e, n_t))
+    v = ep.v[:, 0].copy()
+    d = np.zeros(n_e)  # simulated minus logged gap = logged minus simulated position
+    for k in range(n_t - 1):
+        gap = ep.gap[:, k] + d
+        acc = idm_acceleration(v, gap, v - ep.v_lead[:, k], p)
+        v = np.maximum(v + acc * ep.dt, 0.0)
+        d = np.where(ep.valid[:, k + 1], d + (ep.v[:, k + 1] - v) * ep.dt, d)
+        err[:, k + 1] = d
+    return np.where(ep.valid, err, 0.0)
+
+
+def spacing_rmse(ep: Episodes, p: IDMParams) -> float:
+    """RMSE (m) of the simulated gap over every step of the episodes after their first."""
+    n = int(ep.valid[:, 1:].sum())
+    return float(np.sqrt((spacing_errors(ep, p) ** 2).sum() / n)) if n else float("nan")
+
+
+def calibrate_idm(train: Samples, *, lateral: bool = True, method: str = "one-step") -> IDMPolicy:
+    """Fit IDM (and the lane-keeping gains) to ``train``.
+
+    ``method="one-step"``: bounded least squares (scipy's trust-region reflective) on the
+    one-step action error. ``method="spacing"``: bounded least squares on the spacing error of
+    the follower simulated behind its logged leader over every car-following episode of
+    ``train`` (``car_following_episodes``), started from the one-step fit and from the
+    default guess, the better kept. The lane-keeping gains are fitted on the one-step lateral
+    error either way. model.json records the method and both error measures.
     """
+    if method not in CALIBRATION_METHODS:
+        raise DlirlError(f"IDM calibration method: unknown value {method!r} "
+                         f"(known: {', '.join(CALIBRATION_METHODS)})")
     if len(train) < 10:
         raise DlirlError(f"IDM calibration needs at least 10 samples, got {len(train)}")
     schema = train.schema
@@ -155,7 +241,15 @@ def calibrate_idm(train: Samples, *, lateral: bool = True) -> IDMPolicy:
     # brakes hard; a plain L2 fit lets those few samples drag every parameter to a bound.
     fit = least_squares(residual, x0, bounds=(lo, hi), method="trf", x_scale="jac",
                         loss="soft_l1", f_scale=0.5, max_nfev=200)
-    fitted = dict(zip(names, (float(t) for t in fit.x), strict=True))
+    theta = fit.x
+    episodes = car_following_episodes(train)
+    if method == "spacing":
+        if len(episodes) == 0:
+            raise DlirlError(f"IDM spacing calibration needs car-following episodes of at least "
+                             f"{MIN_EPISODE_STEPS} decision steps behind one leader; the "
+                             f"{len(train)} samples have none")
+        theta = _fit_spacing(episodes, names, [theta, x0], lo, hi)
+    fitted = dict(zip(names, (float(t) for t in theta), strict=True))
     k_p = k_d = 0.0
     res_y = train.actions[:, 1].astype(np.float64)
     if lateral and "lane_offset" in schema.columns:
@@ -167,11 +261,33 @@ def calibrate_idm(train: Samples, *, lateral: bool = True) -> IDMPolicy:
         k_p, k_d = (float(max(g, 0.0)) for g in sol)
         res_y = res_y - A @ np.array([k_p, k_d])
     params = IDMParams(**fitted, k_p=k_p, k_d=k_d)
-    res_x = residual(fit.x)
+    res_x = residual(theta)
     meta = {
+        "calibration": method,
         "residual_std": [float(np.std(res_x)), float(np.std(res_y))],
         "one_step_rmse_ax": float(np.sqrt(np.mean(res_x**2))),
+        "spacing_rmse_m": spacing_rmse(episodes, params) if len(episodes) else None,
+        "car_following_episodes": len(episodes),
         "n_samples": len(train),
         "trainable_parameters": len(names) + (2 if lateral else 0),
     }
     return IDMPolicy(params, schema, meta)
+
+
+def _fit_spacing(ep: Episodes, names: list[str], starts: list[np.ndarray], lo: np.ndarray,
+                 hi: np.ndarray) -> np.ndarray:
+    """The IDM parameters (in ``names`` order) of least spacing RMSE from the best of ``starts``."""
+    n = max(int(ep.valid[:, 1:].sum()), 1)
+
+    def residual(theta: np.ndarray) -> np.ndarray:
+        p = IDMParams(**dict(zip(names, theta, strict=True)))
+        return spacing_errors(ep, p)[:, 1:][ep.valid[:, 1:]] / np.sqrt(n)
+
+    best: Any = None
+    for x0 in starts:
+        # finite-difference steps of 1e-3 relative: the clipped IDM is only piecewise smooth
+        fit = least_squares(residual, np.clip(x0, lo, hi), bounds=(lo, hi), method="trf",
+                            x_scale="jac", diff_step=1e-3, max_nfev=200)
+        if best is None or fit.cost < best.cost:
+            best = fit
+    return np.asarray(best.x, dtype=np.float64)
