@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dlirl.errors import DlirlError
+from dlirl.errors import ConfigError, DataFormatError
 from dlirl.features.samples import Samples
 from dlirl.features.schema import FeatureSchema
 from dlirl.models.idm import (
@@ -164,9 +164,9 @@ def test_episodes_end_at_a_new_leader_or_a_missing_one() -> None:
 
 def test_spacing_calibration_bad_input_and_saved_method(tmp_path: Path) -> None:
     s = _samples(200, P)  # independent samples: no vehicle has two steps behind one leader
-    with pytest.raises(DlirlError, match="unknown value 'closed-loop'"):
+    with pytest.raises(ConfigError, match="unknown value 'closed-loop'"):
         calibrate_idm(s, method="closed-loop")
-    with pytest.raises(DlirlError, match="needs car-following episodes of at least 10"):
+    with pytest.raises(DataFormatError, match="needs car-following episodes of at least 10"):
         calibrate_idm(s, method="spacing")
     pol = calibrate_idm(_following(P, sigma=0.0, n=100), method="spacing")
     pol.save(tmp_path / "idm")

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares
 
-from dlirl.errors import DlirlError, ModelFileError
+from dlirl.errors import ConfigError, DataFormatError, DlirlError, ModelFileError
 from dlirl.features.samples import Samples
 from dlirl.features.schema import FeatureSchema
 from dlirl.io import atomic_dir
@@ -217,7 +217,7 @@ def calibrate_idm(train: Samples, *, lateral: bool = True, method: str = "one-st
     error either way. model.json records the method and both error measures.
     """
     if method not in CALIBRATION_METHODS:
-        raise DlirlError(f"IDM calibration method: unknown value {method!r} "
+        raise ConfigError(f"IDM calibration method: unknown value {method!r} "
                          f"(known: {', '.join(CALIBRATION_METHODS)})")
     if len(train) < 10:
         raise DlirlError(f"IDM calibration needs at least 10 samples, got {len(train)}")
@@ -245,9 +245,9 @@ def calibrate_idm(train: Samples, *, lateral: bool = True, method: str = "one-st
     episodes = car_following_episodes(train)
     if method == "spacing":
         if len(episodes) == 0:
-            raise DlirlError(f"IDM spacing calibration needs car-following episodes of at least "
-                             f"{MIN_EPISODE_STEPS} decision steps behind one leader; the "
-                             f"{len(train)} samples have none")
+            raise DataFormatError(f"IDM spacing calibration needs car-following episodes of at least "
+                                  f"{MIN_EPISODE_STEPS} decision steps behind one leader; the "
+                                  f"{len(train)} samples have none")
         theta = _fit_spacing(episodes, names, [theta, x0], lo, hi)
     fitted = dict(zip(names, (float(t) for t in theta), strict=True))
     k_p = k_d = 0.0

@@ -47,7 +47,8 @@ def _human(r: dict[str, Any]) -> str:
             f"{t['ego_km']:.2f} km in {t['wall_s']:.1f} s ({t['ego_steps_per_s']:.0f} steps/s)\n"
             f"collision rate {t['collision_rate']:.3f}, off-road rate {t['offroad_rate']:.3f}, "
             f"lane-change share {t['lane_change_share']:.3f}, ADE {t['ade_mean']:.2f} m, "
-            f"FDE {t['fde_mean']:.2f} m\nwrote {r['out']}")
+            f"FDE {t['fde_mean']:.2f} m, clipped-action share {t['clipped_share']:.3f}\n"
+            f"wrote {r['out']}")
 
 
 def run(args: argparse.Namespace) -> int:
