@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -79,13 +80,22 @@ def test_corrupt_weights(saved: tuple[DlirlModel, Path]) -> None:
         load_policy(path)
 
 
-def test_truncated_weights_without_hash(saved: tuple[DlirlModel, Path]) -> None:
+def test_a_removed_hash_is_refused_not_skipped(saved: tuple[DlirlModel, Path]) -> None:
     _, path = saved
     meta = json.loads((path / "model.json").read_text())
     del meta["weights_sha256"]
     (path / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(ModelFileError, match="'weights_sha256' is missing.*cannot be verified"):
+        load_model(path)
+
+
+def test_truncated_weights_with_a_matching_hash(saved: tuple[DlirlModel, Path]) -> None:
+    _, path = saved
     w = path / "model.safetensors"
     w.write_bytes(w.read_bytes()[:100])
+    meta = json.loads((path / "model.json").read_text())
+    meta["weights_sha256"] = hashlib.sha256(w.read_bytes()).hexdigest()
+    (path / "model.json").write_text(json.dumps(meta))
     with pytest.raises(ModelFileError, match="corrupt weights"):
         load_model(path)
 

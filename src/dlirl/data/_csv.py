@@ -35,7 +35,14 @@ def header_of(path: Path, delimiter: str = ",") -> list[str]:
         raise DataFormatError("not a UTF-8 text file", file=path) from None
     if not first.strip():
         raise DataFormatError("empty file (no header line)", file=path)
-    return [c.strip().strip('"') for c in first.rstrip("\r\n").split(delimiter)]
+    names = [c.strip().strip('"') for c in first.rstrip("\r\n").split(delimiter)]
+    for name in names:
+        # a NUL or other control byte makes a name silently miss its column (optional ones
+        # would just be dropped)
+        if any(ord(ch) < 32 or ord(ch) == 127 for ch in name):
+            raise DataFormatError("column name in the header line contains a control character "
+                                  "(NUL byte or similar)", file=path, column=name)
+    return names
 
 
 def _scan_for_error(path: Path, names: list[str], numeric: set[str], delimiter: str | None,

@@ -66,6 +66,27 @@ OPTIONAL_COLUMNS: dict[str, str] = {
 VEHICLE_CLASSES = ("car", "truck", "bus", "motorcycle")
 FLOAT_COLUMNS = tuple(c for c, d in COLUMNS.items() if d == "float64")
 
+#: Bounds checked at load (docs/data.md, "Validation at load"): magnitudes no vehicle reaches,
+#: so a value beyond them is a corrupt file (x = 1e308, vx = 1e300 would overflow downstream).
+#: They leave room for measurement artefacts of real data: the 21-column NGSIM Peachtree export
+#: smooths to 330 m/s and 1030 m/s² at its glitches. column -> (lowest, highest), SI units.
+BOUNDS: dict[str, tuple[float, float]] = {
+    "t": (-1e7, 1e7),  # s (116 days)
+    "x": (-1e6, 1e6),  # m (1000 km)
+    "y": (-1e6, 1e6),  # m
+    "vx": (-1e3, 1e3),  # m/s (Mach 3)
+    "vy": (-1e3, 1e3),  # m/s
+    "ax": (-1e4, 1e4),  # m/s² (1000 g)
+    "ay": (-1e4, 1e4),  # m/s²
+    "length": (0.0, 100.0),  # m, > 0
+    "width": (0.0, 20.0),  # m, > 0
+    "frame": (-1e9, 1e9),
+    "lane_id": (0, 1000),
+}
+MAX_FRAME_RATE = 1000.0  # Hz
+MAX_SPEED_LIMIT = 150.0  # m/s
+MAX_INT = 2**53  # ids and frames beyond it are not exact in float64 (parquet, JSON, numpy)
+
 
 @dataclass(frozen=True)
 class RecordingMeta:
@@ -92,19 +113,75 @@ class RecordingMeta:
         return d
 
     @classmethod
-    def from_json(cls, d: dict[str, Any], *, file: object = None) -> RecordingMeta:
-        try:
-            bounds = tuple(float(b) for b in d["lane_boundaries"])
-            limit = d.get("speed_limit")
-            return cls(
-                frame_rate=float(d["frame_rate"]),
-                lane_boundaries=bounds,
-                road_length=float(d["road_length"]),
-                speed_limit=None if limit is None else float(limit),
-                x_start=float(d.get("x_start", 0.0)),
-            )
-        except (KeyError, TypeError, ValueError) as exc:
-            raise DataFormatError(f"bad recording entry ({exc})", file=file) from None
+    def from_json(cls, d: Any, *, file: object = None, name: str = "?") -> RecordingMeta:
+        """Read one ``recordings`` entry of meta.json; DataFormatError naming the key."""
+        if not isinstance(d, dict):
+            raise DataFormatError(f"recordings.{name} must be an object", file=file)
+        for key in ("frame_rate", "lane_boundaries", "road_length"):
+            if key not in d:
+                raise DataFormatError(f"recordings.{name}: missing key {key!r}", file=file)
+        bounds = d["lane_boundaries"]
+        if not isinstance(bounds, list):
+            raise DataFormatError(f"recordings.{name}.lane_boundaries must be a list of numbers, "
+                                  f"got {_short(bounds)}", file=file)
+        limit = d.get("speed_limit")
+        rec = cls(
+            frame_rate=_number(d["frame_rate"], f"recordings.{name}.frame_rate", file),
+            lane_boundaries=tuple(_number(b, f"recordings.{name}.lane_boundaries", file)
+                                  for b in bounds),
+            road_length=_number(d["road_length"], f"recordings.{name}.road_length", file),
+            speed_limit=None if limit is None else _number(limit, f"recordings.{name}.speed_limit",
+                                                           file),
+            x_start=_number(d.get("x_start", 0.0), f"recordings.{name}.x_start", file),
+        )
+        rec.check(name, file=file)
+        return rec
+
+    def check(self, name: str, *, file: object = None) -> None:
+        """Refuse values no road has (docs/data.md, "Validation at load"): a frame rate outside
+        (0, 1000] Hz, fewer than 2 lane boundaries or boundaries not strictly descending (left to
+        right), extents beyond the position bound, a speed limit outside (0, 150] m/s. An empty
+        ``lane_boundaries`` means no marked lanes (every row then has lane_id 0)."""
+        key = f"recordings.{name}"
+        if not (np.isfinite(self.frame_rate) and 0 < self.frame_rate <= MAX_FRAME_RATE):
+            raise DataFormatError(f"{key}.frame_rate must be in (0, {MAX_FRAME_RATE:g}] Hz, got "
+                                  f"{self.frame_rate!r}", file=file)
+        lo, hi = BOUNDS["x"]
+        b = np.asarray(self.lane_boundaries, dtype=np.float64)
+        if b.size == 1:
+            raise DataFormatError(f"{key}.lane_boundaries needs both road edges (at least 2 "
+                                  f"values, or [] for no marked lanes), got {list(b)}", file=file)
+        if not (np.isfinite(b).all() and (np.abs(b) <= hi).all()):
+            raise DataFormatError(f"{key}.lane_boundaries must be finite and within ±{hi:g} m",
+                                  file=file)
+        if not (np.diff(b) < 0).all():
+            k = int(np.flatnonzero(np.diff(b) >= 0)[0])
+            raise DataFormatError(f"{key}.lane_boundaries must be strictly descending (y of each "
+                                  f"marking from left to right), but value {k + 2} ({b[k + 1]:g}) "
+                                  f"is not below value {k + 1} ({b[k]:g})", file=file)
+        for what, v, low in (("road_length", self.road_length, 0.0), ("x_start", self.x_start, lo)):
+            if not (np.isfinite(v) and low <= v <= hi):
+                raise DataFormatError(f"{key}.{what} must be in [{low:g}, {hi:g}] m, got {v!r}",
+                                      file=file)
+        sl = self.speed_limit
+        if sl is not None and not (np.isfinite(sl) and 0 < sl <= MAX_SPEED_LIMIT):
+            raise DataFormatError(f"{key}.speed_limit must be null or in (0, {MAX_SPEED_LIMIT:g}] "
+                                  f"m/s, got {sl!r}", file=file)
+
+
+def _short(v: Any) -> str:
+    text = repr(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _number(v: Any, key: str, file: object) -> float:
+    """A JSON number (not a bool, string or null) as float; DataFormatError naming ``key``."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise DataFormatError(f"{key} must be a number, got {_short(v)}", file=file)
+    out = float(v)
+    if not np.isfinite(out):
+        raise DataFormatError(f"{key} must be finite, got {_short(v)}", file=file)
+    return out
 
 
 @dataclass(frozen=True)
@@ -124,19 +201,30 @@ class DatasetMeta:
         }
 
     @classmethod
-    def from_json(cls, d: dict[str, Any], *, file: object = None) -> DatasetMeta:
-        try:
-            recs = d["recordings"]
-            return cls(
-                source_format=str(d["source_format"]),
-                culture=str(d["culture"]),
-                recordings={
-                    str(k): RecordingMeta.from_json(v, file=file) for k, v in recs.items()
-                },
-                extra=dict(d.get("extra", {})),
-            )
-        except (KeyError, TypeError, AttributeError) as exc:
-            raise DataFormatError(f"bad meta.json ({exc})", file=file) from None
+    def from_json(cls, d: Any, *, file: object = None) -> DatasetMeta:
+        """Read meta.json: the format version, string labels and every recording entry."""
+        if not isinstance(d, dict):
+            raise DataFormatError("meta.json must hold a JSON object", file=file)
+        version = d.get("format_version")
+        if version != FORMAT_VERSION or isinstance(version, bool):
+            raise DataFormatError(f"unsupported format_version {_short(version)} (this dlirl "
+                                  f"reads version {FORMAT_VERSION})", file=file)
+        for key in ("source_format", "culture", "recordings"):
+            if key not in d:
+                raise DataFormatError(f"missing key {key!r}", file=file)
+        for key in ("source_format", "culture"):
+            if not isinstance(d[key], str):
+                raise DataFormatError(f"{key} must be a string, got {_short(d[key])}", file=file)
+        recs, extra = d["recordings"], d.get("extra", {})
+        if not isinstance(recs, dict):
+            raise DataFormatError(f"recordings must be an object, got {_short(recs)}", file=file)
+        if not isinstance(extra, dict):
+            raise DataFormatError(f"extra must be an object, got {_short(extra)}", file=file)
+        return cls(
+            source_format=d["source_format"], culture=d["culture"],
+            recordings={k: RecordingMeta.from_json(v, file=file, name=k) for k, v in recs.items()},
+            extra=dict(extra),
+        )
 
 
 def assign_lanes(y: np.ndarray, lane_boundaries: Sequence[float] | np.ndarray) -> np.ndarray:
@@ -179,11 +267,11 @@ class Dataset:
         meta = DatasetMeta.from_json(read_json(meta_path, what="meta.json"), file=meta_path)
         try:
             tracks = pq.read_table(tracks_path).to_pandas()
-        except (pa.ArrowInvalid, OSError) as exc:
+        except (pa.ArrowException, OSError) as exc:
             raise DataFormatError(f"not a readable Parquet file ({exc})", file=tracks_path) from None
         ds = cls(tracks=tracks, meta=meta)
         if validate:
-            ds.validate(file=tracks_path)
+            ds.validate(file=tracks_path, meta_file=meta_path)
         return ds
 
     def write(self, path: str | Path) -> Path:
@@ -197,46 +285,31 @@ class Dataset:
         return path
 
     # ------------------------------------------------------------ validation
-    def validate(self, *, file: object = None) -> None:
-        """Check columns, dtypes, finiteness, uniqueness and frame order; coerce dtypes in place.
+    def validate(self, *, file: object = None, meta_file: object = None) -> None:
+        """Check columns, dtypes, value bounds, uniqueness and frame order, and the meta entries
+        (RecordingMeta.check); coerce dtypes in place (docs/data.md, "Validation at load").
 
         Rows must be in the canonical order: each (recording_id, track_id) one contiguous
         block with strictly increasing frames (which also rules out duplicates). String columns
-        may be pandas' ``str`` dtype or object arrays of str. Rows in errors are 1-based.
+        may be pandas' ``str`` dtype or object arrays of str. Integer columns may be floats
+        holding whole numbers. Rows in errors are 1-based.
         """
         file = file if file is not None else "tracks"
+        for name, rec in self.meta.recordings.items():
+            rec.check(name, file=meta_file if meta_file is not None else file)
         df = self.tracks
         for col in COLUMNS:
             if col not in df.columns:
                 raise DataFormatError("missing required column", file=file, column=col)
         for col, dtype in {**COLUMNS, **OPTIONAL_COLUMNS}.items():
-            if col not in df.columns:
-                continue
-            if dtype == "string":
-                if df[col].isna().any():
-                    row = int(np.flatnonzero(df[col].isna().to_numpy())[0]) + 1
-                    raise DataFormatError("missing value", file=file, column=col, row=row)
-                if not isinstance(df[col].dtype, pd.StringDtype) and not (
-                        df[col].dtype == object
-                        and pd.api.types.infer_dtype(df[col], skipna=False) == "string"):
-                    df[col] = df[col].astype(str)
-                continue
-            values = df[col].to_numpy()
-            if dtype == "bool":
-                if values.dtype != bool:
-                    df[col] = values.astype(bool)
-                continue
-            if not np.issubdtype(values.dtype, np.number) and values.dtype != bool:
-                raise DataFormatError(f"non-numeric dtype {values.dtype}", file=file, column=col)
-            if dtype == "float64" or not np.issubdtype(values.dtype, np.integer):
-                bad = ~np.isfinite(values)
-                if bad.any():
-                    row = int(np.flatnonzero(bad)[0]) + 1
-                    raise DataFormatError("NaN or infinite value", file=file, column=col, row=row)
-            if dtype == "int64" and values.dtype != np.int64:
-                df[col] = values.astype(np.int64)
-            elif dtype == "float64" and values.dtype != np.float64:
-                df[col] = values.astype(np.float64)
+            if col in df.columns:
+                _check_column(df, col, dtype, file)
+        bad_class = ~df["vehicle_class"].isin(VEHICLE_CLASSES).to_numpy()
+        if bad_class.any():
+            row = int(np.flatnonzero(bad_class)[0])
+            raise DataFormatError(f"unknown vehicle class {_short(df['vehicle_class'].iloc[row])} "
+                                  f"(known: {', '.join(VEHICLE_CLASSES)})", file=file,
+                                  column="vehicle_class", row=row + 1)
         if len(df) == 0:
             raise DataFormatError("dataset has no rows", file=file)
         rec_codes, rec_names = pd.factorize(df["recording_id"])
@@ -246,6 +319,14 @@ class Dataset:
                 f"recording {sorted(unknown)[0]!r} has no entry in meta.json", file=file,
                 column="recording_id",
             )
+        n_lanes = np.array([self.meta.recordings[r].n_lanes for r in rec_names], dtype=np.int64)
+        beyond = df["lane_id"].to_numpy() > n_lanes[rec_codes]
+        if beyond.any():
+            row = int(np.flatnonzero(beyond)[0])
+            rid = rec_names[rec_codes[row]]
+            raise DataFormatError(f"lane {df['lane_id'].iloc[row]} does not exist: recording "
+                                  f"{rid!r} has {n_lanes[rec_codes[row]]} lanes in meta.json",
+                                  file=file, column="lane_id", row=row + 1)
         tid = df["track_id"].to_numpy()
         frame = df["frame"].to_numpy()
         same_track = (rec_codes[1:] == rec_codes[:-1]) & (tid[1:] == tid[:-1])
@@ -327,6 +408,64 @@ class Dataset:
             "frame_rates_hz": sorted({r.frame_rate for r in self.meta.recordings.values()}),
             "vehicle_classes": {str(k): int(c) for k, c in v["vehicle_class"].value_counts().items()},
         }
+
+
+def _check_column(df: pd.DataFrame, col: str, dtype: str, file: object) -> None:
+    """One column of ``df``: its dtype (coerced in place where lossless), finiteness, whole
+    numbers in integer columns and the physical BOUNDS."""
+    if dtype == "string":
+        if df[col].isna().any():
+            row = int(np.flatnonzero(df[col].isna().to_numpy())[0]) + 1
+            raise DataFormatError("missing value", file=file, column=col, row=row)
+        if not isinstance(df[col].dtype, pd.StringDtype) and not (
+                df[col].dtype == object
+                and pd.api.types.infer_dtype(df[col], skipna=False) == "string"):
+            df[col] = df[col].astype(str)
+        return
+    values = df[col].to_numpy()
+    if values.dtype == bool:
+        if dtype != "bool":
+            df[col] = values.astype(np.int64 if dtype == "int64" else np.float64)
+        return
+    if not np.issubdtype(values.dtype, np.number):
+        raise DataFormatError(f"non-numeric dtype {values.dtype}", file=file, column=col)
+    if np.issubdtype(values.dtype, np.complexfloating):
+        raise DataFormatError(f"complex dtype {values.dtype}", file=file, column=col)
+    if not np.issubdtype(values.dtype, np.integer):
+        bad = ~np.isfinite(values)
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0]) + 1
+            raise DataFormatError("NaN or infinite value", file=file, column=col, row=row)
+    if dtype == "bool":
+        bad = (values != 0) & (values != 1)
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0]) + 1
+            raise DataFormatError(f"expected true/false (or 0/1), got {values[row - 1]!r}",
+                                  file=file, column=col, row=row)
+        df[col] = values.astype(bool)
+        return
+    if dtype == "int64" and not np.issubdtype(values.dtype, np.integer):
+        bad = (values != np.round(values)) | (np.abs(values) > MAX_INT)
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0]) + 1
+            raise DataFormatError(f"not a whole number: {values[row - 1]!r}", file=file,
+                                  column=col, row=row)
+    elif dtype == "int64" and values.dtype == np.uint64 and (values > MAX_INT).any():
+        row = int(np.flatnonzero(values > MAX_INT)[0]) + 1
+        raise DataFormatError(f"value out of range: {values[row - 1]!r}", file=file, column=col,
+                              row=row)
+    if col in BOUNDS:
+        lo, hi = BOUNDS[col]
+        positive = col in ("length", "width")
+        bad = (values <= lo) if positive else (values < lo)
+        bad |= values > hi
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0]) + 1
+            span = f"in ({lo:g}, {hi:g}]" if positive else f"in [{lo:g}, {hi:g}]"
+            raise DataFormatError(f"value {values[row - 1]!r} is physically impossible (must be "
+                                  f"{span}, SI units)", file=file, column=col, row=row)
+    if values.dtype != np.dtype(dtype):
+        df[col] = values.astype(dtype)
 
 
 def sort_tracks(df: pd.DataFrame) -> pd.DataFrame:

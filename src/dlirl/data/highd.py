@@ -187,7 +187,12 @@ def _read_levelx(prefix: str, tracks_p: Path, meta_p: Path, rec_p: Path, flavour
         raise DataFormatError(f"unknown vehicle class {meta['class'][r - 1]!r}", file=meta_p,
                               column="class", row=r)
 
-    have_nb = all(c in set(header_of(tracks_p)) for c in NEIGHBOUR_MAP)
+    header = set(header_of(tracks_p))
+    have_nb = all(c in header for c in NEIGHBOUR_MAP)
+    if not have_nb and any(c in header for c in NEIGHBOUR_MAP):  # all eight or none
+        missing = next(c for c in NEIGHBOUR_MAP if c not in header)
+        raise DataFormatError("missing column (the file has some of the eight neighbour-id "
+                              "columns but not this one)", file=tracks_p, column=missing)
     tr = read_columns(tracks_p, numeric=_TRACK_NUMERIC,
                       optional_numeric=list(NEIGHBOUR_MAP) if have_nb else [])
     tid = check_integer(tracks_p, "id", tr["id"])

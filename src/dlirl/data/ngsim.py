@@ -59,6 +59,9 @@ SMOOTH_WINDOW = 21  # frames (2.1 s)
 SMOOTH_ORDER = 3
 LANE_WIDTH_FT = 12.0
 PERIOD_GAP_MS = 60_000.0
+#: Global_Time is ms since 1970 (the Peachtree export is ~1000x too small): anything outside
+#: [0, 1e13] (year 2286) is a corrupt value, not a time.
+MAX_GLOBAL_TIME_MS = 1e13
 REUSED_ID_STRIDE = 100_000
 
 ORIGINAL_COLUMNS = (
@@ -149,6 +152,19 @@ def _periods(gt: np.ndarray, frame_id: np.ndarray | None) -> np.ndarray:
     return new[np.searchsorted(uniq, key)]
 
 
+def _refuse_lone_rows(path: Path, keys: dict[str, np.ndarray]) -> None:
+    """A row whose Location or period no other row shares is a line cut short (a shorter
+    Location) or a Global_Time out of place: it would be a phantom one-row recording. Refused,
+    naming the row and the column (``keys``: column -> group code per row)."""
+    for column, codes in keys.items():
+        counts = np.bincount(codes)
+        if counts.size > 1 and counts.min() == 1:
+            i = int(np.flatnonzero(counts[codes] == 1)[0])
+            raise DataFormatError("no other row has this value, so this row alone would form a "
+                                  "recording: a truncated line or a value out of place",
+                                  file=path, column=column, row=i + 1)
+
+
 def _lane_boundaries(y: np.ndarray, lane: np.ndarray, main: np.ndarray) -> tuple[float, ...]:
     sel = main & (lane > 0)
     if not sel.any():
@@ -221,6 +237,11 @@ def _read_file(path: Path, extra: dict[str, Any]) -> tuple[pd.DataFrame, dict[st
             r = int(np.flatnonzero(raw[c] <= 0)[0]) + 1
             raise DataFormatError(f"vehicle size must be positive, got {raw[c][r - 1]}",
                                   file=path, column=c, row=r)
+    bad_gt = (gt < 0) | (gt > MAX_GLOBAL_TIME_MS)
+    if bad_gt.any():
+        r = int(np.flatnonzero(bad_gt)[0]) + 1
+        raise DataFormatError(f"Global_Time must be in [0, {MAX_GLOBAL_TIME_MS:g}] ms since 1970, "
+                              f"got {gt[r - 1]!r}", file=path, column="Global_Time", row=r)
     if np.nanmedian(gt) < 1e11:  # ms since 1970 is ~1.1e12 for 2005
         extra["global_time_wrong_magnitude"] = True
 
@@ -240,6 +261,8 @@ def _read_file(path: Path, extra: dict[str, Any]) -> tuple[pd.DataFrame, dict[st
         sel = loc_inv == li
         period[sel] = _periods(gt[sel], None if frame_id is None else frame_id[sel].astype(float))
     rec_codes, rec_uniques = _group_codes(loc_inv, period, dcode)
+    _refuse_lone_rows(path, {"Location": loc_inv,
+                             "Global_Time": _group_codes(loc_inv, period)[0]})
     names = []
     for li, p, dd in rec_uniques.tolist():
         name = f"{loc_codes[li]}-{p + 1}" + (f"-dir{dd}" if has_dir else "")

@@ -11,6 +11,8 @@ positive = approaching) behind each TTC at frame t; NaN where there is no neighb
 from __future__ import annotations
 
 import json
+import zipfile
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -62,7 +64,9 @@ class Samples:
                    **{k: np.concatenate([getattr(p, k) for p in parts]) for k in cls._ARRAYS})
 
     def save(self, path: str | Path) -> None:
-        """One .npz shard (no pickle), written atomically."""
+        """One .npz shard (no pickle), written atomically; checked first (``check``), so no
+        shard with non-finite or mis-shaped arrays is ever written."""
+        self.check(file=path)
         arrays = {k: getattr(self, k) for k in self._ARRAYS}
         arrays["recording_id"] = arrays["recording_id"].astype("U")
         arrays["schema_json"] = np.array(json.dumps(self.schema.to_json()))
@@ -71,12 +75,59 @@ class Samples:
 
     @classmethod
     def load(cls, path: str | Path) -> Samples:
+        """Read a shard written by ``save``; DataFormatError naming the file (and the array) for
+        an unreadable or truncated file, a missing array or one that fails ``check``."""
         try:
             with np.load(path, allow_pickle=False) as z:
-                schema = FeatureSchema.from_json(json.loads(str(z["schema_json"])))
-                return cls(schema=schema, **{k: z[k] for k in cls._ARRAYS})
-        except (OSError, KeyError, ValueError) as exc:
-            raise DataFormatError(f"not a dlirl samples shard ({exc})", file=path) from None
+                missing = [k for k in ("schema_json", *cls._ARRAYS) if k not in z.files]
+                if missing:
+                    raise DataFormatError(f"not a dlirl samples shard (no array {missing[0]!r})",
+                                          file=path)
+                schema = FeatureSchema.from_json(json.loads(str(z["schema_json"][()])))
+                arrays = {k: z[k] for k in cls._ARRAYS}
+        except DataFormatError:
+            raise
+        except (OSError, EOFError, KeyError, TypeError, ValueError, zipfile.BadZipFile,
+                zlib.error) as exc:
+            raise DataFormatError(f"not a dlirl samples shard ({type(exc).__name__}: "
+                                  f"{str(exc)[:120]})", file=path) from None
+        out = cls(schema=schema, **arrays)
+        out.check(file=path)
+        return out
+
+    def check(self, *, file: object = None) -> None:
+        """The one validation point of samples: every array has N rows, its dtype kind and shape
+        ([N, W, F] states of the schema, [N, 2] actions, [N, 8] gaps), and finite values (gaps
+        and closing speeds may be NaN = no neighbour, never infinite). DataFormatError naming
+        ``file`` and the array."""
+        n = self.actions.shape[0] if self.actions.ndim else -1
+        w, f = self.schema.window, self.schema.n_features
+        shapes = {"states": (n, w, f), "next_states": (n, w, f), "actions": (n, 2),
+                  "next_actions": (n, 2), "gaps": (n, 8), "closing_speeds": (n, 8),
+                  "has_next": (n,), "recording_id": (n,), "track_id": (n,), "frame": (n,),
+                  "t": (n,)}
+        kinds = {"has_next": "b", "recording_id": "U", "track_id": "iu", "frame": "iu"}
+        for name in self._ARRAYS:
+            a = getattr(self, name)
+            if not isinstance(a, np.ndarray):
+                raise DataFormatError(f"array {name!r} is not an array", file=file)
+            kind = kinds.get(name, "f")
+            if a.dtype.kind not in kind and not (name == "recording_id" and a.dtype.kind in "OS"):
+                raise DataFormatError(f"array {name!r} has dtype {a.dtype}, expected "
+                                      f"{_KIND_NAMES[kind]}", file=file)
+            if a.shape != shapes[name]:
+                raise DataFormatError(f"array {name!r} has shape {a.shape}, expected "
+                                      f"{shapes[name]} (N = {n} samples, schema window {w}, "
+                                      f"{f} features)", file=file)
+            if kind == "f":
+                bad = np.isinf(a) if name in ("gaps", "closing_speeds") else ~np.isfinite(a)
+                if bad.any():
+                    row = int(np.flatnonzero(bad.reshape(n, -1).any(axis=1))[0])
+                    raise DataFormatError(f"array {name!r}: non-finite value in sample {row}",
+                                          file=file)
+
+
+_KIND_NAMES = {"f": "a float array", "b": "bool", "U": "strings", "iu": "integers"}
 
 
 assert {f.name for f in fields(Samples)} == {"schema", *Samples._ARRAYS}

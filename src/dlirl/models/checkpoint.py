@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -20,9 +21,10 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from dlirl import __version__
-from dlirl.errors import ModelFileError
+from dlirl.errors import ConfigError, ModelFileError
 from dlirl.features.schema import FeatureSchema
 from dlirl.io import atomic_dir, write_json
+from dlirl.models import limits
 from dlirl.models.dlirl import DlirlConfig, DlirlModel
 from dlirl.models.localized import LocalizedConfig, LocalizedModel
 from dlirl.models.policies import DlirlPolicy, LocalizedPolicy
@@ -71,7 +73,8 @@ def save_model(model: DlirlModel | LocalizedModel, path: str | Path) -> Path:
 
 
 def read_model_json(path: str | Path) -> dict[str, Any]:
-    """The model.json of a model folder, checked to be a dlirl model file (ModelFileError)."""
+    """The model.json of a model folder, checked to be a dlirl model file of this format version
+    with a string ``kind`` and a valid feature schema (ModelFileError)."""
     path = Path(path)
     if not path.is_dir():
         raise ModelFileError(f"{path}: not a model folder (expected {META} and {WEIGHTS} inside)")
@@ -84,22 +87,69 @@ def read_model_json(path: str | Path) -> dict[str, Any]:
         raise ModelFileError(f"{meta_path}: corrupt model metadata ({exc})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise ModelFileError(f"{meta_path}: not a dlirl model file (format {meta.get('format') if isinstance(meta, dict) else None!r})")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise ModelFileError(f"{meta_path}: unsupported model format version {meta.get('format_version')!r}")
+    version = meta.get("format_version")
+    if version != FORMAT_VERSION or isinstance(version, bool):
+        raise ModelFileError(f"{meta_path}: unsupported model format version {version!r}")
+    if not isinstance(meta.get("kind"), str):
+        raise ModelFileError(f"{meta_path}: 'kind' must be a string, got {meta.get('kind')!r}")
+    model_schema(meta, path)
     return meta
 
 
+def model_schema(meta: dict[str, Any], path: Path) -> FeatureSchema:
+    """The feature schema of a model.json, checked: one of the schemas FeatureSchema.make builds,
+    a decision rate in (0, 1000] Hz and a window of 1 to 64 frames (ModelFileError)."""
+    d = meta.get("schema")
+    where = f"{path / META}: schema"
+    if not isinstance(d, dict):
+        raise ModelFileError(f"{where} must be an object, got {type(d).__name__}")
+    try:
+        limits.number(d.get("decision_rate_hz"), "decision_rate_hz", 1e-3, 1000.0)
+        limits.integer(d.get("window"), "window", 1, 64)
+        schema = FeatureSchema.from_json(d)
+    except (ConfigError, KeyError, TypeError, ValueError) as exc:
+        raise ModelFileError(f"{where}: {exc}") from None
+    known = [FeatureSchema.make(lane_state=lane).columns for lane in (True, False)]
+    if schema.columns not in known:
+        raise ModelFileError(f"{where}: columns must be {list(known[0])} or the first "
+                             f"{len(known[1])} of them, got {_short(d.get('columns'))}")
+    return schema
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
 def _read_weights(path: Path, meta: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """The tensors of ``path``, verified: the sha256 recorded in model.json must be there and
+    match, every tensor float32 and finite, every std (input, cumulant, action) > 0 and the
+    residual std >= 0 (ModelFileError)."""
     wpath = path / WEIGHTS
     if not wpath.is_file():
         raise ModelFileError(f"{path}: missing {WEIGHTS}")
     want = meta.get("weights_sha256")
-    if want is not None and _sha256(wpath) != want:
+    if not isinstance(want, str) or not re.fullmatch(r"[0-9a-f]{64}", want):
+        raise ModelFileError(f"{path / META}: 'weights_sha256' is missing or not a sha256 hex "
+                             f"digest (got {_short(want)}): the weights cannot be verified")
+    if _sha256(wpath) != want:
         raise ModelFileError(f"{wpath}: corrupt weights (sha256 does not match {META})")
     try:
-        return load_file(str(wpath))
-    except (SafetensorError, OSError, ValueError) as exc:
+        tensors = load_file(str(wpath))
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
         raise ModelFileError(f"{wpath}: corrupt weights ({exc})") from None
+    for name, t in tensors.items():
+        if t.dtype != torch.float32:
+            raise ModelFileError(f"{wpath}: tensor {name!r} has dtype {t.dtype}, expected float32")
+        if not bool(torch.isfinite(t).all()):
+            raise ModelFileError(f"{wpath}: tensor {name!r} holds NaN or infinite values")
+        last = name.rsplit(".", 1)[-1]
+        if last == "residual_std" and bool((t < 0).any()):
+            raise ModelFileError(f"{wpath}: tensor {name!r} must be >= 0")
+        if last != "residual_std" and last.endswith("std") and bool((t <= 0).any()):
+            raise ModelFileError(f"{wpath}: tensor {name!r} (a standard deviation it divides by) "
+                                 f"must be > 0")
+    return tensors
 
 
 def _fill(model: torch.nn.Module, tensors: dict[str, torch.Tensor], where: Path) -> None:
@@ -118,14 +168,19 @@ def _provenance(meta: dict[str, Any]) -> dict[str, Any]:
 
 def _load_torch(path: Path, meta: dict[str, Any], config_cls: Any, model_cls: Any) -> Any:
     """A torch model of ``model_cls`` built from the folder's config and filled with its
-    weights (ModelFileError on a bad config or weights that do not fit it)."""
+    weights. Everything is checked before the model is built (so a bad config allocates
+    nothing): the config against dlirl.models.limits, the schema, the weights (_read_weights);
+    then that the weights fit the config. ModelFileError otherwise."""
     try:
+        if not isinstance(meta.get("config"), dict):
+            raise TypeError(f"must be an object, got {_short(meta.get('config'))}")
         config = config_cls.from_json(meta["config"])
-        schema = FeatureSchema.from_json(meta["schema"])
-    except (KeyError, TypeError, ValueError) as exc:
+    except (ConfigError, KeyError, TypeError, ValueError) as exc:
         raise ModelFileError(f"{path / META}: bad config ({exc})") from None
+    schema = model_schema(meta, path)
+    tensors = _read_weights(path, meta)
     model = model_cls(schema, config)
-    _fill(model, _read_weights(path, meta), path)
+    _fill(model, tensors, path)
     model.meta = _provenance(meta)
     return model.eval()
 
@@ -161,13 +216,8 @@ def _load_idm(path: Path, meta: dict[str, Any]) -> Policy:
 
 
 def _check_schema(meta: dict[str, Any], path: Path, schema: FeatureSchema | None) -> None:
-    if schema is None:
-        return
-    try:
-        own = FeatureSchema.from_json(meta["schema"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ModelFileError(f"{path / META}: bad feature schema ({exc})") from None
-    own.check_compatible(schema, what=f"data (model {path})")
+    if schema is not None:
+        model_schema(meta, path).check_compatible(schema, what=f"data (model {path})")
 
 
 def load_model(path: str | Path, *, schema: FeatureSchema | None = None,

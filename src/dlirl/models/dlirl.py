@@ -19,6 +19,7 @@ from torch import nn
 
 from dlirl.errors import ConfigError
 from dlirl.features.schema import FeatureSchema
+from dlirl.models import limits
 from dlirl.models.cumulants import N_CUMULANTS
 from dlirl.models.transform import InputTransform
 
@@ -37,6 +38,14 @@ class AxisGrid:
     low: float
     high: float
     n: int
+
+    def __post_init__(self) -> None:
+        a = limits.MAX_ACCELERATION
+        limits.number(self.low, "grid low", -a, a)
+        limits.number(self.high, "grid high", -a, a)
+        limits.integer(self.n, "grid n", 2, limits.MAX_GRID)
+        if not self.low < self.high:
+            raise ConfigError(f"grid low must be below grid high, got [{self.low}, {self.high}]")
 
     def values(self) -> np.ndarray:
         return np.linspace(self.low, self.high, self.n, dtype=np.float32)
@@ -64,14 +73,19 @@ class DlirlConfig:
     itd_actions: str = "recorded"
 
     def __post_init__(self) -> None:
-        if self.cumulants not in ("learned", "state"):
-            raise ConfigError(f"cumulants must be 'learned' or 'state', not {self.cumulants!r}")
-        if self.encoder not in ENCODERS:
-            raise ConfigError(f"encoder must be one of {sorted(ENCODERS)}, not {self.encoder!r}")
-        if self.itd_actions not in ("grid", "recorded"):
-            raise ConfigError(f"itd_actions must be 'grid' or 'recorded', not {self.itd_actions!r}")
-        if self.n_groups < 1:
-            raise ConfigError(f"n_groups must be >= 1, not {self.n_groups}")
+        """Every field against dlirl.models.limits (ConfigError naming the key)."""
+        limits.choice(self.cumulants, "cumulants", ("learned", "state"))
+        limits.choice(self.encoder, "encoder", tuple(ENCODERS))
+        limits.choice(self.itd_actions, "itd_actions", ("grid", "recorded"))
+        limits.integer(self.action_embed, "action_embed", 1, limits.MAX_LAYER)
+        limits.integer(self.fusion, "fusion", 1, limits.MAX_LAYER)
+        limits.integer(self.n_groups, "n_groups", 1, limits.MAX_GROUPS)
+        limits.number(self.gamma, "gamma", 0.0, 1.0, below_high=True)
+        for key in ("ce_weight", "mse_weight", "itd_weight"):
+            limits.number(getattr(self, key), key, 0.0, limits.MAX_LOSS_WEIGHT)
+        for key in ("lon_grid", "lat_grid"):
+            if not isinstance(getattr(self, key), AxisGrid):
+                raise ConfigError(f"{key} must be an AxisGrid, got {type(getattr(self, key))}")
 
     def grid(self, axis: str) -> AxisGrid:
         return self.lon_grid if axis == "lon" else self.lat_grid
@@ -81,9 +95,14 @@ class DlirlConfig:
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> DlirlConfig:
+        """The config of a model.json; ConfigError naming the key (TypeError/KeyError where keys
+        are unknown or a grid is not an object)."""
         d = dict(d)
-        d["lon_grid"] = AxisGrid(**d["lon_grid"])
-        d["lat_grid"] = AxisGrid(**d["lat_grid"])
+        for key in ("lon_grid", "lat_grid"):
+            try:
+                d[key] = AxisGrid(**d[key])
+            except ConfigError as exc:
+                raise ConfigError(f"{key}: {exc}") from None
         return cls(**d)
 
 

@@ -14,17 +14,18 @@ gains fitted the same way when the schema has the lane state (0 otherwise).
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from scipy.optimize import least_squares
 
-from dlirl.errors import DlirlError, ModelFileError
+from dlirl.errors import ConfigError, DlirlError, ModelFileError
 from dlirl.features.samples import Samples
 from dlirl.features.schema import FeatureSchema
 from dlirl.io import atomic_dir
+from dlirl.models import limits
 from dlirl.models.policy import Observation
 
 #: (lower, upper) bounds of the fitted parameters, SI units.
@@ -116,16 +117,41 @@ class IDMPolicy:
         return path
 
 
+#: Bounds of the lane-keeping gains (and of any parameter without a BOUNDS entry) at load.
+MAX_GAIN = 1e3
+
+
 def load_idm(path: Path, doc: dict[str, Any]) -> IDMPolicy:
-    """Loader for the ``idm`` kind of model folder (registered with the checkpoint loader)."""
+    """Loader for the ``idm`` kind of model folder (registered with the checkpoint loader).
+
+    Every parameter must be a finite number, inside BOUNDS where it has bounds (the lane-keeping
+    gains in [0, MAX_GAIN]), and ``residual_std`` two finite numbers >= 0: ModelFileError
+    naming the key otherwise, never a traceback at use."""
+    from dlirl.models.checkpoint import model_schema
+
+    where = f"{path / 'model.json'}"
+    params = doc.get("params")
+    if not isinstance(params, dict):
+        raise ModelFileError(f"{where}: 'params' must be an object, got {type(params).__name__}")
+    names = {f.name for f in fields(IDMParams)}
+    unknown = sorted(set(params) - names)
+    if unknown:
+        raise ModelFileError(f"{where}: unknown IDM parameter {unknown[0]!r}")
     try:
-        params = IDMParams(**doc["params"])
-        schema = FeatureSchema.from_json(doc["schema"])
-    except (KeyError, TypeError) as exc:
-        raise ModelFileError(f"{path}: bad idm model.json ({exc})") from None
+        for key, value in params.items():
+            lo, hi = BOUNDS.get(key, (0.0, MAX_GAIN))
+            limits.number(value, f"params.{key}", lo, hi)
+        std = doc.get("residual_std", [0.0, 0.0])
+        if not isinstance(std, list) or len(std) != 2:
+            raise ConfigError(f"residual_std must be a list of 2 numbers, got {std!r}"[:120])
+        for v in std:
+            limits.number(v, "residual_std", 0.0, 1e3)
+    except ConfigError as exc:
+        raise ModelFileError(f"{where}: {exc}") from None
+    schema = model_schema(doc, path)
     meta = {k: v for k, v in doc.items()
             if k not in ("format", "format_version", "kind", "package_version", "params", "schema")}
-    return IDMPolicy(params, schema, meta)
+    return IDMPolicy(IDMParams(**{k: float(v) for k, v in params.items()}), schema, meta)
 
 
 def calibrate_idm(train: Samples, *, lateral: bool = True) -> IDMPolicy:

@@ -11,12 +11,16 @@ import torch
 from torch import nn
 
 from dlirl.features.schema import FeatureSchema
+from dlirl.models import limits
 from dlirl.models.transform import InputTransform
 
 
 @dataclass(frozen=True)
 class LocalizedConfig:
     hidden: int = 64
+
+    def __post_init__(self) -> None:
+        limits.integer(self.hidden, "hidden", 1, limits.MAX_LAYER)
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
