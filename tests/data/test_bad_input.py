@@ -5,9 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from rawkit import write_highd_recording, write_ngsim_original
+from rawkit import write_highd_recording, write_ngsim_dtg, write_ngsim_original
 
 from dlirl.cli import main
+from dlirl.data.highd import TRACKS_HEADER
 from dlirl.data.readers import read_raw
 from dlirl.errors import ConfigError
 
@@ -139,3 +140,54 @@ def test_failed_ingest_keeps_existing_output(raw: Path, tmp_path: Path,
     assert main(["ingest", "--format", "highd", str(raw), "-o", str(out)]) == 2
     assert (out / "tracks.parquet").read_bytes() == before
     capsys.readouterr()
+
+
+def test_ngsim_csv_cut_inside_its_last_field(tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    p = write_ngsim_dtg(tmp_path / "n.csv")  # Location "us-101" is the last field
+    text = p.read_text().rstrip("\n")
+    assert text.endswith(",us-101")
+    p.write_text(text[:-3])  # the last (80th) row now says "us-"
+    err = _ingest(capsys, "ngsim", p, tmp_path / "out")
+    assert "n.csv" in err and "'Location'" in err and "row 80" in err and "alone" in err
+
+
+@pytest.mark.parametrize("value", ["1e22", "-1"])
+def test_ngsim_global_time_out_of_range(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                        value: str) -> None:
+    p = write_ngsim_original(tmp_path / "t.txt")
+    lines = p.read_text().splitlines()
+    fields = lines[40].split()
+    fields[3] = value  # Global_Time of data row 41 (vehicle 2's first row)
+    lines[40] = "   ".join(fields)
+    p.write_text("\n".join(lines) + "\n")
+    err = _ingest(capsys, "ngsim", p, tmp_path / "out")
+    assert "'Global_Time'" in err and "row 41" in err and "[0, 1e+13] ms" in err
+
+
+def test_ngsim_global_time_of_another_period(tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    p = write_ngsim_original(tmp_path / "t.txt")
+    lines = p.read_text().splitlines()
+    fields = lines[7].split()
+    fields[3] = str(int(fields[3]) + 3_600_000)  # an hour late: a period of its own
+    lines[7] = "   ".join(fields)
+    p.write_text("\n".join(lines) + "\n")
+    err = _ingest(capsys, "ngsim", p, tmp_path / "out")
+    assert "'Global_Time'" in err and "row 8" in err and "alone" in err
+
+
+def test_highd_nul_byte_in_a_header_name(raw: Path, tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    p = raw / "01_tracks.csv"
+    p.write_bytes(p.read_bytes().replace(b"precedingId", b"preceding\x00Id", 1))
+    err = _ingest(capsys, "highd", raw, tmp_path / "out")
+    assert "01_tracks.csv" in err and "'preceding\\x00Id'" in err and "NUL" in err
+
+
+def test_highd_some_neighbour_columns_missing(tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    header = [c for c in TRACKS_HEADER if c != "leftAlongsideId"]
+    raw = write_highd_recording(tmp_path / "raw", track_header=header)
+    err = _ingest(capsys, "highd", raw, tmp_path / "out")
+    assert "01_tracks.csv" in err and "'leftAlongsideId'" in err and "missing column" in err

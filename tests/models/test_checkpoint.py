@@ -85,7 +85,7 @@ def test_a_removed_hash_is_refused_not_skipped(saved: tuple[DlirlModel, Path]) -
     meta = json.loads((path / "model.json").read_text())
     del meta["weights_sha256"]
     (path / "model.json").write_text(json.dumps(meta))
-    with pytest.raises(ModelFileError, match="'weights_sha256' is missing.*cannot be verified"):
+    with pytest.raises(ModelFileError, match=r"'weights_sha256' is missing.*cannot be verified"):
         load_model(path)
 
 

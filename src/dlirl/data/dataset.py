@@ -440,7 +440,7 @@ def _check_column(df: pd.DataFrame, col: str, dtype: str, file: object) -> None:
         bad = (values != 0) & (values != 1)
         if bad.any():
             row = int(np.flatnonzero(bad)[0]) + 1
-            raise DataFormatError(f"expected true/false (or 0/1), got {values[row - 1]!r}",
+            raise DataFormatError(f"expected true/false (or 0/1), got {values[row - 1].item()!r}",
                                   file=file, column=col, row=row)
         df[col] = values.astype(bool)
         return
@@ -448,11 +448,11 @@ def _check_column(df: pd.DataFrame, col: str, dtype: str, file: object) -> None:
         bad = (values != np.round(values)) | (np.abs(values) > MAX_INT)
         if bad.any():
             row = int(np.flatnonzero(bad)[0]) + 1
-            raise DataFormatError(f"not a whole number: {values[row - 1]!r}", file=file,
+            raise DataFormatError(f"not a whole number: {values[row - 1].item()!r}", file=file,
                                   column=col, row=row)
     elif dtype == "int64" and values.dtype == np.uint64 and (values > MAX_INT).any():
         row = int(np.flatnonzero(values > MAX_INT)[0]) + 1
-        raise DataFormatError(f"value out of range: {values[row - 1]!r}", file=file, column=col,
+        raise DataFormatError(f"value out of range: {values[row - 1].item()!r}", file=file, column=col,
                               row=row)
     if col in BOUNDS:
         lo, hi = BOUNDS[col]
@@ -462,7 +462,7 @@ def _check_column(df: pd.DataFrame, col: str, dtype: str, file: object) -> None:
         if bad.any():
             row = int(np.flatnonzero(bad)[0]) + 1
             span = f"in ({lo:g}, {hi:g}]" if positive else f"in [{lo:g}, {hi:g}]"
-            raise DataFormatError(f"value {values[row - 1]!r} is physically impossible (must be "
+            raise DataFormatError(f"value {values[row - 1].item()!r} is physically impossible (must be "
                                   f"{span}, SI units)", file=file, column=col, row=row)
     if values.dtype != np.dtype(dtype):
         df[col] = values.astype(dtype)

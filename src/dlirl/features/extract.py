@@ -20,7 +20,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from dlirl.data.dataset import Dataset
-from dlirl.errors import DataFormatError
+from dlirl.errors import DataFormatError, SchemaError
 from dlirl.features.resample import resample
 from dlirl.features.samples import Samples
 from dlirl.features.schema import FeatureSchema
@@ -103,6 +103,10 @@ def extract(dataset: Dataset, schema: FeatureSchema | None = None, *,
     Raises DataFormatError when no track yields a sample (never an empty result).
     """
     schema = schema or FeatureSchema()
+    no_lanes = [r for r, m in dataset.meta.recordings.items() if m.n_lanes < 1]
+    if schema.lane_state and no_lanes:  # the lane values would be made up (as the simulator)
+        raise SchemaError(f"the lane-state values need lane boundaries, but recording "
+                          f"{no_lanes[0]!r} has none (use the paper-exact state, --no-lane-state)")
     rs = resample(dataset, schema.decision_rate_hz)
     parts: list[Samples] = []
     skipped_runs = 0

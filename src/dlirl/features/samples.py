@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import zipfile
 import zlib
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -100,7 +101,12 @@ class Samples:
         ([N, W, F] states of the schema, [N, 2] actions, [N, 8] gaps), and finite values (gaps
         and closing speeds may be NaN = no neighbour, never infinite). DataFormatError naming
         ``file`` and the array."""
-        n = self.actions.shape[0] if self.actions.ndim else -1
+        rows = {k: getattr(self, k).shape[0] if np.ndim(getattr(self, k)) else -1
+                for k in self._ARRAYS}
+        n = Counter(rows.values()).most_common(1)[0][0]  # the length most arrays agree on
+        odd = next((k for k, r in rows.items() if r != n), None)
+        if odd is not None:
+            raise DataFormatError(f"array {odd!r} has {rows[odd]} rows, the others {n}", file=file)
         w, f = self.schema.window, self.schema.n_features
         shapes = {"states": (n, w, f), "next_states": (n, w, f), "actions": (n, 2),
                   "next_actions": (n, 2), "gaps": (n, 8), "closing_speeds": (n, 8),
