@@ -178,7 +178,7 @@ def _number(v: Any, key: str, file: object) -> float:
     """A JSON number (not a bool, string or null) as float; DataFormatError naming ``key``."""
     if isinstance(v, bool) or not isinstance(v, int | float):
         raise DataFormatError(f"{key} must be a number, got {_short(v)}", file=file)
-    out = float(v)
+    out = float(v) if isinstance(v, float) or abs(v) < 2**1023 else float("inf")  # huge ints
     if not np.isfinite(out):
         raise DataFormatError(f"{key} must be finite, got {_short(v)}", file=file)
     return out

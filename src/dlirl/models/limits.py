@@ -35,7 +35,9 @@ def integer(value: Any, key: str, low: int, high: int) -> int:
 
 def number(value: Any, key: str, low: float, high: float, *, below_high: bool = False) -> float:
     """``value`` as a finite float in [low, high] (or [low, high) with ``below_high``)."""
-    ok = not isinstance(value, bool) and isinstance(value, int | float) and math.isfinite(value)
+    ok = not isinstance(value, bool) and isinstance(value, int | float)
+    if ok:  # a JSON integer can exceed the float range (math.isfinite would overflow)
+        ok = abs(value) < 2**1023 if isinstance(value, int) else math.isfinite(value)
     if ok:
         ok = low <= value < high if below_high else low <= value <= high
     if not ok:
