@@ -21,7 +21,13 @@ from dlirl.cli import main
 from dlirl.data.dataset import Dataset, DatasetMeta, RecordingMeta
 from dlirl.errors import ConfigError, ModelFileError
 from dlirl.features.schema import FeatureSchema
-from dlirl.models.checkpoint import load_model, load_policy
+from dlirl.models.checkpoint import (
+    load_model,
+    load_policy,
+    load_training_state,
+    restore_optimizer,
+    save_training_state,
+)
 from dlirl.models.dlirl import AxisGrid, DlirlConfig, DlirlModel
 from dlirl.models.idm import IDMParams, IDMPolicy
 from dlirl.models.localized import LocalizedModel
@@ -205,3 +211,24 @@ def test_the_cli_refuses_in_one_line(tmp_path: Path, dlirl_dir: Path,
     assert err.count("\n") == 1 and err.startswith("dlirl: error: "), err
     assert all(w in err for w in words), err
     assert not out.exists()
+
+
+def test_training_checkpoints_are_checked_at_resume(tmp_path: Path) -> None:
+    rng_before = torch.get_rng_state()
+    save_training_state(tmp_path / "ckpt", {"model.w": torch.ones(3)}, {"epoch": 2})
+    tensors, info = load_training_state(tmp_path / "ckpt")
+    assert info["epoch"] == 2 and tensors["model.w"].tolist() == [1.0, 1.0, 1.0]
+    assert torch.equal(torch.get_rng_state(), rng_before)
+    state = tmp_path / "ckpt" / "state.safetensors"
+    save_file({"model.w": torch.tensor([1.0, float("nan")]), "rng.torch": rng_before}, str(state))
+    with pytest.raises(ModelFileError, match=r"tensor 'model\.w' holds NaN"):
+        load_training_state(tmp_path / "ckpt")
+    save_file({"rng.torch": torch.zeros(3)}, str(state))
+    with pytest.raises(ModelFileError, match="corrupt random-number state"):
+        load_training_state(tmp_path / "ckpt")
+    (tmp_path / "ckpt" / "state.json").write_text("[1, 2]")
+    with pytest.raises(ModelFileError, match="not a dlirl training checkpoint"):
+        load_training_state(tmp_path / "ckpt")
+    opt = torch.optim.Adam([torch.nn.Parameter(torch.zeros(2))])
+    with pytest.raises(ModelFileError, match="optimizer state does not fit"):
+        restore_optimizer(opt, {"optim.x.step": torch.ones(1)}, {"param_groups": []})

@@ -269,14 +269,18 @@ def restore_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tenso
                       info: dict[str, Any]) -> None:
     """Inverse of optimizer_tensors."""
     state: dict[int, dict[str, Any]] = {}
-    for name, val in tensors.items():
-        if not name.startswith("optim."):
-            continue
-        _, idx, key = name.split(".", 2)
-        state.setdefault(int(idx), {})[key] = val
-    for idx, st in info.get("scalars", {}).items():
-        state.setdefault(int(idx), {}).update(st)
-    opt.load_state_dict({"state": state, "param_groups": info["param_groups"]})
+    try:
+        for name, val in tensors.items():
+            if not name.startswith("optim."):
+                continue
+            _, idx, key = name.split(".", 2)
+            state.setdefault(int(idx), {})[key] = val
+        for idx, st in info.get("scalars", {}).items():
+            state.setdefault(int(idx), {}).update(st)
+        opt.load_state_dict({"state": state, "param_groups": info["param_groups"]})
+    except (AttributeError, KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise ModelFileError(f"cannot resume: the checkpoint's optimizer state does not fit "
+                             f"({type(exc).__name__}: {str(exc)[:120]})") from None
 
 
 def save_training_state(folder: str | Path, tensors: dict[str, torch.Tensor],
@@ -296,11 +300,19 @@ def load_training_state(folder: str | Path) -> tuple[dict[str, torch.Tensor], di
         tensors = load_file(str(folder / "state.safetensors"))
     except (OSError, ValueError, SafetensorError) as exc:
         raise ModelFileError(f"{folder}: cannot resume, corrupt or missing checkpoint ({exc})") from None
-    if info.get("format") != "dlirl-checkpoint":
+    if not isinstance(info, dict) or info.get("format") != "dlirl-checkpoint":
         raise ModelFileError(f"{folder}: not a dlirl training checkpoint")
     rng = tensors.pop("rng.torch", None)
+    for name, t in tensors.items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise ModelFileError(f"{folder}: checkpoint tensor {name!r} holds NaN or infinite "
+                                 f"values")
     if rng is not None:
-        torch.set_rng_state(rng)
+        try:
+            torch.set_rng_state(rng)
+        except (RuntimeError, TypeError) as exc:
+            raise ModelFileError(f"{folder}: corrupt random-number state in the checkpoint "
+                                 f"({str(exc)[:80]})") from None
     return tensors, info
 
 
