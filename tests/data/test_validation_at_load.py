@@ -105,8 +105,8 @@ def _set(col: str, row: int, value: Any) -> pd.DataFrame:
     (_set("length", 7, -4.5), "length", 7, r"-4\.5 is physically impossible \(must be in "
                                            r"\(0, 100\]"),
     (_set("width", 3, 0.0), "width", 3, r"must be in \(0, 20\]"),
-    (_set("vehicle_class", 5, "tank"), "vehicle_class", 5, r"unknown vehicle class 'tank' "
-                                                           r"\(known: car, truck, bus, motorcycle\)"),
+    (_set("vehicle_class", 5, "tank"), "vehicle_class", 5,
+     r"unknown vehicle class 'tank' \(known: car, truck, bus, motorcycle\)"),
     (_set("frame", 4, 3.5), "frame", 4, r"not a whole number: 3\.5"),
     (_set("x", 9, 1e308), "x", 9, r"1e\+308 is physically impossible \(must be in "
                                   r"\[-1e\+06, 1e\+06\]"),

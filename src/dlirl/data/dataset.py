@@ -139,7 +139,7 @@ class RecordingMeta:
 
     def check(self, name: str, *, file: object = None) -> None:
         """Refuse values no road has (docs/data.md, "Validation at load"): a frame rate outside
-        (0, 1000] Hz, fewer than 2 lane boundaries or boundaries not strictly descending (left to
+        (0, 1000] Hz, a single lane boundary or boundaries not strictly descending (left to
         right), extents beyond the position bound, a speed limit outside (0, 150] m/s. An empty
         ``lane_boundaries`` means no marked lanes (every row then has lane_id 0)."""
         key = f"recordings.{name}"
@@ -424,9 +424,9 @@ def _check_column(df: pd.DataFrame, col: str, dtype: str, file: object) -> None:
         return
     values = df[col].to_numpy()
     if values.dtype == bool:
-        if dtype != "bool":
-            df[col] = values.astype(np.int64 if dtype == "int64" else np.float64)
-        return
+        if dtype == "bool":
+            return
+        values = values.astype(np.int64)  # then checked like any number (a length of 0 is bad)
     if not np.issubdtype(values.dtype, np.number):
         raise DataFormatError(f"non-numeric dtype {values.dtype}", file=file, column=col)
     if np.issubdtype(values.dtype, np.complexfloating):
@@ -452,8 +452,8 @@ def _check_column(df: pd.DataFrame, col: str, dtype: str, file: object) -> None:
                                   column=col, row=row)
     elif dtype == "int64" and values.dtype == np.uint64 and (values > MAX_INT).any():
         row = int(np.flatnonzero(values > MAX_INT)[0]) + 1
-        raise DataFormatError(f"value out of range: {values[row - 1].item()!r}", file=file, column=col,
-                              row=row)
+        raise DataFormatError(f"value out of range: {values[row - 1].item()!r}", file=file,
+                              column=col, row=row)
     if col in BOUNDS:
         lo, hi = BOUNDS[col]
         positive = col in ("length", "width")
@@ -462,8 +462,8 @@ def _check_column(df: pd.DataFrame, col: str, dtype: str, file: object) -> None:
         if bad.any():
             row = int(np.flatnonzero(bad)[0]) + 1
             span = f"in ({lo:g}, {hi:g}]" if positive else f"in [{lo:g}, {hi:g}]"
-            raise DataFormatError(f"value {values[row - 1].item()!r} is physically impossible (must be "
-                                  f"{span}, SI units)", file=file, column=col, row=row)
+            raise DataFormatError(f"value {values[row - 1].item()!r} is physically impossible "
+                                  f"(must be {span}, SI units)", file=file, column=col, row=row)
     if values.dtype != np.dtype(dtype):
         df[col] = values.astype(dtype)
 
