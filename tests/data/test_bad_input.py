@@ -191,3 +191,9 @@ def test_highd_some_neighbour_columns_missing(tmp_path: Path,
     raw = write_highd_recording(tmp_path / "raw", track_header=header)
     err = _ingest(capsys, "highd", raw, tmp_path / "out")
     assert "01_tracks.csv" in err and "'leftAlongsideId'" in err and "missing column" in err
+
+
+def test_highd_repeated_lane_marking(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    raw = write_highd_recording(tmp_path / "raw", upper="8.0;12.0;12.0")
+    err = _ingest(capsys, "highd", raw, tmp_path / "out")
+    assert "01_recordingMeta.csv" in err and "'upperLaneMarkings'" in err and "repeat" in err

@@ -154,3 +154,11 @@ def test_no_marked_lanes_needs_the_paper_state(tmp_path: Path) -> None:
         extract(ds, progress=False)
     samples, _ = extract(ds, FeatureSchema.make(lane_state=False), progress=False)
     assert len(samples) > 0 and np.isfinite(samples.states).all()
+
+
+def test_a_column_twice_is_refused() -> None:
+    t = _tracks()
+    t = pd.concat([t, t[["x"]]], axis=1)
+    meta = DatasetMeta("test", "usa", {"r": RecordingMeta(10.0, (0.0, -3.5, -7.0), 300.0)})
+    with pytest.raises(DataFormatError, match=r"column 'x': column appears twice"):
+        Dataset(t, meta).validate()

@@ -298,6 +298,9 @@ class Dataset:
         for name, rec in self.meta.recordings.items():
             rec.check(name, file=meta_file if meta_file is not None else file)
         df = self.tracks
+        dup_cols = df.columns[df.columns.duplicated()]
+        if len(dup_cols):
+            raise DataFormatError("column appears twice", file=file, column=str(dup_cols[0]))
         for col in COLUMNS:
             if col not in df.columns:
                 raise DataFormatError("missing required column", file=file, column=col)

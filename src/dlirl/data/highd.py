@@ -118,6 +118,9 @@ def _markings(path: Path, column: str, value: Any) -> np.ndarray:
                               file=path, column=column, row=1) from None
     if not np.isfinite(out).all():
         raise DataFormatError("lane marking is not finite", file=path, column=column, row=1)
+    if np.unique(out).size != out.size:  # two markings at one y: a lane of zero width
+        raise DataFormatError(f"lane markings repeat a value: {text[:40]!r}", file=path,
+                              column=column, row=1)
     return np.sort(out)
 
 
