@@ -118,6 +118,9 @@ def _markings(path: Path, column: str, value: Any) -> np.ndarray:
                               file=path, column=column, row=1) from None
     if not np.isfinite(out).all():
         raise DataFormatError("lane marking is not finite", file=path, column=column, row=1)
+    if np.unique(out).size != out.size:  # two markings at one y: a lane of zero width
+        raise DataFormatError(f"lane markings repeat a value: {text[:40]!r}", file=path,
+                              column=column, row=1)
     return np.sort(out)
 
 
@@ -187,7 +190,12 @@ def _read_levelx(prefix: str, tracks_p: Path, meta_p: Path, rec_p: Path, flavour
         raise DataFormatError(f"unknown vehicle class {meta['class'][r - 1]!r}", file=meta_p,
                               column="class", row=r)
 
-    have_nb = all(c in set(header_of(tracks_p)) for c in NEIGHBOUR_MAP)
+    header = set(header_of(tracks_p))
+    have_nb = all(c in header for c in NEIGHBOUR_MAP)
+    if not have_nb and any(c in header for c in NEIGHBOUR_MAP):  # all eight or none
+        missing = next(c for c in NEIGHBOUR_MAP if c not in header)
+        raise DataFormatError("missing column (the file has some of the eight neighbour-id "
+                              "columns but not this one)", file=tracks_p, column=missing)
     tr = read_columns(tracks_p, numeric=_TRACK_NUMERIC,
                       optional_numeric=list(NEIGHBOUR_MAP) if have_nb else [])
     tid = check_integer(tracks_p, "id", tr["id"])
