@@ -75,10 +75,8 @@ def test_localized_on_a_features_folder(data: dict[str, Path],
 @pytest.mark.parametrize("prior", ["-1", "nan", "strong"])
 def test_bad_prior_is_one_line(prior: str, data: dict[str, Path], archetype: Path,
                                capsys: pytest.CaptureFixture[str]) -> None:
-    with pytest.raises(SystemExit) as exc:
-        main(["train", "recalibrate", str(archetype), str(data["tgt"]), "--fraction", "0.5",
-              "--prior", prior, "-o", str(data["root"] / "never")])
-    assert exc.value.code == 2
+    assert main(["train", "recalibrate", str(archetype), str(data["tgt"]), "--fraction", "0.5",
+                 "--prior", prior, "-o", str(data["root"] / "never")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--prior" in err
     assert not (data["root"] / "never").exists()
@@ -87,10 +85,8 @@ def test_bad_prior_is_one_line(prior: str, data: dict[str, Path], archetype: Pat
 @pytest.mark.parametrize("fraction", ["0", "1.5", "-0.1", "half"])
 def test_fraction_outside_0_1_is_one_line(fraction: str, data: dict[str, Path],
                                            capsys: pytest.CaptureFixture[str]) -> None:
-    with pytest.raises(SystemExit) as exc:
-        main(["train", "localized", str(data["tgt"]), "--fraction", fraction, "-o",
-              str(data["root"] / "never")])
-    assert exc.value.code == 2
+    assert main(["train", "localized", str(data["tgt"]), "--fraction", fraction, "-o",
+                 str(data["root"] / "never")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--fraction" in err
     assert not (data["root"] / "never").exists()

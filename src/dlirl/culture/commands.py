@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from dlirl.cliutil import add_json_flag, emit
+from dlirl.cliutil import POSITIVE, add_force_flag, add_json_flag, emit, output
 from dlirl.errors import DataFormatError
 
 
@@ -57,8 +57,12 @@ def _run_profile(args: argparse.Namespace) -> int:
     from dlirl.culture.plots import write_plots
     from dlirl.culture.profile import profile
     from dlirl.data.dataset import Dataset
-    from dlirl.io import atomic_dir, write_json
+    from dlirl.io import atomic_dir, check_output, write_json
 
+    output(args, "profile", args.dataset)
+    if args.plots:
+        check_output(args.plots, "plots", inputs=(args.dataset,), force=args.force,
+                     flag="--plots")
     prof = profile(Dataset.open(args.dataset), rate_hz=args.rate, label=args.label)
     result = _summary(prof)
     if args.plots:
@@ -87,6 +91,7 @@ def _run_compare(args: argparse.Namespace) -> int:
     from dlirl.culture.compare import compare
     from dlirl.io import write_json
 
+    output(args, "comparison", args.a, args.b)
     a = load_profile(args.a, rate_hz=args.rate)
     b = load_profile(args.b, rate_hz=args.rate)
     result = compare(a, b)
@@ -103,9 +108,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                        "(docs/profile.md).")
     p.add_argument("dataset", help="canonical dataset folder")
     p.add_argument("-o", "--output", required=True, help="profile JSON to write")
+    add_force_flag(p)
     p.add_argument("--plots", default=None, metavar="DIR",
                    help="also write densities.png, styles.png, ttc.png into DIR")
-    p.add_argument("--rate", type=float, default=None, metavar="HZ",
+    p.add_argument("--rate", type=POSITIVE, default=None, metavar="HZ",
                    help="resample to this decision rate first (default: native frames)")
     p.add_argument("--label", default=None, help="label of the profile (default: the culture)")
     add_json_flag(p)
@@ -118,7 +124,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     c.add_argument("a", help="profile JSON or canonical dataset folder (e.g. the logs)")
     c.add_argument("b", help="profile JSON or canonical dataset folder (e.g. rollouts)")
     c.add_argument("-o", "--output", required=True, help="comparison JSON to write")
-    c.add_argument("--rate", type=float, default=None, metavar="HZ",
+    add_force_flag(c)
+    c.add_argument("--rate", type=POSITIVE, default=None, metavar="HZ",
                    help="resample datasets to this rate before profiling (default: native)")
     add_json_flag(c)
     c.set_defaults(func=_run_compare)

@@ -158,7 +158,7 @@ def check_integer(path: Path, name: str, values: np.ndarray) -> np.ndarray:
     bad = values != np.round(values)
     if bad.any():
         row = int(np.flatnonzero(bad)[0]) + 1
-        raise DataFormatError(f"not a whole number: {values[row - 1]!r}", file=path, column=name,
+        raise DataFormatError(f"not a whole number: {float(values[row - 1]):g}", file=path, column=name,
                               row=row)
     if values.size and np.abs(values).max() > 2**62:
         row = int(np.argmax(np.abs(values))) + 1

@@ -6,11 +6,11 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from dlirl.cliutil import add_json_flag, emit
+from dlirl.cliutil import add_force_flag, add_json_flag, emit, output
 from dlirl.data.builtin import is_builtin, list_builtin, load_builtin
 from dlirl.data.dataset import Dataset
 from dlirl.data.readers import READERS, read_raw
-from dlirl.errors import ConfigError, DataFormatError
+from dlirl.errors import DataFormatError
 
 
 def open_dataset(ref: str | Path) -> Dataset:
@@ -40,9 +40,7 @@ def _human_summary(s: dict[str, Any]) -> str:
 
 
 def cmd_ingest(args: argparse.Namespace) -> int:
-    out = Path(args.output)
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"-o {out}: exists and is not a folder")
+    out = output(args, "dataset", args.src)
     ds = read_raw(args.format, args.src, culture=args.culture)
     ds.write(out)  # atomic: nothing is left at OUT if anything above or in here fails
     emit({"output": str(out), **ds.summary()}, args, _human_summary)
@@ -70,6 +68,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("src", metavar="SRC", help="a raw file or a folder of recordings")
     p.add_argument("-o", "--output", required=True, metavar="OUT",
                    help="canonical dataset folder to write (replaced atomically)")
+    add_force_flag(p)
     p.add_argument("--culture", default=None, help="culture label (default: highd germany, "
                    "ad4che china, ngsim usa, sumo-fcd unknown)")
     add_json_flag(p)

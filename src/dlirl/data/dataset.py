@@ -135,7 +135,9 @@ class DatasetMeta:
                 },
                 extra=dict(d.get("extra", {})),
             )
-        except (KeyError, TypeError, AttributeError) as exc:
+        except KeyError as exc:
+            raise DataFormatError(f"meta.json lacks the key {exc.args[0]!r}", file=file) from None
+        except (TypeError, AttributeError) as exc:
             raise DataFormatError(f"bad meta.json ({exc})", file=file) from None
 
 

@@ -8,7 +8,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from dlirl.cliutil import add_json_flag, emit
+from dlirl.cliutil import POSITIVE_INT, add_json_flag, emit, output
 from dlirl.experiments.config import load_config
 
 DEMO_CONFIG = "demo.toml"
@@ -38,14 +38,18 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def _runner_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", choices=("local", "ray"), default="local")
-    p.add_argument("--workers", type=int, default=None, help="processes (default: 2)")
+    p.add_argument("--workers", type=POSITIVE_INT, default=None, help="processes (default: 2)")
     p.add_argument("--address", default=None, help="Ray cluster address (default: local Ray)")
+    p.add_argument("--force", action="store_true",
+                   help="write into OUT even if it is a non-empty folder that is not a dlirl "
+                   "experiment (nothing in it is deleted; docs/safety.md)")
     add_json_flag(p)
 
 
 def _run(config_path: Path, args: argparse.Namespace) -> int:
     from dlirl.experiments.runner import run_experiment
 
+    output(args, "experiment", config_path, attr="out")  # resumes its own folder only
     cfg = load_config(config_path)  # validated before any run starts
     t0 = time.perf_counter()
     metrics = run_experiment(cfg, args.out, backend=args.backend, workers=args.workers,

@@ -36,6 +36,7 @@ from dlirl.experiments.config import CultureSpec, ExperimentConfig
 from dlirl.features.samples import Samples
 from dlirl.features.schema import FeatureSchema
 from dlirl.io import atomic_dir, write_json
+from dlirl.procs import die_with_parent
 
 CODE_VERSION = f"dlirl-{__version__}"
 
@@ -383,7 +384,7 @@ def run_all(specs: list[RunSpec], ctx: Context, *, backend: str = "local", worke
             for ref in ready:
                 done(pending.pop(ref), ray.get(ref))
     elif workers > 1 and len(todo) > 1:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
             futures = {pool.submit(execute_run, specs[i], ctx): i for i in todo}
             for fut in as_completed(futures):
                 done(futures[fut], fut.result())

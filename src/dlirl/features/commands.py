@@ -6,7 +6,16 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from dlirl.cliutil import add_json_flag, emit
+from dlirl.cliutil import (
+    POSITIVE,
+    POSITIVE_INT,
+    SEED,
+    SHARE,
+    add_force_flag,
+    add_json_flag,
+    emit,
+    output,
+)
 from dlirl.data.dataset import Dataset
 from dlirl.errors import ConfigError
 from dlirl.features.extract import MIN_STEPS, extract
@@ -65,6 +74,7 @@ def _human(r: dict[str, Any]) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
+    output(args, "features", args.dataset)
     result = write_features(args.dataset, args.output, lane_state=not args.no_lane_state,
                             rate_hz=args.rate, method=args.split, seed=args.seed,
                             test=args.test, val=args.val, min_steps=args.min_steps,
@@ -83,14 +93,15 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                        "split with a manifest and a summary.")
     p.add_argument("dataset", help="canonical dataset folder")
     p.add_argument("-o", "--output", required=True, help="output folder")
+    add_force_flag(p)
     p.add_argument("--no-lane-state", action="store_true",
                    help="the paper-exact 12-value state (no lane offset / edge distances)")
-    p.add_argument("--rate", type=float, default=5.0, help="decision rate in Hz (default 5)")
+    p.add_argument("--rate", type=POSITIVE, default=5.0, help="decision rate in Hz (default 5)")
     p.add_argument("--split", choices=METHODS, default="vehicle", help="split by (default vehicle)")
-    p.add_argument("--seed", type=int, default=0, help="split seed (default 0)")
-    p.add_argument("--test", type=float, default=0.2, help="test share (default 0.2)")
-    p.add_argument("--val", type=float, default=0.1, help="validation share (default 0.1)")
-    p.add_argument("--min-steps", type=int, default=MIN_STEPS,
+    p.add_argument("--seed", type=SEED, default=0, help="split seed (default 0)")
+    p.add_argument("--test", type=SHARE, default=0.2, help="test share (default 0.2)")
+    p.add_argument("--val", type=SHARE, default=0.1, help="validation share (default 0.1)")
+    p.add_argument("--min-steps", type=POSITIVE_INT, default=MIN_STEPS,
                    help=f"skip tracks with fewer decision steps (default {MIN_STEPS})")
     add_json_flag(p)
     p.set_defaults(func=_run)

@@ -5,7 +5,15 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from dlirl.cliutil import add_json_flag, emit
+from dlirl.cliutil import (
+    NON_NEGATIVE,
+    POSITIVE_INT,
+    SEED,
+    add_force_flag,
+    add_json_flag,
+    emit,
+    output,
+)
 from dlirl.errors import ConfigError
 
 
@@ -20,20 +28,21 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("model", help="a model folder, or 'constant-velocity' / 'replay' (references)")
     p.add_argument("dataset", help="a canonical dataset folder")
     p.add_argument("-o", "--out", required=True, metavar="ROLLOUTS", help="output folder")
+    add_force_flag(p)
     p.add_argument("--split", choices=("all", "train", "val", "test"), default="all",
                    help="drive only the vehicles of this split (by vehicle, seeded; default all)")
-    p.add_argument("--split-seed", type=int, default=0,
+    p.add_argument("--split-seed", type=SEED, default=0,
                    help="seed of the split, drawn as the training commands draw it: by vehicle "
                    "(test 0.2, val 0.1) over the vehicles that have samples (default 0)")
     p.add_argument("--split-manifest", default=None, metavar="JSON",
                    help="take the split from this manifest (e.g. a features folder's) instead")
-    p.add_argument("--egos", type=int, default=None, help="how many egos (seeded choice; default all)")
+    p.add_argument("--egos", type=POSITIVE_INT, default=None, help="how many egos (seeded choice; default all)")
     p.add_argument("--agents", choices=("log", "idm"), default="log",
                    help="other vehicles replay their logs, or followers use IDM (default log)")
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the expected one")
-    p.add_argument("--rollouts", type=int, default=1, help="rollouts per ego (default 1)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the ego choice and sampling")
-    p.add_argument("--world-range", type=float, default=150.0,
+    p.add_argument("--rollouts", type=POSITIVE_INT, default=1, help="rollouts per ego (default 1)")
+    p.add_argument("--seed", type=SEED, default=0, help="seed of the ego choice and sampling")
+    p.add_argument("--world-range", type=NON_NEGATIVE, default=150.0,
                    help="metres ahead/behind an ego within which logged vehicles are simulated "
                    "(0 = all of the recording; default 150)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
@@ -41,25 +50,25 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.set_defaults(func=run)
 
 
+def _f(x: Any, spec: str) -> str:
+    return "n/a" if x is None else format(x, spec)
+
+
 def _human(r: dict[str, Any]) -> str:
     t = r["totals"]
     return (f"simulated {t['egos']} egos x {t['rollouts']} rollout(s): {t['ego_steps']} ego-steps, "
-            f"{t['ego_km']:.2f} km in {t['wall_s']:.1f} s ({t['ego_steps_per_s']:.0f} steps/s)\n"
-            f"collision rate {t['collision_rate']:.3f}, off-road rate {t['offroad_rate']:.3f}, "
-            f"lane-change share {t['lane_change_share']:.3f}, ADE {t['ade_mean']:.2f} m, "
-            f"FDE {t['fde_mean']:.2f} m\nwrote {r['out']}")
+            f"{t['ego_km']:.2f} km in {t['wall_s']:.1f} s ({_f(t['ego_steps_per_s'], '.0f')} "
+            f"steps/s)\ncollision rate {t['collision_rate']:.3f}, off-road rate "
+            f"{t['offroad_rate']:.3f}, lane-change share {t['lane_change_share']:.3f}, ADE "
+            f"{_f(t['ade_mean'], '.2f')} m, FDE {_f(t['fde_mean'], '.2f')} m\nwrote {r['out']}")
 
 
 def run(args: argparse.Namespace) -> int:
     from dlirl.data.dataset import Dataset
     from dlirl.sim import REFERENCE_NAMES, reference_policy, simulate
 
-    if args.rollouts < 1:
-        raise ConfigError(f"--rollouts: expected a positive number, got {args.rollouts}")
-    if args.egos is not None and args.egos < 1:
-        raise ConfigError(f"--egos: expected a positive number, got {args.egos}")
-    if args.world_range < 0:
-        raise ConfigError(f"--world-range: expected a non-negative number, got {args.world_range}")
+    model_path = None if args.model in REFERENCE_NAMES else args.model
+    output(args, "rollouts", model_path, args.dataset, args.split_manifest, attr="out")
     dataset = Dataset.open(args.dataset)
     if args.model in REFERENCE_NAMES:
         policy: Any = reference_policy(args.model)
@@ -83,6 +92,9 @@ def run(args: argparse.Namespace) -> int:
                       stochastic=args.stochastic, rollouts=args.rollouts, seed=args.seed,
                       vehicles=vehicles, progress=not args.no_progress,
                       world_range=args.world_range or None)
+    if not result.totals["ego_steps"]:  # nothing to write or to summarise
+        raise ConfigError(f"{args.dataset}: no ego took a step, nothing written (is a "
+                          "recording's road_length in meta.json negative or too short?)")
     out = result.write(args.out)
     emit({"out": str(out), "totals": result.totals}, args, _human)
     return 0

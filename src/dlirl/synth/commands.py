@@ -5,10 +5,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
-from pathlib import Path
 from typing import Any
 
-from dlirl.cliutil import add_json_flag, emit
+from dlirl.cliutil import SEED, add_force_flag, add_json_flag, emit, output
 from dlirl.errors import ConfigError
 
 
@@ -22,8 +21,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--culture", help="built-in preset name (see --list) or a preset .toml file")
     p.add_argument("--minutes", type=float, default=10.0,
                    help="observed minutes after the warm-up (default 10)")
-    p.add_argument("--seed", type=int, default=0, help="SUMO random seed (default 0)")
+    p.add_argument("--seed", type=SEED, default=0, help="SUMO random seed (default 0)")
     p.add_argument("-o", "--output", help="output folder (replaced atomically)")
+    add_force_flag(p)
     p.add_argument("--format", choices=("canonical", "highd"), default="canonical",
                    help="canonical dataset (default) or a highD-layout recording at 25 Hz")
     p.add_argument("--list", action="store_true", help="list the built-in presets and exit")
@@ -53,7 +53,8 @@ def run_synth(args: argparse.Namespace) -> int:
         raise ConfigError("--culture is required (a built-in preset or a .toml file)")
     if not args.output:
         raise ConfigError("-o/--output is required")
-    out = Path(args.output)
+    toml = None if args.culture in list_presets() else args.culture  # a preset file: an input
+    out = output(args, "highd" if args.format == "highd" else "dataset", toml)
     preset = load_preset(args.culture)
     started = time.perf_counter()
     step = HIGHD_STEP if args.format == "highd" else None
@@ -61,11 +62,15 @@ def run_synth(args: argparse.Namespace) -> int:
                     step_length=step)
     if args.format == "highd":
         from dlirl.data.highd import write_highd
+        from dlirl.io import SYNTH_MARKER, atomic_dir, write_json
 
         # highD frames count from 1 with t = (frame - 1) / frame rate
         tracks = ds.tracks.copy()
         tracks["frame"] = tracks["frame"].to_numpy() + 1
-        write_highd(dataclasses.replace(ds, tracks=tracks), out)
+        with atomic_dir(out) as tmp:  # the marker tells a later -o that this folder is ours
+            write_highd(dataclasses.replace(ds, tracks=tracks), tmp)
+            write_json(tmp / SYNTH_MARKER, {"format": "dlirl-synth-highd", "culture": preset.name,
+                                            "seed": args.seed, "minutes": args.minutes})
     else:
         ds.write(out)
     s = ds.summary()

@@ -7,20 +7,19 @@ import time
 from pathlib import Path
 from typing import Any
 
-from dlirl.cliutil import add_json_flag, emit
+from dlirl.cliutil import (
+    FRACTION,
+    POSITIVE,
+    POSITIVE_INT,
+    SEED,
+    add_force_flag,
+    add_json_flag,
+    emit,
+    output,
+)
 
 #: Fewest training samples each trainer accepts (a batch of the paper's size for the networks).
 MIN_SAMPLES = {"archetype": 128, "recalibration": 10, "localized": 32}
-
-
-def _fraction(text: str) -> float:
-    try:
-        f = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--fraction must be a number in (0, 1], got {text!r}") from None
-    if not (0.0 < f <= 1.0):
-        raise argparse.ArgumentTypeError(f"--fraction must lie in (0, 1], got {text}")
-    return f
 
 
 def _prior(text: str) -> float | str:
@@ -64,17 +63,21 @@ def _schema(args: argparse.Namespace) -> Any:
 
 def _run_archetype(args: argparse.Namespace) -> int:
     from dlirl.errors import ConfigError
+    from dlirl.io import check_output
     from dlirl.models.dlirl import DlirlConfig
     from dlirl.train.data import load_split_samples
     from dlirl.train.dlirl import one_step_error, train_archetype
 
+    output(args, "model", args.dataset)
+    ckpt = args.checkpoint_dir or Path(f"{args.output}.ckpt")
+    check_output(ckpt, "checkpoint", inputs=(args.dataset, args.output), force=args.force,
+                 flag="--checkpoint-dir")
     started = time.perf_counter()
     data = load_split_samples(args.dataset, schema=_schema(args), split_seed=args.split_seed,
                               progress=not args.json)
     if len(data.train) < MIN_SAMPLES["archetype"]:
         raise ConfigError(f"{args.dataset}: {len(data.train)} training samples; archetype training "
                           f"needs at least {MIN_SAMPLES['archetype']}")
-    ckpt = args.checkpoint_dir or Path(f"{args.output}.ckpt")
     model = train_archetype(data.train, data.val, cumulants=args.cumulants, epochs=args.epochs,
                             batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                             checkpoint_dir=ckpt, resume=args.resume, patience=args.patience,
@@ -92,6 +95,7 @@ def _run_recalibrate(args: argparse.Namespace) -> int:
     from dlirl.train.data import load_split_samples
     from dlirl.train.dlirl import one_step_error, recalibrate
 
+    output(args, "model", args.archetype, args.dataset)
     started = time.perf_counter()
     archetype = load_model(args.archetype, kind="dlirl")
     data = load_split_samples(args.dataset, schema=archetype.schema, split_seed=args.split_seed,
@@ -112,6 +116,7 @@ def _run_localized(args: argparse.Namespace) -> int:
     from dlirl.train.dlirl import one_step_error
     from dlirl.train.localized import train_localized
 
+    output(args, "model", args.dataset)
     started = time.perf_counter()
     data = load_split_samples(args.dataset, schema=_schema(args), split_seed=args.split_seed,
                               progress=not args.json)
@@ -130,18 +135,19 @@ def _run_localized(args: argparse.Namespace) -> int:
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", type=Path, required=True, metavar="MODEL",
                    help="model folder to write (model.safetensors + model.json)")
-    p.add_argument("--seed", type=int, default=0, help="seed of initialisation, data order and "
+    add_force_flag(p)
+    p.add_argument("--seed", type=SEED, default=0, help="seed of initialisation, data order and "
                    "fraction draw (default 0)")
-    p.add_argument("--split-seed", type=int, default=0,
+    p.add_argument("--split-seed", type=SEED, default=0,
                    help="seed of the by-vehicle split of a canonical dataset (default 0)")
     add_json_flag(p)
 
 
 def _epochs(p: argparse.ArgumentParser, default: int) -> None:
-    p.add_argument("--epochs", type=int, default=default, help=f"most epochs (default {default})")
-    p.add_argument("--batch-size", type=int, default=128, help="batch size (default 128, the paper)")
-    p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
-    p.add_argument("--patience", type=int, default=5,
+    p.add_argument("--epochs", type=POSITIVE_INT, default=default, help=f"most epochs (default {default})")
+    p.add_argument("--batch-size", type=POSITIVE_INT, default=128, help="batch size (default 128, the paper)")
+    p.add_argument("--lr", type=POSITIVE, default=1e-3, help="Adam learning rate (default 1e-3)")
+    p.add_argument("--patience", type=POSITIVE_INT, default=5,
                    help="early stopping: epochs without a better validation loss (default 5)")
 
 
@@ -179,7 +185,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                         "fraction of a target culture")
     r.add_argument("archetype", metavar="ARCHETYPE", help="archetype model folder")
     r.add_argument("dataset", metavar="DATASET", help="canonical dataset folder or features folder")
-    r.add_argument("--fraction", type=_fraction, required=True,
+    r.add_argument("--fraction", type=FRACTION, required=True,
                    help="share of the target's training vehicles to use, in (0, 1]")
     r.add_argument("--mode", choices=("w", "w+head", "full"), default="w",
                    help="w only (24 numbers), w and the Ψ output heads, or a full fine-tune")
@@ -193,6 +199,6 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     loc = tsub.add_parser("localized", help="train the paper's LSTM baseline on a fraction of a "
                           "culture")
     loc.add_argument("dataset", metavar="DATASET", help="canonical dataset folder or features folder")
-    loc.add_argument("--fraction", type=_fraction, required=True,
+    loc.add_argument("--fraction", type=FRACTION, required=True,
                      help="share of the training vehicles to use, in (0, 1]")
     _trainer_flags(loc, _run_localized)
