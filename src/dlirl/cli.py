@@ -48,7 +48,7 @@ def _os_error(exc: OSError, args: argparse.Namespace) -> str:
     """One line for a failed read or write: the path (the command's output if the error has
     none) and the system's reason."""
     where = exc.filename if exc.filename is not None else _output(args)
-    if exc.filename2 is not None:
+    if exc.filename2 is not None and exc.filename2 != exc.filename:
         where = f"{where} -> {exc.filename2}"
     why = exc.strerror or str(exc) or type(exc).__name__
     return f"{where}: {why}" if where is not None else why

@@ -90,7 +90,6 @@ def check_output(path: str | os.PathLike[str], kind: str, *,
     path. Reads only, never writes.
     """
     is_file, what, recognise = OUTPUT_KINDS[kind]
-    p = Path(path)
 
     def refuse(why: str) -> ConfigError:
         return ConfigError(f"{flag} {path}: {why}")
@@ -98,6 +97,7 @@ def check_output(path: str | os.PathLike[str], kind: str, *,
     if str(path) == "":
         raise refuse("empty path")
     try:
+        p = Path(os.path.abspath(path))  # as the atomic writes will see it ("a/.." is ".")
         real = p.resolve()
         cwd = Path.cwd().resolve()
         if _within(cwd, real):
@@ -113,24 +113,24 @@ def check_output(path: str | os.PathLike[str], kind: str, *,
                 raise refuse(f"holds the input {inp}")
             if _within(real, r):
                 raise refuse(f"lies inside the input {inp}")
-        parent = Path(os.path.abspath(p)).parent
+        parent = p.parent
         while not parent.exists():
             parent = parent.parent
         if not parent.is_dir():
             raise refuse(f"{parent} is a file, not a folder")
         if not os.path.lexists(p):
-            return p
+            return Path(path)
         if p.is_dir():
             if is_file:
                 raise refuse(f"is a folder; name the {what} to write")
             if force or not any(p.iterdir()) or recognise(p):
-                return p
+                return Path(path)
             raise refuse(f"a folder that is not a {what}; name a new folder, or add --force "
                          "to replace it")
         if not p.is_file():
             raise refuse("not a regular file or folder")
         if force or (is_file and recognise(p)):
-            return p
+            return Path(path)
         raise refuse(f"a file that is not a {what}; name another path, or add --force to "
                      "replace it")
     except DlirlError:
@@ -179,6 +179,16 @@ def _remove_empty(folders: list[Path]) -> None:
             break
 
 
+def _blame(exc: BaseException, tmp: Path | None, dest: Path) -> None:
+    """Make an OSError name the output the user asked for, not its temporary stand-in."""
+    if not isinstance(exc, OSError) or tmp is None:
+        return
+    for attr in ("filename", "filename2"):
+        name = getattr(exc, attr)
+        if isinstance(name, str) and (name == str(tmp) or name.startswith(f"{tmp}{os.sep}")):
+            setattr(exc, attr, str(dest) + name[len(str(tmp)):])
+
+
 def _remove(path: Path) -> None:
     if path.is_dir() and not path.is_symlink():
         shutil.rmtree(path, ignore_errors=True)
@@ -224,7 +234,8 @@ def atomic_dir(dest: str | os.PathLike[str]) -> Iterator[Path]:
         os.chmod(tmp, 0o777 & ~_umask())
         yield tmp
         _swap_in(tmp, dest)
-    except BaseException:
+    except BaseException as exc:
+        _blame(exc, tmp, dest)
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
         _remove_empty(created)
@@ -247,7 +258,8 @@ def atomic_file(dest: str | os.PathLike[str], mode: str = "w") -> Iterator[Any]:
         with open(tmp, mode) as fh:
             yield fh
         os.replace(tmp, dest)
-    except BaseException:
+    except BaseException as exc:
+        _blame(exc, tmp, dest)
         if tmp is not None:
             tmp.unlink(missing_ok=True)
         _remove_empty(created)
