@@ -6,6 +6,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -140,6 +141,21 @@ def test_each_kind_replaces_only_its_own(ds: Path, tmp_path: Path,
     assert (copy / "tracks.parquet").is_file() and not (copy / "totals.json").exists()
 
 
+def test_experiment_resumes_its_own_folder_and_refuses_a_foreign_one(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = tmp_path / "bad.toml"  # invalid: stops the command right after the -o check
+    cfg.write_text('seeds = []\n[source]\npreset = "germany"\n[[targets]]\npreset = "china"\n')
+    own = tmp_path / "exp"
+    (own / "cache").mkdir(parents=True)
+    (own / "config.json").write_text(json.dumps({"name": "x", "source": {}, "targets": []}))
+    assert "seeds" in _fails(["experiment", str(cfg), "-o", str(own)], capsys)
+    foreign = _thesis(tmp_path / "mine")
+    err = _fails(["experiment", str(cfg), "-o", str(foreign)], capsys)
+    assert "a folder that is not a dlirl experiment folder" in err
+    assert "seeds" in _fails(["experiment", str(cfg), "-o", str(foreign), "--force"], capsys)
+    assert "holds the input" in _fails(["experiment", str(cfg), "-o", str(tmp_path)], capsys)
+
+
 # ------------------------------------------------------------------ failed writes: one line
 
 
@@ -190,6 +206,33 @@ def test_a_closed_stdout_pipe_exits_quietly(ds: Path) -> None:
     finally:
         os.close(write)
     assert proc.stderr.decode() == "" and proc.returncode == BROKEN_PIPE
+
+
+TERM_CHILD = """
+import sys, time
+from dlirl.cli import main
+from dlirl.features.samples import Samples
+
+def save(self, path):
+    print("writing", flush=True)
+    time.sleep(60)
+
+Samples.save = save
+sys.exit(main(["features", sys.argv[1], "-o", sys.argv[2], "--json"]))
+"""
+
+
+def test_sigterm_mid_write_leaves_no_temporary_folder(ds: Path, tmp_path: Path) -> None:
+    (tmp_path / "child.py").write_text(TERM_CHILD)
+    out = tmp_path / "runs" / "feats"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    child = subprocess.Popen([sys.executable, str(tmp_path / "child.py"), str(ds), str(out)],
+                             stdout=subprocess.PIPE, text=True, env=env)
+    assert child.stdout is not None and child.stdout.readline() == "writing\n"
+    assert [p.name[:8] for p in (tmp_path / "runs").iterdir()] == [".feats.t"]  # mid-write
+    child.send_signal(signal.SIGTERM)
+    assert child.wait(30) == 128 + signal.SIGTERM
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["child.py"]
 
 
 # ------------------------------------------------------------------ numbers and messages
