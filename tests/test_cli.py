@@ -141,6 +141,20 @@ def test_each_kind_replaces_only_its_own(ds: Path, tmp_path: Path,
     assert (copy / "tracks.parquet").is_file() and not (copy / "totals.json").exists()
 
 
+def test_synth_replaces_its_own_highd_folder_not_a_raw_one(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "hd"
+    argv = ["synth", "--culture", "germany", "--minutes", "0.1", "--format", "highd",
+            "--no-progress", "-o", str(out)]
+    assert main([*argv, "--seed", "1"]) == 0
+    assert json.loads((out / "synth.json").read_text())["seed"] == 1
+    assert main([*argv, "--seed", "2"]) == 0  # its own marker: replaced
+    assert json.loads((out / "synth.json").read_text())["seed"] == 2
+    (out / "synth.json").unlink()  # now it looks like raw highD data of the user's
+    assert "not a synthetic highD folder" in _fails([*argv, "--seed", "3"], capsys)
+    assert (out / "01_tracks.csv").is_file()
+
+
 def test_experiment_resumes_its_own_folder_and_refuses_a_foreign_one(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     cfg = tmp_path / "bad.toml"  # invalid: stops the command right after the -o check
