@@ -121,6 +121,16 @@ def test_every_writing_command_refuses_a_foreign_folder_before_any_work(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine"]
 
 
+def test_the_checkpoint_folder_lies_outside_the_model(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    m = tmp_path / "m"
+    for ckpt in (m, m / "ckpt"):
+        err = _fails(["train", "archetype", str(tmp_path / "ds"), "-o", str(m),
+                      "--checkpoint-dir", str(ckpt)], capsys)
+        assert f"--checkpoint-dir {ckpt}: must lie outside -o {m}" in err
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_each_kind_replaces_only_its_own(ds: Path, tmp_path: Path,
                                          capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["profile", str(ds), "-o", str(tmp_path / "p.json")]) == 0

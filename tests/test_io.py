@@ -185,11 +185,12 @@ def test_a_symlinked_output_is_replaced_by_a_folder_its_target_kept(tmp_path: Pa
 # ------------------------------------------------------------------ property: never destroys
 
 NAMES = [".", "..", "input", "sub", "own", "foreign", "afile", "work", "deep", "empty", "new",
-         "meta.json", "x"]
+         "meta.json", "x", "link"]
 
 
 def _tree(root: Path, kind: str) -> Path:
-    """A small world: the command's input, an own output, a foreign folder, a file, the cwd."""
+    """A small world: the command's input (and a link to it), an own output, a foreign folder,
+    a file, the cwd."""
     _json(root / "input" / "meta.json", {"format_version": 1, "recordings": {}})
     (root / "input" / "sub").mkdir()
     (root / "input" / "sub" / "x").write_text("input")
@@ -200,6 +201,7 @@ def _tree(root: Path, kind: str) -> Path:
     (root / "empty").mkdir()
     (root / "work" / "deep").mkdir(parents=True)
     (root / "work" / "deep" / "notes").write_text("notes")
+    (root / "link").symlink_to(root / "input")  # the input under another name
     return root / "work" / "deep"
 
 

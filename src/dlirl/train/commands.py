@@ -70,8 +70,12 @@ def _run_archetype(args: argparse.Namespace) -> int:
 
     output(args, "model", args.dataset)
     ckpt = args.checkpoint_dir or Path(f"{args.output}.ckpt")
-    check_output(ckpt, "checkpoint", inputs=(args.dataset, args.output), force=args.force,
+    check_output(ckpt, "checkpoint", inputs=(args.dataset,), force=args.force,
                  flag="--checkpoint-dir")
+    c, m = Path(ckpt).resolve(), Path(args.output).resolve()
+    if c == m or m in c.parents or c in m.parents:
+        raise ConfigError(f"--checkpoint-dir {ckpt}: must lie outside -o {args.output}, which "
+                          "is replaced when training ends")
     started = time.perf_counter()
     data = load_split_samples(args.dataset, schema=_schema(args), split_seed=args.split_seed,
                               progress=not args.json)
