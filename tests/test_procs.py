@@ -47,7 +47,8 @@ def _start(tmp_path: Path, mode: str) -> tuple[subprocess.Popen[str], int]:
     (tmp_path / "parent.py").write_text(PARENT)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
     parent = subprocess.Popen([sys.executable, str(tmp_path / "parent.py"), mode],
-                              stdout=subprocess.PIPE, text=True, env=env)
+                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                              env=env)  # stderr: the killed pool's semaphore warnings
     assert parent.stdout is not None
     worker = int(parent.stdout.readline())
     assert _alive(worker)

@@ -11,6 +11,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from dlirl.io import check_output
+
 
 def add_json_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print machine-readable JSON on stdout")
@@ -25,8 +27,6 @@ def add_force_flag(p: argparse.ArgumentParser) -> None:
 def output(args: argparse.Namespace, kind: str, *inputs: str | Path | None,
            attr: str = "output", flag: str = "-o") -> Path:
     """``args.<attr>`` checked by ``dlirl.io.check_output`` against the command's inputs."""
-    from dlirl.io import check_output
-
     return check_output(getattr(args, attr), kind, inputs=inputs,
                         force=getattr(args, "force", False), flag=flag)
 
