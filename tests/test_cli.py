@@ -290,7 +290,7 @@ def test_bad_numbers_are_one_line_naming_the_flag(argv: list[str], flag: str, tm
     assert not out.exists()
 
 
-def test_simulate_with_no_ego_step_refuses_before_writing(
+def test_simulate_with_a_negative_road_length_refuses_before_writing(
         ds: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import shutil
 
@@ -302,7 +302,8 @@ def test_simulate_with_no_ego_step_refuses_before_writing(
     (neg / "meta.json").write_text(json.dumps(meta))
     err = _fails(["simulate", "replay", str(neg), "-o", str(tmp_path / "r"), "--no-progress"],
                  capsys)
-    assert f"{neg}: no ego took a step, nothing written" in err
+    # refused at load, before the simulator starts (docs/data.md, validation at load)
+    assert "road_length must be in [0, 1e+06] m, got -5.0" in err
     assert not (tmp_path / "r").exists()
     _no_temporaries(tmp_path)
 
@@ -315,9 +316,10 @@ def test_messages_do_not_leak_python(tmp_path: Path, capsys: pytest.CaptureFixtu
                   str(tmp_path / "o")], capsys)
     assert "not a whole number: 1.5" in err and "np." not in err
     (tmp_path / "ds").mkdir()
-    (tmp_path / "ds" / "meta.json").write_text('{"source_format": "ngsim", "culture": "usa"}')
+    (tmp_path / "ds" / "meta.json").write_text(
+        '{"format_version": 1, "source_format": "ngsim", "culture": "usa"}')
     (tmp_path / "ds" / "tracks.parquet").write_bytes(b"")
     err = _fails(["data", "info", str(tmp_path / "ds")], capsys)
-    assert "meta.json lacks the key 'recordings'" in err
+    assert "meta.json: missing key 'recordings'" in err
     assert "1-2 % of the" in build_parser().format_help()
     assert "%%" not in build_parser().format_help()

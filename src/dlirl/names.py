@@ -2,7 +2,8 @@
 
 A name from a config, a preset file or a dataset ends up in a file name (``OUT/.../NAME.json``,
 a cache folder, a vehicle key ``recording/track``), so it must be a plain slug: one to 64
-letters, digits, ``.``, ``_`` or ``-``, starting with a letter or digit. That rules out ``..``,
+letters, digits, ``.``, ``_``, ``-`` or ``~`` (the simulator's rollout suffix ``rec~r3``),
+starting with a letter or digit. That rules out ``..``,
 ``/``, ``\\``, absolute paths, spaces and empty names. Every such name passes ``check_name``
 once, where it enters the program.
 """
@@ -15,9 +16,9 @@ from typing import TypeGuard
 
 from dlirl.errors import ConfigError
 
-#: A safe name: a letter or digit, then up to 63 letters, digits, '.', '_' or '-'.
-NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
-RULE = "1-64 letters, digits, '.', '_' or '-', starting with a letter or digit"
+#: A safe name: a letter or digit, then up to 63 letters, digits, '.', '_', '-' or '~'.
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._~-]{0,63}")
+RULE = "1-64 letters, digits, '.', '_', '-' or '~', starting with a letter or digit"
 
 
 def is_safe_name(value: object) -> TypeGuard[str]:

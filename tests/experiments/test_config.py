@@ -210,8 +210,8 @@ def test_new_keys_defaults_and_values() -> None:
 
 
 @pytest.mark.parametrize(("metrics", "message"), [
-    ({"headline": ["wasserstein.v"]},
-     "metrics.headline[0]: unknown metric 'wasserstein.v' (did you mean 'wasserstein.vx'?)"),
+    ({"headline": ["wasserstein.vxx"]},
+     "metrics.headline[0]: unknown metric 'wasserstein.vxx' (did you mean 'wasserstein.vx'?)"),
     ({"headline": []}, "metrics.headline: must not be empty, got []"),
     ({"margin": -0.1}, "metrics.margin: must be greater than or equal to 0, got -0.1"),
     ({"bootstrap": 99}, "metrics.bootstrap: must be greater than or equal to 100, got 99"),
