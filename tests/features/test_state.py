@@ -7,7 +7,7 @@ import pytest
 from featkit import lane_y, make_world
 
 from dlirl.features.schema import DIRECTIONS, TTC_ABSENT, TTC_CAP, FeatureSchema
-from dlirl.features.state import compute_state, neighbour_rows, world_from_rows
+from dlirl.features.state import SENSING_RANGE, compute_state, neighbour_rows, world_from_rows
 
 SCHEMA = FeatureSchema()
 D = {d: i for i, d in enumerate(DIRECTIONS)}
@@ -69,8 +69,18 @@ def test_overlap_gives_zero_and_receding_gives_cap() -> None:
 
 
 def test_ttc_is_capped() -> None:
-    w = make_world([{"x": 1000.0, "vx": 29.9}, {"x": 0.0, "vx": 30.0}])  # 996 m at 0.1 m/s
+    w = make_world([{"x": 140.0, "vx": 29.9}, {"x": 0.0, "vx": 30.0}])  # 136 m at 0.1 m/s
     assert ttc(compute_state(w, SCHEMA), 1, "front") == TTC_CAP
+
+
+def test_neighbours_beyond_the_sensing_range_are_not_sensed() -> None:
+    # leaders 150 m and 150.5 m ahead (centre to centre): the first is sensed, the second not
+    near = make_world([{"x": 150.0}, {"x": 0.0}])
+    far = make_world([{"x": 150.5}, {"x": 0.0}])
+    assert SENSING_RANGE == 150.0
+    assert ttc(compute_state(near, SCHEMA), 1, "front") != TTC_ABSENT
+    assert ttc(compute_state(far, SCHEMA), 1, "front") == TTC_ABSENT
+    assert neighbour_rows(far, sensing_range=None)[1, 0] == 0  # found, then dropped by range
 
 
 def test_groups_do_not_see_each_other() -> None:
@@ -186,7 +196,7 @@ def test_position_neighbours_match_a_brute_force_search(seed: int) -> None:
         if v["lane"] == 0:
             v["y"] = 3.0  # off the road, to the left
     w = make_world(vehicles)
-    np.testing.assert_array_equal(neighbour_rows(w), _brute_force_neighbours(w))
+    np.testing.assert_array_equal(neighbour_rows(w, sensing_range=None), _brute_force_neighbours(w))
 
 
 @pytest.mark.parametrize("use_ids", [False, True])

@@ -262,3 +262,46 @@ def test_replayed_egos_see_exactly_the_training_samples_states(wavy_highd: Datas
         want = samples.states[m][np.argsort(samples.t[m])]
         got = np.stack([s[ego] for s in pol.seen])
         np.testing.assert_array_equal(got, want)
+
+
+def _closing_leader() -> Dataset:
+    """Ego (id 1) at 20 m/s from x = 0; leader (id 2) in the same lane from x = 170 at 15 m/s:
+    centre to centre 170 - 5 t, inside the 150 m sensing range from t = 4 s on."""
+    t = grid(12.0)
+    y = np.full(t.size, LANE_Y[2])
+    return make_dataset([Track(1, t, 20.0 * t, y), Track(2, t, 170.0 + 15.0 * t, y)])
+
+
+@pytest.mark.parametrize("world_range", [None, 150.0])
+def test_a_leader_beyond_the_sensing_range_is_unseen_in_samples_and_rollouts(
+        world_range: float | None) -> None:
+    from dlirl.features.extract import extract_samples
+
+    ds = _closing_leader()
+    pol = _RecordingReplay()
+    res = simulate(pol, ds, world_range=world_range, progress=False)
+    samples = extract_samples(ds)
+    for ego, track in enumerate((1, 2)):
+        m = samples.track_id == track
+        want = samples.states[m][np.argsort(samples.t[m])]
+        np.testing.assert_array_equal(np.stack([s[ego] for s in pol.seen]), want)
+    tr = res.rollouts.tracks
+    ego = tr[tr["track_id"] == 1].set_index("t")
+    # t = 2 s: 160 m centre to centre, not sensed; t = 6 s: 140 m, bumper gap 136 m, the ego
+    # 5 m/s faster: TTC 27.2 s, headway 136 / 20 = 6.8 s
+    assert np.isnan(ego.loc[2.0, "gap_front"]) and np.isnan(ego.loc[2.0, "thw"])
+    assert ego.loc[2.0, "ttc_front"] == -1
+    assert ego.loc[6.0, "gap_front"] == pytest.approx(136.0, abs=1e-4)
+    assert ego.loc[6.0, "dv_front"] == pytest.approx(5.0, abs=1e-4)
+    assert ego.loc[6.0, "thw"] == pytest.approx(6.8, abs=1e-5)
+    assert ego.loc[6.0, "ttc_front"] == pytest.approx(27.2, abs=1e-4)
+    # the leader has nobody ahead: no gap, no headway, ever
+    assert tr.loc[tr["track_id"] == 2, "gap_front"].isna().all()
+
+
+def test_timing_is_kept_apart_from_the_totals(wavy_highd: Dataset) -> None:
+    one = simulate(ReplayPolicy(), wavy_highd, progress=False)
+    two = simulate(ReplayPolicy(), wavy_highd, progress=False)
+    assert one.totals == two.totals  # no wall time in them
+    assert not {"wall_s", "ego_steps_per_s", "km_per_s"} & set(one.totals)
+    assert one.timing["wall_s"] > 0 and one.timing["ego_steps_per_s"] > 0

@@ -23,7 +23,8 @@ def test_simulate_replay_writes_rollouts(wavy_highd: Dataset, tmp_path, capsys) 
     ds = Dataset.open(tmp_path / "roll")
     assert ds.meta.source_format == "rollout"
     assert {p.name for p in (tmp_path / "roll").iterdir()} == {
-        "tracks.parquet", "meta.json", "per_ego.parquet", "collisions.parquet", "totals.json"}
+        "tracks.parquet", "meta.json", "per_ego.parquet", "collisions.parquet", "totals.json",
+        "timing.json"}
 
 
 def test_simulate_test_split_and_idm(wavy_highd: Dataset, tmp_path, capsys) -> None:

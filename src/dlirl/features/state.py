@@ -23,6 +23,10 @@ Details of this implementation:
   rear bumper, ``*_alongside`` = a vehicle overlapping the ego longitudinally (the nearest by
   centre distance among the two nearest on each side). Vehicles in lane 0 (off the marked
   lanes) neither have nor are position-path neighbours.
+* Sensing range: a neighbour whose centre lies more than ``SENSING_RANGE`` metres ahead or
+  behind the vehicle's centre counts as none (whichever way it was found). The simulator's
+  worlds hold the logged vehicles within this range, so that features, the logs' reference
+  drives and the rollouts see the same neighbours.
 * Gaps are bumper to bumper: longitudinal for front/back and the four diagonal directions,
   lateral (side to side) for the two alongside directions, with the closing speed along the
   same axis. TTC is capped at TTC_CAP.
@@ -75,6 +79,10 @@ class StateFrame:
         """TTC [N, 8] (s) from the gaps and closing speeds, with the module's conventions."""
         return ttc_from_gaps(self.gaps, self.closing_speeds)
 
+
+#: m, centre to centre along x: neighbours farther away are not sensed (features, profiles
+#: and the simulator, whose worlds hold the logged vehicles within this range).
+SENSING_RANGE = 150.0
 
 # direction index by name
 _D = {d: i for i, d in enumerate(DIRECTIONS)}
@@ -216,9 +224,11 @@ def _neighbours_from_ids(g: np.ndarray, track_id: np.ndarray, ids: np.ndarray,
     return np.where(found, order[ic], -1).reshape(q.size, 8)
 
 
-def neighbour_rows(world: World, rows: np.ndarray | None = None) -> np.ndarray:
+def neighbour_rows(world: World, rows: np.ndarray | None = None, *,
+                   sensing_range: float | None = SENSING_RANGE) -> np.ndarray:
     """Row index [Q, 8] of the neighbour per direction of DIRECTIONS (-1 = none) of the
-    vehicles ``rows`` (default: all), searched among all vehicles of their group."""
+    vehicles ``rows`` (default: all), searched among all vehicles of their group; one whose
+    centre is more than ``sensing_range`` m away along x is none (None = no limit)."""
     group = np.asarray(world.group, dtype=np.int64)
     q = np.arange(group.size) if rows is None else np.asarray(rows, dtype=np.int64)
     lo = int(group.min(initial=0))
@@ -226,12 +236,17 @@ def neighbour_rows(world: World, rows: np.ndarray | None = None) -> np.ndarray:
         g = group - lo
     else:
         g = np.unique(group, return_inverse=True)[1].astype(np.int64).reshape(-1)
+    x = np.asarray(world.x, dtype=np.float64)
     if world.neighbour_ids is not None:
-        return _neighbours_from_ids(g, np.asarray(world.track_id, dtype=np.int64),
-                                    world.neighbour_ids, q)
-    return _neighbours_from_positions(
-        g, np.asarray(world.lane_id, dtype=np.int64), np.asarray(world.x, dtype=np.float64),
-        np.asarray(world.length, dtype=np.float64), q)
+        nb = _neighbours_from_ids(g, np.asarray(world.track_id, dtype=np.int64),
+                                  world.neighbour_ids, q)
+    else:
+        nb = _neighbours_from_positions(g, np.asarray(world.lane_id, dtype=np.int64), x,
+                                        np.asarray(world.length, dtype=np.float64), q)
+    if sensing_range is not None and nb.size:
+        far = np.abs(x[np.maximum(nb, 0)] - x[q][:, None]) > sensing_range
+        nb = np.where(far, -1, nb)
+    return nb
 
 
 def gaps_and_closing(world: World, nb: np.ndarray, rows: np.ndarray | None = None

@@ -16,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         description="Each ego replaces one logged vehicle from its first W decision frames to "
         "the end of its log; the others replay their logs (or, with --agents idm, those behind "
         "an ego follow it with IDM). Writes the rollouts as a canonical dataset folder with "
-        "per_ego.parquet, collisions.parquet and totals.json beside tracks.parquet.")
+        "per_ego.parquet, collisions.parquet, totals.json and timing.json beside tracks.parquet.")
     p.add_argument("model", help="a model folder, or 'constant-velocity' / 'replay' (references)")
     p.add_argument("dataset", help="a canonical dataset folder")
     p.add_argument("-o", "--out", required=True, metavar="ROLLOUTS", help="output folder")
@@ -33,18 +33,18 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the expected one")
     p.add_argument("--rollouts", type=int, default=1, help="rollouts per ego (default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the ego choice and sampling")
-    p.add_argument("--world-range", type=float, default=150.0,
+    p.add_argument("--world-range", type=float, default=None,
                    help="metres ahead/behind an ego within which logged vehicles are simulated "
-                   "(0 = all of the recording; default 150)")
+                   "(0 = all of the recording; default: the features' sensing range, 150)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     add_json_flag(p)
     p.set_defaults(func=run)
 
 
 def _human(r: dict[str, Any]) -> str:
-    t = r["totals"]
+    t, w = r["totals"], r["timing"]
     return (f"simulated {t['egos']} egos x {t['rollouts']} rollout(s): {t['ego_steps']} ego-steps, "
-            f"{t['ego_km']:.2f} km in {t['wall_s']:.1f} s ({t['ego_steps_per_s']:.0f} steps/s)\n"
+            f"{t['ego_km']:.2f} km in {w['wall_s']:.1f} s ({w['ego_steps_per_s']:.0f} steps/s)\n"
             f"collision rate {t['collision_rate']:.3f}, off-road rate {t['offroad_rate']:.3f}, "
             f"lane-change share {t['lane_change_share']:.3f}, ADE {t['ade_mean']:.2f} m, "
             f"FDE {t['fde_mean']:.2f} m\nwrote {r['out']}")
@@ -52,13 +52,13 @@ def _human(r: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from dlirl.data.dataset import Dataset
-    from dlirl.sim import REFERENCE_NAMES, reference_policy, simulate
+    from dlirl.sim import DEFAULT_WORLD_RANGE, REFERENCE_NAMES, reference_policy, simulate
 
     if args.rollouts < 1:
         raise ConfigError(f"--rollouts: expected a positive number, got {args.rollouts}")
     if args.egos is not None and args.egos < 1:
         raise ConfigError(f"--egos: expected a positive number, got {args.egos}")
-    if args.world_range < 0:
+    if args.world_range is not None and args.world_range < 0:
         raise ConfigError(f"--world-range: expected a non-negative number, got {args.world_range}")
     dataset = Dataset.open(args.dataset)
     if args.model in REFERENCE_NAMES:
@@ -82,7 +82,8 @@ def run(args: argparse.Namespace) -> int:
     result = simulate(policy, dataset, egos=args.egos, agents=args.agents,
                       stochastic=args.stochastic, rollouts=args.rollouts, seed=args.seed,
                       vehicles=vehicles, progress=not args.no_progress,
-                      world_range=args.world_range or None)
+                      world_range=(DEFAULT_WORLD_RANGE if args.world_range is None
+                                   else args.world_range or None))
     out = result.write(args.out)
-    emit({"out": str(out), "totals": result.totals}, args, _human)
+    emit({"out": str(out), "totals": result.totals, "timing": result.timing}, args, _human)
     return 0

@@ -4,8 +4,10 @@ Every ego replaces one logged vehicle. It starts from the vehicle's first W deci
 (the policy's window; the ego is at its logged place there) and drives from frame W-1 to the
 end of its log, or until it passes the end of the observed road. Egos live in independent
 worlds: the world of ego k at step j holds the ego, the logged vehicles of its recording at
-its frame within ``world_range`` metres of its x (its own log excluded; vehicles two or more
-lanes away are left out, as they can be neither a neighbour nor touching) and, with
+its frame within ``world_range`` metres of its x (default: the sensing range of the features,
+``dlirl.features.state.SENSING_RANGE``, widened by half the longest vehicle so that a long
+vehicle's bumper is found exactly as the features find it; its own log excluded; vehicles two
+or more lanes away are left out, as they can be neither a neighbour nor touching) and, with
 ``agents="idm"``, its reactive followers (see dlirl.sim.idm). One ``compute_state`` call per step covers all
 worlds (group = ego) and one ``policy.act`` call all egos.
 
@@ -41,7 +43,7 @@ from dlirl.data.dataset import Dataset, DatasetMeta, RecordingMeta
 from dlirl.errors import ConfigError, DataFormatError, SchemaError
 from dlirl.features.resample import resample
 from dlirl.features.schema import DIRECTIONS, LANE_STATE, PAPER_STATE, FeatureSchema
-from dlirl.features.state import World, compute_state, ttc_from_gaps
+from dlirl.features.state import SENSING_RANGE, World, compute_state, ttc_from_gaps
 from dlirl.io import atomic_dir, write_json
 from dlirl.models.policy import Observation, Policy
 from dlirl.sim.idm import IDMParams, idm_accel
@@ -50,11 +52,27 @@ from dlirl.sim.references import LogAware
 
 Agents = Literal["log", "idm"]
 
-#: Columns added to the rollout rows beside the canonical ones.
+#: Columns added to the rollout rows beside the canonical ones: the car-following facts of
+#: the drives table (gap_front: bumper gap to the leader, m; dv_front: ego speed minus leader
+#: speed, m/s; thw: gap_front / vx, s; NaN without a leader in sensing range, thw also NaN
+#: below MIN_HEADWAY_SPEED) and the TTC per direction (-1 = none).
 TTC_COLUMNS: tuple[str, ...] = tuple(f"ttc_{d}" for d in DIRECTIONS)
-ROLLOUT_EXTRA_COLUMNS: tuple[str, ...] = ("rollout", "simulated", *TTC_COLUMNS)
+FOLLOWING_COLUMNS: tuple[str, ...] = ("gap_front", "dv_front", "thw")
+ROLLOUT_EXTRA_COLUMNS: tuple[str, ...] = ("rollout", "simulated", *FOLLOWING_COLUMNS,
+                                          *TTC_COLUMNS)
 
-DEFAULT_WORLD_RANGE = 150.0  # m ahead and behind the ego
+#: m ahead and behind the ego: the features' sensing range, so that an ego sees the neighbours
+#: its training samples saw.
+DEFAULT_WORLD_RANGE = SENSING_RANGE
+#: m/s: below this speed a time headway is not defined (as in dlirl.culture.profile).
+MIN_HEADWAY_SPEED = 1.0
+
+
+def time_headway(gap_front: np.ndarray, vx: np.ndarray) -> np.ndarray:
+    """gap / vx (s); NaN without a leader or at vx <= MIN_HEADWAY_SPEED."""
+    gap, v = np.asarray(gap_front, np.float64), np.asarray(vx, np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(v > MIN_HEADWAY_SPEED, gap / v, np.nan)
 
 
 def check_schema(schema: FeatureSchema, dataset: Dataset) -> None:
@@ -91,6 +109,8 @@ class _Frames:
     vy: np.ndarray
     lane: np.ndarray
     ttc: np.ndarray  # float32 [B, 8]
+    gap_front: np.ndarray  # float32 [B], NaN = no leader in sensing range
+    dv_front: np.ndarray  # float32 [B], ego vx - leader vx
     action: np.ndarray  # float64 [B, 2], NaN until the step fills it
 
 
@@ -108,6 +128,10 @@ class BatchSim:
         self.dt = schema.dt
         self.idm = idm if idm is not None else IDMParams()
         self.world_range = world_range
+        # the query reaches half the longest vehicle further: a long vehicle whose centre is
+        # just out of range can still be the nearest bumper, which the sensing rule then drops
+        self.reach = (None if world_range is None
+                      else world_range + float(log.length.max(initial=0.0)) / 2.0)
         segs = np.asarray(segs, dtype=np.int64)
         b = segs.size
         self.segs = segs
@@ -207,13 +231,13 @@ class BatchSim:
     def _neighbours(self, a: np.ndarray, slot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(ego position in a, logged row) of the logged vehicles in each ego's world."""
         log = self.log
-        if self.world_range is None:
+        if self.reach is None:
             lo = np.searchsorted(log.f_slot, slot, side="left")
             hi = np.searchsorted(log.f_slot, slot, side="right")
         else:
             base = slot * log.span - log.x_lo
-            lo = np.searchsorted(log.f_key, base + (self.x[a] - self.world_range), side="left")
-            hi = np.searchsorted(log.f_key, base + (self.x[a] + self.world_range), side="right")
+            lo = np.searchsorted(log.f_key, base + (self.x[a] - self.reach), side="left")
+            hi = np.searchsorted(log.f_key, base + (self.x[a] + self.reach), side="right")
         counts = hi - lo
         grp = np.repeat(np.arange(a.size), counts)
         starts = np.cumsum(counts) - counts
@@ -285,7 +309,8 @@ class BatchSim:
         ttc = ttc_from_gaps(sf.gaps[:ba], sf.closing_speeds[:ba]).astype(np.float32)
         self.frames.append(_Frames(ego=a, j=j, x=self.x[a].copy(), y=self.y[a].copy(),
                                    vx=self.vx[a].copy(), vy=self.vy[a].copy(), lane=lane,
-                                   ttc=ttc, action=action))
+                                   ttc=ttc, gap_front=sf.gaps[:ba, 0].copy(),
+                                   dv_front=sf.closing_speeds[:ba, 0].copy(), action=action))
         final = a[j >= self.n[a] - 1]
         self.alive[final] = False
         self.end_reason[final] = "log_end"
@@ -412,14 +437,14 @@ class BatchSim:
     # -------------------------------------------------------------- results
     def rows(self) -> dict[str, np.ndarray]:
         """Recorded frames of every ego, sorted by (ego, j): ego, j, x, y, vx, vy, ax, ay,
-        lane, ttc [.., 8]; ax/ay = the action taken at that frame (the previous one at an
+        lane, ttc [.., 8], gap_front, dv_front; ax/ay = the action taken at that frame (the previous one at an
         ego's final frame, which takes none)."""
         fr = self.frames
         ego = np.concatenate([f.ego for f in fr])
         j = np.concatenate([np.full(f.ego.size, f.j, dtype=np.int64) for f in fr])
         order = np.lexsort((j, ego))
         out = {"ego": ego[order], "j": j[order]}
-        for k in ("x", "y", "vx", "vy", "lane", "ttc", "action"):
+        for k in ("x", "y", "vx", "vy", "lane", "ttc", "gap_front", "dv_front", "action"):
             out[k] = np.concatenate([getattr(f, k) for f in fr])[order]
         act = out.pop("action")
         miss = np.flatnonzero(np.isnan(act[:, 0]))
@@ -432,16 +457,18 @@ class BatchSim:
 @dataclass
 class SimResult:
     """What ``simulate`` returns: rollouts (a canonical dataset at the decision rate), one row
-    of metrics per ego and rollout, the totals, and every collision event."""
+    of metrics per ego and rollout, the totals, every collision event, and the timing (wall
+    time and speeds: kept apart so that identical runs give identical totals)."""
 
     rollouts: Dataset
     per_ego: pd.DataFrame
     totals: dict[str, Any]
     collisions: pd.DataFrame = field(default_factory=pd.DataFrame)
+    timing: dict[str, Any] = field(default_factory=dict)
 
     def write(self, out_dir: str | Path) -> Path:
         """Write atomically: the rollouts dataset folder (tracks.parquet, meta.json) holding
-        also per_ego.parquet, collisions.parquet and totals.json."""
+        also per_ego.parquet, collisions.parquet, totals.json and timing.json."""
         out = Path(out_dir)
         with atomic_dir(out) as tmp:
             self.rollouts.write(tmp)
@@ -450,6 +477,7 @@ class SimResult:
             pq.write_table(pa.Table.from_pandas(self.collisions, preserve_index=False),
                            tmp / "collisions.parquet")
             write_json(tmp / "totals.json", self.totals)
+            write_json(tmp / "timing.json", self.timing)
         return out
 
 
@@ -644,6 +672,9 @@ def _assemble(parts: list[tuple[np.ndarray, BatchSim]], log: LogIndex, meta: Dat
             "length": log.length[row], "width": log.width[row], "lane_id": r["lane"],
             "vehicle_class": log.vehicle_class[row], "rollout": k.astype(np.int64),
             "simulated": r["j"] >= schema.window,
+            "gap_front": r["gap_front"].astype(np.float64),
+            "dv_front": r["dv_front"].astype(np.float64),
+            "thw": time_headway(r["gap_front"], r["vx"]),
         })
         for i, c in enumerate(TTC_COLUMNS):
             df[c] = r["ttc"][:, i]
@@ -673,7 +704,10 @@ def _assemble(parts: list[tuple[np.ndarray, BatchSim]], log: LogIndex, meta: Dat
         {"rollout": pd.Series(dtype="int64"), "recording_id": pd.Series(dtype=object),
          "track_id": pd.Series(dtype="int64"), "t": pd.Series(dtype="float64"),
          "partner": pd.Series(dtype="int64")}))
-    totals = _json_safe(_totals(per_ego, wall, rollouts, info))
+    totals = _json_safe(_totals(per_ego, rollouts, info))
+    steps, km = totals["ego_steps"], totals["ego_km"]
+    timing = {"wall_s": wall, "ego_steps_per_s": steps / wall if wall > 0 else None,
+              "km_per_s": km / wall if wall > 0 else None}
     recs: dict[str, RecordingMeta] = {}
     for rid in sorted(set(per_ego["recording_id"])):
         rm = replace(meta.recordings[rid], frame_rate=schema.decision_rate_hz)
@@ -689,6 +723,9 @@ def _assemble(parts: list[tuple[np.ndarray, BatchSim]], log: LogIndex, meta: Dat
             "policy": type(info["policy"]).__name__, "source": meta.source_format,
             "columns": {"ax/ay": "action taken at the frame, a_t = (v_{t+1} - v_t)/dt",
                         "simulated": "False for the W logged frames the ego started from",
+                        "gap_front/dv_front": "bumper gap (m) to the leader and ego vx minus "
+                                              "leader vx (m/s), NaN without one",
+                        "thw": "gap_front / vx (s), NaN without a leader or below 1 m/s",
                         "ttc_*": "TTC per direction in the ego's simulated world (s, -1 none)"},
         },
         "totals": totals,
@@ -698,10 +735,11 @@ def _assemble(parts: list[tuple[np.ndarray, BatchSim]], log: LogIndex, meta: Dat
                                extra=_json_safe(extra))
     ds = Dataset(tracks=tracks, meta=rollout_meta)
     ds.validate()
-    return SimResult(rollouts=ds, per_ego=per_ego, totals=totals, collisions=collisions)
+    return SimResult(rollouts=ds, per_ego=per_ego, totals=totals, collisions=collisions,
+                     timing=timing)
 
 
-def _totals(per_ego: pd.DataFrame, wall: float, rollouts: int, info: dict[str, Any]) -> dict[str, Any]:
+def _totals(per_ego: pd.DataFrame, rollouts: int, info: dict[str, Any]) -> dict[str, Any]:
     n = len(per_ego)
     steps = int(per_ego["steps"].sum())
     km = float(per_ego["distance_m"].sum() / 1000.0)
@@ -722,8 +760,6 @@ def _totals(per_ego: pd.DataFrame, wall: float, rollouts: int, info: dict[str, A
         "ade_mean": float(per_ego.loc[sim_ok, "ade_m"].mean()) if sim_ok.any() else None,
         "fde_mean": float(per_ego.loc[sim_ok, "fde_m"].mean()) if sim_ok.any() else None,
         "agents": info["agents"], "stochastic": bool(info["stochastic"]),
-        "wall_s": wall, "ego_steps_per_s": steps / wall if wall > 0 else None,
-        "km_per_s": km / wall if wall > 0 else None,
     }
 
 
