@@ -37,10 +37,10 @@ def test_good_config_plans_every_scheme_amount_and_seed() -> None:
     cfg = parse_config(GOOD)
     runs = plan_runs(cfg)
     schemes = [r.scheme for r in runs]
-    # direct: 1 (seed 0 only); per seed: cross 2 fractions + 1 vehicle amount, ablation 2,
-    # localized 2 + 1, idm 1 + 1 -> 10 per seed.
-    assert schemes.count("direct") == 1
-    assert len(runs) == 1 + 2 * 10
+    # direct, replay, constant velocity: 1 each (seed 0 only); per seed: cross 2 fractions +
+    # 1 vehicle amount, ablation 2, localized 2 + 1, idm 1 + 1 -> 10 per seed.
+    assert schemes.count("direct") == schemes.count("replay") == 1
+    assert len(runs) == 3 + 2 * 10
     assert {r.seed for r in runs} == {0, 1}
     assert cfg.train.recalibration_prior == "auto"  # the default of recalibrate
     assert parse_config(_with(train={"recalibration_prior": 0})).train.recalibration_prior == 0.0

@@ -48,6 +48,8 @@ class Schemes:
     idm_fractions: tuple[float, ...] = PAPER_CROSS_FRACTIONS + (1.0,)
     ablations: tuple[str, ...] = ABLATIONS
     vehicles: tuple[int, ...] = ()  # absolute amounts of target vehicles, for every scheme
+    replay: bool = True  # reference scheme: drives the log (the floor)
+    constant_velocity: bool = True  # reference scheme: a = 0
 
 
 @dataclass(frozen=True)
@@ -62,8 +64,13 @@ class TrainSettings:
 @dataclass(frozen=True)
 class SimSettings:
     egos: int = 100  # test vehicles driven per run (seeded choice); 0 = every test vehicle
-    agents: str = "log"
+    agents: tuple[str, ...] = ("log",)  # every scheme runs once per entry
     stochastic: bool = False
+
+
+@dataclass(frozen=True)
+class MetricsSettings:
+    realism_rollouts: int = 8  # K stochastic rollouts for the realism score; 0 = off
 
 
 @dataclass(frozen=True)
@@ -75,6 +82,7 @@ class ExperimentConfig:
     schemes: Schemes = field(default_factory=Schemes)
     train: TrainSettings = field(default_factory=TrainSettings)
     sim: SimSettings = field(default_factory=SimSettings)
+    metrics: MetricsSettings = field(default_factory=MetricsSettings)
     split_seed: int = 0
     test_share: float = 0.3
     base_dir: str = "."  # relative dataset paths are resolved against the config's folder
@@ -88,7 +96,9 @@ class ExperimentConfig:
             "schemes": {k: (list(v) if isinstance(v, tuple) else v)
                         for k, v in self.schemes.__dict__.items()},
             "train": dict(self.train.__dict__),
-            "sim": dict(self.sim.__dict__),
+            "sim": {k: (list(v) if isinstance(v, tuple) else v)
+                    for k, v in self.sim.__dict__.items()},
+            "metrics": dict(self.metrics.__dict__),
             "split_seed": self.split_seed,
             "test_share": self.test_share,
         }
@@ -189,6 +199,8 @@ def parse_config(doc: dict[str, Any], *, base_dir: Path = Path("."),
         idm_fractions=_fraction_list(s.get("idm", [*PAPER_CROSS_FRACTIONS, 1.0]), "schemes.idm"),
         ablations=abl,
         vehicles=tuple(int(v) for v in vehicles),
+        replay=bool(s.get("replay", True)),
+        constant_velocity=bool(s.get("constant_velocity", True)),
     )
     if 1.0 not in schemes.localized_fractions:
         raise ConfigError("schemes.localized: must include 1.0 (the reference of the "
@@ -204,18 +216,28 @@ def parse_config(doc: dict[str, Any], *, base_dir: Path = Path("."),
     )
     m = doc.get("sim", {})
     agents = m.get("agents", "log")
-    if agents not in AGENTS:
-        raise ConfigError(f"sim.agents: unknown value {agents!r} (known: log, idm)")
+    agents = [agents] if isinstance(agents, str) else agents
+    if not isinstance(agents, list) or not agents:
+        raise ConfigError(f"sim.agents: expected 'log', 'idm' or a list of them, got {agents!r}")
+    for a in agents:
+        if a not in AGENTS:
+            raise ConfigError(f"sim.agents: unknown value {a!r} (known: log, idm)")
     egos = m.get("egos", 100)
     if not isinstance(egos, int) or egos < 0:
         raise ConfigError(f"sim.egos: expected a non-negative integer, got {egos!r}")
-    sim = SimSettings(egos=egos, agents=agents, stochastic=bool(m.get("stochastic", False)))
+    sim = SimSettings(egos=egos, agents=tuple(dict.fromkeys(agents)),
+                      stochastic=bool(m.get("stochastic", False)))
+    k = doc.get("metrics", {}).get("realism_rollouts", 8)
+    if not isinstance(k, int) or isinstance(k, bool) or (k != 0 and k < 8):
+        raise ConfigError(f"metrics.realism_rollouts: expected 0 (off) or at least 8, got {k!r}")
+    metrics = MetricsSettings(realism_rollouts=k)
     test_share = doc.get("test_share", 0.3)
     if not isinstance(test_share, int | float) or not (0.0 < test_share < 1.0):
         raise ConfigError(f"test_share: must lie in (0, 1), got {test_share!r}")
     return ExperimentConfig(
         name=str(doc.get("name", "experiment")), source=source, targets=targets,
         seeds=tuple(int(x) for x in seeds), schemes=schemes, train=train, sim=sim,
+        metrics=metrics,
         split_seed=int(doc.get("split_seed", 0)), test_share=float(test_share),
         base_dir=str(base_dir),
     )

@@ -6,8 +6,13 @@ Layout of an experiment folder::
     OUT/cache/cultures/<hash>/       canonical datasets (synthetic, built-in or ingested)
     OUT/cache/features/<hash>/       samples per split + manifest + vehicle table
     OUT/cache/archetypes/<hash>/     archetype models, one per cumulant mode
-    OUT/runs/<hash>/                 result.json, profile.json, rollouts/ of one run
+    OUT/cache/reference/<target>.*   the test egos' logged drives (parquet), their profile (json)
+    OUT/runs/<hash>/                 result.json, timing.json, profile.json, rollouts/ of one run
     OUT/metrics.json, OUT/report.html
+
+The schemes and their labels come from dlirl.experiments.schemes; every scheme runs once per
+entry of ``sim.agents``. result.json holds no timing (timing.json beside it does), so that two
+runs of the same spec give identical bytes.
 
 A run whose result.json exists is not run again: an interrupted experiment resumes where it
 stopped. Runs execute in a local process pool or on Ray, with identical results.
@@ -19,6 +24,7 @@ import hashlib
 import json
 import os
 import shutil
+import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -27,15 +33,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 from tqdm import tqdm
 
 from dlirl import __version__
 from dlirl.data.dataset import Dataset
-from dlirl.errors import ConfigError, DlirlError
+from dlirl.errors import DlirlError
 from dlirl.experiments.config import CultureSpec, ExperimentConfig
+from dlirl.experiments.schemes import AGENTS_SUFFIX, SCHEMES, FitInput, scheme
 from dlirl.features.samples import Samples
 from dlirl.features.schema import FeatureSchema
-from dlirl.io import atomic_dir, write_json
+from dlirl.io import atomic_dir, atomic_file, write_json
 
 CODE_VERSION = f"dlirl-{__version__}"
 
@@ -144,58 +152,40 @@ def load_culture_data(name: str, dataset_path: Path, features_path: Path,
 # -------------------------------------------------------------------------------- runs
 @dataclass(frozen=True)
 class RunSpec:
-    """One closed-loop evaluation: a scheme trained on an amount of a target, one seed."""
+    """One closed-loop evaluation: a scheme trained on an amount of a target, one seed, one
+    agents setting."""
 
     target: str
-    scheme: str  # direct, cross, localized, idm, ablation
+    scheme: str  # a name of dlirl.experiments.schemes.SCHEMES
     cumulants: str | None  # learned | state for DLIRL schemes
     mode: str | None  # recalibration mode: w, w+head, full
     fraction: float | None  # share of the target's training vehicles
     vehicles: int | None  # or an absolute number of them
     seed: int
+    agents: str = "log"  # the other vehicles: logged ("log") or reactive followers ("idm")
 
     @property
     def label(self) -> str:
-        """Scheme label used in tables and figures."""
-        if self.scheme == "direct":
-            return f"direct ({self.cumulants})"
-        if self.scheme == "cross":
-            return f"cross-cultural ({self.cumulants})"
-        if self.scheme == "ablation":
-            return f"ablation {self.mode} ({self.cumulants})"
-        return {"localized": "localized LSTM", "idm": "calibrated IDM"}[self.scheme]
+        """Scheme label used in tables and figures (from the scheme registry)."""
+        return scheme(self.scheme).label(self) + AGENTS_SUFFIX[self.agents]
 
     def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)
 
 
 def plan_runs(cfg: ExperimentConfig) -> list[RunSpec]:
-    """Every run of the experiment, in a fixed order."""
-    s = cfg.schemes
-    runs: list[RunSpec] = []
-    amounts: list[tuple[float | None, int | None]]
-    for tgt in cfg.targets:
-        for seed in cfg.seeds:
-            if s.direct:
-                # Direct deployment has no target data and no randomness: seed 0 only.
-                if seed == cfg.seeds[0]:
-                    runs += [RunSpec(tgt.name, "direct", c, None, None, None, seed)
-                             for c in s.cumulants]
-            amounts = [(f, None) for f in s.cross_fractions]
-            amounts += [(None, n) for n in s.vehicles]
-            for c in s.cumulants:
-                runs += [RunSpec(tgt.name, "cross", c, "w", f, n, seed) for f, n in amounts]
-            if s.ablations and s.cumulants:
-                c0 = s.cumulants[0]
-                runs += [RunSpec(tgt.name, "ablation", c0, m, f, None, seed)
-                         for m in s.ablations for f in s.cross_fractions]
-            runs += [RunSpec(tgt.name, "localized", None, None, f, None, seed)
-                     for f in s.localized_fractions]
-            runs += [RunSpec(tgt.name, "localized", None, None, None, n, seed)
-                     for n in s.vehicles]
-            runs += [RunSpec(tgt.name, "idm", None, None, f, None, seed) for f in s.idm_fractions]
-            runs += [RunSpec(tgt.name, "idm", None, None, None, n, seed) for n in s.vehicles]
-    return runs
+    """Every run of the experiment, in a fixed order: per target and seed, every scheme of the
+    registry in its order, each under every agents setting of ``sim.agents``."""
+    agents = _agents(cfg)
+    return [RunSpec(tgt.name, name, c, m, f, n, seed, a)
+            for tgt in cfg.targets for seed in cfg.seeds
+            for name, sch in SCHEMES.items() for c, m, f, n in sch.plan(cfg, seed)
+            for a in agents]
+
+
+def _agents(cfg: ExperimentConfig) -> tuple[str, ...]:
+    a = cfg.sim.agents
+    return (a,) if isinstance(a, str) else tuple(a)
 
 
 @dataclass
@@ -207,7 +197,8 @@ class Context:
     archetypes: dict[str, str]  # cumulant mode -> model folder
     egos: dict[str, list[str]]  # target -> vehicle keys driven in closed loop
     train: dict[str, Any]
-    sim: dict[str, Any]
+    sim: dict[str, Any]  # egos, stochastic, realism_rollouts (the agents are in each RunSpec)
+    targets: dict[str, dict[str, Any]]  # target -> TargetInfo fields (name, lanes, lateral)
 
 
 def run_key(spec: RunSpec, ctx: Context) -> str:
@@ -232,9 +223,10 @@ def _select_keys(keys: list[str], spec: RunSpec) -> list[str]:
 
 
 def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
-    """Train (or load) the run's policy, drive the target's test egos, profile and compare.
+    """Fit (or load) the run's policy, drive the target's test egos, evaluate the rollouts
+    against the logged drives through the metric registry.
 
-    Returns the run's result; cached in OUT/runs/<key>/result.json.
+    Returns the run's result; cached in OUT/runs/<key>/result.json (timing.json beside it).
     """
     import torch
 
@@ -242,75 +234,89 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
     from dlirl.culture.compare import compare
     from dlirl.culture.profile import CultureProfile, profile
     from dlirl.experiments.evaluate import LongitudinalOnly
+    from dlirl.experiments.metric_registry import TargetInfo, evaluate_run, realism_score
     from dlirl.models.checkpoint import load_model, load_policy
-    from dlirl.models.idm import calibrate_idm
     from dlirl.models.policy import one_step_errors
     from dlirl.sim import simulate
-    from dlirl.train import recalibrate, train_localized
+    from dlirl.sim.drives import drives_table
 
     key = run_key(spec, ctx)
     run_dir = ctx.out / "runs" / key
     if (run_dir / "result.json").is_file():
         return dict(json.loads((run_dir / "result.json").read_text()))
+    t_start = time.perf_counter()
+    sch = scheme(spec.scheme)
     ds_path, feat_path, lon_only = ctx.cultures[spec.target]
     data = load_culture_data(spec.target, Path(ds_path), Path(feat_path), lon_only)
     torch.manual_seed(spec.seed)
     amount: dict[str, Any] = {"fraction": spec.fraction, "vehicles": 0, "km": 0.0, "samples": 0}
-    info: dict[str, Any] = {}
-    staging = ctx.out / "runs" / f".{key}.model"  # the run's trained model, kept beside it
-    model_dir: Path
-    if spec.scheme == "direct":
-        assert spec.cumulants is not None
-        model_dir = Path(ctx.archetypes[spec.cumulants])
-    else:
+    keys: list[str] = []
+    train = None
+    if sch.uses_data:
         keys = _select_keys(data.train_keys(), spec)
         train = data.subset(keys)
         amount = {"fraction": spec.fraction, "vehicles": len(keys),
                   "km": float(sum(data.vehicle_km.get(k, 0.0) for k in keys)),
                   "samples": len(train)}
-        if spec.scheme in ("cross", "ablation"):
-            assert spec.cumulants is not None and spec.mode is not None
-            archetype = load_model(Path(ctx.archetypes[spec.cumulants]), kind="dlirl")
-            model: Any = recalibrate(archetype, train, seed=spec.seed, mode=spec.mode,
-                                     prior=ctx.train["recalibration_prior"],
-                                     culture=spec.target, fraction=spec.fraction)
-        elif spec.scheme == "localized":
-            model = train_localized(train, data.val_share(len(keys) / len(data.train_keys()),
-                                                          spec.seed),
-                                    epochs=int(ctx.train["localized_epochs"]),
-                                    batch_size=int(ctx.train["batch_size"]), seed=spec.seed,
-                                    progress=False)
-        elif spec.scheme == "idm":
-            model = calibrate_idm(train, lateral=not lon_only)
-        else:
-            raise ConfigError(f"unknown scheme {spec.scheme!r}")
-        model.save(staging)
+    fitted = sch.fit(FitInput(spec=spec, data=data, train=train, keys=keys,
+                              settings=ctx.train, archetypes=ctx.archetypes))
+    staging = ctx.out / "runs" / f".{key}.model"  # the run's trained model, kept beside it
+    model_dir = fitted.model_dir
+    if fitted.model is not None:
+        fitted.model.save(staging)
         model_dir = staging
-    policy: Any = load_policy(model_dir)
-    if spec.scheme in ("direct", "cross", "ablation"):
+    t_fit = time.perf_counter()
+    info: dict[str, Any] = {}
+    if fitted.policy is not None:
+        policy: Any = fitted.policy
+    else:
+        assert model_dir is not None
+        policy = load_policy(model_dir)
+    if sch.dlirl:
+        assert model_dir is not None
         info["w"] = culture_vector(load_model(model_dir, kind="dlirl"))
-    if lon_only:
+    if lon_only and not sch.reference:  # the references drive the log / a = 0 as they are
         policy = LongitudinalOnly(policy)
-    info["one_step"] = one_step_errors(policy, data.test)
+    one_step = one_step_errors(policy, data.test) if sch.one_step else None
+    info["one_step"] = one_step
     dataset = Dataset.open(ds_path)
     egos = [tuple_key(k) for k in ctx.egos[spec.target]]
-    result = simulate(policy, dataset, egos=egos, agents=ctx.sim["agents"],
+    result = simulate(policy, dataset, egos=egos, agents=spec.agents,  # type: ignore[arg-type]
                       stochastic=bool(ctx.sim["stochastic"]), seed=spec.seed, progress=False)
+    t_sim = time.perf_counter()
+    ref_dir = ctx.out / "cache" / "reference"
+    reference = pd.read_parquet(ref_dir / f"{spec.target}.parquet")
+    target = TargetInfo(**ctx.targets[spec.target])
+    evaluated = evaluate_run(reference, drives_table(result), result.per_ego, target=target,
+                             one_step=one_step)
     prof = profile(result.rollouts)
-    ref = CultureProfile.from_json(
-        json.loads((ctx.out / "cache" / "reference" / f"{spec.target}.json").read_text()))
+    ref = CultureProfile.from_json(json.loads((ref_dir / f"{spec.target}.json").read_text()))
     cmp = compare(ref, prof)
+    metrics = {**flatten_metrics(cmp, result.totals, one_step or {}), **evaluated["metrics"]}
+    k = int(ctx.sim.get("realism_rollouts", 0))
+    t_realism = time.perf_counter()
+    if k > 0:
+        # K stochastic rollouts (a deterministic scheme is scored with its stochastic
+        # variant), seeded by the run so that they repeat
+        sto = simulate(policy, dataset, egos=egos, agents=spec.agents,  # type: ignore[arg-type]
+                       stochastic=True, rollouts=k, seed=spec.seed, progress=False)
+        metrics.update(realism_score(reference, drives_table(sto), sto.per_ego))
+    t_end = time.perf_counter()
     doc = {
         "run": spec.to_json(), "label": spec.label, "key": key, "amount": amount,
-        "metrics": flatten_metrics(cmp, result.totals, info["one_step"]),
+        "metrics": metrics, "ego_stats": evaluated["ego_stats"],
         "comparison": cmp, "sim_totals": result.totals, **info,
     }
+    timing = {"run_wall_s": t_end - t_start, "fit_s": t_fit - t_start,
+              "simulate_s": t_sim - t_fit, "realism_s": t_end - t_realism if k > 0 else 0.0,
+              "sim": result.timing}
     with atomic_dir(run_dir) as tmp:
         if model_dir == staging:
             staging.rename(tmp / "model")
         result.write(tmp / "rollouts")
         write_json(tmp / "profile.json", prof.to_json())
         write_json(tmp / "result.json", doc)
+        write_json(tmp / "timing.json", timing)
     return doc
 
 
@@ -396,8 +402,8 @@ def run_all(specs: list[RunSpec], ctx: Context, *, backend: str = "local", worke
 
 # ------------------------------------------------------------------------- experiment
 def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True) -> Context:
-    """Cultures, features, archetypes and the reference profiles of the targets' test egos."""
-    from dlirl.culture.profile import profile
+    """Cultures, features, archetypes, and the reference drives and profiles of the targets'
+    test egos."""
     from dlirl.models.checkpoint import load_policy
     from dlirl.train import train_archetype
 
@@ -432,8 +438,7 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True) -> Conte
         load_policy(path)  # fail early on a bad archetype
         archetypes[mode] = str(path)
     egos: dict[str, list[str]] = {}
-    ref_dir = cache / "reference"
-    ref_dir.mkdir(parents=True, exist_ok=True)
+    targets: dict[str, dict[str, Any]] = {}
     for tgt in cfg.targets:
         data = load_culture_data(tgt.name, Path(cultures[tgt.name][0]),
                                  Path(cultures[tgt.name][1]), tgt.longitudinal_only)
@@ -444,14 +449,38 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True) -> Conte
         n = len(test_keys) if cfg.sim.egos == 0 else min(cfg.sim.egos, len(test_keys))
         chosen = sorted(rng.choice(test_keys, size=n, replace=False).tolist())
         egos[tgt.name] = chosen
-        ref_path = ref_dir / f"{tgt.name}.json"
-        if not ref_path.is_file():
-            # The egos' logs at the decision rate, their neighbours taken from all traffic.
-            ds = Dataset.open(cultures[tgt.name][0])
-            ref = profile(ds, rate_hz=schema.decision_rate_hz, vehicles=chosen)
-            write_json(ref_path, ref.to_json())
+        ds = Dataset.open(cultures[tgt.name][0])
+        lanes = max((max(len(rm.lane_boundaries) - 1, 1) for rm in ds.meta.recordings.values()),
+                    default=1)
+        targets[tgt.name] = {"name": tgt.name, "lanes": lanes,
+                             "lateral": not tgt.longitudinal_only}
+        prepare_reference(ds, Path(cultures[tgt.name][1]).name, tgt.name, chosen, schema,
+                          cache / "reference")
+    sim = {"egos": cfg.sim.egos, "stochastic": bool(cfg.sim.stochastic),
+           "realism_rollouts": int(getattr(getattr(cfg, "metrics", None), "realism_rollouts", 0))}
     return Context(out=out, cultures=cultures, archetypes=archetypes, egos=egos,
-                   train=dict(cfg.train.__dict__), sim=dict(cfg.sim.__dict__))
+                   train=dict(cfg.train.__dict__), sim=sim, targets=targets)
+
+
+def prepare_reference(ds: Dataset, data_key: str, target: str, egos: list[str],
+                      schema: FeatureSchema, ref_dir: Path) -> None:
+    """``ref_dir/<target>.parquet``: the logged drives of the test egos, measured as the
+    rollouts are (the log replayed in the simulator, dlirl.sim.drives); ``<target>.json``:
+    their profile. Rebuilt when the data, the egos or the code change (``<target>.key``)."""
+    from dlirl.culture.profile import profile
+    from dlirl.sim.drives import reference_drives
+
+    key = content_hash({"data": data_key, "egos": egos, "schema": schema.to_json(),
+                        "v": CODE_VERSION})
+    key_path = ref_dir / f"{target}.key"
+    if key_path.is_file() and key_path.read_text() == key:
+        return
+    drives, replay = reference_drives(ds, [tuple_key(k) for k in egos], schema)
+    with atomic_file(ref_dir / f"{target}.parquet", "wb") as fh:
+        drives.to_parquet(fh, index=False)
+    write_json(ref_dir / f"{target}.json", profile(replay.rollouts).to_json())
+    with atomic_file(key_path) as fh:  # last: the pair above is complete
+        fh.write(key)
 
 
 def logged_egos(ds: Dataset, keys: list[str], rate_hz: float) -> Dataset:

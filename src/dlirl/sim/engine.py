@@ -123,8 +123,11 @@ class BatchSim:
 
     def __init__(self, log: LogIndex, segs: np.ndarray, schema: FeatureSchema, *,
                  agents: Agents = "log", idm: IDMParams | None = None,
-                 world_range: float | None = DEFAULT_WORLD_RANGE) -> None:
+                 world_range: float | None = DEFAULT_WORLD_RANGE,
+                 clip_actions: bool = True) -> None:
         self.log, self.schema = log, schema
+        # False for the replay reference: it drives the log's actions as they are
+        self.clip_actions = clip_actions
         self.dt = schema.dt
         self.idm = idm if idm is not None else IDMParams()
         self.world_range = world_range
@@ -594,7 +597,8 @@ def simulate(
     for start in range(0, order.size, batch_size):
         idx = order[start:start + batch_size]
         halves = [idx[0::2], idx[1::2]] if pipeline and idx.size >= 2 else [idx]
-        sims = [BatchSim(log, segs[h], schema, agents=agents, idm=idm, world_range=world_range)
+        sims = [BatchSim(log, segs[h], schema, agents=agents, idm=idm, world_range=world_range,
+                         clip_actions=not ask.feeds_log)
                 for h in halves]
         for sim in sims:
             sim.warmup()

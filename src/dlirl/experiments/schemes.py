@@ -1,0 +1,187 @@
+"""The scheme registry: every way an experiment deploys a policy on a target, in one place.
+
+Each ``Scheme`` says how it is labelled, which runs it plans from the config (per target and
+seed, before the agents setting multiplies them), and how its policy is fitted from the run's
+target data (or built without any). ``plan_runs`` and ``execute_run`` of
+dlirl.experiments.runner read only this registry; metrics.json and the report take the labels
+from the results. See docs/experiments.md ("What runs").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from dlirl.experiments.config import ExperimentConfig
+    from dlirl.experiments.runner import CultureData, RunSpec
+    from dlirl.features.samples import Samples
+
+
+@dataclass
+class FitInput:
+    """What a scheme's ``fit`` gets: the run, its target's data, the training vehicles chosen
+    for the run's amount (None for schemes without target data), the experiment's train
+    settings and archetype folders."""
+
+    spec: RunSpec
+    data: CultureData
+    train: Samples | None
+    keys: list[str]
+    settings: dict[str, Any]
+    archetypes: dict[str, str]
+
+
+@dataclass
+class Fitted:
+    """A fitted scheme: a new model to save beside the run, an existing model folder, or a
+    policy that needs no model (the references)."""
+
+    model: Any = None
+    model_dir: Path | None = None
+    policy: Any = None
+
+
+#: (fraction, vehicles) amounts of target data
+Amounts = list[tuple[float | None, int | None]]
+
+
+@dataclass(frozen=True)
+class Scheme:
+    """One deployment scheme.
+
+    ``name`` is RunSpec.scheme; ``label(spec)`` the label of its runs (before the agents
+    suffix); ``plan(cfg, target, seed)`` its runs' (cumulants, mode, fraction, vehicles); it
+    uses target data iff ``uses_data``; ``fit`` builds its policy; ``dlirl`` schemes record
+    their culture vector; ``reference`` schemes (replay, constant velocity) drive every
+    target as they are: no longitudinal-only wrapper, no one-step error for replay.
+    """
+
+    name: str
+    label: Callable[[RunSpec], str]
+    plan: Callable[[ExperimentConfig, int], list[tuple[str | None, str | None, float | None,
+                                                       int | None]]]
+    fit: Callable[[FitInput], Fitted]
+    uses_data: bool = True
+    dlirl: bool = False
+    reference: bool = False
+    one_step: bool = True
+
+
+def _first_seed(cfg: ExperimentConfig, seed: int) -> bool:
+    """Schemes without target data and without randomness run once per target."""
+    return seed == cfg.seeds[0]
+
+
+def _amounts(fractions: tuple[float, ...], cfg: ExperimentConfig) -> Amounts:
+    return [(f, None) for f in fractions] + [(None, n) for n in cfg.schemes.vehicles]
+
+
+# ---------------------------------------------------------------------------- fitting
+def _fit_direct(x: FitInput) -> Fitted:
+    assert x.spec.cumulants is not None
+    return Fitted(model_dir=Path(x.archetypes[x.spec.cumulants]))
+
+
+def _fit_recalibrated(x: FitInput) -> Fitted:
+    from dlirl.models.checkpoint import load_model
+    from dlirl.train import recalibrate
+
+    spec = x.spec
+    assert spec.cumulants is not None and spec.mode is not None and x.train is not None
+    archetype = load_model(Path(x.archetypes[spec.cumulants]), kind="dlirl")
+    return Fitted(model=recalibrate(archetype, x.train, seed=spec.seed, mode=spec.mode,
+                                    prior=x.settings["recalibration_prior"],
+                                    culture=spec.target, fraction=spec.fraction))
+
+
+def _fit_localized(x: FitInput) -> Fitted:
+    from dlirl.train import train_localized
+
+    assert x.train is not None
+    share = len(x.keys) / len(x.data.train_keys())
+    return Fitted(model=train_localized(
+        x.train, x.data.val_share(share, x.spec.seed), epochs=int(x.settings["localized_epochs"]),
+        batch_size=int(x.settings["batch_size"]), seed=x.spec.seed, progress=False))
+
+
+def _fit_idm(x: FitInput) -> Fitted:
+    from dlirl.models.idm import calibrate_idm
+
+    assert x.train is not None
+    return Fitted(model=calibrate_idm(x.train, lateral=not x.data.longitudinal_only))
+
+
+def _fit_reference(name: str) -> Callable[[FitInput], Fitted]:
+    def fit(x: FitInput) -> Fitted:
+        from dlirl.sim import reference_policy
+
+        return Fitted(policy=reference_policy(name))
+    return fit
+
+
+# --------------------------------------------------------------------------- planning
+def _plan_replay(cfg: ExperimentConfig, seed: int) -> list[Any]:
+    return [(None, None, None, None)] if cfg.schemes.replay and _first_seed(cfg, seed) else []
+
+
+def _plan_constant_velocity(cfg: ExperimentConfig, seed: int) -> list[Any]:
+    ok = cfg.schemes.constant_velocity and _first_seed(cfg, seed)
+    return [(None, None, None, None)] if ok else []
+
+
+def _plan_direct(cfg: ExperimentConfig, seed: int) -> list[Any]:
+    if not (cfg.schemes.direct and _first_seed(cfg, seed)):
+        return []
+    return [(c, None, None, None) for c in cfg.schemes.cumulants]
+
+
+def _plan_cross(cfg: ExperimentConfig, seed: int) -> list[Any]:
+    s = cfg.schemes
+    return [(c, "w", f, n) for c in s.cumulants for f, n in _amounts(s.cross_fractions, cfg)]
+
+
+def _plan_ablation(cfg: ExperimentConfig, seed: int) -> list[Any]:
+    s = cfg.schemes
+    if not (s.ablations and s.cumulants):
+        return []
+    return [(s.cumulants[0], m, f, None) for m in s.ablations for f in s.cross_fractions]
+
+
+def _plan_localized(cfg: ExperimentConfig, seed: int) -> list[Any]:
+    return [(None, None, f, n) for f, n in _amounts(cfg.schemes.localized_fractions, cfg)]
+
+
+def _plan_idm(cfg: ExperimentConfig, seed: int) -> list[Any]:
+    return [(None, None, f, n) for f, n in _amounts(cfg.schemes.idm_fractions, cfg)]
+
+
+#: Every scheme, in the order runs are planned and reported.
+SCHEMES: dict[str, Scheme] = {s.name: s for s in (
+    Scheme("replay", lambda r: "replay", _plan_replay, _fit_reference("replay"),
+           uses_data=False, reference=True, one_step=False),
+    Scheme("constant-velocity", lambda r: "constant velocity", _plan_constant_velocity,
+           _fit_reference("constant-velocity"), uses_data=False, reference=True),
+    Scheme("direct", lambda r: f"direct ({r.cumulants})", _plan_direct, _fit_direct,
+           uses_data=False, dlirl=True),
+    Scheme("cross", lambda r: f"cross-cultural ({r.cumulants})", _plan_cross,
+           _fit_recalibrated, dlirl=True),
+    Scheme("ablation", lambda r: f"ablation {r.mode} ({r.cumulants})", _plan_ablation,
+           _fit_recalibrated, dlirl=True),
+    Scheme("localized", lambda r: "localized LSTM", _plan_localized, _fit_localized),
+    Scheme("idm", lambda r: "calibrated IDM", _plan_idm, _fit_idm),
+)}
+
+#: Label suffix of the runs whose other vehicles are reactive (sim.agents = "idm").
+AGENTS_SUFFIX: dict[str, str] = {"log": "", "idm": " | idm agents"}
+
+
+def scheme(name: str) -> Scheme:
+    """The registered scheme ``name``, or a ConfigError listing the known ones."""
+    from dlirl.errors import ConfigError
+
+    if name not in SCHEMES:
+        raise ConfigError(f"unknown scheme {name!r} (known: {', '.join(SCHEMES)})")
+    return SCHEMES[name]
