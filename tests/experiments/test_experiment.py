@@ -1,18 +1,22 @@
 """A small experiment end to end (tiny SUMO cultures, one seed): metrics JSON against its
-schema, every figure in the report, resuming without redoing finished runs, and the Ray
-backend giving the same metrics as the local pool."""
+schema, every figure in the report, the replay floor, identical bytes from identical runs,
+resuming without redoing finished runs, and the Ray backend giving the same metrics as the
+local pool."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from dlirl.experiments import runner
 from dlirl.experiments.config import ExperimentConfig, parse_config
+from dlirl.experiments.metric_registry import DEFAULT_HEADLINE
 from dlirl.experiments.runner import run_experiment
 from dlirl.experiments.schema import validate_metrics
 from dlirl.report.html import FIGURES
@@ -58,6 +62,69 @@ def test_metrics_json_matches_schema_and_plan(finished: Path, cfg: ExperimentCon
     # the amounts are given in vehicles and kilometres too
     assert all(r["amount"]["vehicles"] >= 1 and r["amount"]["km"] > 0 for r in cross)
     assert set(doc["data_dependence_reduction"]["china"]) == {"learned", "state"}
+
+
+#: The replay scheme drives the log and is measured by the same code as the reference drives:
+#: its headline metrics are 0 up to float rounding.
+REPLAY_TOLERANCE = 1e-6
+TIMING_KEYS = {"wall_s", "ego_steps_per_s", "km_per_s"}
+
+
+def _keys(obj: Any) -> set[str]:
+    if isinstance(obj, dict):
+        return set(obj) | set().union(*(_keys(v) for v in obj.values()))
+    if isinstance(obj, list):
+        return set().union(*(_keys(v) for v in obj))
+    return set()
+
+
+def test_replay_is_the_floor_and_the_references_are_in_metrics(finished: Path) -> None:
+    doc = json.loads((finished / "metrics.json").read_text())
+    assert {"replay", "constant velocity"} <= set(doc["aggregates"]["china"])
+    runs = {r["label"]: r for r in doc["runs"]}
+    replay, cv = runs["replay"]["metrics"], runs["constant velocity"]["metrics"]
+    measured = [m for m in DEFAULT_HEADLINE if m in replay]
+    assert {"wasserstein.vx", "wasserstein.ax", "time_headway.wasserstein", "ade"} <= set(measured)
+    for m in measured:
+        assert abs(replay[m]) <= REPLAY_TOLERANCE, m
+    # constant velocity leaves the log: tens of metres of ADE on these 2-minute drives
+    assert cv["ade"] > 1.0 and cv["wasserstein.ax"] > 0.01
+    assert runs["replay"]["amount"]["vehicles"] == 0  # no target data
+    assert "realism.composite" in replay  # K = 8 stochastic rollouts (the default)
+
+
+def test_rollouts_and_reference_drives_carry_headways(finished: Path) -> None:
+    import pandas as pd
+
+    from dlirl.sim.drives import DRIVES_COLUMNS
+
+    ref = pd.read_parquet(finished / "cache" / "reference" / "china.parquet")
+    assert tuple(ref.columns) == DRIVES_COLUMNS
+    run = next(p for p in (finished / "runs").glob("*/result.json")
+               if json.loads(p.read_text())["run"]["scheme"] == "localized")
+    tracks = pd.read_parquet(run.parent / "rollouts" / "tracks.parquet")
+    for df in (ref, tracks):
+        has = df["thw"].notna()
+        assert has.mean() > 0.5  # most frames follow a leader within the sensing range
+        assert (df.loc[has, "vx"] > 1.0).all() and df.loc[has, "gap_front"].notna().all()
+        np.testing.assert_allclose(df.loc[has, "thw"], df.loc[has, "gap_front"] / df.loc[has, "vx"])
+
+
+def test_no_timing_in_results_and_identical_runs_give_identical_bytes(
+        finished: Path, cfg: ExperimentConfig, tmp_path: Path) -> None:
+    doc = json.loads((finished / "metrics.json").read_text())
+    assert not TIMING_KEYS & _keys(doc)
+    ctx = runner.prepare(cfg, finished, progress=False)  # all cached
+    spec = next(s for s in runner.plan_runs(cfg) if s.scheme == "localized")
+    first = finished / "runs" / runner.run_key(spec, ctx)
+    assert not TIMING_KEYS & _keys(json.loads((first / "result.json").read_text()))
+    assert json.loads((first / "timing.json").read_text())["run_wall_s"] > 0
+    shutil.copytree(finished / "cache" / "reference", tmp_path / "cache" / "reference")
+    runner.execute_run(spec, dataclasses.replace(ctx, out=tmp_path))  # trains the LSTM again
+    second = tmp_path / "runs" / runner.run_key(spec, ctx)
+    assert (second / "result.json").read_bytes() == (first / "result.json").read_bytes()
+    assert (second / "rollouts" / "totals.json").read_bytes() == (
+        first / "rollouts" / "totals.json").read_bytes()
 
 
 def test_report_has_every_figure(finished: Path) -> None:

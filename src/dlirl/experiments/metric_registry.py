@@ -53,19 +53,20 @@ def _w1(a: np.ndarray, b: np.ndarray) -> float | None:
 
 
 def _per_ego_log(reference: pd.DataFrame) -> pd.DataFrame:
-    """Per logged ego: distance (m, path length over the simulated frames), lane changes,
-    off-road (any simulated frame in lane 0)."""
-    sim = reference[reference["simulated"]]
-    g = sim.groupby(["recording_id", "track_id"], sort=True)
-    step = pd.Series(np.hypot(g["x"].diff(), g["y"].diff()), index=sim.index).fillna(0.0)
-    lane = sim["lane_id"].to_numpy()
-    prev = g["lane_id"].shift().fillna(0).to_numpy()
-    change = (lane != 0) & (prev != 0) & (lane != prev)
-    return pd.DataFrame({"distance_m": step.groupby([sim["recording_id"], sim["track_id"]]).sum(),
-                         "lane_changes": pd.Series(change, index=sim.index).groupby(
-                             [sim["recording_id"], sim["track_id"]]).sum(),
-                         "offroad": (sim["lane_id"] == 0).groupby(
-                             [sim["recording_id"], sim["track_id"]]).any()})
+    """Per logged ego, counted as the simulator counts a rollout's: distance (m, path length
+    from the last logged start frame on), lane changes (between non-zero lanes, lane 0 frames
+    skipped) and off-road (any simulated frame in lane 0)."""
+    df = reference.sort_values(["recording_id", "track_id", "t"], kind="stable")
+    ego = [df["recording_id"], df["track_id"]]
+    g = df.groupby(ego, sort=False)
+    step = pd.Series(np.hypot(g["x"].diff(), g["y"].diff()), index=df.index).fillna(0.0)
+    lane = df["lane_id"].where(df["lane_id"] != 0)
+    last = lane.groupby(ego, sort=False).ffill().groupby(ego, sort=False).shift()
+    change = lane.notna() & last.notna() & (lane != last)
+    sim = df["simulated"]
+    return pd.DataFrame({"distance_m": step.where(sim, 0.0).groupby(ego).sum(),
+                         "lane_changes": (change & sim).groupby(ego).sum(),
+                         "offroad": ((df["lane_id"] == 0) & sim).groupby(ego).any()})
 
 
 def evaluate_run(reference: pd.DataFrame, candidate: pd.DataFrame,

@@ -6,6 +6,8 @@ from typing import Any
 
 import jsonschema
 
+from dlirl.experiments.schemes import AGENTS_SUFFIX, SCHEMES
+
 _STAT = {
     "type": "object",
     "required": ["mean", "std", "n", "values"],
@@ -45,8 +47,8 @@ METRICS_SCHEMA: dict[str, Any] = {
                     "run": {"type": "object",
                             "required": ["target", "scheme", "fraction", "vehicles", "seed"],
                             "properties": {
-                                "scheme": {"enum": ["direct", "cross", "ablation", "localized",
-                                                    "idm"]},
+                                "scheme": {"enum": list(SCHEMES)},
+                                "agents": {"enum": list(AGENTS_SUFFIX)},
                                 "seed": {"type": "integer"}}},
                     "amount": _AMOUNT,
                     "metrics": {"type": "object", "minProperties": 1,
