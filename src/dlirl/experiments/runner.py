@@ -197,7 +197,7 @@ class Context:
     archetypes: dict[str, str]  # cumulant mode -> model folder
     egos: dict[str, list[str]]  # target -> vehicle keys driven in closed loop
     train: dict[str, Any]
-    sim: dict[str, Any]  # egos, stochastic, realism_rollouts (the agents are in each RunSpec)
+    sim: dict[str, Any]  # egos, stochastic, realism_rollouts, realism_seed (agents: in RunSpec)
     targets: dict[str, dict[str, Any]]  # target -> TargetInfo fields (name, lanes, lateral)
 
 
@@ -293,7 +293,9 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
     ref = CultureProfile.from_json(json.loads((ref_dir / f"{spec.target}.json").read_text()))
     cmp = compare(ref, prof)
     metrics = {**flatten_metrics(cmp, result.totals, one_step or {}), **evaluated["metrics"]}
-    k = int(ctx.sim.get("realism_rollouts", 0))
+    # the realism rollouts cost about a third of a run: the first seed's runs get them (every
+    # scheme and amount once; docs/experiments.md, "What runs")
+    k = int(ctx.sim["realism_rollouts"]) if spec.seed == ctx.sim["realism_seed"] else 0
     t_realism = time.perf_counter()
     if k > 0:
         # K stochastic rollouts (a deterministic scheme is scored with its stochastic
@@ -457,7 +459,8 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True) -> Conte
         prepare_reference(ds, Path(cultures[tgt.name][1]).name, tgt.name, chosen, schema,
                           cache / "reference")
     sim = {"egos": cfg.sim.egos, "stochastic": bool(cfg.sim.stochastic),
-           "realism_rollouts": int(getattr(getattr(cfg, "metrics", None), "realism_rollouts", 0))}
+           "realism_rollouts": int(getattr(getattr(cfg, "metrics", None), "realism_rollouts", 0)),
+           "realism_seed": cfg.seeds[0]}
     return Context(out=out, cultures=cultures, archetypes=archetypes, egos=egos,
                    train=dict(cfg.train.__dict__), sim=sim, targets=targets)
 
