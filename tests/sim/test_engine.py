@@ -295,6 +295,9 @@ def test_a_leader_beyond_the_sensing_range_is_unseen_in_samples_and_rollouts(
     assert ego.loc[6.0, "dv_front"] == pytest.approx(5.0, abs=1e-4)
     assert ego.loc[6.0, "thw"] == pytest.approx(6.8, abs=1e-5)
     assert ego.loc[6.0, "ttc_front"] == pytest.approx(27.2, abs=1e-4)
+    # the paper's TTC: 140 m / 5 m/s along x plus the capped lateral term (no relative vy)
+    assert ego.loc[6.0, "ttc_paper"] == pytest.approx(28.0 + 100.0, abs=1e-4)
+    assert np.isnan(ego.loc[2.0, "ttc_paper"])
     # the leader has nobody ahead: no gap, no headway, ever
     assert tr.loc[tr["track_id"] == 2, "gap_front"].isna().all()
 

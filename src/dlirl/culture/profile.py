@@ -47,6 +47,7 @@ from dlirl.features.schema import DIRECTIONS, TTC_ABSENT, TTC_CAP
 from dlirl.features.state import (
     gaps_and_closing,
     neighbour_rows,
+    paper_ttc,
     ttc_from_gaps,
     world_from_rows,
 )
@@ -69,7 +70,6 @@ STYLES = ("conservative", "moderate", "aggressive")
 MAX_POINTS = 5000  # per-vehicle style points kept for the scatter plot
 TTC_RATE_HZ = 5.0  # frames for the TTC statistics are thinned to at most this rate
 MIN_HEADWAY_SPEED = 1.0  # m/s
-_EPS_DV = 1e-3  # m/s
 
 
 def density(values: np.ndarray, quantity: str) -> dict[str, Any]:
@@ -245,31 +245,16 @@ def _ttc_stats(df: pd.DataFrame, dataset: Dataset, focus: np.ndarray | None,
     cols = [f"ttc_{d}" for d in DIRECTIONS]
     if all(c in df.columns for c in cols):
         sel = df if focus is None else df.loc[focus]
-        return sel[cols].to_numpy(np.float64), None, None, "columns"
+        # rollouts carry the paper's TTC as measured in the simulated worlds
+        paper = sel["ttc_paper"].to_numpy(np.float64) if "ttc_paper" in sel.columns else None
+        return sel[cols].to_numpy(np.float64), paper, None, "columns"
     thin_mask = _thin_mask(df, dataset, codes, names, TTC_RATE_HZ)
     rows = df.loc[thin_mask] if not thin_mask.all() else df
     world = world_from_rows(rows, dataset.meta, recording_codes=(codes[thin_mask], names))
     nb = neighbour_rows(world)
     gaps, closing = gaps_and_closing(world, nb)
     ttc = ttc_from_gaps(gaps, closing)
-    # the paper's averaged TTC: centre distances over absolute relative speeds, both axes,
-    # over the (ego, neighbour) pairs that exist
-    ego, slot = np.nonzero(nb >= 0)
-    nbr = nb[ego, slot]
-
-    def term(p: np.ndarray, v: np.ndarray) -> np.ndarray:
-        d = np.abs(p[nbr] - p[ego])
-        dv = np.abs(v[nbr] - v[ego])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.where(dv > _EPS_DV, d / dv, TTC_CAP)
-        return np.minimum(t, TTC_CAP)
-
-    n = nb.shape[0]
-    tot = np.bincount(ego, weights=term(world.x, world.vx) + term(world.y, world.vy),
-                      minlength=n)
-    n_present = np.bincount(ego, minlength=n)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        paper = np.where(n_present > 0, tot / np.maximum(n_present, 1), np.nan)
+    paper = paper_ttc(world, nb)  # centre distances over relative speeds, both axes
     present = nb >= 0
     vx = world.vx
     with np.errstate(invalid="ignore", divide="ignore"):

@@ -74,6 +74,7 @@ class StateFrame:
     values: np.ndarray  # float32 [N, F], schema.columns order
     gaps: np.ndarray  # float32 [N, 8], m, NaN = none
     closing_speeds: np.ndarray  # float32 [N, 8], m/s, NaN = none
+    neighbours: np.ndarray  # int64 [N, 8], world row of the neighbour per direction, -1 = none
 
     def ttc(self) -> np.ndarray:
         """TTC [N, 8] (s) from the gaps and closing speeds, with the module's conventions."""
@@ -286,6 +287,35 @@ def gaps_and_closing(world: World, nb: np.ndarray, rows: np.ndarray | None = Non
     return gaps, closing
 
 
+#: m/s: below this relative speed an axis term of the paper's TTC is TTC_CAP.
+PAPER_TTC_EPS_DV = 1e-3
+
+
+def paper_ttc(world: World, nb: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+    """The paper's averaged TTC [Q] of the vehicles ``rows`` (default: all) with neighbours
+    ``nb`` (from ``neighbour_rows``): per present neighbour, centre distance over absolute
+    relative speed on each axis (each capped at TTC_CAP), summed over the two axes, averaged
+    over the neighbours; NaN without any."""
+    x, y = np.asarray(world.x, np.float64), np.asarray(world.y, np.float64)
+    vx, vy = np.asarray(world.vx, np.float64), np.asarray(world.vy, np.float64)
+    q = np.arange(nb.shape[0]) if rows is None else np.asarray(rows, dtype=np.int64)
+    i, k = np.nonzero(nb >= 0)
+    ego, nbr = q[i], nb[i, k]
+
+    def term(p: np.ndarray, v: np.ndarray) -> np.ndarray:
+        d = np.abs(p[nbr] - p[ego])
+        dv = np.abs(v[nbr] - v[ego])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(dv > PAPER_TTC_EPS_DV, d / dv, TTC_CAP)
+        return np.minimum(t, TTC_CAP)
+
+    n = nb.shape[0]
+    tot = np.bincount(i, weights=term(x, vx) + term(y, vy), minlength=n)
+    n_present = np.bincount(i, minlength=n)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n_present > 0, tot / np.maximum(n_present, 1), np.nan)
+
+
 def compute_state(world: World, schema: FeatureSchema, rows: np.ndarray | None = None
                   ) -> StateFrame:
     """State values of the vehicles ``rows`` of ``world`` (default: every vehicle), their
@@ -322,7 +352,7 @@ def compute_state(world: World, schema: FeatureSchema, rows: np.ndarray | None =
         else:
             raise SchemaError(f"unknown state column {c!r} in the feature schema")
     return StateFrame(values=values, gaps=gaps.astype(np.float32),
-                      closing_speeds=closing.astype(np.float32))
+                      closing_speeds=closing.astype(np.float32), neighbours=nb)
 
 
 def world_from_rows(

@@ -22,7 +22,7 @@ from dlirl.sim.references import ReplayPolicy
 #: The columns of a drives table, in order.
 DRIVES_COLUMNS: tuple[str, ...] = (
     "recording_id", "track_id", "rollout", "t", "x", "y", "vx", "vy", "ax", "ay", "lane_id",
-    "simulated", *FOLLOWING_COLUMNS, *TTC_COLUMNS,
+    "simulated", *FOLLOWING_COLUMNS, *TTC_COLUMNS, "ttc_paper",
 )
 
 

@@ -43,7 +43,7 @@ from dlirl.data.dataset import Dataset, DatasetMeta, RecordingMeta
 from dlirl.errors import ConfigError, DataFormatError, SchemaError
 from dlirl.features.resample import resample
 from dlirl.features.schema import DIRECTIONS, LANE_STATE, PAPER_STATE, FeatureSchema
-from dlirl.features.state import SENSING_RANGE, World, compute_state, ttc_from_gaps
+from dlirl.features.state import SENSING_RANGE, World, compute_state, paper_ttc, ttc_from_gaps
 from dlirl.io import atomic_dir, write_json
 from dlirl.models.policy import Observation, Policy
 from dlirl.sim.idm import IDMParams, idm_accel
@@ -55,11 +55,12 @@ Agents = Literal["log", "idm"]
 #: Columns added to the rollout rows beside the canonical ones: the car-following facts of
 #: the drives table (gap_front: bumper gap to the leader, m; dv_front: ego speed minus leader
 #: speed, m/s; thw: gap_front / vx, s; NaN without a leader in sensing range, thw also NaN
-#: below MIN_HEADWAY_SPEED) and the TTC per direction (-1 = none).
+#: below MIN_HEADWAY_SPEED), the TTC per direction (-1 = none) and the paper's averaged TTC
+#: (dlirl.features.state.paper_ttc; NaN without neighbours).
 TTC_COLUMNS: tuple[str, ...] = tuple(f"ttc_{d}" for d in DIRECTIONS)
 FOLLOWING_COLUMNS: tuple[str, ...] = ("gap_front", "dv_front", "thw")
 ROLLOUT_EXTRA_COLUMNS: tuple[str, ...] = ("rollout", "simulated", *FOLLOWING_COLUMNS,
-                                          *TTC_COLUMNS)
+                                          *TTC_COLUMNS, "ttc_paper")
 
 #: m ahead and behind the ego: the features' sensing range, so that an ego sees the neighbours
 #: its training samples saw.
@@ -111,6 +112,7 @@ class _Frames:
     ttc: np.ndarray  # float32 [B, 8]
     gap_front: np.ndarray  # float32 [B], NaN = no leader in sensing range
     dv_front: np.ndarray  # float32 [B], ego vx - leader vx
+    ttc_paper: np.ndarray  # float64 [B], the paper's averaged TTC, NaN = no neighbour
     action: np.ndarray  # float64 [B, 2], NaN until the step fills it
 
 
@@ -313,7 +315,9 @@ class BatchSim:
         self.frames.append(_Frames(ego=a, j=j, x=self.x[a].copy(), y=self.y[a].copy(),
                                    vx=self.vx[a].copy(), vy=self.vy[a].copy(), lane=lane,
                                    ttc=ttc, gap_front=sf.gaps[:ba, 0].copy(),
-                                   dv_front=sf.closing_speeds[:ba, 0].copy(), action=action))
+                                   dv_front=sf.closing_speeds[:ba, 0].copy(),
+                                   ttc_paper=paper_ttc(world, sf.neighbours[:ba], np.arange(ba)),
+                                   action=action))
         final = a[j >= self.n[a] - 1]
         self.alive[final] = False
         self.end_reason[final] = "log_end"
@@ -440,14 +444,15 @@ class BatchSim:
     # -------------------------------------------------------------- results
     def rows(self) -> dict[str, np.ndarray]:
         """Recorded frames of every ego, sorted by (ego, j): ego, j, x, y, vx, vy, ax, ay,
-        lane, ttc [.., 8], gap_front, dv_front; ax/ay = the action taken at that frame (the previous one at an
+        lane, ttc [.., 8], gap_front, dv_front, ttc_paper; ax/ay = the action taken at that frame (the previous one at an
         ego's final frame, which takes none)."""
         fr = self.frames
         ego = np.concatenate([f.ego for f in fr])
         j = np.concatenate([np.full(f.ego.size, f.j, dtype=np.int64) for f in fr])
         order = np.lexsort((j, ego))
         out = {"ego": ego[order], "j": j[order]}
-        for k in ("x", "y", "vx", "vy", "lane", "ttc", "gap_front", "dv_front", "action"):
+        for k in ("x", "y", "vx", "vy", "lane", "ttc", "gap_front", "dv_front", "ttc_paper",
+                  "action"):
             out[k] = np.concatenate([getattr(f, k) for f in fr])[order]
         act = out.pop("action")
         miss = np.flatnonzero(np.isnan(act[:, 0]))
@@ -682,6 +687,7 @@ def _assemble(parts: list[tuple[np.ndarray, BatchSim]], log: LogIndex, meta: Dat
         })
         for i, c in enumerate(TTC_COLUMNS):
             df[c] = r["ttc"][:, i]
+        df["ttc_paper"] = r["ttc_paper"]
         tables.append(df)
         steps = np.maximum(sim.steps, 1)
         erec = names[sim.rec]
@@ -730,7 +736,8 @@ def _assemble(parts: list[tuple[np.ndarray, BatchSim]], log: LogIndex, meta: Dat
                         "gap_front/dv_front": "bumper gap (m) to the leader and ego vx minus "
                                               "leader vx (m/s), NaN without one",
                         "thw": "gap_front / vx (s), NaN without a leader or below 1 m/s",
-                        "ttc_*": "TTC per direction in the ego's simulated world (s, -1 none)"},
+                        "ttc_*": "TTC per direction in the ego's simulated world (s, -1 none)",
+                        "ttc_paper": "the paper's averaged TTC (s, NaN without neighbours)"},
         },
         "totals": totals,
         "per_ego": per_ego.to_dict(orient="records"),
