@@ -83,7 +83,7 @@ def test_labels_come_from_the_registry() -> None:
 def test_an_unknown_scheme_or_agents_value_is_one_clear_error() -> None:
     with pytest.raises(ConfigError, match=r"unknown scheme 'lstm' \(known: replay, "):
         scheme("lstm")
-    with pytest.raises(ConfigError, match=r"sim\.agents: unknown value 'human'"):
+    with pytest.raises(ConfigError, match=r"sim\.agents\[1\]: must be 'log' or 'idm', got 'human'"):
         _cfg(sim={"agents": ["log", "human"]})
     with pytest.raises(ConfigError, match=r"metrics\.realism_rollouts"):
         parse_config({**BASE, "metrics": {"realism_rollouts": 4}}, check_paths=False)

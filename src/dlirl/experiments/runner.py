@@ -293,7 +293,7 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
     prof = profile(result.rollouts)
     ref = CultureProfile.from_json(json.loads((ref_dir / f"{spec.target}.json").read_text()))
     cmp = compare(ref, prof)
-    metrics = {**flatten_metrics(cmp, result.totals, one_step or {}), **evaluated["metrics"]}
+    metrics = dict(evaluated["metrics"])  # the registry's metrics only (metric_registry.py)
     # the realism rollouts cost about a third of a run: the first seed's runs get them (every
     # scheme and amount once; docs/experiments.md, "What runs")
     k = int(ctx.sim["realism_rollouts"]) if spec.seed == ctx.sim["realism_seed"] else 0
@@ -332,28 +332,6 @@ def culture_vector(model: Any) -> dict[str, list[float]]:
 def tuple_key(key: str) -> tuple[str, int]:
     rec, _, track = key.rpartition("/")
     return rec, int(track)
-
-
-def flatten_metrics(cmp: dict[str, Any], totals: dict[str, Any],
-                    one_step: dict[str, float]) -> dict[str, float]:
-    """The scalar metrics of a run (lower is better for all of them)."""
-    out: dict[str, float] = {}
-
-    def walk(prefix: str, obj: Any) -> None:
-        if isinstance(obj, dict):
-            for k, v in obj.items():
-                walk(f"{prefix}{k}.", v)
-        elif isinstance(obj, int | float) and not isinstance(obj, bool):
-            out[prefix.rstrip(".")] = float(obj)
-
-    walk("", {k: v for k, v in cmp.items() if not k.endswith("_version")})
-    for k in ("collision_rate", "at_fault_collision_rate", "offroad_rate", "ade_mean",
-              "fde_mean"):
-        if k in totals and totals[k] is not None:
-            out[f"sim.{k}"] = float(totals[k])
-    for k, v in one_step.items():
-        out[f"one_step.{k}"] = float(v)
-    return {k: v for k, v in out.items() if np.isfinite(v)}
 
 
 # ---------------------------------------------------------------------------- executor
@@ -467,7 +445,7 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True) -> Conte
         prepare_reference(ds, Path(cultures[tgt.name][1]).name, tgt.name, chosen, schema,
                           cache / "reference")
     sim = {"egos": cfg.sim.egos, "stochastic": bool(cfg.sim.stochastic),
-           "realism_rollouts": int(getattr(getattr(cfg, "metrics", None), "realism_rollouts", 0)),
+           "realism_rollouts": cfg.metrics.realism_rollouts,
            "realism_seed": cfg.seeds[0]}
     return Context(out=out, cultures=cultures, archetypes=archetypes, egos=egos,
                    train=dict(cfg.train.__dict__), sim=sim, targets=targets)
