@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 from featkit import lane_y, make_world
 
-from dlirl.features.schema import DIRECTIONS, TTC_ABSENT, TTC_CAP, FeatureSchema
+from dlirl.features.schema import (
+    DIRECTIONS,
+    GAP_MAX,
+    HEADWAY_MAX,
+    TTC_ABSENT,
+    TTC_CAP,
+    FeatureSchema,
+)
 from dlirl.features.state import compute_state, neighbour_rows, world_from_rows
 
 SCHEMA = FeatureSchema()
@@ -208,3 +215,79 @@ def test_states_of_some_rows_equal_those_rows_of_all(use_ids: bool) -> None:
     np.testing.assert_array_equal(part.values, full.values[rows])
     np.testing.assert_array_equal(part.gaps, full.gaps[rows])
     np.testing.assert_array_equal(part.closing_speeds, full.closing_speeds[rows])
+
+
+DRIVING = FeatureSchema.named("driving")
+CAR_FOLLOWING = FeatureSchema.named("car-following")
+
+
+def values(frame, schema: FeatureSchema, i: int) -> dict[str, float]:
+    return dict(zip(schema.columns, frame.values[i].tolist(), strict=True))
+
+
+def test_leader_20m_ahead_5ms_slower_gives_gap_rel_speed_ttc_and_headway() -> None:
+    # leader centre 100 (rear bumper 98), braking at -1.5; ego front bumper 78 at 15 m/s
+    w = make_world([{"x": 100.0, "vx": 10.0, "ax": -1.5, "lane": 2},
+                    {"x": 76.0, "vx": 15.0, "ax": 0.3, "lane": 2}])
+    for schema in (DRIVING, CAR_FOLLOWING):
+        v = values(compute_state(w, schema), schema, 1)
+        assert v["gap_front"] == pytest.approx(20.0)
+        assert v["rel_speed_front"] == pytest.approx(5.0)
+        assert v["vx_front"] == pytest.approx(10.0)
+        assert v["ax_front"] == pytest.approx(-1.5)
+        assert v["headway_front"] == pytest.approx(20.0 / 15.0)
+        assert v["front_valid"] == 1.0
+        assert v["ax_prev"] == pytest.approx(0.3)
+    v = values(compute_state(w, DRIVING), DRIVING, 1)
+    assert v["ttc_front"] == pytest.approx(4.0)
+    # the leader sees its follower behind: 20 m, closing at 5 m/s
+    lead = values(compute_state(w, DRIVING), DRIVING, 0)
+    assert lead["gap_back"] == pytest.approx(20.0) and lead["rel_speed_back"] == pytest.approx(5.0)
+    assert lead["back_valid"] == 1.0
+
+
+def test_absent_neighbour_is_a_far_non_closing_one_with_valid_zero() -> None:
+    w = make_world([{"x": 100.0, "vx": 12.0, "ax": 0.4, "lane": 2}])
+    v = values(compute_state(w, DRIVING), DRIVING, 0)
+    for d in ("front", "back", "left_front", "left_back", "right_front", "right_back"):
+        assert v[f"{d}_valid"] == 0.0
+        assert v[f"gap_{d}"] == GAP_MAX
+        assert v[f"rel_speed_{d}"] == 0.0
+    for d in ("front", "left_front", "right_front"):
+        assert v[f"vx_{d}"] == pytest.approx(12.0)  # as fast as the ego
+        assert v[f"ax_{d}"] == 0.0
+        assert v[f"headway_{d}"] == HEADWAY_MAX
+    assert v["ttc_front"] == TTC_ABSENT  # the paper's TTCs keep their convention
+
+
+def test_far_gaps_overlaps_and_a_stopped_ego_are_bounded() -> None:
+    # leader 300 m ahead: clipped to GAP_MAX but valid; overlapping: gap 0, headway 0
+    far = make_world([{"x": 304.0, "vx": 20.0}, {"x": 0.0, "vx": 20.0}])
+    v = values(compute_state(far, CAR_FOLLOWING), CAR_FOLLOWING, 1)
+    assert v["gap_front"] == GAP_MAX and v["front_valid"] == 1.0
+    assert v["headway_front"] == pytest.approx(GAP_MAX / 20.0)
+    over = make_world([{"x": 2.0, "vx": 20.0}, {"x": 0.0, "vx": 20.0}])
+    v = values(compute_state(over, CAR_FOLLOWING), CAR_FOLLOWING, 1)
+    assert v["gap_front"] == 0.0 and v["headway_front"] == 0.0
+    # a stopped ego 5 m behind its leader: headway capped, not infinite
+    stop = make_world([{"x": 9.0, "vx": 0.0}, {"x": 0.0, "vx": 0.0}])
+    v = values(compute_state(stop, CAR_FOLLOWING), CAR_FOLLOWING, 1)
+    assert v["gap_front"] == pytest.approx(5.0) and v["headway_front"] == HEADWAY_MAX
+
+
+def test_side_leaders_are_found_in_the_adjacent_lanes() -> None:
+    # ego in lane 2 at x=0; left-lane car 30 m ahead (bumper gap 26 m) at 25 m/s
+    w = make_world([{"x": 0.0, "vx": 30.0, "lane": 2}, {"x": 30.0, "vx": 25.0, "lane": 1}])
+    v = values(compute_state(w, DRIVING), DRIVING, 0)
+    assert v["gap_left_front"] == pytest.approx(26.0) and v["left_front_valid"] == 1.0
+    assert v["rel_speed_left_front"] == pytest.approx(5.0)
+    assert v["vx_left_front"] == pytest.approx(25.0)
+    assert v["right_front_valid"] == 0.0 and v["front_valid"] == 0.0
+
+
+def test_the_paper_schema_is_unchanged_by_the_new_columns() -> None:
+    w = make_world([{"x": 100.0, "vx": 25.0, "lane": 2}, {"x": 76.0, "vx": 30.0, "lane": 2}])
+    paper = compute_state(w, FeatureSchema.named("paper"))
+    driving = compute_state(w, DRIVING)
+    assert FeatureSchema.named("paper") == SCHEMA
+    np.testing.assert_array_equal(driving.values[:, :SCHEMA.n_features], paper.values)

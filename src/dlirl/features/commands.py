@@ -10,7 +10,7 @@ from dlirl.cliutil import add_json_flag, emit
 from dlirl.data.dataset import Dataset
 from dlirl.errors import ConfigError
 from dlirl.features.extract import MIN_STEPS, extract
-from dlirl.features.schema import FeatureSchema
+from dlirl.features.schema import LANE_STATE, SCHEMA_NAMES, FeatureSchema
 from dlirl.features.splits import METHODS, SPLITS, make_split
 from dlirl.io import atomic_dir, write_json
 
@@ -18,7 +18,18 @@ MANIFEST = "manifest.json"
 SUMMARY = "summary.json"
 
 
+def schema_from_flags(name: str = "paper", *, lane_state: bool = True,
+                      rate_hz: float = 5.0) -> FeatureSchema:
+    """The schema of ``--schema NAME`` (and ``--no-lane-state``, which only the paper schema
+    takes) at ``rate_hz``."""
+    if not lane_state and name != "paper":
+        raise ConfigError(f"--no-lane-state applies to --schema paper only, not {name!r}")
+    schema = FeatureSchema.named(name, decision_rate_hz=rate_hz)
+    return schema if lane_state else schema.without(*LANE_STATE)
+
+
 def write_features(dataset_path: str | Path, out: str | Path, *, lane_state: bool = True,
+                   schema_name: str = "paper",
                    rate_hz: float = 5.0, method: str = "vehicle", seed: int = 0,
                    test: float = 0.2, val: float = 0.1, min_steps: int = MIN_STEPS,
                    progress: bool = True) -> dict[str, Any]:
@@ -27,13 +38,14 @@ def write_features(dataset_path: str | Path, out: str | Path, *, lane_state: boo
     if method not in METHODS:
         raise ConfigError(f"unknown split method {method!r} (choose from {', '.join(METHODS)})")
     ds = Dataset.open(dataset_path)
-    schema = FeatureSchema.make(lane_state=lane_state, decision_rate_hz=rate_hz)
+    schema = schema_from_flags(schema_name, lane_state=lane_state, rate_hz=rate_hz)
     samples, report = extract(ds, schema, min_steps=min_steps, progress=progress)
     split = make_split(samples, method, test=test, val=val, seed=seed)  # vehicles with samples
     counts = {s: int(split.mask(samples, s).sum()) for s in SPLITS}
     summary = {
         "dataset": str(dataset_path), "culture": ds.meta.culture,
-        "source_format": ds.meta.source_format, "schema": schema.to_json(),
+        "source_format": ds.meta.source_format,
+        "schema": {"name": schema.name, **schema.to_json()},
         **report.to_json(),
         "split": {"method": method, "seed": seed, "test": test, "val": val},
         "samples_per_split": counts,
@@ -61,17 +73,28 @@ def _human(r: dict[str, Any]) -> str:
             f"{r['min_steps']} decision steps)\n"
             f"split by {r['split']['method']} (seed {r['split']['seed']}): train {sp['train']:,}, "
             f"val {sp['val']:,}, test {sp['test']:,} samples\n"
-            f"state: {len(r['schema']['columns'])} values at {r['schema']['decision_rate_hz']:g} Hz")
+            f"state: {r['schema'].get('name') or 'custom'} schema, "
+            f"{len(r['schema']['columns'])} values at {r['schema']['decision_rate_hz']:g} Hz")
 
 
 def _run(args: argparse.Namespace) -> int:
     result = write_features(args.dataset, args.output, lane_state=not args.no_lane_state,
+                            schema_name=args.schema,
                             rate_hz=args.rate, method=args.split, seed=args.seed,
                             test=args.test, val=args.val, min_steps=args.min_steps,
                             progress=not args.json)
     result["output"] = str(args.output)
     emit(result, args, _human)
     return 0
+
+
+def add_schema_flag(p: argparse.ArgumentParser) -> None:
+    """``--schema NAME``, the named state schema (docs/models.md, "State schemas")."""
+    p.add_argument("--schema", choices=SCHEMA_NAMES, default="paper",
+                   help="state schema: the paper's 12 values plus lane state ('paper', default), "
+                   "that plus gaps, relative speeds, leader speed, acceleration and headway "
+                   "with valid flags ('driving'), or the longitudinal leader-following state "
+                   "('car-following')")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -83,6 +106,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                        "split with a manifest and a summary.")
     p.add_argument("dataset", help="canonical dataset folder")
     p.add_argument("-o", "--output", required=True, help="output folder")
+    add_schema_flag(p)
     p.add_argument("--no-lane-state", action="store_true",
                    help="the paper-exact 12-value state (no lane offset / edge distances)")
     p.add_argument("--rate", type=float, default=5.0, help="decision rate in Hz (default 5)")

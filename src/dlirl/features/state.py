@@ -28,6 +28,10 @@ Details of this implementation:
   same axis. TTC is capped at TTC_CAP.
 * Lane state: ``lane_offset = y - lane_centre_y``, ``dist_left_edge = road_left_y - (y +
   width/2)``, ``dist_right_edge = (y - width/2) - road_right_y`` (negative = over the edge).
+* Neighbour values of the driving schemas (``gap_d``, ``rel_speed_d``, ``vx_d``, ``ax_d``,
+  ``headway_d``, ``d_valid``; conventions and fill values of an absent neighbour in
+  dlirl.features.schema): the same gap and closing speed as the TTCs, the neighbour's vx and
+  ax_prev from the world, headway = gap / ego vx.
 """
 
 from __future__ import annotations
@@ -40,7 +44,15 @@ import pandas as pd
 
 from dlirl.data.dataset import NEIGHBOUR_COLUMNS, DatasetMeta, lane_centres
 from dlirl.errors import DataFormatError, SchemaError
-from dlirl.features.schema import DIRECTIONS, TTC_ABSENT, TTC_CAP, FeatureSchema
+from dlirl.features.schema import (
+    DIRECTIONS,
+    GAP_MAX,
+    HEADWAY_MAX,
+    TTC_ABSENT,
+    TTC_CAP,
+    FeatureSchema,
+    neighbour_columns,
+)
 
 
 @dataclass
@@ -298,6 +310,11 @@ def compute_state(world: World, schema: FeatureSchema, rows: np.ndarray | None =
         "dist_left_edge": lambda: col(world.road_left_y) - (y + half_w),
         "dist_right_edge": lambda: (y - half_w) - col(world.road_right_y),
     }
+    wanted = set(schema.columns)
+    for d, k in _D.items():  # 8 directions, only those the schema asks for
+        if wanted.intersection(neighbour_columns(d)):
+            cols.update(_neighbour_values(world, d, nb[:, k], gaps[:, k], closing[:, k],
+                                          cols["vx"]))
     values = np.empty((n, schema.n_features), dtype=np.float32)
     for i, c in enumerate(schema.columns):
         if c in cols:
@@ -308,6 +325,25 @@ def compute_state(world: World, schema: FeatureSchema, rows: np.ndarray | None =
             raise SchemaError(f"unknown state column {c!r} in the feature schema")
     return StateFrame(values=values, gaps=gaps.astype(np.float32),
                       closing_speeds=closing.astype(np.float32))
+
+
+def _neighbour_values(world: World, d: str, nb: np.ndarray, gap: np.ndarray,
+                      closing: np.ndarray, ego_vx: np.ndarray) -> dict[str, np.ndarray]:
+    """The neighbour columns of direction ``d`` (neighbour rows ``nb``, -1 = none), with the
+    fill values of an absent neighbour (dlirl.features.schema)."""
+    present = nb >= 0
+    j = np.where(present, nb, 0)
+    g = np.where(present, np.clip(np.nan_to_num(gap), 0.0, GAP_MAX), GAP_MAX)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        headway = np.where(ego_vx * HEADWAY_MAX > g, g / ego_vx, HEADWAY_MAX)
+    return {
+        f"gap_{d}": g,
+        f"rel_speed_{d}": np.where(present, np.nan_to_num(closing), 0.0),
+        f"vx_{d}": np.where(present, np.asarray(world.vx, np.float64)[j], ego_vx),
+        f"ax_{d}": np.where(present, np.asarray(world.ax_prev, np.float64)[j], 0.0),
+        f"headway_{d}": headway,
+        f"{d}_valid": present.astype(np.float64),
+    }
 
 
 def world_from_rows(

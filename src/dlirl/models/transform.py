@@ -4,6 +4,8 @@ Non-TTC columns (speeds, accelerations, lane position) are standardised with sta
 SOURCE culture's training samples. TTC columns are unbounded (up to TTC_CAP) and use -1 for "no
 neighbour", so each becomes two bounded values: a presence mask (1 = neighbour) and
 1 / (1 + ttc) where present (0 where absent). 1/(1+ttc) is 1 at contact, ~0.01 at TTC_CAP.
+Gap columns (``gap_*``, m, of the driving schemas) first become g / (g + GAP_SCALE), which
+resolves short gaps finely and is bounded, then are standardised like the others.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from dlirl.features.schema import FeatureSchema
+from dlirl.features.schema import GAP_SCALE, FeatureSchema
 
 
 def ttc_columns(schema: FeatureSchema) -> list[int]:
@@ -25,11 +27,21 @@ def plain_columns(schema: FeatureSchema) -> list[int]:
     return [i for i, c in enumerate(schema.columns) if not c.startswith("ttc_")]
 
 
+def _bounded_gaps(plain: np.ndarray, schema: FeatureSchema) -> np.ndarray:
+    """The plain columns [..., n_plain] with the gap columns as g / (g + GAP_SCALE)."""
+    names = [schema.columns[i] for i in plain_columns(schema)]
+    g = [k for k, c in enumerate(names) if c.startswith("gap_")]
+    if g:
+        plain = plain.copy()
+        plain[..., g] = plain[..., g] / (np.maximum(plain[..., g], 0.0) + GAP_SCALE)
+    return plain
+
+
 def input_statistics(states: np.ndarray, schema: FeatureSchema) -> tuple[np.ndarray, np.ndarray]:
     """Mean and std (floored at 1e-3) of the plain columns over every frame of ``states`` [N, W, F]."""
     cols = plain_columns(schema)
     flat = np.asarray(states, dtype=np.float64)[..., cols].reshape(-1, len(cols))
-    flat = np.nan_to_num(flat)
+    flat = _bounded_gaps(np.nan_to_num(flat), schema)
     if flat.shape[0] == 0:
         return np.zeros(len(cols), np.float32), np.ones(len(cols), np.float32)
     mean = flat.mean(axis=0)
@@ -44,6 +56,7 @@ class InputTransform(nn.Module):
     std: torch.Tensor
     plain_idx: torch.Tensor
     ttc_idx: torch.Tensor
+    gap_idx: torch.Tensor
 
     def __init__(self, schema: FeatureSchema, mean: np.ndarray | None = None,
                  std: np.ndarray | None = None) -> None:
@@ -52,6 +65,8 @@ class InputTransform(nn.Module):
         ttc = ttc_columns(schema)
         self.register_buffer("plain_idx", torch.tensor(plain, dtype=torch.long), persistent=False)
         self.register_buffer("ttc_idx", torch.tensor(ttc, dtype=torch.long), persistent=False)
+        gaps = [k for k, i in enumerate(plain) if schema.columns[i].startswith("gap_")]
+        self.register_buffer("gap_idx", torch.tensor(gaps, dtype=torch.long), persistent=False)
         m = np.zeros(len(plain), np.float32) if mean is None else np.asarray(mean, np.float32)
         s = np.ones(len(plain), np.float32) if std is None else np.asarray(std, np.float32)
         self.register_buffer("mean", torch.from_numpy(m.copy()))
@@ -60,7 +75,11 @@ class InputTransform(nn.Module):
 
     def forward(self, states: torch.Tensor) -> torch.Tensor:
         states = torch.nan_to_num(states)
-        plain = (states.index_select(-1, self.plain_idx) - self.mean) / self.std
+        plain = states.index_select(-1, self.plain_idx)
+        if self.gap_idx.numel():
+            g = plain.index_select(-1, self.gap_idx)
+            plain = plain.index_copy(-1, self.gap_idx, g / (g.clamp(min=0.0) + GAP_SCALE))
+        plain = (plain - self.mean) / self.std
         ttc = states.index_select(-1, self.ttc_idx)
         present = (ttc >= 0).to(states.dtype)
         inv = present / (1.0 + ttc.clamp(min=0.0))

@@ -40,7 +40,7 @@ from tqdm import tqdm
 from dlirl.data.dataset import Dataset, DatasetMeta, RecordingMeta
 from dlirl.errors import ConfigError, DataFormatError, SchemaError
 from dlirl.features.resample import resample
-from dlirl.features.schema import DIRECTIONS, LANE_STATE, PAPER_STATE, FeatureSchema
+from dlirl.features.schema import DIRECTIONS, KNOWN_COLUMNS, LANE_STATE, FeatureSchema
 from dlirl.features.state import World, compute_state, ttc_from_gaps
 from dlirl.io import atomic_dir, write_json
 from dlirl.models.policy import Observation, Policy
@@ -59,8 +59,7 @@ DEFAULT_WORLD_RANGE = 150.0  # m ahead and behind the ego
 
 def check_schema(schema: FeatureSchema, dataset: Dataset) -> None:
     """Raise SchemaError unless the simulator can build ``schema``'s states from ``dataset``."""
-    known = set(PAPER_STATE) | set(LANE_STATE)
-    unknown = [c for c in schema.columns if c not in known]
+    unknown = [c for c in schema.columns if c not in KNOWN_COLUMNS]
     if unknown:
         raise SchemaError(f"feature schema of the model has state columns the simulator cannot "
                           f"build: {unknown}")
