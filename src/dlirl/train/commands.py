@@ -57,9 +57,20 @@ def _human(r: dict[str, Any]) -> str:
 
 
 def _schema(args: argparse.Namespace) -> Any:
-    from dlirl.features.schema import FeatureSchema
+    from dlirl.features.commands import schema_from_flags
 
-    return FeatureSchema.make(lane_state=not getattr(args, "no_lane_state", False))
+    return schema_from_flags(args.schema, lane_state=not args.no_lane_state)
+
+
+def _dropout(text: str) -> float:
+    try:
+        p = float(text)
+    except ValueError:
+        p = -1.0
+    if not 0.0 <= p < 1.0:
+        raise argparse.ArgumentTypeError(f"--ax-prev-dropout must be a probability in [0, 1), "
+                                         f"got {text!r}")
+    return p
 
 
 def _run_archetype(args: argparse.Namespace) -> int:
@@ -79,7 +90,8 @@ def _run_archetype(args: argparse.Namespace) -> int:
                             batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                             checkpoint_dir=ckpt, resume=args.resume, patience=args.patience,
                             config=DlirlConfig(encoder=args.encoder), culture=data.culture,
-                            progress=not args.json)
+                            progress=not args.json, ax_prev_dropout=args.ax_prev_dropout,
+                            drop_prev_action=args.drop_prev_action)
     model.save(args.output)
     emit(_summary(model, args.output, started, checkpoint_dir=str(ckpt),
                   test_error=one_step_error(model, data.test) if len(data.test) else None),
@@ -119,7 +131,9 @@ def _run_localized(args: argparse.Namespace) -> int:
                                   min_samples=MIN_SAMPLES["localized"])
     model = train_localized(train, val, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                             seed=args.seed, patience=args.patience, culture=data.culture,
-                            fraction=args.fraction, progress=not args.json)
+                            fraction=args.fraction, progress=not args.json,
+                            ax_prev_dropout=args.ax_prev_dropout,
+                            drop_prev_action=args.drop_prev_action)
     model.save(args.output)
     emit(_summary(model, args.output, started,
                   test_error=one_step_error(model, data.test) if len(data.test) else None),
@@ -147,8 +161,16 @@ def _epochs(p: argparse.ArgumentParser, default: int) -> None:
 
 def _trainer_flags(p: argparse.ArgumentParser, func: Any) -> None:
     """The flags of the two commands that train networks from scratch."""
+    from dlirl.features.commands import add_schema_flag
+
+    add_schema_flag(p)
     p.add_argument("--no-lane-state", action="store_true",
                    help="the paper-exact 12-value state (no lane position)")
+    p.add_argument("--ax-prev-dropout", type=_dropout, default=0.0, metavar="P",
+                   help="past-motion dropout: blank ax_prev/ay_prev (to their mean) in every "
+                   "frame of this share of the training samples, drawn each epoch (default 0)")
+    p.add_argument("--drop-prev-action", action="store_true",
+                   help="leave ax_prev/ay_prev out of the model's state altogether")
     _common(p)
     _epochs(p, 30)
     p.set_defaults(func=func)

@@ -11,7 +11,7 @@ import numpy as np
 
 from dlirl.errors import ConfigError, DataFormatError
 from dlirl.features.samples import Samples
-from dlirl.features.schema import FeatureSchema
+from dlirl.features.schema import PREV_ACTION_COLUMNS, FeatureSchema
 from dlirl.features.splits import SPLITS, Split, make_split, select_fraction
 
 MANIFEST = "manifest.json"
@@ -79,12 +79,17 @@ def _from_features(path: Path, schema: FeatureSchema | None) -> SplitSamples:
         shards = manifest["shards"]
     except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise DataFormatError(f"not a dlirl features manifest ({exc})", file=mpath) from None
-    if schema is not None:
+    dropped = schema is not None and schema == own.without(*PREV_ACTION_COLUMNS)
+    if schema is not None and not dropped:
         schema.check_compatible(own, what=f"features in {path}")
     parts: dict[str, Samples] = {}
     for s in SPLITS:
         loaded = [Samples.load(path / f) for f in shards.get(s, [])]
         parts[s] = Samples.concat(loaded) if loaded else _empty(own)
+    if dropped:  # a model trained without the previous action takes these features without it
+        from dlirl.train.copycat import without_prev_action
+
+        parts = {s: without_prev_action(p) for s, p in parts.items()}
     return SplitSamples(parts["train"], parts["val"], parts["test"], split, manifest.get("culture"))
 
 

@@ -13,6 +13,7 @@ import torch
 
 from dlirl.errors import ConfigError
 from dlirl.features.samples import Samples
+from dlirl.features.schema import DIRECTIONS
 from dlirl.models.checkpoint import samples_sha256
 from dlirl.models.cumulants import (
     counterfactual_cumulants,
@@ -22,7 +23,11 @@ from dlirl.models.cumulants import (
 from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel
 from dlirl.models.transform import input_statistics
 from dlirl.train import AUTO_AXES, CV_FOLDS, PRIOR_GRID, RECALIBRATION_PRIOR, check_prior
+from dlirl.train.copycat import PrevActionDropout, for_schema, without_prev_action
 from dlirl.train.loop import fit
+
+#: The state columns the readable (state-mode) cumulants are computed from.
+STATE_CUMULANT_COLUMNS = ("vx", "vy", "ax_prev", "ay_prev") + tuple(f"ttc_{d}" for d in DIRECTIONS)
 
 EVAL_CHUNK = 4096
 
@@ -171,14 +176,27 @@ def train_archetype(
     config: DlirlConfig | None = None,
     culture: str | None = None,
     progress: bool = True,
+    ax_prev_dropout: float = 0.0,
+    drop_prev_action: bool = False,
 ) -> DlirlModel:
     """Learn the archetype Ψ (and Φ or w) on the source culture; returns the best-validation model.
 
     learned mode: w fixed to ones, Ψ, Φ and the encoders learned. state mode: Φ = the 12 readable
     cumulants, Ψ and w learned. With ``n_groups`` > 1, ``group_ids`` [N] (0..K-1) picks the w of
     each training sample (one w per driver group over a shared Ψ); validation then uses GPI.
+
+    Against copying the previous action (dlirl.train.copycat): ``drop_prev_action`` trains
+    on the samples' schema without ax_prev/ay_prev (the model's schema then lacks them);
+    ``ax_prev_dropout`` blanks them in that share of the training samples, drawn anew each
+    epoch (validation sees them all).
     """
     cfg = replace(config or DlirlConfig(), cumulants=cumulants, n_groups=n_groups)
+    if drop_prev_action:
+        train, val = without_prev_action(train), without_prev_action(val)
+    missing = [c for c in STATE_CUMULANT_COLUMNS if c not in train.schema.columns]
+    if cfg.cumulants == "state" and missing:
+        raise ConfigError(f"state cumulants need the state columns {missing}, which this "
+                          "schema lacks; use the learned cumulants")
     if n_groups > 1:
         if group_ids is None or len(group_ids) != len(train):
             raise ConfigError(f"n_groups={n_groups} needs group_ids, one per training sample")
@@ -196,6 +214,16 @@ def train_archetype(
     tb = make_batch(model, train, group_ids)
     vb = make_batch(model, val)
     vb.group = None
+    dropout = PrevActionDropout(ax_prev_dropout, train.schema, train.states, seed)
+
+    def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        b = tb.take(idx)
+        if dropout.p:  # the same rows blanked in s and s' (Ψ(s', a') of the ITD target)
+            rows = dropout.rows(len(b))
+            b = replace(b, states=dropout.apply(b.states, rows),
+                        next_states=dropout.apply(b.next_states, rows))
+        return dlirl_loss(model, b)
+
     # learned mode: w stays all-ones on the source (the paper); state mode learns it, and so
     # does every mode with several driver groups (PsiPhi's w per demonstrator: equal w's could
     # not tell the groups apart)
@@ -203,18 +231,21 @@ def train_archetype(
     params = [p for n, p in model.named_parameters() if learn_w or not n.endswith(".w")]
     for n, p in model.named_parameters():
         p.requires_grad_(learn_w or not n.endswith(".w"))
+    prev_action = {"dropout": dropout.p, "dropped": drop_prev_action}
     identity = {"kind": "dlirl-archetype", "config": cfg.to_json(), "seed": seed, "lr": lr,
                 "batch_size": batch_size, "patience": patience,
-                "data": _meta(train, val)["samples_sha256"]}
+                "data": _meta(train, val)["samples_sha256"], "prev_action": prev_action}
     vb_eval = vb if len(vb) else tb
-    history = fit(model, params, len(tb), lambda idx: dlirl_loss(model, tb.take(idx)),
+    history = fit(model, params, len(tb), batch_loss,
                   lambda: evaluate(model, vb_eval), epochs=epochs, batch_size=batch_size, lr=lr,
                   seed=seed, patience=patience, checkpoint_dir=checkpoint_dir, resume=resume,
-                  progress=progress, identity=identity, desc="archetype")
+                  progress=progress, identity=identity, desc="archetype",
+                  on_epoch=dropout.start_epoch)
     for p in model.parameters():
         p.requires_grad_(True)
     model.meta = _meta(train, val, role="archetype", culture=culture, fraction=1.0, seed=seed,
-                       history=history, trainable_parameters=len_params(params))
+                       history=history, trainable_parameters=len_params(params),
+                       prev_action=prev_action)
     return model.eval()
 
 
@@ -256,6 +287,7 @@ def recalibrate(
     if mode not in ("w", "w+head", "full"):
         raise ConfigError(f"mode must be 'w', 'w+head' or 'full', not {mode!r}")
     prior = check_prior(prior)
+    target_train = for_schema(target_train, archetype.schema)
     archetype.schema.check_compatible(target_train.schema, what="target samples")
     if len(target_train) == 0:
         raise ConfigError("no target samples to recalibrate on")
@@ -446,4 +478,4 @@ def one_step_error(model: Any, s: Samples) -> dict[str, float]:
     """RMSE (m/s²) of the deterministic action of ``model`` (anything with .policy()) on ``s``."""
     from dlirl.models.policy import one_step_errors
 
-    return one_step_errors(model.policy(), s)
+    return one_step_errors(model.policy(), for_schema(s, model.schema))

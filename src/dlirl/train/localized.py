@@ -10,6 +10,7 @@ import torch
 from dlirl.features.samples import Samples
 from dlirl.models.localized import LocalizedConfig, LocalizedModel
 from dlirl.models.transform import input_statistics
+from dlirl.train.copycat import PrevActionDropout, without_prev_action
 from dlirl.train.dlirl import EVAL_CHUNK, _meta, len_params
 from dlirl.train.loop import fit
 
@@ -39,11 +40,16 @@ def train_localized(
     culture: str | None = None,
     fraction: float | None = None,
     progress: bool = True,
+    ax_prev_dropout: float = 0.0,
+    drop_prev_action: bool = False,
 ) -> LocalizedModel:
     """Train the LSTM baseline by MSE on standardised (ax, ay); returns the best-validation model.
 
     Its ``residual_std`` (m/s², per axis) is the std of the training residuals.
+    ``drop_prev_action`` and ``ax_prev_dropout`` as in ``train_archetype``.
     """
+    if drop_prev_action:
+        train, val = without_prev_action(train), without_prev_action(val)
     train.schema.check_compatible(val.schema, what="validation samples")
     torch.manual_seed(seed)
     mean, std = input_statistics(train.states, train.schema)
@@ -56,8 +62,11 @@ def train_localized(
     vs = val if len(val) else train
     xv, yv = _t(vs.states), (_t(vs.actions) - model.action_mean) / model.action_std
 
+    dropout = PrevActionDropout(ax_prev_dropout, train.schema, train.states, seed)
+
     def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-        loss = ((model.forward_std(xs[idx]) - ys[idx]) ** 2).mean()
+        x = dropout.apply(xs[idx], dropout.rows(len(idx))) if dropout.p else xs[idx]
+        loss = ((model.forward_std(x) - ys[idx]) ** 2).mean()
         return loss, {"loss": float(loss.detach())}
 
     def val_loss() -> float:
@@ -65,15 +74,17 @@ def train_localized(
         return float(((pred - yv) ** 2).mean())
 
     params = list(model.parameters())
+    prev_action = {"dropout": dropout.p, "dropped": drop_prev_action}
     identity = {"kind": "localized", "config": model.config.to_json(), "seed": seed, "lr": lr,
                 "batch_size": batch_size, "patience": patience,
-                "data": _meta(train, val)["samples_sha256"]}
+                "data": _meta(train, val)["samples_sha256"], "prev_action": prev_action}
     history = fit(model, params, len(train), batch_loss, val_loss, epochs=epochs,
                   batch_size=batch_size, lr=lr, seed=seed, patience=patience,
                   checkpoint_dir=checkpoint_dir, resume=resume, progress=progress,
-                  identity=identity, desc="localized")
+                  identity=identity, desc="localized", on_epoch=dropout.start_epoch)
     resid = _predict(model, _t(train.states)) - _t(train.actions)
     model.residual_std.copy_(resid.std(dim=0) if len(resid) > 1 else torch.zeros(2))
     model.meta = _meta(train, val, role="localized", culture=culture, fraction=fraction, seed=seed,
-                       history=history, trainable_parameters=len_params(params))
+                       history=history, trainable_parameters=len_params(params),
+                       prev_action=prev_action)
     return model.eval()

@@ -54,12 +54,15 @@ def fit(
     progress: bool,
     identity: dict[str, Any],
     desc: str = "train",
+    on_epoch: Callable[[int], None] | None = None,
 ) -> list[dict[str, float]]:
     """Train ``params`` of ``model`` with Adam; leave the best-validation parameters in ``model``.
 
     ``batch_loss(index)`` returns the loss of the training rows ``index`` and its parts;
     ``val_loss()`` the validation loss. ``identity`` (config, data hash, seed) is stored in the
-    checkpoint and must match on resume. Returns the per-epoch history.
+    checkpoint and must match on resume. ``on_epoch(e)`` is called before epoch e (0-based)
+    starts, also after a resume (e.g. to reseed a data augmentation). Returns the per-epoch
+    history.
     """
     if epochs < 1:
         raise ConfigError(f"epochs must be >= 1, not {epochs}")
@@ -89,6 +92,8 @@ def fit(
         if stopped:
             break
         model.train()
+        if on_epoch is not None:
+            on_epoch(epoch)
         order = torch.from_numpy(np.random.default_rng([seed, epoch]).permutation(n_train))
         sums: dict[str, float] = {}
         for b in range(0, n_train, batch_size):
