@@ -239,8 +239,8 @@ def test_pipelined_halves_give_the_same_rollouts(wavy_highd: Dataset) -> None:
 
 
 class _RecordingReplay(ReplayPolicy):
-    def __init__(self) -> None:
-        super().__init__()
+    def __init__(self, schema: FeatureSchema | None = None) -> None:
+        super().__init__(schema)
         self.seen: list[np.ndarray] = []
 
     def act(self, obs, *, stochastic=False, rng=None):  # type: ignore[no-untyped-def]
@@ -248,14 +248,16 @@ class _RecordingReplay(ReplayPolicy):
         return super().act(obs, stochastic=stochastic, rng=rng)
 
 
+@pytest.mark.parametrize("schema", ["paper", "driving", "car-following"])
 @pytest.mark.parametrize("world_range", [None, 150.0])
 def test_replayed_egos_see_exactly_the_training_samples_states(wavy_highd: Dataset,
-                                                               world_range: float | None) -> None:
+                                                               world_range: float | None,
+                                                               schema: str) -> None:
     from dlirl.features.extract import extract_samples
 
-    pol = _RecordingReplay()
+    pol = _RecordingReplay(FeatureSchema.named(schema))
     simulate(pol, wavy_highd, world_range=world_range, progress=False)
-    samples = extract_samples(wavy_highd)
+    samples = extract_samples(wavy_highd, pol.schema)
     assert len(samples) == sum(s.shape[0] for s in pol.seen)  # one sample per ego-step
     for ego, track in enumerate((1, 2, 3)):  # egos in candidate order, all equally long
         m = samples.track_id == track

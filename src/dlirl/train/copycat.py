@@ -77,9 +77,9 @@ class PrevActionDropout:
             raise ConfigError("ax_prev_dropout needs ax_prev/ay_prev in the state; the schema "
                               f"has {list(schema.columns)}")
         neutral = np.zeros(schema.n_features, np.float32)
-        flat = np.nan_to_num(np.asarray(train_states, np.float64)[..., cols].reshape(-1, len(cols)))
-        if flat.size:
-            neutral[cols] = flat.mean(axis=0)
+        flat = np.nan_to_num(np.asarray(train_states, np.float64)[..., cols])
+        if cols and flat.size:
+            neutral[cols] = flat.reshape(-1, len(cols)).mean(axis=0)
         self.neutral = torch.from_numpy(neutral)
         self.columns = torch.zeros(schema.n_features, dtype=torch.bool)
         self.columns[cols] = True
