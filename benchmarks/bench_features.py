@@ -1,6 +1,6 @@
 """Features for a generated recording of >= 1,000,000 rows (target: >= 1,000,000 input rows/s).
 
-Usage: .venv/bin/python benchmarks/bench_features.py [--rows N] [--repeat R]
+Usage: .venv/bin/python benchmarks/bench_features.py [--rows N] [--repeat R] [--schema NAME]
 Reports input rows per second of ``extract`` (resample + compute_state + windows), best of R,
 and of ``compute_state`` alone on the decision frames (what the simulator calls every step).
 """
@@ -52,10 +52,11 @@ def main() -> None:
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--anchor-rows", type=int, default=20_000,
                    help="rows of decision frames for the naive per-vehicle loop (0: skip)")
+    p.add_argument("--schema", default="paper", help="named state schema (default paper)")
     a = p.parse_args()
     ds = generate(a.rows)
     n = len(ds.tracks)
-    schema = FeatureSchema()
+    schema = FeatureSchema.named(a.schema)
     wall, cpu, (samples, _report) = best_of(lambda: extract(ds, schema, progress=False), a.repeat)
     print(f"extract: {n:,} input rows -> {len(samples):,} samples in {wall:.3f} s wall "
           f"({n / wall:,.0f} input rows/s), {cpu:.3f} s CPU ({n / cpu:,.0f} input rows/s)")

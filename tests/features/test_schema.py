@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from dlirl.errors import SchemaError
@@ -51,3 +52,36 @@ def test_without_removes_the_previous_action_only() -> None:
     assert s.name is None
     with pytest.raises(SchemaError, match="columns"):
         FeatureSchema.named("car-following").check_compatible(s)
+
+
+def test_features_cli_writes_the_chosen_schema(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    import json
+
+    from featkit import constant_accel_track, make_dataset
+
+    from dlirl.cli import main
+    from dlirl.features.samples import Samples
+
+    # two cars in lane 1, the follower 40 m behind (bumper gap 36 m), both at 20 m/s
+    tracks = {1: constant_accel_track(60, x0=40.0, v0=20.0, a=0.0, lane=1),
+              2: constant_accel_track(60, x0=0.0, v0=20.0, a=0.0, lane=1)}
+    ds = str(make_dataset(tracks).write(tmp_path / "ds"))
+    out = tmp_path / "feat"
+    assert main(["features", ds, "-o", str(out), "--schema", "car-following", "--test", "0",
+                 "--val", "0", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["schema"]["name"] == "car-following"
+    s = Samples.load(out / "train.npz")
+    cf = FeatureSchema.named("car-following")
+    assert s.schema == cf
+    follower = s.states[s.track_id == 2][:, -1]
+    assert np.allclose(follower[:, cf.index("gap_front")], 36.0, atol=0.05)
+    assert np.allclose(follower[:, cf.index("headway_front")], 36.0 / 20.0, atol=0.01)
+    assert np.all(follower[:, cf.index("front_valid")] == 1.0)
+    assert np.all(s.states[s.track_id == 1][:, -1, cf.index("front_valid")] == 0.0)
+    assert main(["features", ds, "-o", str(tmp_path / "x"), "--schema", "driving",
+                 "--no-lane-state"]) == 2
+    assert "--no-lane-state applies to --schema paper only" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["features", ds, "-o", str(tmp_path / "x"), "--schema", "nope"])
+    assert "invalid choice: 'nope'" in capsys.readouterr().err
