@@ -24,7 +24,7 @@ import torch
 
 from dlirl.errors import ConfigError
 from dlirl.features.samples import Samples
-from dlirl.features.schema import PREV_ACTION_COLUMNS, TTC_CAP, FeatureSchema
+from dlirl.features.schema import DIRECTIONS, PREV_ACTION_COLUMNS, TTC_CAP, FeatureSchema
 from dlirl.models.policy import Observation, Policy
 
 
@@ -105,12 +105,15 @@ SENSITIVITIES = {
     "ax_prev_last": "ax_prev -1 m/s² in the last frame",
     "ax_prev_all": "ax_prev -1 m/s² in all frames",
     "vx_all": "vx -1 m/s in all frames",
-    "gap_half": "front gap halved in all frames (gap, headway and TTC where closing)",
+    "gap_half": "front gap halved in all frames (gap, headway and TTC where closing) and in "
+                "the observation's gaps",
 }
 
 
-def _mean_ax(policy: Policy, states: np.ndarray, s: Samples, batch: int = 8192) -> float:
-    pred = [policy.act(Observation(states=states[i:i + batch], gaps=s.gaps[i:i + batch],
+def _mean_ax(policy: Policy, states: np.ndarray, s: Samples, gaps: np.ndarray | None = None,
+             batch: int = 8192) -> float:
+    g = s.gaps if gaps is None else gaps
+    pred = [policy.act(Observation(states=states[i:i + batch], gaps=g[i:i + batch],
                                    closing_speeds=s.closing_speeds[i:i + batch]))[:, 0]
             for i in range(0, len(states), batch)]
     return float(np.concatenate(pred).astype(np.float64).mean())
@@ -127,11 +130,11 @@ def sensitivities(policy: Policy, samples: Samples) -> dict[str, float]:
     mean = _mean_ax(policy, base, s)
     out = {"mean_ax": mean}
 
-    def moved(edit) -> float:  # type: ignore[no-untyped-def]
+    def moved(edit, gaps: np.ndarray | None = None) -> float:  # type: ignore[no-untyped-def]
         st = base.copy()
-        if not edit(st):
+        if not edit(st) and gaps is None:
             return 0.0
-        return _mean_ax(policy, st, s) - mean
+        return _mean_ax(policy, st, s, gaps) - mean
 
     def ax_prev(frames: slice):  # type: ignore[no-untyped-def]
         def edit(st: np.ndarray) -> bool:
@@ -161,5 +164,7 @@ def sensitivities(policy: Policy, samples: Samples) -> dict[str, float]:
     out["ax_prev_last"] = moved(ax_prev(slice(-1, None)))
     out["ax_prev_all"] = moved(ax_prev(slice(None)))
     out["vx_all"] = moved(vx)
-    out["gap_half"] = moved(gap)
+    half = s.gaps.copy()  # what gap-reading policies (IDM) see
+    half[:, DIRECTIONS.index("front")] *= 0.5
+    out["gap_half"] = moved(gap, half)
     return out
