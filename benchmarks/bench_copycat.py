@@ -1,7 +1,7 @@
 """Copycat sensitivities and closed-loop ADE per state schema and previous-action option.
 
 Usage: .venv/bin/python benchmarks/bench_copycat.py [--minutes 4] [--epochs 4] [--egos 20]
-           [--data germany,i80] [--models localized,archetype] [--json OUT]
+           [--data germany,i80] [--models localized,archetype] [--schemas S,..] [--json OUT]
 
 For each dataset (SUMO germany synthesised for ``--minutes``, seed 0; the built-in NGSIM I-80
 lane 1), each state schema that fits it (germany: paper, driving; I-80, no lateral motion:
@@ -64,6 +64,8 @@ def main() -> None:
     p.add_argument("--egos", type=int, default=20)
     p.add_argument("--data", default="germany,i80")
     p.add_argument("--models", default="localized,archetype")
+    p.add_argument("--schemas", default=None,
+                   help="comma list of schemas to run where they fit the data (default all)")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
     a = p.parse_args()
     rows: list[dict[str, Any]] = []
@@ -74,6 +76,8 @@ def main() -> None:
     for name in a.data.split(","):
         ds = load(name, a.minutes)
         for sname in SCHEMAS[name]:
+            if a.schemas and sname not in a.schemas.split(","):
+                continue
             schema = FeatureSchema.named(sname)
             samples = extract_samples(ds, schema)
             split = make_split(samples, "vehicle", seed=0)
