@@ -4,6 +4,7 @@ and the flags that select them."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,7 @@ import pytest
 from trainkit import toy_dataset
 
 from dlirl.cli import main
-from dlirl.errors import ConfigError
+from dlirl.errors import ConfigError, SchemaError
 from dlirl.features.samples import Samples
 from dlirl.features.schema import FeatureSchema
 from dlirl.models.checkpoint import load_model
@@ -171,3 +172,18 @@ def test_flags_reach_the_trainers(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert main(["train", "localized", str(ds), "--fraction", "1", "--schema", "driving",
                  "--no-lane-state", "-o", str(tmp_path / "never")]) == 2
     assert "--no-lane-state applies to --schema paper only" in capsys.readouterr().err
+
+
+def test_a_model_without_the_previous_action_takes_full_samples(data) -> None:  # type: ignore[no-untyped-def]
+    from dlirl.train.dlirl import one_step_error, recalibrate
+
+    train, val, test = data
+    arch = train_archetype(train, val, epochs=1, seed=0, progress=False, drop_prev_action=True)
+    assert "ax_prev" not in arch.schema.columns and "ay_prev" not in arch.schema.columns
+    model = recalibrate(arch, train.select(np.arange(200)), seed=0)  # full-schema samples
+    assert model.schema == arch.schema
+    assert 0 < one_step_error(model, test)["rmse_ax"] < 3.0
+    other = replace(train.select(np.arange(50)), schema=CF.named("car-following",
+                                                                  decision_rate_hz=10.0))
+    with pytest.raises(SchemaError, match="decision rate"):  # any other mismatch is refused
+        recalibrate(arch, other)
