@@ -51,8 +51,8 @@ from dlirl.errors import DataFormatError, SchemaError
 from dlirl.features.schema import (
     DIRECTIONS,
     GAP_MAX,
-    SENSING_RANGE,
     HEADWAY_MAX,
+    SENSING_RANGE,
     TTC_ABSENT,
     TTC_CAP,
     FeatureSchema,
