@@ -93,6 +93,18 @@ def test_replay_is_the_floor_and_the_references_are_in_metrics(finished: Path) -
     assert "realism.composite" in replay  # K = 8 stochastic rollouts (the default)
 
 
+def test_no_distribution_metric_is_constant_across_the_schemes(finished: Path) -> None:
+    # A metric that every scheme scores alike measures nothing (time headway did, before the
+    # rollouts carried gaps): metrics.json leaves such metrics out of applicable_metrics, and
+    # these must never be among them on a target with traffic, lanes and lateral data.
+    doc = json.loads((finished / "metrics.json").read_text())
+    must_vary = {"wasserstein.vx", "wasserstein.ax", "ttc.paper_wasserstein",
+                 "time_headway.wasserstein", "styles.rmse", "ade"}
+    assert must_vary <= set(doc["applicable_metrics"]["china"])
+    values = {m: {r["metrics"].get(m) for r in doc["runs"]} for m in must_vary}
+    assert all(len(v) > 1 for v in values.values()), values
+
+
 def test_rollouts_and_reference_drives_carry_headways(finished: Path) -> None:
     import pandas as pd
 

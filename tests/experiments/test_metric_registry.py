@@ -113,6 +113,12 @@ def test_collisions_per_100km_by_hand() -> None:
     run = evaluate_run(ref, ref, per_ego(ref, at_fault=[True, False]), target=MULTI,
                        one_step=None)
     assert run["metrics"]["at_fault_collisions_per_100km"] == pytest.approx(100 / 0.192)
+    # the log's own overlap (the replay's per-ego table) is what the rollout is compared with
+    assert run["metrics"]["at_fault_collisions_per_100km_abs_diff"] == pytest.approx(100 / 0.192)
+    same = evaluate_run(ref, ref, per_ego(ref, at_fault=[True, False]), target=MULTI,
+                        one_step=None, reference_per_ego=per_ego(ref, at_fault=[True, False]))
+    assert same["metrics"]["at_fault_collisions_per_100km_abs_diff"] == 0.0
+    assert same["metrics"]["at_fault_collisions_per_100km"] == pytest.approx(100 / 0.192)
 
 
 def test_poisson_interval_matches_the_garwood_table() -> None:

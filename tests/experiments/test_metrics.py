@@ -222,3 +222,17 @@ def test_collision_interval_is_the_exact_poisson_one_of_the_pooled_count() -> No
     lo, hi = poisson_interval(3, 0.9)
     assert stat["mean"] == pytest.approx(300 / 0.48)
     assert (stat["lo"], stat["hi"]) == pytest.approx((100 * lo / 0.48, 100 * hi / 0.48))
+
+
+def test_at_fault_distance_to_the_log_has_the_shifted_poisson_interval() -> None:
+    # as above, the log itself holding one at-fault overlap (found by its replay): 1 / 0.48 km
+    ref = drive([10.0, 20.0, 30.0, 40.0])
+    run = evaluate_run(ref, ref, per_ego(ref, at_fault=[True, True, True, False]),
+                       target=MULTI, one_step=None,
+                       reference_per_ego=per_ego(ref, at_fault=[False, True, False, False]))
+    doc = _doc([result("china", "direct", "direct (learned)", 0, run, cumulants="learned")])
+    stat = doc["aggregates"]["china"]["direct (learned)"]["none"]["metrics"][
+        "at_fault_collisions_per_100km_abs_diff"]
+    lo, hi = poisson_interval(3, 0.9)  # lo < 1 < hi: the log's rate lies inside
+    assert stat["mean"] == pytest.approx(200 / 0.48)
+    assert (stat["lo"], stat["hi"]) == pytest.approx((0.0, 100 * (hi - 1) / 0.48))

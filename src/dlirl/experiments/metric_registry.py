@@ -42,7 +42,7 @@ DEFAULT_HEADLINE: tuple[str, ...] = (
     "lane_change.per_km_abs_diff",
     "styles.rmse",
     "ade",
-    "at_fault_collisions_per_100km",
+    "at_fault_collisions_per_100km_abs_diff",
     "offroad_rate_abs_diff",
 )
 
@@ -86,6 +86,7 @@ SUM_KEYS = (
     "lc_ref", "lc_cand", "km_ref", "km_cand",
     "runs_ref", "runs_cand", "off_ref", "off_cand",  # runs driven, runs that left the road
     "at_fault", "collided",  # candidate runs with an at-fault / any collision
+    "at_fault_ref", "collided_ref",  # the same for the logged drives (the replay's overlaps)
     "ade",  # mean position error of the ego (over its rollouts), m
     "gap_se", "gap_n", "spd_se", "spd_n",  # behind a leader: squared errors and frames
     "v_ref", "a_ref", "v_cand", "a_cand",  # per-ego mean speed and |acceleration| (styles)
@@ -258,7 +259,8 @@ def _styles(part: str) -> Callable[[Pooled], np.ndarray]:
 class Metric:
     """One metric. ``compute`` maps ego-weighted totals to values [B]; None for metrics given
     by the run itself (one-step errors, realism). ``poisson``: (event key, exposure key, scale)
-    of a count whose interval is the exact Poisson (Garwood) one."""
+    of a count whose interval is the exact Poisson (Garwood) one; ``poisson_ref``: (event key,
+    exposure key) of the log's rate that the metric is the distance to (|rollout - log|)."""
 
     name: str
     unit: str
@@ -270,6 +272,7 @@ class Metric:
     lateral: bool = False  # applies only to targets with lateral data
     short: str = ""  # column header of the CLI summary
     poisson: tuple[str, str, float] | None = None
+    poisson_ref: tuple[str, str] | None = None
 
     def applies(self, target: TargetInfo) -> bool:
         if self.multi_lane and not target.multi_lane:
@@ -349,9 +352,15 @@ METRICS: tuple[Metric, ...] = (
     _M("following.speed_rmse", "m/s", True, "distance",
        "RMSE of the speed, rollout vs log at the same t, where the log follows a leader",
        lambda p: np.sqrt(_ratio(p.sum("spd_se"), p.sum("spd_n"))), short="v RMSE"),
+    _M("at_fault_collisions_per_100km_abs_diff", "1/100 km", True, "rate",
+       "|at-fault collisions per 100 km, rollout - log| (the log's own: overlaps the replay "
+       "finds in it); interval: the exact Poisson one of the rollout's count, the log's rate "
+       "held fixed", lambda p: np.abs(_per_100km("at_fault")(p) - 100.0 * _ratio(
+           p.sum("at_fault_ref"), p.sum("km_ref"))), short="atfault/100",
+       poisson=("at_fault", "km_cand", 100.0), poisson_ref=("at_fault_ref", "km_ref")),
     _M("at_fault_collisions_per_100km", "1/100 km", True, "rate",
        "collisions into a vehicle ahead per 100 km driven (exact Poisson interval); the replay "
-       "row is the logs' own rate", _per_100km("at_fault"), short="atfault/100",
+       "row is the logs' own rate", _per_100km("at_fault"), short="fault/100",
        poisson=("at_fault", "km_cand", 100.0)),
     _M("collisions_per_100km", "1/100 km", True, "rate",
        "collisions of any kind per 100 km driven (logged followers do not react)",
@@ -536,8 +545,10 @@ def _common(reference: pd.DataFrame, candidate: pd.DataFrame
 
 
 def ego_stats(reference: pd.DataFrame, candidate: pd.DataFrame,
-              candidate_per_ego: pd.DataFrame) -> EgoStats:
-    """The per-ego sufficient statistics of a candidate's drives against the logged ones."""
+              candidate_per_ego: pd.DataFrame,
+              reference_per_ego: pd.DataFrame | None = None) -> EgoStats:
+    """The per-ego sufficient statistics of a candidate's drives against the logged ones
+    (``reference_per_ego``: the replay's per-ego table, whose collisions are the log's own)."""
     ref, cand, egos, ri, ci = _common(reference, candidate)
     n = len(egos)
     sums: dict[str, np.ndarray] = {"one": np.ones(n)}
@@ -562,14 +573,17 @@ def ego_stats(reference: pd.DataFrame, candidate: pd.DataFrame,
     dv = cand["vx"].to_numpy(np.float64) - ref["vx"].to_numpy(np.float64)[j]
     sums["spd_se"] = np.bincount(ci, weights=np.where(led, dv ** 2, 0.0), minlength=n)
     sums["spd_n"] = np.bincount(ci, weights=led.astype(float), minlength=n)
-    pe = candidate_per_ego
-    pe_e, _ = _keys(pe.assign(t=0.0))
-    known = np.isin(pe_e, egos)
-    idx = np.searchsorted(egos, pe_e[known])
-    for key, col in (("at_fault", "collision_ahead"), ("collided", "collided")):
-        vals = pe[col].to_numpy()[known] if col in pe.columns else np.zeros(int(known.sum()))
-        sums[key] = np.bincount(idx, weights=np.asarray(vals, dtype=np.float64),
-                                minlength=n).astype(np.float64)
+    for side, pe in (("", candidate_per_ego), ("_ref", reference_per_ego)):
+        if pe is None:  # no replay of the log at hand: the log has no collision
+            sums["at_fault" + side] = sums["collided" + side] = np.zeros(n)
+            continue
+        pe_e, _ = _keys(pe.assign(t=0.0))
+        known = np.isin(pe_e, egos)
+        idx = np.searchsorted(egos, pe_e[known])
+        for key, col in (("at_fault", "collision_ahead"), ("collided", "collided")):
+            vals = pe[col].to_numpy()[known] if col in pe.columns else np.zeros(int(known.sum()))
+            sums[key + side] = np.bincount(idx, weights=np.asarray(vals, dtype=np.float64),
+                                           minlength=n).astype(np.float64)
     return EgoStats(egos=egos, sums={k: sums[k] for k in SUM_KEYS}, hists=hists)
 
 
@@ -587,10 +601,13 @@ def point_values(stats: EgoStats, target: TargetInfo) -> dict[str, float | None]
 
 def evaluate_run(reference: pd.DataFrame, candidate: pd.DataFrame,
                  candidate_per_ego: pd.DataFrame, *, target: TargetInfo,
-                 one_step: dict[str, float] | None) -> dict[str, Any]:
+                 one_step: dict[str, float] | None,
+                 reference_per_ego: pd.DataFrame | None = None) -> dict[str, Any]:
     """A run's metrics against the logged egos and its per-ego statistics (for the bootstrap
-    of metrics.json). Metrics that do not apply to the target, or have no data, are None."""
-    stats = ego_stats(reference, candidate, candidate_per_ego)
+    of metrics.json). Metrics that do not apply to the target, or have no data, are None.
+    ``reference_per_ego``: the per-ego table of the log replayed in the simulator (its
+    collisions are the log's own overlaps); without it the log has none."""
+    stats = ego_stats(reference, candidate, candidate_per_ego, reference_per_ego)
     metrics = point_values(stats, target)
     for k, v in (one_step or {}).items():
         name = f"one_step.{k}"

@@ -165,8 +165,16 @@ class Bootstrap:
                 k = sum(float(s.sums[ev].sum()) for s in st if s is not None)
                 km = sum(float(s.sums[expo].sum()) for s in st if s is not None)
                 if km > 0:
-                    lo, hi = poisson_interval(k, self.confidence)
-                    return scale * lo / km, scale * hi / km
+                    lo, hi = (scale * x / km for x in poisson_interval(k, self.confidence))
+                    if m.poisson_ref is None:
+                        return lo, hi
+                    # |rate - log rate| over the rate's interval, the log's rate held fixed
+                    ev_r, expo_r = m.poisson_ref
+                    km_r = sum(float(s.sums[expo_r].sum()) for s in st if s is not None)
+                    k_r = sum(float(s.sums[ev_r].sum()) for s in st if s is not None)
+                    r = scale * k_r / km_r if km_r > 0 else 0.0
+                    far = max(abs(lo - r), abs(hi - r))
+                    return (0.0 if lo <= r <= hi else min(abs(lo - r), abs(hi - r))), far
         d = self.draws(key, m)
         if d is None or not np.isfinite(d[0]).any():
             return None

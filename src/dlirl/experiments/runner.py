@@ -289,7 +289,9 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
     reference = pd.read_parquet(ref_dir / f"{spec.target}.parquet")
     target = TargetInfo(**ctx.targets[spec.target])
     evaluated = evaluate_run(reference, drives_table(result), result.per_ego, target=target,
-                             one_step=one_step)
+                             one_step=one_step,
+                             reference_per_ego=pd.read_parquet(
+                                 ref_dir / f"{spec.target}.per_ego.parquet"))
     prof = profile(result.rollouts)
     ref = CultureProfile.from_json(json.loads((ref_dir / f"{spec.target}.json").read_text()))
     cmp = compare(ref, prof)
@@ -455,18 +457,22 @@ def prepare_reference(ds: Dataset, data_key: str, target: str, egos: list[str],
                       schema: FeatureSchema, ref_dir: Path) -> None:
     """``ref_dir/<target>.parquet``: the logged drives of the test egos, measured as the
     rollouts are (the log replayed in the simulator, dlirl.sim.drives); ``<target>.json``:
-    their profile. Rebuilt when the data, the egos or the code change (``<target>.key``)."""
+    their profile; ``<target>.per_ego.parquet``: the replay's per-ego table (the log's own
+    collisions). Rebuilt when the data, the egos or the code change (``<target>.key``)."""
     from dlirl.culture.profile import profile
     from dlirl.sim.drives import reference_drives
 
     key = content_hash({"data": data_key, "egos": egos, "schema": schema.to_json(),
                         "v": CODE_VERSION})
     key_path = ref_dir / f"{target}.key"
-    if key_path.is_file() and key_path.read_text() == key:
+    if (key_path.is_file() and key_path.read_text() == key
+            and (ref_dir / f"{target}.per_ego.parquet").is_file()):
         return
     drives, replay = reference_drives(ds, [tuple_key(k) for k in egos], schema)
     with atomic_file(ref_dir / f"{target}.parquet", "wb") as fh:
         drives.to_parquet(fh, index=False)
+    with atomic_file(ref_dir / f"{target}.per_ego.parquet", "wb") as fh:
+        replay.per_ego.to_parquet(fh, index=False)
     write_json(ref_dir / f"{target}.json", profile(replay.rollouts).to_json())
     with atomic_file(key_path) as fh:  # last: the pair above is complete
         fh.write(key)
