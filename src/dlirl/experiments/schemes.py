@@ -108,10 +108,18 @@ def _fit_localized(x: FitInput) -> Fitted:
 
 
 def _fit_idm(x: FitInput) -> Fitted:
+    """Calibrated on spacing in closed loop, as traffic engineers calibrate IDM (started from the
+    one-step fit, the better of the two kept); the one-step fit where the training vehicles
+    hold no car-following episode."""
+    from dlirl.errors import DataFormatError
     from dlirl.models.idm import calibrate_idm
 
     assert x.train is not None
-    return Fitted(model=calibrate_idm(x.train, lateral=not x.data.longitudinal_only))
+    lateral = not x.data.longitudinal_only
+    try:
+        return Fitted(model=calibrate_idm(x.train, lateral=lateral, method="spacing"))
+    except DataFormatError:  # no leader followed long enough: nothing to calibrate on spacing
+        return Fitted(model=calibrate_idm(x.train, lateral=lateral))
 
 
 def _fit_reference(name: str) -> Callable[[FitInput], Fitted]:
