@@ -376,3 +376,12 @@ def test_a_target_name_is_accepted_exactly_when_it_is_a_safe_slug(name: str) -> 
     else:
         with pytest.raises(ConfigError, match=r"^targets\[0\]\.name: culture name .* is not a safe"):
             parse_config(doc)
+
+
+def test_the_state_schema_is_chosen_by_name_and_checked() -> None:
+    base = {"source": {"preset": "germany"}, "targets": [{"preset": "china"}]}
+    assert parse_config(base).train.feature_schema == "paper"  # the paper's state by default
+    assert parse_config({**base, "train": {"schema": "driving"}}).train.feature_schema == "driving"
+    with pytest.raises(ConfigError, match=r"^train\.schema: unknown state schema 'gaps' \(known: "
+                                          r"paper, driving, car-following\)$"):
+        parse_config({**base, "train": {"schema": "gaps"}})

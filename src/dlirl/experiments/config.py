@@ -215,6 +215,17 @@ class TrainSettings(Table):
     batch_size: PositiveInt = 128
     archetype_seed: Seed = 0
     recalibration_prior: float | str = "auto"  # dlirl.train.dlirl.recalibrate(prior=...)
+    # the state every model sees: a FeatureSchema.named name (TOML key `schema`)
+    feature_schema: StrictStr = Field("paper", alias="schema")
+
+    @field_validator("feature_schema")
+    @classmethod
+    def _schema(cls, value: str) -> str:
+        from dlirl.features.schema import SCHEMA_NAMES
+
+        if value not in SCHEMA_NAMES:
+            raise ValueError(f"unknown state schema {value!r} (known: {', '.join(SCHEMA_NAMES)})")
+        return value
 
     @field_validator("recalibration_prior", mode="before")
     @classmethod

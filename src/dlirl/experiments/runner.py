@@ -393,7 +393,7 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True) -> Conte
     from dlirl.train import train_archetype
 
     cache = out / "cache"
-    schema = FeatureSchema()
+    schema = FeatureSchema.named(cfg.train.feature_schema)
     cultures: dict[str, tuple[str, str, bool]] = {}
     steps = [cfg.source, *cfg.targets]
     for spec in tqdm(steps, desc="cultures", unit="culture", disable=not progress):
