@@ -236,3 +236,14 @@ def test_at_fault_distance_to_the_log_has_the_shifted_poisson_interval() -> None
     lo, hi = poisson_interval(3, 0.9)  # lo < 1 < hi: the log's rate lies inside
     assert stat["mean"] == pytest.approx(200 / 0.48)
     assert (stat["lo"], stat["hi"]) == pytest.approx((0.0, 100 * (hi - 1) / 0.48))
+
+
+def test_the_smallest_amount_finding_says_plainly_whether_cross_beats_direct_and_idm() -> None:
+    # speeds 3 m/s off the log for direct and IDM, 0.2 m/s for cross: it beats both
+    beats = _doc(_results(3.0, {0.01: 0.2, 0.02: 0.2}, {1.0: 0.2}, idm=3.0))["findings"]["china"]
+    assert any(s.startswith("At 1 % of the target data, cross-cultural (learned) beats both")
+               for s in beats), beats
+    # cross as far off as direct deployment: the finding says it does not beat it
+    same = _doc(_results(0.5, {0.01: 0.5, 0.02: 0.5}, {1.0: 0.5}))["findings"]["china"]
+    line = next(s for s in same if s.startswith("At 1 % of the target data"))
+    assert "does not beat" in line and "beats both" not in line, line

@@ -268,7 +268,7 @@ class ExperimentConfig(Table):
     seeds: Seeds = (0,)
     # the defaults are immutable, so one instance each serves every config
     schemes: Schemes = Schemes.model_validate({})
-    train: TrainSettings = TrainSettings()
+    train: TrainSettings = TrainSettings.model_validate({})
     sim: SimSettings = SimSettings()
     metrics: MetricsSettings = MetricsSettings()
     split_seed: Seed = 0

@@ -407,6 +407,11 @@ def data_dependence_reduction(boot: Bootstrap, agg: dict[str, Any],
 
 
 # --------------------------------------------------------------------------- findings
+def _verdict_words(v: str | None) -> str:
+    return {"better": "better than", "worse": "worse than",
+            "indistinguishable": "not distinguishable from"}.get(str(v), "not compared with")
+
+
 def findings(boot: Bootstrap, agg: dict[str, Any], applicable: dict[str, list[str]],
              verdict_doc: dict[str, Any], ddr: dict[str, Any]) -> dict[str, list[str]]:
     """A few plain sentences per target."""
@@ -438,6 +443,23 @@ def findings(boot: Bootstrap, agg: dict[str, Any], applicable: dict[str, list[st
                   if by_label[label][a]["fraction"] is not None]
             if not fr:
                 continue
+            # the paper's claim at its smallest amount: better than direct deployment and the
+            # calibrated IDM with the same data, on the log distance and the speed distribution
+            f0, a0 = min(fr)
+            said = []
+            for m in ("ade", "wasserstein.vx"):
+                v = by_amount[a0].get(m, {})
+                if m in names:
+                    said.append(f"{m}: {_verdict_words(v.get('vs_direct'))} direct deployment, "
+                                f"{_verdict_words(v.get('vs_idm'))} the calibrated IDM")
+            if said:
+                wins = all(by_amount[a0].get(m, {}).get(k) == "better"
+                           for m in ("ade", "wasserstein.vx") if m in names
+                           for k in ("vs_direct", "vs_idm"))
+                lines.append(f"At {100 * f0:.3g} % of the target data, {label} "
+                             + ("beats" if wins else "does not beat")
+                             + " both direct deployment and the calibrated IDM with the same data "
+                             "on ADE and the speed distribution (" + "; ".join(said) + ").")
             f, akey = max(fr)
             tally: dict[str, list[str]] = defaultdict(list)
             for m in names:
