@@ -168,10 +168,18 @@ def test_bad_idm_parameters_are_refused(idm_dir: Path, edit: Any, match: str) ->
         load_policy(idm_dir)
 
 
+def test_known_columns_that_the_weights_do_not_fit_are_refused(dlirl_dir: Path) -> None:
+    edit_json(dlirl_dir, lambda m: m["schema"].update(columns=["vx", "vy"]))
+    with pytest.raises(ModelFileError, match=r"weights do not fit the model's config"):
+        load_policy(dlirl_dir)
+
+
 @pytest.mark.parametrize(("edit", "match"), [
     (lambda m: m["schema"].update(window=-4), r"schema: window must be an integer in \[1, 64\]"),
     (lambda m: m["schema"].update(decision_rate_hz="5"), r"schema: decision_rate_hz must be"),
-    (lambda m: m["schema"].update(columns=["vx", "vy"]), r"schema: columns must be"),
+    (lambda m: m["schema"].update(columns=["vx", "warp"]), r"schema: unknown column 'warp'"),
+    (lambda m: m["schema"].update(columns=["vx", "vx"]), r"schema: a column twice"),
+    (lambda m: m["schema"].update(columns=[]), r"schema: no columns"),
     (lambda m: m.update(schema=None), r"schema must be an object"),
     (lambda m: m.update(kind=["dlirl"]), r"'kind' must be a string"),
     (lambda m: m.update(format_version=2), r"unsupported model format version 2"),

@@ -22,7 +22,7 @@ from safetensors.torch import load_file, save_file
 
 from dlirl import __version__
 from dlirl.errors import ConfigError, ModelFileError
-from dlirl.features.schema import FeatureSchema
+from dlirl.features.schema import KNOWN_COLUMNS, FeatureSchema
 from dlirl.io import atomic_dir, write_json
 from dlirl.models import limits
 from dlirl.models.dlirl import DlirlConfig, DlirlModel
@@ -109,10 +109,15 @@ def model_schema(meta: dict[str, Any], path: Path) -> FeatureSchema:
         schema = FeatureSchema.from_json(d)
     except (ConfigError, KeyError, TypeError, ValueError) as exc:
         raise ModelFileError(f"{where}: {exc}") from None
-    known = [FeatureSchema.make(lane_state=lane).columns for lane in (True, False)]
-    if schema.columns not in known:
-        raise ModelFileError(f"{where}: columns must be {list(known[0])} or the first "
-                             f"{len(known[1])} of them, got {_short(d.get('columns'))}")
+    # any state compute_state builds (the named schemas, with or without the lane state or the
+    # previous action), each column once
+    cols = schema.columns
+    unknown = [c for c in cols if c not in KNOWN_COLUMNS]
+    if not cols or unknown or len(set(cols)) != len(cols):
+        what = (f"unknown column {_short(unknown[0])}" if unknown else
+                "no columns" if not cols else "a column twice")
+        raise ModelFileError(f"{where}: {what} (the state columns are those of "
+                             f"dlirl.features.schema.KNOWN_COLUMNS), got {_short(d.get('columns'))}")
     return schema
 
 
