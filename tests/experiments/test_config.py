@@ -247,6 +247,15 @@ def test_demo_config_is_valid() -> None:
     cfg = load_config(demo)
     assert [t.name for t in cfg.targets] == ["china", "usa", "usa-i80"]
     assert cfg.targets[2].longitudinal_only is True and cfg.sim.agents == ("log",)
+    assert len(cfg.seeds) >= 3 and cfg.schemes.replay and cfg.schemes.constant_velocity
+
+
+def test_the_larger_config_runs_what_the_demo_leaves_out() -> None:
+    from dlirl.experiments import config
+
+    full = load_config(Path(config.__file__).parent / "configs" / "full.toml")
+    assert full.sim.agents == ("log", "idm") and set(full.schemes.cumulants) == {"learned", "state"}
+    assert full.schemes.ablations and full.schemes.vehicles and len(full.seeds) >= 5
 
 
 def test_load_config_names_the_file_and_the_key(tmp_path: Path) -> None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import difflib
 import math
 import tomllib
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal
 
@@ -101,6 +102,14 @@ def _resolve(value: str, info: ValidationInfo) -> str:
     return str(p)
 
 
+def _one_of(value: str, known: Iterable[str], what: str) -> str:
+    """``value`` if it is one of ``known``, else the one-line error listing them."""
+    names = list(known)
+    if value not in names:
+        raise ValueError(f"unknown {what} {value!r} (known: {', '.join(names)})")
+    return value
+
+
 class CultureSpec(Table):
     """Where a culture's data comes from: exactly one of preset, builtin, dataset, raw."""
 
@@ -148,9 +157,7 @@ class CultureSpec(Table):
     def _format(cls, value: str) -> str:
         from dlirl.data.readers import READERS
 
-        if value not in READERS:
-            raise ValueError(f"unknown format {value!r} (known: {', '.join(READERS)})")
-        return value
+        return _one_of(value, READERS, "format")
 
     @model_validator(mode="after")
     def _one_source(self) -> CultureSpec:
@@ -223,9 +230,7 @@ class TrainSettings(Table):
     def _schema(cls, value: str) -> str:
         from dlirl.features.schema import SCHEMA_NAMES
 
-        if value not in SCHEMA_NAMES:
-            raise ValueError(f"unknown state schema {value!r} (known: {', '.join(SCHEMA_NAMES)})")
-        return value
+        return _one_of(value, SCHEMA_NAMES, "state schema")
 
     @field_validator("recalibration_prior", mode="before")
     @classmethod
