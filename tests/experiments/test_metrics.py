@@ -233,7 +233,8 @@ def test_at_fault_distance_to_the_log_has_the_shifted_poisson_interval() -> None
     doc = _doc([result("china", "direct", "direct (learned)", 0, run, cumulants="learned")])
     stat = doc["aggregates"]["china"]["direct (learned)"]["none"]["metrics"][
         "at_fault_collisions_per_100km_abs_diff"]
-    lo, hi = poisson_interval(3, 0.9)  # lo < 1 < hi: the log's rate lies inside
+    lo, hi = poisson_interval(3, 0.9)
+    assert lo < 1 < hi  # the log's rate lies inside the rollout's interval
     assert stat["mean"] == pytest.approx(200 / 0.48)
     assert (stat["lo"], stat["hi"]) == pytest.approx((0.0, 100 * (hi - 1) / 0.48))
 

@@ -82,6 +82,5 @@ def test_features_cli_writes_the_chosen_schema(tmp_path, capsys) -> None:  # typ
     assert main(["features", ds, "-o", str(tmp_path / "x"), "--schema", "driving",
                  "--no-lane-state"]) == 2
     assert "--no-lane-state applies to --schema paper only" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main(["features", ds, "-o", str(tmp_path / "x"), "--schema", "nope"])
+    assert main(["features", ds, "-o", str(tmp_path / "x"), "--schema", "nope"]) == 2
     assert "invalid choice: 'nope'" in capsys.readouterr().err

@@ -271,11 +271,16 @@ def test_absent_neighbour_is_a_far_non_closing_one_with_valid_zero() -> None:
 
 
 def test_far_gaps_overlaps_and_a_stopped_ego_are_bounded() -> None:
-    # leader 300 m ahead: clipped to GAP_MAX but valid; overlapping: gap 0, headway 0
+    # a leader 300 m ahead is beyond the sensing range: absent (the fill values, not valid);
+    # one 140 m ahead is sensed; overlapping: gap 0, headway 0
     far = make_world([{"x": 304.0, "vx": 20.0}, {"x": 0.0, "vx": 20.0}])
     v = values(compute_state(far, CAR_FOLLOWING), CAR_FOLLOWING, 1)
-    assert v["gap_front"] == GAP_MAX and v["front_valid"] == 1.0
-    assert v["headway_front"] == pytest.approx(GAP_MAX / 20.0)
+    assert v["gap_front"] == GAP_MAX and v["front_valid"] == 0.0
+    assert v["headway_front"] == pytest.approx(min(GAP_MAX / 20.0, HEADWAY_MAX))
+    near = make_world([{"x": 144.0, "vx": 20.0}, {"x": 0.0, "vx": 20.0}])
+    v = values(compute_state(near, CAR_FOLLOWING), CAR_FOLLOWING, 1)
+    assert v["gap_front"] == pytest.approx(140.0) and v["front_valid"] == 1.0
+    assert v["headway_front"] == pytest.approx(140.0 / 20.0)
     over = make_world([{"x": 2.0, "vx": 20.0}, {"x": 0.0, "vx": 20.0}])
     v = values(compute_state(over, CAR_FOLLOWING), CAR_FOLLOWING, 1)
     assert v["gap_front"] == 0.0 and v["headway_front"] == 0.0

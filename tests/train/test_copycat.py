@@ -165,9 +165,8 @@ def test_flags_reach_the_trainers(tmp_path: Path, capsys: pytest.CaptureFixture[
     model = load_model(arch, kind="dlirl")
     assert model.schema == FeatureSchema.named("driving")
     assert model.meta["prev_action"] == {"dropout": 0.25, "dropped": False}
-    with pytest.raises(SystemExit):
-        main(["train", "localized", str(ds), "--fraction", "1", "--ax-prev-dropout", "1.5",
-              "-o", str(tmp_path / "never")])
+    assert main(["train", "localized", str(ds), "--fraction", "1", "--ax-prev-dropout", "1.5",
+                 "-o", str(tmp_path / "never")]) == 2
     assert "--ax-prev-dropout must be a probability" in capsys.readouterr().err
     assert main(["train", "localized", str(ds), "--fraction", "1", "--schema", "driving",
                  "--no-lane-state", "-o", str(tmp_path / "never")]) == 2

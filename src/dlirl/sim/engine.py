@@ -579,6 +579,13 @@ def _isin(cands: pd.DataFrame, keys: set[tuple[str, int]]) -> np.ndarray:
     return np.asarray(idx.isin(list(keys)), dtype=bool)
 
 
+def clip_exempt(policy: Any) -> bool:
+    """Whether the motion limits count ``policy``'s actions without changing them: its
+    ``clip_exempt`` attribute, by default True for a policy fed the log (the replay reference
+    drives the logged actions as they are)."""
+    return bool(getattr(policy, "clip_exempt", isinstance(policy, LogAware)))
+
+
 def simulate(
     policy: Policy,
     dataset: Dataset,
@@ -642,8 +649,7 @@ def simulate(
     bar = tqdm(total=int(n_steps.sum()), desc="simulate", unit="step", disable=not progress,
                file=None, leave=False)
     ask = _Asker(policy, stochastic, rng)
-    # the replay reference (or any policy fed the log) drives the logged actions as they are
-    exempt = bool(getattr(policy, "clip_exempt", False)) or isinstance(policy, LogAware)
+    exempt = clip_exempt(policy)
     parts: list[tuple[np.ndarray, BatchSim]] = []
     for start in range(0, order.size, batch_size):
         idx = order[start:start + batch_size]
@@ -778,8 +784,7 @@ def _assemble(parts: list[tuple[np.ndarray, BatchSim]], log: LogIndex, meta: Dat
             "idm": info["idm"].to_json() if info["agents"] == "idm" else None,
             "policy": type(info["policy"]).__name__, "source": meta.source_format,
             "motion_limits": MotionLimits().to_json(),
-            "clip_exempt": bool(getattr(info["policy"], "clip_exempt", False))
-            or isinstance(info["policy"], LogAware),
+            "clip_exempt": clip_exempt(info["policy"]),
             "columns": {"ax/ay": "action taken at the frame, a_t = (v_{t+1} - v_t)/dt",
                         "simulated": "False for the W logged frames the ego started from",
                         "gap_front/dv_front": "bumper gap (m) to the leader and ego vx minus "
