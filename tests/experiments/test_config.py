@@ -248,6 +248,7 @@ def test_demo_config_is_valid() -> None:
     assert [t.name for t in cfg.targets] == ["china", "usa", "usa-i80"]
     assert cfg.targets[2].longitudinal_only is True and cfg.sim.agents == ("log",)
     assert len(cfg.seeds) >= 3 and cfg.schemes.replay and cfg.schemes.constant_velocity
+    assert cfg.train.feature_schema == "driving"  # it drives better than the paper's state
 
 
 def test_the_larger_config_runs_what_the_demo_leaves_out() -> None:
