@@ -376,11 +376,11 @@ def test_any_document_is_a_config_or_one_config_error(case: tuple[dict, bool]) -
 
 @settings(max_examples=300, deadline=None)
 @given(st.one_of(st.text(max_size=70), st.sampled_from(PATH_LIKE),
-                 st.from_regex(r"[A-Za-z0-9][A-Za-z0-9._-]{0,70}", fullmatch=True)))
+                 st.from_regex(r"[A-Za-z0-9][A-Za-z0-9._~-]{0,70}", fullmatch=True)))
 def test_a_target_name_is_accepted_exactly_when_it_is_a_safe_slug(name: str) -> None:
     doc = _with(targets=[{"preset": "china", "name": name}])
     safe = (len(name) <= 64 and name[:1].isascii() and name[:1].isalnum()
-            and all(c.isascii() and (c.isalnum() or c in "._-") for c in name))
+            and all(c.isascii() and (c.isalnum() or c in "._-~") for c in name))
     if safe:
         assert parse_config(doc).targets[0].name == name
     else:
