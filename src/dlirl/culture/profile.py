@@ -46,6 +46,7 @@ from dlirl.features.resample import resample
 from dlirl.features.schema import DIRECTIONS, TTC_ABSENT, TTC_CAP
 from dlirl.features.state import (
     gaps_and_closing,
+    headway_from_gaps,
     neighbour_rows,
     paper_ttc,
     ttc_from_gaps,
@@ -69,7 +70,6 @@ BINS: dict[str, tuple[float, float, float]] = {
 STYLES = ("conservative", "moderate", "aggressive")
 MAX_POINTS = 5000  # per-vehicle style points kept for the scatter plot
 TTC_RATE_HZ = 5.0  # frames for the TTC statistics are thinned to at most this rate
-MIN_HEADWAY_SPEED = 1.0  # m/s
 
 
 def density(values: np.ndarray, quantity: str) -> dict[str, Any]:
@@ -255,10 +255,7 @@ def _ttc_stats(df: pd.DataFrame, dataset: Dataset, focus: np.ndarray | None,
     gaps, closing = gaps_and_closing(world, nb)
     ttc = ttc_from_gaps(gaps, closing)
     paper = paper_ttc(world, nb)  # centre distances over relative speeds, both axes
-    present = nb >= 0
-    vx = world.vx
-    with np.errstate(invalid="ignore", divide="ignore"):
-        headway = np.where(present[:, 0] & (vx > MIN_HEADWAY_SPEED), gaps[:, 0] / vx, np.nan)
+    headway = headway_from_gaps(np.where(nb[:, 0] >= 0, gaps[:, 0], np.nan), world.vx)
     if focus is not None:
         keep = focus[thin_mask]
         ttc, paper, headway = ttc[keep], paper[keep], headway[keep]
@@ -336,10 +333,7 @@ def _headway_from_columns(sel: pd.DataFrame) -> np.ndarray:
     present, else none (the TTC alone does not give the gap)."""
     if "gap_front" not in sel.columns:
         return np.zeros(0)
-    gap = sel["gap_front"].to_numpy(np.float64)
-    vx = sel["vx"].to_numpy(np.float64)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(vx > MIN_HEADWAY_SPEED, gap / vx, np.nan)
+    return headway_from_gaps(sel["gap_front"].to_numpy(np.float64), sel["vx"].to_numpy(np.float64))
 
 
 def _safety(dataset: Dataset) -> dict[str, Any] | None:

@@ -29,9 +29,10 @@ import numpy as np
 import pandas as pd
 from scipy.stats import chi2
 
-from dlirl.culture.profile import MIN_HEADWAY_SPEED, lane_changes
+from dlirl.culture.profile import lane_changes
 from dlirl.errors import DataFormatError
 from dlirl.features.schema import DIRECTIONS, TTC_ABSENT, TTC_CAP
+from dlirl.features.state import headway_from_gaps
 
 #: The headline set when a config names none: closed-loop only.
 DEFAULT_HEADLINE: tuple[str, ...] = (
@@ -455,9 +456,7 @@ def _ttc_values(df: pd.DataFrame) -> dict[str, np.ndarray]:
 def _thw(df: pd.DataFrame) -> np.ndarray:
     if "thw" in df.columns:
         return df["thw"].to_numpy(np.float64)
-    gap, vx = _col(df, "gap_front"), df["vx"].to_numpy(np.float64)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(vx > MIN_HEADWAY_SPEED, gap / vx, np.nan)
+    return headway_from_gaps(_col(df, "gap_front"), df["vx"].to_numpy(np.float64))
 
 
 def _hist(ego: np.ndarray, values: np.ndarray, q: str, n_egos: int) -> np.ndarray:

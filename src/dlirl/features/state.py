@@ -98,6 +98,18 @@ class StateFrame:
 _D = {d: i for i, d in enumerate(DIRECTIONS)}
 
 
+#: m/s: below this speed a time headway is not defined.
+MIN_HEADWAY_SPEED = 1.0
+
+
+def headway_from_gaps(gap_front: np.ndarray, vx: np.ndarray) -> np.ndarray:
+    """Time headway (s): bumper gap to the leader / speed; NaN without a leader (NaN gap) or at
+    vx <= MIN_HEADWAY_SPEED."""
+    gap, v = np.asarray(gap_front, np.float64), np.asarray(vx, np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(v > MIN_HEADWAY_SPEED, gap / v, np.nan)
+
+
 def ttc_from_gaps(gaps: np.ndarray, closing: np.ndarray) -> np.ndarray:
     """TTC (s): gap/closing where closing > 0, TTC_CAP where not closing (and as upper bound),
     0 where the gap is <= 0 (overlap), TTC_ABSENT where the gap is NaN (no neighbour)."""

@@ -47,7 +47,14 @@ from dlirl.data.dataset import Dataset, DatasetMeta, RecordingMeta
 from dlirl.errors import ConfigError, DataFormatError, SchemaError
 from dlirl.features.resample import resample
 from dlirl.features.schema import DIRECTIONS, KNOWN_COLUMNS, LANE_STATE, FeatureSchema
-from dlirl.features.state import SENSING_RANGE, World, compute_state, paper_ttc, ttc_from_gaps
+from dlirl.features.state import (
+    SENSING_RANGE,
+    World,
+    compute_state,
+    headway_from_gaps,
+    paper_ttc,
+    ttc_from_gaps,
+)
 from dlirl.io import atomic_dir, write_json
 from dlirl.models.policy import Observation, Policy
 from dlirl.sim.idm import IDMParams, idm_accel
@@ -59,7 +66,7 @@ Agents = Literal["log", "idm"]
 #: Columns added to the rollout rows beside the canonical ones: the car-following facts of
 #: the drives table (gap_front: bumper gap to the leader, m; dv_front: ego speed minus leader
 #: speed, m/s; thw: gap_front / vx, s; NaN without a leader in sensing range, thw also NaN
-#: below MIN_HEADWAY_SPEED), the TTC per direction (-1 = none) and the paper's averaged TTC
+#: below dlirl.features.state.MIN_HEADWAY_SPEED), the TTC per direction (-1 = none) and the paper's averaged TTC
 #: (dlirl.features.state.paper_ttc; NaN without neighbours).
 TTC_COLUMNS: tuple[str, ...] = tuple(f"ttc_{d}" for d in DIRECTIONS)
 FOLLOWING_COLUMNS: tuple[str, ...] = ("gap_front", "dv_front", "thw")
@@ -69,15 +76,6 @@ ROLLOUT_EXTRA_COLUMNS: tuple[str, ...] = ("rollout", "simulated", *FOLLOWING_COL
 #: m ahead and behind the ego: the features' sensing range, so that an ego sees the neighbours
 #: its training samples saw.
 DEFAULT_WORLD_RANGE = SENSING_RANGE
-#: m/s: below this speed a time headway is not defined (as in dlirl.culture.profile).
-MIN_HEADWAY_SPEED = 1.0
-
-
-def time_headway(gap_front: np.ndarray, vx: np.ndarray) -> np.ndarray:
-    """gap / vx (s); NaN without a leader or at vx <= MIN_HEADWAY_SPEED."""
-    gap, v = np.asarray(gap_front, np.float64), np.asarray(vx, np.float64)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(v > MIN_HEADWAY_SPEED, gap / v, np.nan)
 
 #: The action box (ax, ay) in m/s², shared by the simulator's limits and the gymnasium env.
 ACTION_LOW: tuple[float, float] = (-8.0, -3.0)
@@ -734,7 +732,7 @@ def _assemble(parts: list[tuple[np.ndarray, BatchSim]], log: LogIndex, meta: Dat
             "simulated": r["j"] >= schema.window,
             "gap_front": r["gap_front"].astype(np.float64),
             "dv_front": r["dv_front"].astype(np.float64),
-            "thw": time_headway(r["gap_front"], r["vx"]),
+            "thw": headway_from_gaps(r["gap_front"], r["vx"]),
         })
         for i, c in enumerate(TTC_COLUMNS):
             df[c] = r["ttc"][:, i]
