@@ -31,12 +31,12 @@ from dlirl.experiments.metric_registry import (
     metric_info,
     poisson_interval,
 )
+from dlirl.experiments.schemes import AGENTS_SUFFIX
 
 if TYPE_CHECKING:
     from dlirl.experiments.runner import Context
 
 METRICS_VERSION = 2
-AGENTS_SEP = " | "  # a label's agents suffix: "calibrated IDM | idm agents"
 REPLAY_FLOOR = 0.1  # replay must stay within this share of the calibrated IDM's value
 
 
@@ -51,14 +51,9 @@ class Settings:
 
 
 def settings(cfg: ExperimentConfig) -> Settings:
-    m = getattr(cfg, "metrics", None)
-    if m is None:
-        return Settings()
-    d = Settings()
-    return Settings(headline=tuple(getattr(m, "headline", d.headline)),
-                    margin=float(getattr(m, "margin", d.margin)),
-                    bootstrap=int(getattr(m, "bootstrap", d.bootstrap)),
-                    confidence=float(getattr(m, "confidence", d.confidence)))
+    m = cfg.metrics  # validated, with its defaults (dlirl.experiments.config)
+    return Settings(headline=tuple(m.headline), margin=m.margin, bootstrap=m.bootstrap,
+                    confidence=m.confidence)
 
 
 def amount_key(run: dict[str, Any]) -> str:
@@ -72,7 +67,8 @@ def amount_key(run: dict[str, Any]) -> str:
 
 
 def _agents_suffix(label: str) -> str:
-    return label[label.index(AGENTS_SEP):] if AGENTS_SEP in label else ""
+    """The agents suffix of a run label (dlirl.experiments.schemes.AGENTS_SUFFIX), "" for log."""
+    return next((s for s in AGENTS_SUFFIX.values() if s and label.endswith(s)), "")
 
 
 def _value(run: dict[str, Any], name: str) -> float | None:
@@ -93,12 +89,12 @@ class Bootstrap:
         for r in results:
             self.groups[(r["run"]["target"], r["label"], amount_key(r))].append(r)
         self._stats: dict[int, EgoStats | None] = {}
-        self._egos: dict[str, list[str]] = defaultdict(list)
+        egos: dict[str, set[str]] = defaultdict(set)
         for r in results:
             st = self.stats(r)
             if st is not None:
-                self._egos[r["run"]["target"]] = sorted(set(self._egos[r["run"]["target"]])
-                                                        | set(st.egos))
+                egos[r["run"]["target"]].update(st.egos)
+        self._egos: dict[str, list[str]] = defaultdict(list, {t: sorted(e) for t, e in egos.items()})
         self._w: dict[str, np.ndarray] = {}
         self._v: dict[int, np.ndarray] = {}
         self._cache: dict[tuple[GroupKey, str], tuple[np.ndarray, bool] | None] = {}

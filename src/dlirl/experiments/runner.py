@@ -177,16 +177,10 @@ class RunSpec:
 def plan_runs(cfg: ExperimentConfig) -> list[RunSpec]:
     """Every run of the experiment, in a fixed order: per target and seed, every scheme of the
     registry in its order, each under every agents setting of ``sim.agents``."""
-    agents = _agents(cfg)
     return [RunSpec(tgt.name, name, c, m, f, n, seed, a)
             for tgt in cfg.targets for seed in cfg.seeds
             for name, sch in SCHEMES.items() for c, m, f, n in sch.plan(cfg, seed)
-            for a in agents]
-
-
-def _agents(cfg: ExperimentConfig) -> tuple[str, ...]:
-    a = cfg.sim.agents
-    return (a,) if isinstance(a, str) else tuple(a)
+            for a in cfg.sim.agents]  # always a tuple (the config validates it)
 
 
 @dataclass

@@ -21,8 +21,10 @@ import pandas as pd
 from matplotlib.figure import Figure
 from matplotlib.ticker import NullFormatter
 
+from dlirl.experiments.schemes import AGENTS_SUFFIX
+
 #: Label suffix of the runs whose surrounding traffic are reactive IDM followers.
-IDM_AGENTS_SUFFIX = " | idm agents"
+IDM_AGENTS_SUFFIX = AGENTS_SUFFIX["idm"]
 
 #: The logged drives of a target's test egos (a drives table), where the runner caches them.
 REFERENCE_DRIVES = "{target}.parquet"
