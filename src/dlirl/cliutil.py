@@ -31,6 +31,11 @@ def output(args: argparse.Namespace, kind: str, *inputs: str | Path | None,
                         force=getattr(args, "force", False), flag=flag)
 
 
+def fmt(x: Any, spec: str = ".3g") -> str:
+    """``format(x, spec)``, "n/a" for a missing value (the human summaries)."""
+    return "n/a" if x is None else format(x, spec)
+
+
 def emit(result: Any, args: argparse.Namespace, human: Callable[[Any], str] | None = None) -> None:
     """Print ``result`` as JSON with --json, else as the human text ``human(result)``."""
     if getattr(args, "json", False) or human is None:

@@ -3,6 +3,12 @@
 from __future__ import annotations
 
 
+def short_repr(value: object, limit: int = 40) -> str:
+    """``repr(value)`` cut to ``limit`` characters (with "..."), for one-line messages."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 class DlirlError(Exception):
     """Base of every error caused by the user's input (files, flags, configs, models)."""
 

@@ -14,7 +14,7 @@ import re
 from collections.abc import Callable
 from typing import TypeGuard
 
-from dlirl.errors import ConfigError
+from dlirl.errors import ConfigError, short_repr
 
 #: A safe name: a letter or digit, then up to 63 letters, digits, '.', '_', '-' or '~'.
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._~-]{0,63}")
@@ -32,6 +32,5 @@ def check_name(value: object, what: str,
     line saying ``what`` it is (``target name``, ``recording id``), the value and the rule. The
     caller puts the file or key in front (``error`` may be a DataFormatError factory)."""
     if not is_safe_name(value):
-        shown = repr(value) if len(repr(value)) <= 80 else repr(value)[:77] + "..."
-        raise error(f"{what} {shown} is not a safe name ({RULE})")
+        raise error(f"{what} {short_repr(value, 80)} is not a safe name ({RULE})")
     return value

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from dlirl.cliutil import POSITIVE, add_force_flag, add_json_flag, emit, output
+from dlirl.cliutil import POSITIVE, add_force_flag, add_json_flag, emit, fmt, output
 from dlirl.errors import DataFormatError
 
 
@@ -35,21 +35,17 @@ def _summary(prof: Any) -> dict[str, Any]:
     }
 
 
-def _fmt(x: Any, spec: str = ".3g") -> str:
-    return "n/a" if x is None else format(x, spec)
-
-
 def _human_profile(r: dict[str, Any]) -> str:
     m = r["mean"]
-    styles = ", ".join(f"{s} ({_fmt(v[0])} m/s, {_fmt(v[1])} m/s²)"
+    styles = ", ".join(f"{s} ({fmt(v[0])} m/s, {fmt(v[1])} m/s²)"
                        for s, v in r["style_centroids"].items())
     return (f"{r['label']}: {r['vehicles']:,} vehicles, {r['rows']:,} rows -> {r['output']}\n"
-            f"mean vx {_fmt(m['vx'])} m/s, vy {_fmt(m['vy'])} m/s, ax {_fmt(m['ax'])} m/s², "
-            f"ay {_fmt(m['ay'])} m/s²\n"
-            f"lane-change frequency {_fmt(r['lane_change_frequency'])}\n"
+            f"mean vx {fmt(m['vx'])} m/s, vy {fmt(m['vy'])} m/s, ax {fmt(m['ax'])} m/s², "
+            f"ay {fmt(m['ay'])} m/s²\n"
+            f"lane-change frequency {fmt(r['lane_change_frequency'])}\n"
             f"styles: {styles}\n"
-            f"mean TTC over present directions {_fmt(r['ttc_avg_mean'])} s, "
-            f"mean time headway {_fmt(r['time_headway_mean'])} s"
+            f"mean TTC over present directions {fmt(r['ttc_avg_mean'])} s, "
+            f"mean time headway {fmt(r['time_headway_mean'])} s"
             + (f"\nplots: {', '.join(r['plots'])}" if r.get("plots") else ""))
 
 
@@ -80,11 +76,11 @@ def _human_compare(r: dict[str, Any]) -> str:
     d, w = r["density_mse"], r["wasserstein"]
     st = r["styles"]["rmse"]
     return (f"{r['a']} vs {r['b']} -> {r['output']}\n"
-            "density MSE: " + ", ".join(f"{q} {_fmt(d[q])}" for q in d) + "\n"
-            "Wasserstein: " + ", ".join(f"{q} {_fmt(w[q])}" for q in w) + "\n"
-            f"lane-change frequency |diff| {_fmt(r['lane_change']['abs_diff'])}\n"
-            f"style centroid RMSE: v {_fmt(st['v'])} m/s, a {_fmt(st['a'])} m/s²\n"
-            f"TTC density RMSE {_fmt(r['ttc']['rmse'])}")
+            "density MSE: " + ", ".join(f"{q} {fmt(d[q])}" for q in d) + "\n"
+            "Wasserstein: " + ", ".join(f"{q} {fmt(w[q])}" for q in w) + "\n"
+            f"lane-change frequency |diff| {fmt(r['lane_change']['abs_diff'])}\n"
+            f"style centroid RMSE: v {fmt(st['v'])} m/s, a {fmt(st['a'])} m/s²\n"
+            f"TTC density RMSE {fmt(r['ttc']['rmse'])}")
 
 
 def _run_compare(args: argparse.Namespace) -> int:

@@ -20,7 +20,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from dlirl.errors import DataFormatError
+from dlirl.errors import DataFormatError, short_repr
 from dlirl.io import atomic_dir, read_json
 from dlirl.names import check_name
 
@@ -125,7 +125,7 @@ class RecordingMeta:
         bounds = d["lane_boundaries"]
         if not isinstance(bounds, list):
             raise DataFormatError(f"recordings.{name}.lane_boundaries must be a list of numbers, "
-                                  f"got {_short(bounds)}", file=file)
+                                  f"got {short_repr(bounds)}", file=file)
         limit = d.get("speed_limit")
         rec = cls(
             frame_rate=_number(d["frame_rate"], f"recordings.{name}.frame_rate", file),
@@ -171,18 +171,13 @@ class RecordingMeta:
                                   f"m/s, got {sl!r}", file=file)
 
 
-def _short(v: Any) -> str:
-    text = repr(v)
-    return text if len(text) <= 40 else text[:37] + "..."
-
-
 def _number(v: Any, key: str, file: object) -> float:
     """A JSON number (not a bool, string or null) as float; DataFormatError naming ``key``."""
     if isinstance(v, bool) or not isinstance(v, int | float):
-        raise DataFormatError(f"{key} must be a number, got {_short(v)}", file=file)
+        raise DataFormatError(f"{key} must be a number, got {short_repr(v)}", file=file)
     out = float(v) if isinstance(v, float) or abs(v) < 2**1023 else float("inf")  # huge ints
     if not np.isfinite(out):
-        raise DataFormatError(f"{key} must be finite, got {_short(v)}", file=file)
+        raise DataFormatError(f"{key} must be finite, got {short_repr(v)}", file=file)
     return out
 
 
@@ -209,19 +204,19 @@ class DatasetMeta:
             raise DataFormatError("meta.json must hold a JSON object", file=file)
         version = d.get("format_version")
         if version != FORMAT_VERSION or isinstance(version, bool):
-            raise DataFormatError(f"unsupported format_version {_short(version)} (this dlirl "
+            raise DataFormatError(f"unsupported format_version {short_repr(version)} (this dlirl "
                                   f"reads version {FORMAT_VERSION})", file=file)
         for key in ("source_format", "culture", "recordings"):
             if key not in d:
                 raise DataFormatError(f"missing key {key!r}", file=file)
         for key in ("source_format", "culture"):
             if not isinstance(d[key], str):
-                raise DataFormatError(f"{key} must be a string, got {_short(d[key])}", file=file)
+                raise DataFormatError(f"{key} must be a string, got {short_repr(d[key])}", file=file)
         recs, extra = d["recordings"], d.get("extra", {})
         if not isinstance(recs, dict):
-            raise DataFormatError(f"recordings must be an object, got {_short(recs)}", file=file)
+            raise DataFormatError(f"recordings must be an object, got {short_repr(recs)}", file=file)
         if not isinstance(extra, dict):
-            raise DataFormatError(f"extra must be an object, got {_short(extra)}", file=file)
+            raise DataFormatError(f"extra must be an object, got {short_repr(extra)}", file=file)
         return cls(
             source_format=d["source_format"], culture=d["culture"],
             recordings={k: RecordingMeta.from_json(v, file=file, name=k) for k, v in recs.items()},
@@ -312,7 +307,7 @@ class Dataset:
         bad_class = ~df["vehicle_class"].isin(VEHICLE_CLASSES).to_numpy()
         if bad_class.any():
             row = int(np.flatnonzero(bad_class)[0])
-            raise DataFormatError(f"unknown vehicle class {_short(df['vehicle_class'].iloc[row])} "
+            raise DataFormatError(f"unknown vehicle class {short_repr(df['vehicle_class'].iloc[row])} "
                                   f"(known: {', '.join(VEHICLE_CLASSES)})", file=file,
                                   column="vehicle_class", row=row + 1)
         if len(df) == 0:

@@ -21,7 +21,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from dlirl import __version__
-from dlirl.errors import ConfigError, ModelFileError
+from dlirl.errors import ConfigError, ModelFileError, short_repr
 from dlirl.features.schema import KNOWN_COLUMNS, FeatureSchema
 from dlirl.io import atomic_dir, write_json
 from dlirl.models import limits
@@ -114,16 +114,12 @@ def model_schema(meta: dict[str, Any], path: Path) -> FeatureSchema:
     cols = schema.columns
     unknown = [c for c in cols if c not in KNOWN_COLUMNS]
     if not cols or unknown or len(set(cols)) != len(cols):
-        what = (f"unknown column {_short(unknown[0])}" if unknown else
+        what = (f"unknown column {short_repr(unknown[0], 60)}" if unknown else
                 "no columns" if not cols else "a column twice")
         raise ModelFileError(f"{where}: {what} (the state columns are those of "
-                             f"dlirl.features.schema.KNOWN_COLUMNS), got {_short(d.get('columns'))}")
+                             "dlirl.features.schema.KNOWN_COLUMNS), got "
+                             f"{short_repr(d.get('columns'), 60)}")
     return schema
-
-
-def _short(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _read_weights(path: Path, meta: dict[str, Any]) -> dict[str, torch.Tensor]:
@@ -136,7 +132,7 @@ def _read_weights(path: Path, meta: dict[str, Any]) -> dict[str, torch.Tensor]:
     want = meta.get("weights_sha256")
     if not isinstance(want, str) or not re.fullmatch(r"[0-9a-f]{64}", want):
         raise ModelFileError(f"{path / META}: 'weights_sha256' is missing or not a sha256 hex "
-                             f"digest (got {_short(want)}): the weights cannot be verified")
+                             f"digest (got {short_repr(want, 60)}): the weights cannot be verified")
     if _sha256(wpath) != want:
         raise ModelFileError(f"{wpath}: corrupt weights (sha256 does not match {META})")
     try:
@@ -178,7 +174,7 @@ def _load_torch(path: Path, meta: dict[str, Any], config_cls: Any, model_cls: An
     then that the weights fit the config. ModelFileError otherwise."""
     try:
         if not isinstance(meta.get("config"), dict):
-            raise TypeError(f"must be an object, got {_short(meta.get('config'))}")
+            raise TypeError(f"must be an object, got {short_repr(meta.get('config'), 60)}")
         config = config_cls.from_json(meta["config"])
     except (ConfigError, KeyError, TypeError, ValueError) as exc:
         raise ModelFileError(f"{path / META}: bad config ({exc})") from None

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from dlirl.errors import ConfigError
+from dlirl.errors import ConfigError, short_repr
 
 MAX_LAYER = 4096  # units of any layer (action embedding, fusion, LSTM hidden)
 MAX_GRID = 401  # actions per axis grid
@@ -21,15 +21,10 @@ MAX_GROUPS = 1024  # driver groups (one w each)
 MAX_LOSS_WEIGHT = 1e6
 
 
-def _short(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= 40 else text[:37] + "..."
-
-
 def integer(value: Any, key: str, low: int, high: int) -> int:
     """``value`` as an int in [low, high] (a JSON integer: not a bool, float or string)."""
     if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-        raise ConfigError(f"{key} must be an integer in [{low}, {high}], got {_short(value)}")
+        raise ConfigError(f"{key} must be an integer in [{low}, {high}], got {short_repr(value)}")
     return value
 
 
@@ -42,12 +37,12 @@ def number(value: Any, key: str, low: float, high: float, *, below_high: bool = 
         ok = low <= value < high if below_high else low <= value <= high
     if not ok:
         span = f"[{low:g}, {high:g})" if below_high else f"[{low:g}, {high:g}]"
-        raise ConfigError(f"{key} must be a finite number in {span}, got {_short(value)}")
+        raise ConfigError(f"{key} must be a finite number in {span}, got {short_repr(value)}")
     return float(value)
 
 
 def choice(value: Any, key: str, options: tuple[str, ...] | list[str]) -> str:
     """``value`` as one of the strings ``options``."""
     if not isinstance(value, str) or value not in options:
-        raise ConfigError(f"{key} must be one of {sorted(options)}, not {_short(value)}")
+        raise ConfigError(f"{key} must be one of {sorted(options)}, not {short_repr(value)}")
     return value

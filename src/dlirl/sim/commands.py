@@ -12,6 +12,7 @@ from dlirl.cliutil import (
     add_force_flag,
     add_json_flag,
     emit,
+    fmt,
     output,
 )
 from dlirl.errors import ConfigError
@@ -50,18 +51,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.set_defaults(func=run)
 
 
-def _f(x: Any, spec: str) -> str:
-    return "n/a" if x is None else format(x, spec)
-
-
 def _human(r: dict[str, Any]) -> str:
     t, w = r["totals"], r["timing"]
     return (f"simulated {t['egos']} egos x {t['rollouts']} rollout(s): {t['ego_steps']} ego-steps, "
-            f"{t['ego_km']:.2f} km in {w['wall_s']:.1f} s ({_f(w['ego_steps_per_s'], '.0f')} "
+            f"{t['ego_km']:.2f} km in {w['wall_s']:.1f} s ({fmt(w['ego_steps_per_s'], '.0f')} "
             f"steps/s)\ncollision rate {t['collision_rate']:.3f}, off-road rate "
             f"{t['offroad_rate']:.3f}, lane-change share {t['lane_change_share']:.3f}, ADE "
-            f"{_f(t['ade_mean'], '.2f')} m, FDE {_f(t['fde_mean'], '.2f')} m, clipped-action "
-            f"share {_f(t.get('clipped_share'), '.3f')}\nwrote {r['out']}")
+            f"{fmt(t['ade_mean'], '.2f')} m, FDE {fmt(t['fde_mean'], '.2f')} m, clipped-action "
+            f"share {fmt(t.get('clipped_share'), '.3f')}\nwrote {r['out']}")
 
 
 def run(args: argparse.Namespace) -> int:
