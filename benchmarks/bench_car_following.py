@@ -17,10 +17,10 @@ collisions, clipped share, ADE, and the ratios of the two RMSEs to the better ca
 (the floor), constant velocity, IDM one-step, IDM spacing-calibrated, the localized LSTM at 100 %
 and the DLIRL archetype (learned cumulants) trained on I-80.
 
-Sensitivity (see docs/simulator.md and BENCHMARKS.md): on the test samples, the change of the
-mean predicted ax (m/s²) when ax_prev gets -1 m/s² in the last frame / in every frame, when vx
-gets -1 m/s in every frame, and when the front gap is halved (the schema's front-gap column if
-it has one, else ttc_front where it is a real time to collision, plus the observation's gap).
+Sensitivity (dlirl.train.copycat.sensitivities; BENCHMARKS.md): on the test samples, the change
+of the mean predicted ax (m/s²) when ax_prev gets -1 m/s² in the last frame / in every frame,
+when vx gets -1 m/s in every frame, and when the front gap is halved (the state's front gap and
+headway, ttc_front where it is a real time to collision, and the observation's gap).
 """
 
 from __future__ import annotations
@@ -41,12 +41,12 @@ from dlirl.data.dataset import Dataset
 from dlirl.experiments.evaluate import LongitudinalOnly
 from dlirl.features.extract import extract_samples
 from dlirl.features.resample import resample
-from dlirl.features.samples import Samples
-from dlirl.features.schema import TTC_CAP, FeatureSchema
+from dlirl.features.schema import FeatureSchema
 from dlirl.models.idm import calibrate_idm
-from dlirl.models.policy import Observation, Policy
+from dlirl.models.policy import Policy
 from dlirl.sim import ConstantVelocityPolicy, ReplayPolicy, simulate
 from dlirl.train import train_archetype, train_localized
+from dlirl.train.copycat import sensitivities
 
 LEARNED = ("localized LSTM 100 %", "DLIRL archetype")
 
@@ -105,44 +105,6 @@ def closed_loop(policy: Policy, ds: Dataset, test: list[str], log: pd.DataFrame,
     }
 
 
-def _front_gap_column(schema: FeatureSchema) -> str:
-    gaps = [c for c in schema.columns if "gap" in c and "front" in c and "left" not in c
-            and "right" not in c]
-    return gaps[0] if gaps else "ttc_front"
-
-
-def sensitivity(policy: Policy, s: Samples) -> dict[str, Any]:
-    """Change of the mean predicted ax (m/s²) under each perturbation of the test samples."""
-    sch = s.schema
-
-    def mean_ax(states: np.ndarray, gaps: np.ndarray) -> float:
-        a = policy.act(Observation(states=states, gaps=gaps, closing_speeds=s.closing_speeds))
-        return float(np.mean(np.asarray(a, np.float64)[:, 0]))
-
-    base = mean_ax(s.states, s.gaps)
-    out: dict[str, Any] = {"mean_ax": base}
-    iap, ivx = sch.index("ax_prev"), sch.index("vx")
-    st = s.states.copy()
-    st[:, -1, iap] -= 1.0
-    out["ax_prev_last_-1"] = mean_ax(st, s.gaps) - base
-    st = s.states.copy()
-    st[:, :, iap] -= 1.0
-    out["ax_prev_all_-1"] = mean_ax(st, s.gaps) - base
-    st = s.states.copy()
-    st[:, :, ivx] -= 1.0
-    out["vx_all_-1"] = mean_ax(st, s.gaps) - base
-    col = _front_gap_column(sch)
-    st = s.states.copy()
-    v = st[:, :, sch.index(col)]
-    real = (v > 0) & (v < TTC_CAP) if col == "ttc_front" else np.isfinite(v)
-    st[:, :, sch.index(col)] = np.where(real, v / 2.0, v)
-    g = s.gaps.copy()
-    g[:, 0] /= 2.0
-    out["front_gap_half"] = mean_ax(st, g) - base
-    out["front_gap_column"] = col
-    return out
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--epochs", type=int, default=3, help="epochs of both learned models")
@@ -192,7 +154,7 @@ def main() -> int:
         driven = pol if name in ("replay", "constant velocity") else LongitudinalOnly(pol)
         rows[name] = closed_loop(driven, ds, blocks["test"], log, rate)
         if name.startswith("IDM") or name in LEARNED:
-            rows[name]["sensitivity"] = sensitivity(pol, part["test"])
+            rows[name]["sensitivity"] = sensitivities(pol, part["test"])
     better = min(("IDM one-step", "IDM spacing"), key=lambda n: rows[n]["spacing_rmse_m"])
     for r in rows.values():
         r["spacing_ratio"] = r["spacing_rmse_m"] / rows[better]["spacing_rmse_m"]
@@ -232,13 +194,12 @@ def _table(r: dict[str, Any]) -> str:
                      f"{m['at_fault_collisions']:>9d}{m['clipped_share']:>8.3f}{m['ade_m']:>7.2f}")
     lines.append(f"\nsensitivity of the mean predicted ax (m/s²) on {r['samples']['test']} test samples")
     lines.append(f"{'model':<22}{'ax_prev last':>13}{'ax_prev all':>12}{'vx all':>8}"
-                 f"{'gap / 2':>9}  column")
+                 f"{'gap / 2':>9}")
     for name, m in r["models"].items():
         s = m.get("sensitivity")
         if s:
-            lines.append(f"{name:<22}{s['ax_prev_last_-1']:>+13.3f}{s['ax_prev_all_-1']:>+12.3f}"
-                         f"{s['vx_all_-1']:>+8.3f}{s['front_gap_half']:>+9.3f}  "
-                         f"{s['front_gap_column']}")
+            lines.append(f"{name:<22}{s['ax_prev_last']:>+13.3f}{s['ax_prev_all']:>+12.3f}"
+                         f"{s['vx_all']:>+8.3f}{s['gap_half']:>+9.3f}")
     lines.append(f"\nwall {r['wall_s']:.0f} s (training {r['train_s']}), load {r['load_avg']}")
     return "\n".join(lines)
 
