@@ -19,7 +19,7 @@ from dlirl.experiments.config import ExperimentConfig, parse_config
 from dlirl.experiments.metric_registry import DEFAULT_HEADLINE
 from dlirl.experiments.runner import run_experiment
 from dlirl.experiments.schema import validate_metrics
-from dlirl.report.html import FIGURES
+from dlirl.report.html import FIGURES, write_report
 
 pytestmark = pytest.mark.slow
 
@@ -43,7 +43,7 @@ def cfg() -> ExperimentConfig:
 @pytest.fixture(scope="module")
 def finished(cfg: ExperimentConfig, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("exp")
-    run_experiment(cfg, out, workers=1, progress=False)
+    run_experiment(cfg, out, workers=1, progress=False, report=write_report)
     return out
 
 

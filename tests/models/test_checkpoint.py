@@ -137,21 +137,30 @@ def test_weights_of_another_config_are_refused(saved: tuple[DlirlModel, Path]) -
         load_policy(path)
 
 
+class ConstModel:
+    """A kind registered from outside the package: acts with ones."""
+
+    schema = SCHEMA
+
+    @classmethod
+    def load(cls, path: Path, meta: dict[str, object]) -> ConstModel:
+        return cls()
+
+    def policy(self) -> ConstModel:
+        return self
+
+    def act(self, obs: Observation, *, stochastic: bool = False,
+            rng: np.random.Generator | None = None) -> np.ndarray:
+        return np.ones((obs.states.shape[0], 2), np.float32)
+
+
 def test_registry_dispatches_on_kind(saved: tuple[DlirlModel, Path],
                                      monkeypatch: pytest.MonkeyPatch) -> None:
     _, path = saved
-
-    class Const:
-        schema = SCHEMA
-
-        def act(self, obs: Observation, *, stochastic: bool = False,
-                rng: np.random.Generator | None = None) -> np.ndarray:
-            return np.ones((obs.states.shape[0], 2), np.float32)
-
     meta = json.loads((path / "model.json").read_text())
     meta["kind"] = "const"
     (path / "model.json").write_text(json.dumps(meta))
-    monkeypatch.setitem(checkpoint.POLICY_LOADERS, "const", lambda p, m: Const())
+    monkeypatch.setitem(checkpoint.KINDS, "const", f"{__name__}:ConstModel")
     np.testing.assert_array_equal(load_policy(path).act(_obs(3)), np.ones((3, 2)))
 
 

@@ -43,12 +43,13 @@ def _runner_flags(p: argparse.ArgumentParser) -> None:
 
 def _run(config_path: Path, args: argparse.Namespace) -> int:
     from dlirl.experiments.runner import run_experiment
+    from dlirl.report.html import write_report
 
     output(args, "experiment", config_path, attr="out")  # resumes its own folder only
     cfg = load_config(config_path)  # validated before any run starts
     t0 = time.perf_counter()
     metrics = run_experiment(cfg, args.out, backend=args.backend, workers=args.workers,
-                             address=args.address, progress=True)
+                             address=args.address, progress=True, report=write_report)
     wall = time.perf_counter() - t0
     out = {"report": str(args.out / "report.html"), "metrics": str(args.out / "metrics.json"),
            "wall_s": round(wall, 1), "runs": len(metrics["runs"]),

@@ -34,7 +34,7 @@ from pydantic import (
 from dlirl.errors import ConfigError
 from dlirl.experiments.metric_registry import DEFAULT_HEADLINE, metric_names
 from dlirl.names import check_name
-from dlirl.train import check_prior
+from dlirl.train.prior import check_prior
 from dlirl.validation import Table, key_error, unique, validate
 
 #: The paper's fractions: cross-cultural at 1.33 % and 2.2 %, localized at 5 ... 100 %.

@@ -479,11 +479,16 @@ def findings(boot: Bootstrap, agg: dict[str, Any], applicable: dict[str, list[st
 
 
 # ----------------------------------------------------------------------------- vectors
+def culture_vector(model: Any) -> dict[str, list[float]]:
+    """w of a DLIRL model per axis (the first driver group's where there are several)."""
+    lon, lat = model.axes()
+    return {"ax": lon.w.detach()[0].tolist(), "ay": lat.w.detach()[0].tolist()}
+
+
 def culture_vectors(ctx: Context, results: list[dict[str, Any]]) -> dict[str, Any]:
     """The archetype's (source) w per cumulant mode and each target's recalibrated w
     (mean over seeds at the largest cross-cultural fraction)."""
     out: dict[str, Any] = {"source": {}, "targets": {}}
-    from dlirl.experiments.runner import culture_vector
     from dlirl.models.checkpoint import load_model
 
     for mode, path in ctx.archetypes.items():

@@ -40,6 +40,7 @@ from dlirl import __version__
 from dlirl.data.dataset import Dataset
 from dlirl.errors import ConfigError, DlirlError
 from dlirl.experiments.config import CultureSpec, ExperimentConfig
+from dlirl.experiments.metrics import build_metrics, culture_vector
 from dlirl.experiments.schemes import AGENTS_SUFFIX, SCHEMES, FitInput, scheme
 from dlirl.features.samples import Samples
 from dlirl.features.schema import FeatureSchema
@@ -319,12 +320,6 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
     return doc
 
 
-def culture_vector(model: Any) -> dict[str, list[float]]:
-    """w of a DLIRL model per axis (the first driver group's where there are several)."""
-    lon, lat = model.axes()
-    return {"ax": lon.w.detach()[0].tolist(), "ay": lat.w.detach()[0].tolist()}
-
-
 def tuple_key(key: str) -> tuple[str, int]:
     rec, _, track = key.rpartition("/")
     return rec, int(track)
@@ -480,13 +475,16 @@ def logged_egos(ds: Dataset, keys: list[str], rate_hz: float) -> Dataset:
     return resample_dataset(ds.filter(tracks=[tuple_key(k) for k in keys]), rate_hz)
 
 
+#: How run_experiment writes the report: (OUT, config, context, metrics) -> its path.
+ReportWriter = Callable[[Path, ExperimentConfig, Context, dict[str, Any]], object]
+
+
 def run_experiment(cfg: ExperimentConfig, out: str | Path, *, backend: str = "local",
                    workers: int | None = None, address: str | None = None,
-                   progress: bool = True) -> dict[str, Any]:
-    """Run (or resume) the whole experiment; write metrics.json and report.html."""
-    from dlirl.experiments.metrics import build_metrics
-    from dlirl.report.html import write_report
-
+                   progress: bool = True, report: ReportWriter | None = None) -> dict[str, Any]:
+    """Run (or resume) the whole experiment; write metrics.json, then OUT/report.html with
+    ``report`` where given (dlirl.report.html.write_report: the report sits above the
+    experiments in the flow, so its caller passes it in)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "config.json", cfg.to_json())
@@ -497,5 +495,6 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, backend: str = "lo
                       progress=progress)
     metrics = build_metrics(cfg, ctx, results)
     write_json(out / "metrics.json", metrics)
-    write_report(out, cfg, ctx, metrics)
+    if report is not None:
+        report(out, cfg, ctx, metrics)
     return metrics

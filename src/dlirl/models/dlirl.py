@@ -9,6 +9,7 @@ in the ``learned`` cumulant mode, Φ(s, a) ∈ R^12. Q = Ψ·w with w ∈ R^12 (
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,7 +22,9 @@ from dlirl.errors import ConfigError
 from dlirl.features.schema import FeatureSchema
 from dlirl.models import limits
 from dlirl.models.cumulants import N_CUMULANTS
-from dlirl.models.transform import InputTransform
+from dlirl.models.format import load_torch, save_model
+from dlirl.models.policy import Observation
+from dlirl.models.transform import InputTransform, check_states
 
 #: The authors' encoder ("paper") and the faster default ("small"), both measured in BENCHMARKS.md.
 ENCODERS: dict[str, tuple[tuple[str, int], ...]] = {
@@ -260,12 +263,77 @@ class DlirlModel(nn.Module):
 
     def save(self, path: str | Path) -> None:
         """Write the model folder (model.safetensors + model.json) atomically."""
-        from dlirl.models.checkpoint import save_model
-
         save_model(self, path)
 
-    def policy(self, group: int | None = None) -> Any:
-        """This model as a dlirl.models.policy.Policy."""
-        from dlirl.models.policies import DlirlPolicy
+    @classmethod
+    def load(cls, path: Path, meta: dict[str, Any]) -> DlirlModel:
+        """The ``dlirl`` kind of model folder (dlirl.models.checkpoint's registry)."""
+        model: DlirlModel = load_torch(path, meta, DlirlConfig, cls)
+        return model
 
+    def policy(self, group: int | None = None) -> DlirlPolicy:
+        """This model as a dlirl.models.policy.Policy."""
         return DlirlPolicy(self, group=group)
+
+
+# ----------------------------------------------------------------------------- policy
+def sample_bins(probs: np.ndarray, values: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One grid value per row drawn from probs [B, A] (inverse CDF, vectorised)."""
+    cdf = np.cumsum(probs, axis=1)
+    u = rng.random((probs.shape[0], 1)) * cdf[:, -1:]
+    idx = np.minimum((cdf < u).sum(axis=1), probs.shape[1] - 1)
+    return values[idx]
+
+
+_AXIS_POOL: ThreadPoolExecutor | None = None
+
+
+def _axis_pool() -> ThreadPoolExecutor:
+    """One helper thread per process: the lateral network runs beside the longitudinal one
+    (torch ops release the GIL, so the two axes use both cores: ~1.5x more decisions/s)."""
+    global _AXIS_POOL
+    if _AXIS_POOL is None:
+        _AXIS_POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dlirl-axis")
+    return _AXIS_POOL
+
+
+def _axis_probs(net: AxisNetwork, x: torch.Tensor, group: int | None) -> torch.Tensor:
+    """π(a|s) [B, A] of one axis network from transformed inputs."""
+    with torch.inference_mode():  # thread-local: set in the thread that runs the ops
+        return torch.softmax(net.q_grid(net.hidden(net.encoder(x)), group), dim=-1)
+
+
+class DlirlPolicy:
+    """Acts with a DlirlModel: the expected action under π, or a sample from π (per axis)."""
+
+    def __init__(self, model: DlirlModel, group: int | None = None) -> None:
+        self.model = model.eval()
+        self.schema = model.schema
+        self.group = group
+        self._lon = model.lon.grid.numpy().copy()
+        self._lat = model.lat.grid.numpy().copy()
+
+    def _probs(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
+        x = check_states(obs.states, self.schema)
+        with torch.inference_mode():
+            x = self.model.transform(x)
+        g = 0 if self.model.config.n_groups == 1 and self.group is None else self.group
+        lat = _axis_pool().submit(_axis_probs, self.model.lat, x, g)
+        lon = _axis_probs(self.model.lon, x, g)
+        return lon, lat.result()
+
+    def probs(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
+        """π per axis ([B, A_lon], [B, A_lat]) as numpy."""
+        p_lon, p_lat = self._probs(obs)
+        return p_lon.numpy(), p_lat.numpy()
+
+    def act(self, obs: Observation, *, stochastic: bool = False,
+            rng: np.random.Generator | None = None) -> np.ndarray:
+        p_lon, p_lat = self._probs(obs)
+        if not stochastic:  # the expected action under π, per axis
+            with torch.inference_mode():
+                a = torch.stack([p_lon @ self.model.lon.grid, p_lat @ self.model.lat.grid], dim=-1)
+            return a.numpy().astype(np.float32)
+        rng = rng or np.random.default_rng()
+        return np.stack([sample_bins(p_lon.numpy(), self._lon, rng),
+                         sample_bins(p_lat.numpy(), self._lat, rng)], axis=1).astype(np.float32)

@@ -17,7 +17,6 @@ gains fitted the same way when the schema has the lane state (0 otherwise).
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -28,8 +27,8 @@ from scipy.optimize import least_squares
 from dlirl.errors import ConfigError, DataFormatError, DlirlError, ModelFileError
 from dlirl.features.samples import Samples
 from dlirl.features.schema import FeatureSchema
-from dlirl.io import atomic_dir
 from dlirl.models import limits
+from dlirl.models.format import header, model_schema, provenance, write_model_json
 from dlirl.models.policy import Observation
 
 #: (lower, upper) bounds of the fitted parameters, SI units.
@@ -108,17 +107,18 @@ class IDMPolicy:
         return out.astype(np.float32)
 
     def save(self, path: str | Path) -> Path:
-        from dlirl import __version__
-        from dlirl.models.checkpoint import FORMAT, FORMAT_VERSION
+        """Write the model folder: model.json alone (five numbers and two gains, no tensors)."""
+        return write_model_json(path, {**header(self.kind), "params": asdict(self.params),
+                                       "schema": self.schema.to_json(), **self.meta})
 
-        path = Path(path)
-        with atomic_dir(path) as tmp:
-            # No tensors: five numbers and two gains live in the JSON alone.
-            doc = {"format": FORMAT, "format_version": FORMAT_VERSION, "kind": self.kind,
-                   "package_version": __version__, "params": asdict(self.params),
-                   "schema": self.schema.to_json(), **self.meta}
-            (tmp / "model.json").write_text(json.dumps(doc, indent=2) + "\n")
-        return path
+    @classmethod
+    def load(cls, path: Path, meta: dict[str, Any]) -> IDMPolicy:
+        """The ``idm`` kind of model folder (dlirl.models.checkpoint's registry): load_idm."""
+        return load_idm(path, meta)
+
+    def policy(self) -> IDMPolicy:
+        """This model as a dlirl.models.policy.Policy: itself."""
+        return self
 
 
 #: Bounds of the lane-keeping gains (and of any parameter without a BOUNDS entry) at load.
@@ -131,8 +131,6 @@ def load_idm(path: Path, doc: dict[str, Any]) -> IDMPolicy:
     Every parameter must be a finite number, inside BOUNDS where it has bounds (the lane-keeping
     gains in [0, MAX_GAIN]), and ``residual_std`` two finite numbers >= 0: ModelFileError
     naming the key otherwise, never a traceback at use."""
-    from dlirl.models.checkpoint import model_schema
-
     where = f"{path / 'model.json'}"
     params = doc.get("params")
     if not isinstance(params, dict):
@@ -153,9 +151,8 @@ def load_idm(path: Path, doc: dict[str, Any]) -> IDMPolicy:
     except ConfigError as exc:
         raise ModelFileError(f"{where}: {exc}") from None
     schema = model_schema(doc, path)
-    meta = {k: v for k, v in doc.items()
-            if k not in ("format", "format_version", "kind", "package_version", "params", "schema")}
-    return IDMPolicy(IDMParams(**{k: float(v) for k, v in params.items()}), schema, meta)
+    return IDMPolicy(IDMParams(**{k: float(v) for k, v in params.items()}), schema,
+                     provenance(doc))
 
 
 CALIBRATION_METHODS = ("one-step", "spacing")

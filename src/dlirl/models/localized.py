@@ -12,7 +12,9 @@ from torch import nn
 
 from dlirl.features.schema import FeatureSchema
 from dlirl.models import limits
-from dlirl.models.transform import InputTransform
+from dlirl.models.format import load_torch, save_model
+from dlirl.models.policy import Observation
+from dlirl.models.transform import InputTransform, check_states
 
 
 @dataclass(frozen=True)
@@ -71,11 +73,33 @@ class LocalizedModel(nn.Module):
         return int(sum(p.numel() for p in self.parameters() if p.requires_grad))
 
     def save(self, path: str | Path) -> None:
-        from dlirl.models.checkpoint import save_model
-
+        """Write the model folder (model.safetensors + model.json) atomically."""
         save_model(self, path)
 
-    def policy(self) -> Any:
-        from dlirl.models.policies import LocalizedPolicy
+    @classmethod
+    def load(cls, path: Path, meta: dict[str, Any]) -> LocalizedModel:
+        """The ``localized`` kind of model folder (dlirl.models.checkpoint's registry)."""
+        model: LocalizedModel = load_torch(path, meta, LocalizedConfig, cls)
+        return model
 
+    def policy(self) -> LocalizedPolicy:
+        """This model as a dlirl.models.policy.Policy."""
         return LocalizedPolicy(self)
+
+
+class LocalizedPolicy:
+    """Acts with the localized LSTM; stochastic adds Gaussian noise of the training residual std."""
+
+    def __init__(self, model: LocalizedModel) -> None:
+        self.model = model.eval()
+        self.schema = model.schema
+
+    def act(self, obs: Observation, *, stochastic: bool = False,
+            rng: np.random.Generator | None = None) -> np.ndarray:
+        x = check_states(obs.states, self.schema)
+        with torch.inference_mode():
+            a = self.model(x).numpy().astype(np.float32)
+        if stochastic:
+            rng = rng or np.random.default_rng()
+            a = a + rng.standard_normal(a.shape).astype(np.float32) * self.model.residual_std.numpy()
+        return a

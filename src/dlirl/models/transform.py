@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from dlirl.errors import SchemaError
 from dlirl.features.schema import GAP_SCALE, FeatureSchema
 
 
@@ -84,3 +85,13 @@ class InputTransform(nn.Module):
         present = (ttc >= 0).to(states.dtype)
         inv = present / (1.0 + ttc.clamp(min=0.0))
         return torch.cat([plain, present, inv], dim=-1)
+
+
+def check_states(states: np.ndarray, schema: FeatureSchema) -> torch.Tensor:
+    """States [B, W, F] as a float32 tensor, or SchemaError if W/F do not match ``schema``."""
+    arr = np.asarray(states)
+    want = (schema.window, schema.n_features)
+    if arr.ndim != 3 or tuple(arr.shape[1:]) != want:
+        raise SchemaError(f"policy expects states of shape [B, {want[0]}, {want[1]}] "
+                          f"(columns {list(schema.columns)}), got {list(arr.shape)}")
+    return torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float32))

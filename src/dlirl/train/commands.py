@@ -24,7 +24,7 @@ MIN_SAMPLES = {"archetype": 128, "recalibration": 10, "localized": 32}
 
 def _prior(text: str) -> float | str:
     from dlirl.errors import ConfigError
-    from dlirl.train import check_prior
+    from dlirl.train.prior import check_prior
 
     try:
         return check_prior(text if text == "auto" else float(text))

@@ -22,9 +22,9 @@ from dlirl.models.cumulants import (
 )
 from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel
 from dlirl.models.transform import input_statistics
-from dlirl.train import AUTO_AXES, CV_FOLDS, PRIOR_GRID, RECALIBRATION_PRIOR, check_prior
 from dlirl.train.copycat import PrevActionDropout, for_schema, without_prev_action
 from dlirl.train.loop import fit
+from dlirl.train.prior import AUTO_AXES, CV_FOLDS, PRIOR_GRID, RECALIBRATION_PRIOR, check_prior
 
 #: The state columns the readable (state-mode) cumulants are computed from.
 STATE_CUMULANT_COLUMNS = ("vx", "vy", "ax_prev", "ay_prev") + tuple(f"ttc_{d}" for d in DIRECTIONS)
