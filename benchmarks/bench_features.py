@@ -8,19 +8,15 @@ and of ``compute_state`` alone on the decision frames (what the simulator calls 
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).parent))
 
 from dlirl.features.extract import extract
 from dlirl.features.resample import resample
 from dlirl.features.schema import FeatureSchema
 from dlirl.features.state import compute_state, world_from_rows
-from synthetic_recording import generate
-from timing import best_of
+from dlirl.testing.recording import generate
+from dlirl.testing.timing import best_of
 
 
 def naive_front_ttc(df) -> list[float]:  # type: ignore[no-untyped-def]

@@ -9,15 +9,11 @@ TTC from compute_state on the frames thinned to 5 Hz, headway, lane shares), bes
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).parent))
 
 from dlirl.culture.compare import compare
 from dlirl.culture.profile import profile
-from synthetic_recording import generate
-from timing import best_of
+from dlirl.testing.recording import generate
+from dlirl.testing.timing import best_of
 
 
 def main() -> None:

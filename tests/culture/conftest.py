@@ -1,16 +1,11 @@
-"""The culture tests share the hand-built datasets of tests/features (featkit.py)."""
+"""Fixtures of the culture tests: the hand-built datasets of dlirl.testing.features."""
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "features"))
-
 import pytest
-from featkit import highway_dataset
 
 from dlirl.data.dataset import Dataset
+from dlirl.testing.features import highway_dataset
 
 
 @pytest.fixture

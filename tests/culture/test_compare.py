@@ -6,11 +6,11 @@ from typing import Any
 
 import numpy as np
 import pytest
-from featkit import constant_accel_track, lane_y, make_dataset
 
 from dlirl.culture.compare import compare, density_wasserstein
 from dlirl.culture.profile import BINS, density, profile
 from dlirl.culture.schema import COMPARISON_SCHEMA, check
+from dlirl.testing.features import constant_accel_track, lane_y, make_dataset
 
 
 def _numbers(obj: Any) -> list[float]:

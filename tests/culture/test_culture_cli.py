@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import json
 
-from featkit import constant_accel_track, make_dataset
-
 from dlirl.cli import main
 from dlirl.culture.profile import CultureProfile
 from dlirl.culture.schema import COMPARISON_SCHEMA, PROFILE_SCHEMA, check
+from dlirl.testing.features import constant_accel_track, make_dataset
 
 
 def _ds(tmp_path, name="ds", v0=25.0):

@@ -7,11 +7,11 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from featkit import constant_accel_track, lane_y, make_dataset
 
 from dlirl.culture.profile import BINS, CultureProfile, profile
 from dlirl.culture.schema import PROFILE_SCHEMA, check
 from dlirl.errors import DataFormatError
+from dlirl.testing.features import constant_accel_track, lane_y, make_dataset
 
 
 def _lane_changer(n: int = 100):

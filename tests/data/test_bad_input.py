@@ -5,12 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from rawkit import write_highd_recording, write_ngsim_dtg, write_ngsim_original
 
 from dlirl.cli import main
 from dlirl.data.highd import TRACKS_HEADER
 from dlirl.data.readers import read_raw
 from dlirl.errors import ConfigError
+from dlirl.testing.raw import write_highd_recording, write_ngsim_dtg, write_ngsim_original
 
 
 def _ingest(capsys: pytest.CaptureFixture[str], fmt: str, src: Path, out: Path) -> str:

@@ -6,10 +6,10 @@ import json
 from pathlib import Path
 
 import pytest
-from rawkit import write_highd_recording, write_ngsim_dtg
 
 from dlirl.cli import main
 from dlirl.data.dataset import Dataset
+from dlirl.testing.raw import write_highd_recording, write_ngsim_dtg
 
 
 def _json(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict:  # type: ignore[type-arg]

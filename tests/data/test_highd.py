@@ -7,7 +7,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from rawkit import highd_track_rows, write_highd_recording
 
 from dlirl.data.dataset import Dataset, DatasetMeta, RecordingMeta
 from dlirl.data.highd import (
@@ -17,6 +16,7 @@ from dlirl.data.highd import (
     read_highd,
     write_highd,
 )
+from dlirl.testing.raw import highd_track_rows, write_highd_recording
 
 
 def _veh(ds: Dataset, rec: str, tid: int) -> pd.DataFrame:

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from rawkit import default_ngsim_rows, ngsim_rows, write_ngsim_dtg, write_ngsim_original
 
 from dlirl.data.ngsim import read_ngsim
+from dlirl.testing.raw import default_ngsim_rows, ngsim_rows, write_ngsim_dtg, write_ngsim_original
 
 FT = 0.3048
 PEACHTREE = Path(__file__).resolve().parents[1] / "fixtures" / "ngsim-peachtree-rows"

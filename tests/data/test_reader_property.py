@@ -9,10 +9,10 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from rawkit import write_highd_recording, write_ngsim_dtg, write_ngsim_original
 
 from dlirl.data.readers import READERS, read_raw
 from dlirl.errors import DataFormatError
+from dlirl.testing.raw import write_highd_recording, write_ngsim_dtg, write_ngsim_original
 
 SUMO_HEADER = ("timestep_time;vehicle_id;vehicle_x;vehicle_y;vehicle_angle;vehicle_type;"
                "vehicle_speed;vehicle_lane;vehicle_acceleration;vehicle_accelerationLat;"

@@ -269,10 +269,8 @@ def test_load_config_names_the_file_and_the_key(tmp_path: Path) -> None:
 
 def test_too_many_vehicles_fail_before_any_training(tmp_path: Path) -> None:
     # known only once a target's features exist: runner.prepare checks it right then
-    sys.path.insert(0, str(Path(__file__).parents[1] / "train"))
-    from trainkit import toy_dataset
-
     from dlirl.experiments.runner import prepare
+    from dlirl.testing.train import toy_dataset
 
     toy_dataset(12, 20.0, seed=0).write(tmp_path / "src")
     toy_dataset(10, 20.0, seed=1).write(tmp_path / "tgt")

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
-from drivekit import MULTI, ONE_LANE, drive, evaluate, per_ego
 from scipy.stats import wasserstein_distance
 
 from dlirl.errors import DataFormatError
@@ -22,6 +21,7 @@ from dlirl.experiments.metric_registry import (
     poisson_interval,
     realism_score,
 )
+from dlirl.testing.drives import MULTI, ONE_LANE, drive, evaluate, per_ego
 
 
 def test_every_headline_name_is_registered_once() -> None:

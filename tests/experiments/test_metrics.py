@@ -8,7 +8,6 @@ from typing import Any
 import jsonschema
 import numpy as np
 import pytest
-from drivekit import MULTI, ONE_LANE, drive, evaluate, per_ego, result
 
 from dlirl.experiments.commands import _human, summary_rows
 from dlirl.experiments.metric_registry import (
@@ -25,6 +24,7 @@ from dlirl.experiments.metrics import (
     assemble,
 )
 from dlirl.experiments.schema import validate_metrics
+from dlirl.testing.drives import MULTI, ONE_LANE, drive, evaluate, per_ego, result
 
 SEEDS = (0, 1, 2)
 BASE = [14.0, 17.0, 19.0, 22.0, 24.0, 26.0, 29.0, 31.0]

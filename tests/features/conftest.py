@@ -1,11 +1,11 @@
-"""Fixtures of the feature tests; the helpers live in featkit.py beside this file."""
+"""Fixtures of the feature tests: the hand-built datasets of dlirl.testing.features."""
 
 from __future__ import annotations
 
 import pytest
-from featkit import highway_dataset
 
 from dlirl.data.dataset import Dataset
+from dlirl.testing.features import highway_dataset
 
 
 @pytest.fixture

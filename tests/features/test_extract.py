@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from featkit import constant_accel_track, make_dataset
 
 from dlirl.errors import DlirlError
 from dlirl.features.extract import extract, extract_samples
 from dlirl.features.schema import FeatureSchema
+from dlirl.testing.features import constant_accel_track, make_dataset
 
 SCHEMA = FeatureSchema()
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from featkit import constant_accel_track, make_dataset
 
 from dlirl.cli import main
 from dlirl.features.samples import Samples
 from dlirl.features.splits import Split
+from dlirl.testing.features import constant_accel_track, make_dataset
 
 
 def _write(tmp_path, tracks):

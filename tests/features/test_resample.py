@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from featkit import constant_accel_track, make_dataset
 
 from dlirl.errors import ConfigError
 from dlirl.features.resample import decimation, resample, resample_dataset
+from dlirl.testing.features import constant_accel_track, make_dataset
 
 
 def test_every_kth_frame_per_native_rate() -> None:

@@ -57,10 +57,9 @@ def test_without_removes_the_previous_action_only() -> None:
 def test_features_cli_writes_the_chosen_schema(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
     import json
 
-    from featkit import constant_accel_track, make_dataset
-
     from dlirl.cli import main
     from dlirl.features.samples import Samples
+    from dlirl.testing.features import constant_accel_track, make_dataset
 
     # two cars in lane 1, the follower 40 m behind (bumper gap 36 m), both at 20 m/s
     tracks = {1: constant_accel_track(60, x0=40.0, v0=20.0, a=0.0, lane=1),

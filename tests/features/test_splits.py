@@ -6,11 +6,11 @@ import json
 
 import numpy as np
 import pytest
-from featkit import constant_accel_track, make_dataset
 
 from dlirl.errors import ConfigError, DataFormatError
 from dlirl.features.extract import extract_samples
 from dlirl.features.splits import Split, make_split, select_fraction, select_vehicles
+from dlirl.testing.features import constant_accel_track, make_dataset
 
 KEYS = [f"r{i % 3}/{i}" for i in range(200)]
 

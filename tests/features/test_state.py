@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from featkit import lane_y, make_world
 
 from dlirl.features.schema import (
     DIRECTIONS,
@@ -15,6 +14,7 @@ from dlirl.features.schema import (
     FeatureSchema,
 )
 from dlirl.features.state import SENSING_RANGE, compute_state, neighbour_rows, world_from_rows
+from dlirl.testing.features import lane_y, make_world
 
 SCHEMA = FeatureSchema()
 D = {d: i for i, d in enumerate(DIRECTIONS)}

@@ -1,18 +1,12 @@
-"""Fixtures of the simulator tests; the helpers live in simkit.py beside this file."""
+"""Fixtures of the simulator tests; the builders live in dlirl.testing.sim."""
 
 from __future__ import annotations
-
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
-
-from simkit import LANE_Y, Track, grid, make_dataset
-
 from dlirl.data.dataset import Dataset
+from dlirl.testing.sim import LANE_Y, Track, grid, make_dataset
 
 
 @pytest.fixture

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
-from simkit import BOUNDS, LANE_Y, ScriptedPolicy, Track, grid, make_dataset
 
 from dlirl.data.dataset import Dataset, assign_lanes
 from dlirl.errors import ConfigError, DataFormatError, SchemaError
@@ -14,6 +13,7 @@ from dlirl.features.schema import FeatureSchema
 from dlirl.sim import ConstantVelocityPolicy, ReplayPolicy, simulate
 from dlirl.sim.engine import BatchSim
 from dlirl.sim.log import LogIndex
+from dlirl.testing.sim import BOUNDS, LANE_Y, ScriptedPolicy, Track, grid, make_dataset
 
 
 def test_replay_reproduces_the_resampled_log(wavy_highd: Dataset) -> None:

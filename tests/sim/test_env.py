@@ -6,10 +6,10 @@ import gymnasium
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
-from simkit import LANE_Y, Track, grid, make_dataset
 
 import dlirl.sim
 from dlirl.data.dataset import Dataset
+from dlirl.testing.sim import LANE_Y, Track, grid, make_dataset
 
 
 def test_env_passes_gymnasiums_check_env(wavy_highd: Dataset) -> None:

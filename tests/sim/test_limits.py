@@ -5,11 +5,11 @@ from __future__ import annotations
 import gymnasium
 import numpy as np
 import pytest
-from simkit import LANE_Y, ScriptedPolicy, Track, grid, make_dataset
 
 import dlirl.sim
 from dlirl.data.dataset import Dataset
 from dlirl.sim import ACTION_HIGH, ACTION_LOW, JERK_MAX, MotionLimits, ReplayPolicy, simulate
+from dlirl.testing.sim import LANE_Y, ScriptedPolicy, Track, grid, make_dataset
 
 
 def _cruise(seconds: float = 20.0, v: float = 20.0) -> Dataset:

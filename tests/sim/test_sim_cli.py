@@ -6,11 +6,11 @@ import json
 
 import numpy as np
 import pytest
-from simkit import LANE_Y, Track, grid, make_dataset
 
 from dlirl.cli import main
 from dlirl.data.dataset import Dataset
 from dlirl.features.schema import FeatureSchema
+from dlirl.testing.sim import LANE_Y, Track, grid, make_dataset
 
 
 def test_simulate_replay_writes_rollouts(wavy_highd: Dataset, tmp_path, capsys) -> None:

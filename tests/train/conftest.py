@@ -1,11 +1,11 @@
-"""Fixtures of the training tests; the helpers live in trainkit.py."""
+"""Fixtures of the training tests; the builders live in dlirl.testing.train."""
 
 from __future__ import annotations
 
 import pytest
-from trainkit import idm_samples, split_by_vehicle
 
 from dlirl.features.samples import Samples
+from dlirl.testing.train import idm_samples, split_by_vehicle
 
 
 @pytest.fixture(scope="session")

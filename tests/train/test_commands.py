@@ -6,10 +6,10 @@ import json
 from pathlib import Path
 
 import pytest
-from trainkit import toy_dataset
 
 from dlirl.cli import main
 from dlirl.features.commands import write_features
+from dlirl.testing.train import toy_dataset
 from dlirl.train import PRIOR_GRID
 
 

@@ -9,13 +9,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from trainkit import toy_dataset
 
 from dlirl.cli import main
 from dlirl.errors import ConfigError, SchemaError
 from dlirl.features.samples import Samples
 from dlirl.features.schema import FeatureSchema
 from dlirl.models.checkpoint import load_model
+from dlirl.testing.train import toy_dataset
 from dlirl.train.copycat import PrevActionDropout, sensitivities, without_prev_action
 from dlirl.train.dlirl import train_archetype
 from dlirl.train.localized import train_localized

@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from trainkit import idm_samples, split_by_vehicle
 
 from dlirl.errors import ConfigError, SchemaError
 from dlirl.features.extract import extract_samples
@@ -20,6 +19,7 @@ from dlirl.models.checkpoint import load_model
 from dlirl.models.dlirl import DlirlConfig, DlirlModel
 from dlirl.synth import synthesize
 from dlirl.synth.preset import load_preset, shift_preferences
+from dlirl.testing.train import idm_samples, split_by_vehicle
 from dlirl.train import one_step_error, recalibrate, train_archetype, train_localized
 from dlirl.train.dlirl import dlirl_loss, make_batch
 

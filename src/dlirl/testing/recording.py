@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from dlirl.data.dataset import COLUMNS, Dataset, DatasetMeta, RecordingMeta, assign_lanes
+from dlirl.data.dataset import Dataset, RecordingMeta, assign_lanes
+from dlirl.testing import canonical
 
 BOUNDS = (0.0, -3.75, -7.5, -11.25)
 
@@ -34,10 +35,7 @@ def generate(n_rows: int = 1_000_000, *, frames_per_track: int = 1000, seed: int
         "ay": -0.012 * np.sin(t_rel / 5.0),
         "length": np.repeat(rng.choice([4.5, 4.8, 12.0], n_tracks), frames_per_track),
         "width": 2.0, "lane_id": assign_lanes(y, BOUNDS), "vehicle_class": "car",
-    })[list(COLUMNS)]
-    meta = DatasetMeta(source_format="bench", culture="bench", recordings={
-        "bench": RecordingMeta(frame_rate=frame_rate, lane_boundaries=BOUNDS,
-                               road_length=float(x.max()))})
-    ds = Dataset(tracks=df, meta=meta)
-    ds.validate()
-    return ds
+    })
+    return canonical(df, {"bench": RecordingMeta(frame_rate=frame_rate, lane_boundaries=BOUNDS,
+                                                 road_length=float(x.max()))},
+                     culture="bench", source_format="bench")
