@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ast
 import itertools
+import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,10 +21,11 @@ SRC = Path(dlirl.__file__).parent
 #: The flow, lowest first; a module may import its own rank and below. train and sim share a
 #: rank but neither imports the other. Rank 0: the package's top-level helpers (errors, io,
 #: names, ...), which every layer uses; the CLI (dlirl.cli and each package's ``commands``)
-#: sits on top and wires every layer.
-RANKS = {"data": 1, "synth": 2, "features": 3, "models": 4, "train": 5, "sim": 5,
-         "culture": 6, "experiments": 7, "report": 8}
+#: sits on top and wires every layer; dlirl.testing (the tests' builders) above it: nothing
+#: in the package imports it.
 CLI_RANK = 9
+RANKS = {"data": 1, "synth": 2, "features": 3, "models": 4, "train": 5, "sim": 5,
+         "culture": 6, "experiments": 7, "report": 8, "testing": CLI_RANK + 1}
 
 
 @dataclass(frozen=True)
@@ -156,7 +158,7 @@ def test_the_walker_sees_module_function_and_typing_imports() -> None:
 
 def test_every_package_has_its_place_in_the_flow() -> None:
     packages = {p.parent.name for p in SRC.glob("*/__init__.py")}
-    assert packages - {"testing"} == set(RANKS)
+    assert packages == set(RANKS)
 
 
 def test_relative_imports_and_submodules_resolve(tmp_path: Path) -> None:
@@ -186,6 +188,8 @@ def test_upward_imports_are_those_above_in_the_flow() -> None:
     assert not upward(imp("dlirl.report.html", "dlirl.experiments.runner"))
     assert not upward(imp("dlirl.experiments.commands", "dlirl.report.html"))  # the CLI
     assert not upward(imp("dlirl.models.dlirl", "dlirl.models.format"))
+    assert upward(imp("dlirl.cli", "dlirl.testing.sim"))
+    assert not upward(imp("dlirl.testing.drives", "dlirl.experiments.metric_registry"))
 
 
 # -------------------------------------------------------------------------------- the rules
@@ -207,3 +211,34 @@ def test_no_module_imports_a_package_above_it() -> None:
     bad = [f"{i.source} -> {i.target} ({i.where} line {i.line})"
            for i in all_imports() if upward(i)]
     assert not bad, "imports up the flow: " + "; ".join(bad)
+
+
+# ------------------------------------------------------------------------- what code cites
+#: Documents that are not in the repository, and issue or pull-request numbers: code and its
+#: docstrings point to files in the repository (docs/...) instead.
+FOREIGN = re.compile(r"\b(DESIGN|FORMATS)\.md\b|\b(issue|pull request|PR)s? ?#?\d+\b"
+                     r"|(?:^|[\s(])#\d+\b", re.IGNORECASE)
+
+
+def foreign_references(text: str) -> list[tuple[int, str]]:
+    """(line, text) of every line of ``text`` that cites a foreign document or an issue."""
+    return [(n, line.strip()) for n, line in enumerate(text.splitlines(), 1)
+            if FOREIGN.search(line)]
+
+
+def test_the_foreign_reference_check_finds_what_it_should() -> None:
+    text = ("units in DESIGN.md\nsee FORMATS.md\nimplemented in issue 4\nfixes #12\n"
+            "see PR 7\ncolor:#555\nentry #3 of the list\nsee docs/data.md\n")
+    assert [n for n, _ in foreign_references(text)] == [1, 2, 3, 4, 5, 7]
+
+
+def test_code_points_only_to_files_in_the_repository() -> None:
+    repo = SRC.parents[1]
+    bad = [f"{path.relative_to(repo)}:{n}: {line}"
+           for path in sorted(SRC.rglob("*")) if path.suffix in (".py", ".toml", ".j2", ".md")
+           for n, line in foreign_references(path.read_text())]
+    assert not bad, "references to files outside the repository or to issues:\n" + "\n".join(bad)
+    cited = {m for path in SRC.rglob("*.py") for m in re.findall(r"docs/[\w./-]+\.md",
+                                                                 path.read_text())}
+    missing = sorted(c for c in cited if not (repo / c).is_file())
+    assert not missing, f"docstrings cite docs that do not exist: {missing}"

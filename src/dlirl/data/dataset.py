@@ -28,7 +28,7 @@ FORMAT_VERSION = 1
 TRACKS_FILE = "tracks.parquet"
 META_FILE = "meta.json"
 
-#: Required columns and their dtypes (units in DESIGN.md: m, s, m/s, m/s²).
+#: Required columns and their dtypes (units in docs/data.md: m, s, m/s, m/s²).
 COLUMNS: dict[str, str] = {
     "recording_id": "string",
     "track_id": "int64",

@@ -1,6 +1,6 @@
 """highD (and AD4CHE, which shares its layout) to the canonical dataset, and a highD writer.
 
-Conversions (see FORMATS.md and docs/data.md):
+Conversions (see docs/data.md, "highD"):
 
 * x, y in the files are the **upper-left corner** of the bounding box in image axes (x right,
   y down); ``width`` is the vehicle length, ``height`` its width. The centre is the corner plus
@@ -43,7 +43,7 @@ from dlirl.data.dataset import (
 from dlirl.errors import DataFormatError
 from dlirl.io import atomic_dir
 
-#: The literal highD ``XX_tracks.csv`` header (FORMATS.md).
+#: The literal highD ``XX_tracks.csv`` header (docs/data.md, "highD").
 TRACKS_HEADER = (
     "frame,id,x,y,width,height,xVelocity,yVelocity,xAcceleration,yAcceleration,"
     "frontSightDistance,backSightDistance,dhw,thw,ttc,precedingXVelocity,precedingId,"

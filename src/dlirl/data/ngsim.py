@@ -1,6 +1,6 @@
 """NGSIM (FHWA) trajectories to the canonical dataset.
 
-Layouts (detected from the first line, see FORMATS.md):
+Layouts (detected from the first line, see docs/data.md, "NGSIM"):
 
 * the original per-period files: 18 whitespace-separated columns, no header
   (``Vehicle_ID Frame_ID Total_Frames Global_Time Local_X Local_Y ... Time_Headway``);

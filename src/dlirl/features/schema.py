@@ -23,7 +23,7 @@ DIRECTIONS: tuple[str, ...] = (
 #: The paper's 12 state values i_t, in order.
 PAPER_STATE: tuple[str, ...] = ("vx", "vy", "ax_prev", "ay_prev") + tuple(f"ttc_{d}" for d in DIRECTIONS)
 
-#: Extra values closed-loop driving needs (DESIGN.md): where the ego is inside its lane.
+#: Extra values closed-loop driving needs (docs/models.md): where the ego is inside its lane.
 LANE_STATE: tuple[str, ...] = ("lane_offset", "dist_left_edge", "dist_right_edge")
 
 #: TTC conventions (s): -1 where there is no neighbour; TTC_CAP where one exists but does not close in.

@@ -1,7 +1,7 @@
 """Per-frame state values from a world snapshot: the one function that the feature extractor
 (all frames of a dataset at once) and the simulator (every step) both call.
 
-CONTRACT (shared by features, simulator and models; implemented in issue 4):
+CONTRACT (shared by features, simulator and models; docs/profile.md, "Features"):
 
 ``World`` holds N vehicles in any number of independent snapshots; vehicles see neighbours
 only within the same ``group`` (e.g. one group per recording × frame in feature extraction,
