@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -162,6 +165,21 @@ def test_registry_dispatches_on_kind(saved: tuple[DlirlModel, Path],
     (path / "model.json").write_text(json.dumps(meta))
     monkeypatch.setitem(checkpoint.KINDS, "const", f"{__name__}:ConstModel")
     np.testing.assert_array_equal(load_policy(path).act(_obs(3)), np.ones((3, 2)))
+
+
+def test_the_loader_imports_a_model_kind_on_first_use(saved: tuple[DlirlModel, Path]) -> None:
+    """KINDS holds module:Class strings: importing the loader imports no model module, loading a
+    dlirl model imports dlirl.models.dlirl alone."""
+    _, path = saved
+    code = ("import sys\nfrom dlirl.models.checkpoint import load_model\n"
+            "kinds = ('dlirl.models.dlirl', 'dlirl.models.localized', 'dlirl.models.idm')\n"
+            "print([m for m in kinds if m in sys.modules])\n"
+            f"load_model({str(path)!r})\n"
+            "print([m for m in kinds if m in sys.modules])\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         check=True).stdout.splitlines()
+    assert out == ["[]", "['dlirl.models.dlirl']"]
 
 
 def test_a_failed_save_leaves_the_old_model(saved: tuple[DlirlModel, Path]) -> None:
