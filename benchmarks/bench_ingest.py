@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 
 from dlirl.data.dataset import NEIGHBOUR_COLUMNS, Dataset, DatasetMeta, RecordingMeta
-from dlirl.data.highd import read_highd, write_highd
+from dlirl.data.formats.highd import read_highd, write_highd
 
 
 def generate(rows: int, seed: int = 0, frames_per_vehicle: int = 500) -> Dataset:

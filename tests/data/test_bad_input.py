@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from dlirl.cli import main
-from dlirl.data.highd import TRACKS_HEADER
+from dlirl.data.formats.levelx import TRACKS_HEADER
 from dlirl.data.readers import read_raw
 from dlirl.errors import ConfigError
 from dlirl.testing.raw import write_highd_recording, write_ngsim_dtg, write_ngsim_original

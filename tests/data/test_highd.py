@@ -9,10 +9,10 @@ import pandas as pd
 import pytest
 
 from dlirl.data.dataset import Dataset, DatasetMeta, RecordingMeta
-from dlirl.data.highd import (
+from dlirl.data.formats.ad4che import read_ad4che
+from dlirl.data.formats.highd import (
     RECORDING_META_HEADER,
     TRACKS_HEADER,
-    read_ad4che,
     read_highd,
     write_highd,
 )
@@ -171,3 +171,18 @@ def test_ad4che_without_lane_markings_derives_lanes(tmp_path: Path) -> None:
     b = ds.meta.recordings["01-lower"].lane_boundaries
     np.testing.assert_allclose(b, [-20.25, -23.75, -27.25])
     assert ds.meta.extra["derived_lanes_01"] == ["lower"]
+
+
+def test_the_old_import_paths_give_the_same_readers() -> None:
+    from dlirl.data import highd, ngsim, readers, sumo_fcd
+    from dlirl.data.formats import ngsim as f_ngsim
+    from dlirl.data.formats import sumo_fcd as f_sumo
+
+    assert (highd.read_highd, highd.read_ad4che, highd.write_highd) == (
+        read_highd, read_ad4che, write_highd)
+    assert highd.TRACKS_HEADER == TRACKS_HEADER
+    assert ngsim.read_ngsim is f_ngsim.read_ngsim
+    assert sumo_fcd.read_sumo_fcd is f_sumo.read_sumo_fcd
+    assert [readers.get_reader(f) for f in ("highd", "ad4che", "ngsim", "sumo-fcd")] == [
+        read_highd, read_ad4che, f_ngsim.read_ngsim, f_sumo.read_sumo_fcd]
+

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dlirl.data.ngsim import read_ngsim
+from dlirl.data.formats.ngsim import read_ngsim
 from dlirl.testing.raw import default_ngsim_rows, ngsim_rows, write_ngsim_dtg, write_ngsim_original
 
 FT = 0.3048

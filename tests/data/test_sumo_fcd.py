@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from dlirl.cli import main
-from dlirl.data.sumo_fcd import SumoRoad, VehicleType, read_sumo_fcd, read_vtypes
+from dlirl.data.formats.sumo_fcd import SumoRoad, VehicleType, read_sumo_fcd, read_vtypes
 from dlirl.errors import DataFormatError
 
 HEADER = ("timestep_time;vehicle_id;vehicle_x;vehicle_y;vehicle_angle;vehicle_type;"

@@ -114,7 +114,7 @@ def test_same_seed_same_bytes(tmp_path: Path) -> None:
 
 
 def test_highd_layout_reads_back(tmp_path: Path) -> None:
-    from dlirl.data.highd import read_highd
+    from dlirl.data.formats.highd import read_highd
 
     out = tmp_path / "hd"
     assert main(["synth", "--culture", "germany", "--minutes", "0.3", "--seed", "2",

@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from dlirl.data.dataset import Dataset, DatasetMeta, RecordingMeta
-from dlirl.data.ngsim import FRAME_RATE, FT, LANE_WIDTH_FT, SMOOTH_ORDER, SMOOTH_WINDOW
+from dlirl.data.formats.ngsim import FRAME_RATE, FT, LANE_WIDTH_FT, SMOOTH_ORDER, SMOOTH_WINDOW
 from dlirl.data.smoothing import savgol_tracks, segment_starts
 from dlirl.errors import ConfigError
 

@@ -14,10 +14,10 @@ from dlirl.errors import ConfigError
 #: format name -> (module, function). Imported lazily so that a reader's dependencies (and a
 #: reader written later, like SUMO FCD) cost nothing until used.
 READERS: dict[str, tuple[str, str]] = {
-    "highd": ("dlirl.data.highd", "read_highd"),
-    "ad4che": ("dlirl.data.highd", "read_ad4che"),
-    "ngsim": ("dlirl.data.ngsim", "read_ngsim"),
-    "sumo-fcd": ("dlirl.data.sumo_fcd", "read_sumo_fcd"),
+    "highd": ("dlirl.data.formats.highd", "read_highd"),
+    "ad4che": ("dlirl.data.formats.ad4che", "read_ad4che"),
+    "ngsim": ("dlirl.data.formats.ngsim", "read_ngsim"),
+    "sumo-fcd": ("dlirl.data.formats.sumo_fcd", "read_sumo_fcd"),
 }
 
 #: The culture label each format gets unless the user names one.

@@ -18,7 +18,7 @@ import xml.sax.saxutils as su
 from pathlib import Path
 
 from dlirl.data.dataset import Dataset
-from dlirl.data.sumo_fcd import SumoRoad, read_sumo_fcd
+from dlirl.data.formats.sumo_fcd import SumoRoad, read_sumo_fcd
 from dlirl.synth.preset import CulturePreset, load_preset
 from dlirl.synth.sumo import run_tool
 

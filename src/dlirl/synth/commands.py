@@ -61,7 +61,7 @@ def run_synth(args: argparse.Namespace) -> int:
     ds = synthesize(preset, args.minutes, args.seed, progress=not args.no_progress,
                     step_length=step)
     if args.format == "highd":
-        from dlirl.data.highd import write_highd
+        from dlirl.data.formats.highd import write_highd
         from dlirl.io import SYNTH_MARKER, atomic_dir, write_json
 
         # highD frames count from 1 with t = (frame - 1) / frame rate

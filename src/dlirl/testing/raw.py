@@ -6,8 +6,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from dlirl.data.highd import RECORDING_META_HEADER, TRACKS_HEADER, TRACKS_META_HEADER
-from dlirl.data.ngsim import ORIGINAL_COLUMNS
+from dlirl.data.formats.levelx import RECORDING_META_HEADER, TRACKS_HEADER, TRACKS_META_HEADER
+from dlirl.data.formats.ngsim import ORIGINAL_COLUMNS
 
 UPPER_MARKINGS = "8.0;12.0;16.0"  # two upper lanes: laneIds 2 (8-12 m) and 3 (12-16 m)
 LOWER_MARKINGS = "20.0;24.0;28.0"  # two lower lanes: laneIds 5 (20-24 m) and 6 (24-28 m)

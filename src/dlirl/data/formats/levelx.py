@@ -1,0 +1,375 @@
+"""The highD layout shared by highD and AD4CHE (docs/data.md, "highD" and "AD4CHE"): files
+``XX_tracks.csv``, ``XX_tracksMeta.csv``, ``XX_recordingMeta.csv`` per recording, read into
+the canonical dataset in named steps (recording meta, vehicle meta, tracks, lanes, rows). What
+differs between the datasets is data, a ``Layout``, not branches.
+
+Conversions (see docs/data.md, "highD"):
+
+* x, y in the files are the **upper-left corner** of the bounding box in image axes (x right,
+  y down); ``width`` is the vehicle length, ``height`` its width. The centre is the corner plus
+  half the size.
+* Each carriageway becomes its own recording (``"01-upper"`` for drivingDirection 1, which
+  drives toward smaller image x, ``"01-lower"`` for drivingDirection 2). x points along the
+  direction of travel and y to the driver's left: direction 2 maps (x, y) -> (x, -y), direction
+  1 (a half turn) maps (x, y) -> (-x, y). Velocities and accelerations turn the same way, so
+  every vehicle drives with vx > 0.
+* Lane markings (image y) become ``lane_boundaries`` sorted left to right in the direction of
+  travel. highD's laneId counts the marked areas of the whole image from the top, so with n
+  upper markings the upper lanes are ids 2..n and the lower lanes n+2..n+m; they are renumbered
+  1 = leftmost lane in the direction of travel (the lane next to the median), 0 = none.
+* Neighbour ids are kept unchanged as the canonical ``*_id`` columns (0 = none): highD defines
+  left/right relative to each vehicle's own direction of travel, which is the canonical frame.
+* ``t = (frame - 1) / frameRate`` (highD frames start at 1; a file with frame 0 starts t at 0).
+* ``road_length``/``x_start`` come from the observed extent of the vehicles' boxes along x;
+  ``speedLimit`` -1 becomes ``None``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+
+from dlirl.data._csv import check_integer, check_track_order, header_of, read_columns
+from dlirl.data.dataset import (
+    NEIGHBOUR_COLUMNS,
+    Dataset,
+    DatasetMeta,
+    RecordingMeta,
+    assign_lanes,
+)
+from dlirl.errors import DataFormatError
+
+#: The literal highD ``XX_tracks.csv`` header (docs/data.md, "highD").
+TRACKS_HEADER = (
+    "frame,id,x,y,width,height,xVelocity,yVelocity,xAcceleration,yAcceleration,"
+    "frontSightDistance,backSightDistance,dhw,thw,ttc,precedingXVelocity,precedingId,"
+    "followingId,leftPrecedingId,leftAlongsideId,leftFollowingId,rightPrecedingId,"
+    "rightAlongsideId,rightFollowingId,laneId"
+).split(",")
+TRACKS_META_HEADER = (
+    "id,width,height,initialFrame,finalFrame,numFrames,class,drivingDirection,"
+    "traveledDistance,minXVelocity,maxXVelocity,meanXVelocity,minDHW,minTHW,minTTC,"
+    "numLaneChanges"
+).split(",")
+RECORDING_META_HEADER = (
+    "id,frameRate,locationId,speedLimit,month,weekDay,startTime,duration,totalDrivenDistance,"
+    "totalDrivenTime,numVehicles,numCars,numTrucks,upperLaneMarkings,lowerLaneMarkings"
+).split(",")
+
+#: highD neighbour column -> canonical neighbour column.
+NEIGHBOUR_MAP: dict[str, str] = dict(zip(
+    ("precedingId", "followingId", "leftPrecedingId", "leftAlongsideId", "leftFollowingId",
+     "rightPrecedingId", "rightAlongsideId", "rightFollowingId"),
+    NEIGHBOUR_COLUMNS, strict=True))
+
+_TRACK_NUMERIC = ("frame", "id", "x", "y", "width", "height", "xVelocity", "yVelocity",
+                  "xAcceleration", "yAcceleration", "laneId")
+_SIDE = {1: "upper", 2: "lower"}
+CLASSES = ("car", "truck", "bus", "motorcycle")
+
+
+@dataclass(frozen=True)
+class Layout:
+    """How one dataset fills the highD layout."""
+
+    name: str  # the format's name: the dataset's source_format and meta "reader"
+    markings_required: bool  # recordingMeta must have upperLaneMarkings / lowerLaneMarkings
+    strip_classes: bool  # vehicle classes may carry surrounding spaces
+    lanes_from_position: bool  # lane_id from the centre's y (else: renumbered laneId)
+    main_line_max_lane: int | None = None  # laneId >= this: off the main line (lane 0)
+    lanes_note: str | None = None  # how lanes were found, recorded in the dataset's meta
+
+
+# ----------------------------------------------------------------------------- finding files
+def find_recordings(path: str | Path) -> list[tuple[str, Path, Path, Path]]:
+    """(prefix, tracks, tracksMeta, recordingMeta) for every ``XX_tracks.csv`` under ``path``
+    (a folder, searched recursively, or one ``XX_tracks.csv``), sorted by prefix."""
+    path = Path(path)
+    if path.is_file():
+        if not path.name.endswith("_tracks.csv"):
+            raise DataFormatError("expected an XX_tracks.csv file or a folder of recordings",
+                                  file=path)
+        files = [path]
+    elif path.is_dir():
+        files = sorted(path.rglob("*_tracks.csv"))
+        if not files:
+            raise DataFormatError("no XX_tracks.csv file in this folder", file=path)
+    else:
+        raise DataFormatError("no such file or folder", file=path)
+    out = []
+    seen: set[str] = set()
+    for f in files:
+        prefix = f.name[: -len("_tracks.csv")]
+        if prefix in seen:
+            raise DataFormatError(f"recording {prefix!r} appears twice", file=f)
+        seen.add(prefix)
+        meta = f.with_name(f"{prefix}_tracksMeta.csv")
+        rec = f.with_name(f"{prefix}_recordingMeta.csv")
+        for p in (meta, rec):
+            if not p.is_file():
+                raise DataFormatError("missing file", file=p)
+        out.append((prefix, f, meta, rec))
+    return sorted(out, key=lambda r: r[0])
+
+
+# ----------------------------------------------------------------------------- reading
+def _markings(path: Path, column: str, value: Any) -> np.ndarray:
+    if value is None or (isinstance(value, float) and np.isnan(value)):
+        return np.zeros(0)
+    text = str(value).strip()
+    if not text:
+        return np.zeros(0)
+    try:
+        out = np.array([float(v) for v in text.split(";") if v.strip()], dtype=np.float64)
+    except ValueError:
+        raise DataFormatError(f"lane markings must be ';'-separated numbers, got {text[:40]!r}",
+                              file=path, column=column, row=1) from None
+    if not np.isfinite(out).all():
+        raise DataFormatError("lane marking is not finite", file=path, column=column, row=1)
+    if np.unique(out).size != out.size:  # two markings at one y: a lane of zero width
+        raise DataFormatError(f"lane markings repeat a value: {text[:40]!r}", file=path,
+                              column=column, row=1)
+    return np.sort(out)
+
+
+def _derived_boundaries(y: np.ndarray, lane_raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Boundaries (descending) and lane ids from lateral positions when no markings are given:
+    the median y of each raw lane id, ordered left to right; boundaries midway between
+    neighbouring lanes, outer edges half a median lane spacing (3.5 m for one lane) outside."""
+    _, inv = np.unique(lane_raw, return_inverse=True)
+    med = pd.Series(y).groupby(inv).median().to_numpy()
+    order = np.argsort(-med)  # leftmost (largest y) first
+    rank = np.empty_like(order)
+    rank[order] = np.arange(1, len(order) + 1)
+    m = med[order]
+    spacing = float(np.median(-np.diff(m))) if len(m) > 1 else 3.5
+    inner = (m[:-1] + m[1:]) / 2.0
+    bounds = np.concatenate([[m[0] + spacing / 2], inner, [m[-1] - spacing / 2]])
+    return bounds, rank[inv].astype(np.int64)
+
+
+def _is_sorted(rec_code: np.ndarray, tid: np.ndarray, frame: np.ndarray) -> bool:
+    """Whether rows are already in (carriageway, id, frame) order (then no sort is needed)."""
+    if len(tid) < 2:
+        return True
+    d_rec, d_id, d_fr = np.diff(rec_code), np.diff(tid), np.diff(frame)
+    return bool(np.all((d_rec > 0) | ((d_rec == 0) & ((d_id > 0) | ((d_id == 0) & (d_fr > 0))))))
+
+
+def _recording_meta(rec_p: Path, layout: Layout
+                    ) -> tuple[float, float | None, np.ndarray, np.ndarray]:
+    """Frame rate (Hz), speed limit (m/s or None) and the upper and lower lane markings."""
+    rec_cols = header_of(rec_p)
+    if layout.markings_required:
+        for c in ("upperLaneMarkings", "lowerLaneMarkings"):
+            if c not in rec_cols:
+                raise DataFormatError("missing column", file=rec_p, column=c)
+    rec = read_columns(rec_p, numeric=["frameRate"], optional_numeric=["speedLimit"],
+                       optional_strings=["upperLaneMarkings", "lowerLaneMarkings"],
+                       allow_missing=["speedLimit"])
+    rate = float(rec["frameRate"][0])
+    if rate <= 0:
+        raise DataFormatError(f"frameRate must be positive, got {rate}", file=rec_p,
+                              column="frameRate", row=1)
+    limit_raw = float(rec["speedLimit"][0]) if "speedLimit" in rec else -1.0
+    limit = None if not np.isfinite(limit_raw) or limit_raw <= 0 else limit_raw
+    up = _markings(rec_p, "upperLaneMarkings", rec.get("upperLaneMarkings", [None])[0])
+    low = _markings(rec_p, "lowerLaneMarkings", rec.get("lowerLaneMarkings", [None])[0])
+    return rate, limit, up, low
+
+
+def _vehicle_meta(meta_p: Path, layout: Layout
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per vehicle of tracksMeta: the ids sorted, their order, directions and classes."""
+    meta = read_columns(meta_p, numeric=["id", "drivingDirection"], strings=["class"])
+    mid = check_integer(meta_p, "id", meta["id"])
+    mdir = check_integer(meta_p, "drivingDirection", meta["drivingDirection"])
+    bad = ~np.isin(mdir, (1, 2))
+    if bad.any():
+        r = int(np.flatnonzero(bad)[0]) + 1
+        raise DataFormatError(f"drivingDirection must be 1 or 2, got {mdir[r - 1]}", file=meta_p,
+                              column="drivingDirection", row=r)
+    morder = np.argsort(mid, kind="stable")
+    smid = mid[morder]
+    dup = np.flatnonzero(smid[1:] == smid[:-1])
+    if dup.size:
+        raise DataFormatError(f"duplicate id {smid[dup[0]]}", file=meta_p, column="id",
+                              row=int(morder[dup[0] + 1]) + 1)
+    classes = np.char.lower(meta["class"].astype(str))
+    if layout.strip_classes:
+        classes = np.char.strip(classes)
+    known = np.isin(classes, CLASSES)
+    if not known.all():
+        r = int(np.flatnonzero(~known)[0]) + 1
+        raise DataFormatError(f"unknown vehicle class {meta['class'][r - 1]!r}", file=meta_p,
+                              column="class", row=r)
+    return smid, morder, mdir, classes
+
+
+def _tracks(tracks_p: Path) -> tuple[dict[str, np.ndarray], bool]:
+    """The numeric columns of XX_tracks.csv, checked, and whether it has the neighbour ids."""
+    header = set(header_of(tracks_p))
+    have_nb = all(c in header for c in NEIGHBOUR_MAP)
+    if not have_nb and any(c in header for c in NEIGHBOUR_MAP):  # all eight or none
+        missing = next(c for c in NEIGHBOUR_MAP if c not in header)
+        raise DataFormatError("missing column (the file has some of the eight neighbour-id "
+                              "columns but not this one)", file=tracks_p, column=missing)
+    tr = read_columns(tracks_p, numeric=_TRACK_NUMERIC,
+                      optional_numeric=list(NEIGHBOUR_MAP) if have_nb else [])
+    tr["id"] = check_integer(tracks_p, "id", tr["id"])
+    tr["frame"] = check_integer(tracks_p, "frame", tr["frame"])
+    tr["laneId"] = check_integer(tracks_p, "laneId", tr["laneId"])
+    for c in ("width", "height"):
+        if (tr[c] <= 0).any():
+            r = int(np.flatnonzero(tr[c] <= 0)[0]) + 1
+            raise DataFormatError(f"vehicle size must be positive, got {tr[c][r - 1]}",
+                                  file=tracks_p, column=c, row=r)
+    check_track_order(tracks_p, tr["id"], tr["frame"], id_col="id", frame_col="frame")
+    return tr, have_nb
+
+
+def _lanes(layout: Layout, direction: np.ndarray, y: np.ndarray, lane_raw: np.ndarray,
+           on_main: np.ndarray, up: np.ndarray, low: np.ndarray
+           ) -> tuple[np.ndarray, dict[int, np.ndarray], list[str]]:
+    """Canonical lane ids, boundaries per direction (descending y) and the carriageways whose
+    lanes were derived from positions (no markings)."""
+    up_b = np.sort(up)[::-1]  # upper: canonical y = +image y
+    low_b = np.sort(-low)[::-1]  # lower: canonical y = -image y
+    lane = np.zeros(len(y), dtype=np.int64)
+    bounds: dict[int, np.ndarray] = {}
+    derived: list[str] = []
+    for d, b in ((1, up_b), (2, low_b)):
+        sel = direction == d
+        if not sel.any():
+            continue
+        if not layout.lanes_from_position:  # laneId counts the image's marked areas from the top
+            n_up = len(up)
+            cand = (n_up + 1 - lane_raw[sel]) if d == 1 else (lane_raw[sel] - (n_up + 1))
+            n_lanes = max(len(b) - 1, 0)
+            lane[sel] = np.where((cand >= 1) & (cand <= n_lanes), cand, 0)
+            bounds[d] = b
+        elif len(b) >= 2:  # with markings: lanes from the centre's position
+            lane[sel] = np.where(on_main[sel], assign_lanes(y[sel], b), 0)
+            bounds[d] = b
+        else:  # without markings: lanes and boundaries from the laneIds' positions
+            main = sel & on_main
+            if main.any():
+                bb, rank = _derived_boundaries(y[main], lane_raw[main])
+                lane[main] = rank
+                bounds[d] = bb
+            else:
+                bounds[d] = np.zeros(0)
+            derived.append(_SIDE[d])
+    return lane, bounds, derived
+
+
+def _read_levelx(prefix: str, tracks_p: Path, meta_p: Path, rec_p: Path, layout: Layout,
+                 ) -> tuple[pd.DataFrame, dict[str, RecordingMeta], dict[str, Any]]:
+    rate, limit, up, low = _recording_meta(rec_p, layout)
+    smid, morder, mdir, classes = _vehicle_meta(meta_p, layout)
+    tr, have_nb = _tracks(tracks_p)
+    tid, frame, lane_raw = tr["id"], tr["frame"], tr["laneId"]
+
+    pos = np.searchsorted(smid, tid)
+    pos_c = np.minimum(pos, len(smid) - 1)
+    missing = smid[pos_c] != tid
+    if missing.any():
+        r = int(np.flatnonzero(missing)[0]) + 1
+        raise DataFormatError(f"id {tid[r - 1]} has no row in {meta_p.name}", file=tracks_p,
+                              column="id", row=r)
+    mrow = morder[pos_c]
+    direction = mdir[mrow]
+    sign = np.where(direction == 1, -1.0, 1.0)
+    length, width = tr["width"], tr["height"]
+    x = sign * (tr["x"] + length / 2.0)
+    y = -sign * (tr["y"] + width / 2.0)
+    on_main = (np.ones(len(tid), dtype=bool) if layout.main_line_max_lane is None
+               else lane_raw < layout.main_line_max_lane)
+    lane, bounds, derived = _lanes(layout, direction, y, lane_raw, on_main, up, low)
+
+    rec_code = (direction == 1).astype(np.int32)  # "-lower" sorts before "-upper"
+    sorted_already = _is_sorted(rec_code, tid, frame)
+    if sorted_already:
+        order = np.arange(len(tid))
+    elif _is_sorted(np.zeros_like(rec_code), tid, frame):  # highD: by id, carriageways mixed
+        order = np.argsort(rec_code, kind="stable")
+    else:
+        order = np.lexsort((frame, tid, rec_code))
+    f0 = min(1, int(frame.min()))
+    rec_str = pa.DictionaryArray.from_arrays(
+        pa.array(rec_code[order]), pa.array([f"{prefix}-lower", f"{prefix}-upper"]),
+    ).cast(pa.large_string())
+    cols: dict[str, Any] = {
+        "recording_id": None,
+        "track_id": tid,
+        "frame": frame,
+        "t": (frame - f0) / rate,
+        "x": x,
+        "y": y,
+        "vx": sign * tr["xVelocity"],
+        "vy": -sign * tr["yVelocity"],
+        "ax": sign * tr["xAcceleration"],
+        "ay": -sign * tr["yAcceleration"],
+        "length": length,
+        "width": width,
+        "lane_id": lane,
+        "vehicle_class": classes.astype(object)[mrow],
+    }
+    if have_nb:
+        for raw, canon in NEIGHBOUR_MAP.items():
+            cols[canon] = check_integer(tracks_p, raw, tr[raw])
+    if layout.main_line_max_lane is not None:
+        cols["on_main_line"] = on_main
+    take = (lambda a: a) if sorted_already else (lambda a: a[order])
+    df = pd.DataFrame({k: (pd.Series(rec_str, dtype="str") if v is None else take(np.asarray(v)))
+                       for k, v in cols.items()}, copy=False)  # no block consolidation copy
+    recs: dict[str, RecordingMeta] = {}
+    for d in (2, 1):
+        sel = direction == d
+        if not sel.any():
+            continue
+        lo = float(np.min(x[sel] - length[sel] / 2))
+        hi = float(np.max(x[sel] + length[sel] / 2))
+        recs[f"{prefix}-{_SIDE[d]}"] = RecordingMeta(
+            frame_rate=rate, lane_boundaries=tuple(float(v) for v in bounds[d]),
+            road_length=hi - lo, speed_limit=limit, x_start=lo)
+    extra: dict[str, Any] = {"t_origin_frame": f0}
+    if derived:
+        extra[f"derived_lanes_{prefix}"] = derived
+    return df, recs, extra
+
+
+def read_levelx(path: str | Path, layout: Layout, culture: str) -> Dataset:
+    """Every recording under ``path`` in the highD layout, read as ``layout`` says, as one
+    validated canonical dataset."""
+    parts, recs = [], {}
+    extra: dict[str, Any] = {
+        "reader": layout.name,
+        "files": [],
+        "conversion": "centre = upper-left corner + half size; direction 2: (x, -y), direction 1: "
+                      "(-x, y); t = (frame - 1) / frameRate",
+        "neighbours": "highD left/right are relative to each vehicle's direction of travel; kept "
+                      "as is",
+    }
+    for prefix, tracks_p, meta_p, rec_p in find_recordings(path):
+        df, r, e = _read_levelx(prefix, tracks_p, meta_p, rec_p, layout)
+        parts.append(df)
+        recs.update(r)
+        extra["files"].append(str(tracks_p))
+        for k, v in e.items():
+            if k == "t_origin_frame":
+                extra.setdefault(k, v)
+            else:
+                extra[k] = v
+    if layout.lanes_note is not None:
+        extra["lanes"] = layout.lanes_note
+    tracks = parts[0] if len(parts) == 1 else pd.concat(parts, ignore_index=True)
+    ds = Dataset(tracks=tracks, meta=DatasetMeta(source_format=layout.name, culture=culture,
+                                                 recordings=recs, extra=extra))
+    ds.validate(file=Path(path))
+    return ds
