@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dlirl.errors import ConfigError, DataFormatError
+from dlirl.errors import ConfigError, DataFormatError, ModelFileError
 from dlirl.features.samples import Samples
 from dlirl.features.schema import FeatureSchema
 from dlirl.models.idm import (
@@ -53,6 +53,48 @@ def _samples(n: int, params: IDMParams, seed: int = 0) -> Samples:
                    next_actions=actions, has_next=np.ones(n, bool), gaps=gaps,
                    closing_speeds=cl, recording_id=np.array(["r"] * n), track_id=np.arange(n),
                    frame=np.zeros(n, np.int64), t=np.zeros(n))
+
+
+def test_one_parameter_type_for_the_baseline_and_the_followers() -> None:
+    from dlirl.sim import IDMParams as SimIDMParams
+    from dlirl.sim.idm import idm_accel
+
+    assert SimIDMParams is IDMParams
+    # the followers' numbers of before: T 1.5 s, s0 2 m, a 1 m/s², b 1.5 m/s², delta 4,
+    # braking clipped at 9 m/s², v0 floored at 1 m/s, 100 m capture range, 4 per ego
+    p = IDMParams()
+    assert (p.T, p.s0, p.a_max, p.b, p.delta, p.max_decel) == (1.5, 2.0, 1.0, 1.5, 4.0, 9.0)
+    assert (p.v0_min, p.capture_range, p.max_followers) == (1.0, 100.0, 4)
+    # v = 20 m/s behind a leader 30 m ahead at the same speed, desired speed 30 m/s:
+    # s* = 2 + 20 * 1.5 = 32 m, a = 1 - (20/30)^4 - (32/30)^2 = -0.335305 m/s²
+    want = 1.0 - (20 / 30) ** 4 - (32 / 30) ** 2
+    v, gap, closing = np.array([20.0]), np.array([30.0]), np.array([0.0])
+    assert idm_acceleration(v, gap, closing, IDMParams(v0=30.0))[0] == pytest.approx(want)
+    assert idm_accel(v, np.array([30.0]), gap, closing, p)[0] == pytest.approx(want)
+    # the followers use their own desired speed, floored at v0_min: 0.5 m/s -> 1 m/s
+    slow = idm_accel(np.array([1.0]), np.array([0.5]), np.array([np.nan]), closing, p)
+    assert slow[0] == pytest.approx(0.0)
+    # and both clip braking at max_decel
+    jam = IDMParams(max_decel=4.0)
+    assert idm_acceleration(np.array([20.0]), np.array([0.5]), np.array([5.0]), jam)[0] == -4.0
+
+
+def test_model_file_holds_the_policy_fields_and_old_files_load(tmp_path: Path) -> None:
+    import json
+
+    schema = FeatureSchema.make()
+    IDMPolicy(IDMParams(v0=25.0, k_p=0.2), schema).save(tmp_path / "idm")
+    params = json.loads((tmp_path / "idm" / "model.json").read_text())["params"]
+    assert list(params) == ["v0", "T", "s0", "a_max", "b", "delta", "max_decel", "k_p", "k_d"]
+    # a file of before (no delta, no max_decel) loads with delta 4 and 9 m/s²
+    doc = json.loads((tmp_path / "idm" / "model.json").read_text())
+    del doc["params"]["delta"], doc["params"]["max_decel"]
+    loaded = load_idm(tmp_path / "idm", doc)
+    assert loaded.params == IDMParams(v0=25.0, k_p=0.2)
+    # the followers' fields are not the policy's
+    doc["params"]["capture_range"] = 50.0
+    with pytest.raises(ModelFileError, match="unknown IDM parameter 'capture_range'"):
+        load_idm(tmp_path / "idm", doc)
 
 
 def test_calibration_recovers_known_parameters() -> None:

@@ -17,7 +17,7 @@ gains fitted the same way when the schema has the lane state (0 otherwise).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,19 +39,38 @@ BOUNDS: dict[str, tuple[float, float]] = {
     "a_max": (0.2, 5.0),  # m/s², maximum acceleration
     "b": (0.3, 6.0),  # m/s², comfortable deceleration
 }
-DELTA = 4.0
+DELTA = 4.0  # acceleration exponent
 A_MIN = -9.0  # m/s², hardest braking IDM may ask for
 
 
 @dataclass(frozen=True)
 class IDMParams:
-    v0: float = 30.0
-    T: float = 1.5
-    s0: float = 2.0
-    a_max: float = 1.0
-    b: float = 1.5
+    """The one IDM parameter set, SI units, for both uses of the model: the calibrated baseline
+    (IDMPolicy: v0 ... b fitted, with the lane-keeping gains) and the simulator's reactive
+    followers (dlirl.sim.idm: each follower's own highest logged speed replaces v0, floored
+    at v0_min; capture_range and max_followers choose the followers). The defaults are the
+    usual textbook values and the followers' defaults (docs/simulator.md)."""
+
+    v0: float = 30.0  # m/s, desired speed
+    T: float = 1.5  # s, desired time headway
+    s0: float = 2.0  # m, jam distance (minimum gap)
+    a_max: float = 1.0  # m/s², maximum acceleration
+    b: float = 1.5  # m/s², comfortable deceleration
+    delta: float = DELTA  # 1, acceleration exponent
+    max_decel: float = -A_MIN  # m/s², IDM braking is clipped here (IDM diverges as the gap -> 0)
     k_p: float = 0.0  # 1/s², lane-keeping gain on the lateral offset
     k_d: float = 0.0  # 1/s, damping gain on the lateral speed
+    v0_min: float = 1.0  # m/s, followers: floor of the desired speed
+    capture_range: float = 100.0  # m, followers: this close behind the ego in its lane
+    max_followers: int = 4  # followers per ego; further candidates keep replaying their log
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+#: The fields an IDMPolicy drives with, and so those its model.json holds under "params"
+#: (v0_min, capture_range and max_followers are the simulator's followers' alone).
+POLICY_FIELDS = ("v0", "T", "s0", "a_max", "b", "delta", "max_decel", "k_p", "k_d")
 
 
 def idm_formula(v: np.ndarray, gap: np.ndarray, closing: np.ndarray, *, v0: float | np.ndarray,
@@ -73,7 +92,8 @@ def idm_formula(v: np.ndarray, gap: np.ndarray, closing: np.ndarray, *, v0: floa
 def idm_acceleration(v: np.ndarray, gap: np.ndarray, closing: np.ndarray,
                      p: IDMParams) -> np.ndarray:
     """IDM acceleration for speeds ``v`` with the parameters ``p``."""
-    return idm_formula(v, gap, closing, v0=p.v0, T=p.T, s0=p.s0, a_max=p.a_max, b=p.b)
+    return idm_formula(v, gap, closing, v0=p.v0, T=p.T, s0=p.s0, a_max=p.a_max, b=p.b,
+                       delta=p.delta, a_min=-p.max_decel)
 
 
 class IDMPolicy:
@@ -108,7 +128,8 @@ class IDMPolicy:
 
     def save(self, path: str | Path) -> Path:
         """Write the model folder: model.json alone (five numbers and two gains, no tensors)."""
-        return write_model_json(path, {**header(self.kind), "params": asdict(self.params),
+        params = {k: getattr(self.params, k) for k in POLICY_FIELDS}
+        return write_model_json(path, {**header(self.kind), "params": params,
                                        "schema": self.schema.to_json(), **self.meta})
 
     @classmethod
@@ -123,25 +144,26 @@ class IDMPolicy:
 
 #: Bounds of the lane-keeping gains (and of any parameter without a BOUNDS entry) at load.
 MAX_GAIN = 1e3
+#: Bounds at load of the IDM parameters that are not fitted (SI units).
+FIXED_BOUNDS: dict[str, tuple[float, float]] = {"delta": (1.0, 10.0), "max_decel": (0.5, 20.0)}
 
 
 def load_idm(path: Path, doc: dict[str, Any]) -> IDMPolicy:
     """Loader for the ``idm`` kind of model folder (registered with the checkpoint loader).
 
-    Every parameter must be a finite number, inside BOUNDS where it has bounds (the lane-keeping
-    gains in [0, MAX_GAIN]), and ``residual_std`` two finite numbers >= 0: ModelFileError
+    Every parameter must be a finite number, inside BOUNDS or FIXED_BOUNDS where it has bounds
+    (the lane-keeping gains in [0, MAX_GAIN]), and ``residual_std`` two finite numbers >= 0: ModelFileError
     naming the key otherwise, never a traceback at use."""
     where = f"{path / 'model.json'}"
     params = doc.get("params")
     if not isinstance(params, dict):
         raise ModelFileError(f"{where}: 'params' must be an object, got {type(params).__name__}")
-    names = {f.name for f in fields(IDMParams)}
-    unknown = sorted(set(params) - names)
+    unknown = sorted(set(params) - set(POLICY_FIELDS))
     if unknown:
         raise ModelFileError(f"{where}: unknown IDM parameter {unknown[0]!r}")
     try:
         for key, value in params.items():
-            lo, hi = BOUNDS.get(key, (0.0, MAX_GAIN))
+            lo, hi = BOUNDS.get(key) or FIXED_BOUNDS.get(key, (0.0, MAX_GAIN))
             limits.number(value, f"params.{key}", lo, hi)
         std = doc.get("residual_std", [0.0, 0.0])
         if not isinstance(std, list) or len(std) != 2:
@@ -151,7 +173,8 @@ def load_idm(path: Path, doc: dict[str, Any]) -> IDMPolicy:
     except ConfigError as exc:
         raise ModelFileError(f"{where}: {exc}") from None
     schema = model_schema(doc, path)
-    return IDMPolicy(IDMParams(**{k: float(v) for k, v in params.items()}), schema,
+    values: dict[str, Any] = {k: float(v) for k, v in params.items()}
+    return IDMPolicy(IDMParams(**values), schema,
                      provenance(doc))
 
 
@@ -272,7 +295,7 @@ def calibrate_idm(train: Samples, *, lateral: bool = True, method: str = "one-st
                                   f"{MIN_EPISODE_STEPS} decision steps behind one leader; the "
                                   f"{len(train)} samples have none")
         theta = _fit_spacing(episodes, names, [theta, x0], lo, hi)
-    fitted = dict(zip(names, (float(t) for t in theta), strict=True))
+    fitted: dict[str, Any] = dict(zip(names, (float(t) for t in theta), strict=True))
     k_p = k_d = 0.0
     res_y = train.actions[:, 1].astype(np.float64)
     if lateral and "lane_offset" in schema.columns:
