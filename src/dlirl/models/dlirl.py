@@ -11,7 +11,6 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -22,7 +21,7 @@ from dlirl.errors import ConfigError
 from dlirl.features.schema import FeatureSchema
 from dlirl.models import limits
 from dlirl.models.cumulants import N_CUMULANTS
-from dlirl.models.format import load_torch, save_model
+from dlirl.models.format import TorchModelFile
 from dlirl.models.policy import Observation
 from dlirl.models.transform import InputTransform, check_states
 
@@ -211,7 +210,7 @@ class AxisNetwork(nn.Module):
         return out
 
 
-class DlirlModel(nn.Module):
+class DlirlModel(TorchModelFile, nn.Module):
     """Both axis networks, the input transform, and (state mode) the cumulant statistics.
 
     ``meta`` holds the provenance written to model.json (culture, fraction, sample counts, hash of
@@ -219,6 +218,7 @@ class DlirlModel(nn.Module):
     """
 
     kind = "dlirl"
+    config_class = DlirlConfig
     phi_mean: torch.Tensor
     phi_std: torch.Tensor
 
@@ -260,16 +260,6 @@ class DlirlModel(nn.Module):
 
     def trainable_parameters(self) -> int:
         return int(sum(p.numel() for p in self.parameters() if p.requires_grad))
-
-    def save(self, path: str | Path) -> None:
-        """Write the model folder (model.safetensors + model.json) atomically."""
-        save_model(self, path)
-
-    @classmethod
-    def load(cls, path: Path, meta: dict[str, Any]) -> DlirlModel:
-        """The ``dlirl`` kind of model folder (dlirl.models.checkpoint's registry)."""
-        model: DlirlModel = load_torch(path, meta, DlirlConfig, cls)
-        return model
 
     def policy(self, group: int | None = None) -> DlirlPolicy:
         """This model as a dlirl.models.policy.Policy."""

@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar, Self
 
 import torch
 from safetensors import SafetensorError
@@ -80,6 +80,24 @@ def save_model(model: Any, path: str | Path) -> Path:
         meta["weights_sha256"] = sha256(tmp / WEIGHTS)
         write_json(tmp / META, meta)
     return path
+
+
+class TorchModelFile:
+    """``save`` and ``load`` of a torch model kind through this format (a mixin): the kind sets
+    ``kind`` and ``config_class`` (a config with ``from_json`` / ``to_json``)."""
+
+    kind: ClassVar[str]
+    config_class: ClassVar[Any]
+
+    def save(self, path: str | Path) -> None:
+        """Write the model folder (model.safetensors + model.json) atomically."""
+        save_model(self, path)
+
+    @classmethod
+    def load(cls, path: Path, meta: dict[str, Any]) -> Self:
+        """The model of this kind in the folder ``path`` (dlirl.models.checkpoint's registry)."""
+        model: Self = load_torch(path, meta, cls.config_class, cls)
+        return model
 
 
 def read_model_json(path: str | Path) -> dict[str, Any]:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -12,7 +11,7 @@ from torch import nn
 
 from dlirl.features.schema import FeatureSchema
 from dlirl.models import limits
-from dlirl.models.format import load_torch, save_model
+from dlirl.models.format import TorchModelFile
 from dlirl.models.policy import Observation
 from dlirl.models.transform import InputTransform, check_states
 
@@ -32,7 +31,7 @@ class LocalizedConfig:
         return cls(**d)
 
 
-class LocalizedModel(nn.Module):
+class LocalizedModel(TorchModelFile, nn.Module):
     """Input transform -> LSTM(hidden) -> Linear(2), predicting standardised actions.
 
     ``residual_std`` [2] (m/s²) is the training residual std per axis: the stochastic policy adds
@@ -40,6 +39,7 @@ class LocalizedModel(nn.Module):
     """
 
     kind = "localized"
+    config_class = LocalizedConfig
     action_mean: torch.Tensor
     action_std: torch.Tensor
     residual_std: torch.Tensor
@@ -71,16 +71,6 @@ class LocalizedModel(nn.Module):
 
     def trainable_parameters(self) -> int:
         return int(sum(p.numel() for p in self.parameters() if p.requires_grad))
-
-    def save(self, path: str | Path) -> None:
-        """Write the model folder (model.safetensors + model.json) atomically."""
-        save_model(self, path)
-
-    @classmethod
-    def load(cls, path: Path, meta: dict[str, Any]) -> LocalizedModel:
-        """The ``localized`` kind of model folder (dlirl.models.checkpoint's registry)."""
-        model: LocalizedModel = load_torch(path, meta, LocalizedConfig, cls)
-        return model
 
     def policy(self) -> LocalizedPolicy:
         """This model as a dlirl.models.policy.Policy."""
