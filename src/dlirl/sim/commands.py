@@ -19,7 +19,7 @@ from dlirl.errors import ConfigError
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Add ``simulate`` to ``sub``."""
+    """Add ``simulate`` and ``probe`` to ``sub``."""
     p = sub.add_parser(
         "simulate", help="drive egos with a model in logged traffic (closed loop)",
         description="Each ego replaces one logged vehicle from its first W decision frames to "
@@ -49,6 +49,17 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     add_json_flag(p)
     p.set_defaults(func=run)
+
+    q = sub.add_parser(
+        "probe", help="read a driver's preferences off its driving in scripted scenarios",
+        description="Drives the model in the simulator through scripted scenarios: alone on the "
+        "road from a few start speeds (the free-road speed it settles at), behind leaders at "
+        "constant speeds (its equilibrium time headway), and behind a slow leader beside "
+        "platoons with fixed gaps (the smallest lane-change gap it accepts). See "
+        "docs/simulator.md, 'Behavioural probes'.")
+    q.add_argument("model", help="a model folder, or 'constant-velocity' (a reference)")
+    add_json_flag(q)
+    q.set_defaults(func=run_probe)
 
 
 def _human(r: dict[str, Any]) -> str:
@@ -96,4 +107,23 @@ def run(args: argparse.Namespace) -> int:
                           "recording's road_length in meta.json negative or too short?)")
     out = result.write(args.out)
     emit({"out": str(out), "totals": result.totals, "timing": result.timing}, args, _human)
+    return 0
+
+
+def run_probe(args: argparse.Namespace) -> int:
+    from dlirl.sim import reference_policy
+    from dlirl.sim.probes import format_report, probe
+
+    if args.model == "constant-velocity":
+        policy: Any = reference_policy(args.model)
+    elif args.model == "replay":
+        raise ConfigError("replay: a probe has no log to replay; give a model folder or "
+                          "'constant-velocity'")
+    else:
+        from dlirl.models.checkpoint import load_policy
+
+        policy = load_policy(args.model)
+    report = probe(policy)
+    emit({"model": args.model, **report.to_json()}, args,
+         lambda r: format_report(report, str(r["model"])))
     return 0
