@@ -94,8 +94,10 @@ class GapTaker:
 
 def test_the_accepted_gap_is_the_smallest_platoon_gap_the_driver_takes() -> None:
     runs = lane_change(GapTaker(accept=30.0))
-    taken = {r["gap"]: r["lane_changes"] > 0 for r in runs}
-    assert taken == {**{g: g >= 30.0 for g in LANE_CHANGE_GAPS}, None: True}
+    taken: dict[float | None, bool] = {r["gap"]: r["lane_changes"] > 0 for r in runs}
+    expected: dict[float | None, bool] = {g: g >= 30.0 for g in LANE_CHANGE_GAPS}
+    expected[None] = True  # empty adjacent lanes
+    assert taken == expected
     rep = probe(GapTaker(accept=30.0), free_start_speeds=(20.0,), leader_speeds=(10.0,),
                 duration=10.0)
     assert rep.accepted_gap == min(g for g in LANE_CHANGE_GAPS if g >= 30.0)

@@ -110,17 +110,23 @@ def _drive(policy: Policy, ds: Dataset, egos: list[str]) -> tuple[pd.DataFrame, 
     return rows[rows["simulated"].to_numpy(bool)], res.per_ego
 
 
-def _settled(rows: pd.DataFrame, window: float) -> pd.DataFrame:
-    """Per recording: the mean speed and gap over the last ``window`` s, the speed drift over
-    it, whether a leader was sensed throughout, and the last speed."""
+def _settled(rows: pd.DataFrame, recs: list[str], window: float) -> dict[str, np.ndarray]:
+    """Per recording of ``recs``, in order: the mean speed and gap over the last ``window`` s,
+    the speed drift over it, and whether a leader was sensed throughout."""
     t_end = rows.groupby("recording_id")["t"].transform("max")
     tail = rows[rows["t"] >= t_end - window + 1e-9]
     g = tail.groupby("recording_id")
-    return pd.DataFrame({
-        "speed": g["vx"].mean(), "gap": g["gap_front"].mean(),
-        "drift": g["vx"].last() - g["vx"].first(),
-        "leader_throughout": g["gap_front"].apply(lambda s: bool(s.notna().all())),
-    })
+    return {
+        "speed": g["vx"].mean().reindex(recs).to_numpy(np.float64),
+        "gap": g["gap_front"].mean().reindex(recs).to_numpy(np.float64),
+        "drift": (g["vx"].last() - g["vx"].first()).reindex(recs).to_numpy(np.float64),
+        "leader": g["gap_front"].count().reindex(recs).to_numpy(np.int64)
+        == g["vx"].size().reindex(recs).to_numpy(np.int64),
+    }
+
+
+def _lane_changes(per_ego: pd.DataFrame, recs: list[str]) -> np.ndarray:
+    return per_ego.set_index("recording_id")["lane_changes"].reindex(recs).to_numpy(np.int64)
 
 
 def free_road(policy: Policy, speeds: Sequence[float] = FREE_START_SPEEDS, *,
@@ -131,11 +137,10 @@ def free_road(policy: Policy, speeds: Sequence[float] = FREE_START_SPEEDS, *,
     ds = _scenarios([_track(r, 1, t, 0.0, v, 0.0) for r, v in zip(recs, speeds, strict=True)],
                     rate, road_length=1000.0 + 80.0 * duration)
     rows, _ = _drive(policy, ds, [f"{r}/1" for r in recs])
-    s = _settled(rows, SETTLE_WINDOW)
-    return [{"start_speed": float(v), "speed": float(s.loc[r, "speed"]),
-             "drift": float(s.loc[r, "drift"]),
-             "settled": bool(abs(s.loc[r, "drift"]) < SETTLED_DRIFT)}
-            for r, v in zip(recs, speeds, strict=True)]
+    s = _settled(rows, recs, SETTLE_WINDOW)
+    return [{"start_speed": float(v), "speed": float(s["speed"][i]),
+             "drift": float(s["drift"][i]), "settled": bool(abs(s["drift"][i]) < SETTLED_DRIFT)}
+            for i, v in enumerate(speeds)]
 
 
 def headway(policy: Policy, leader_speeds: Sequence[float] = LEADER_SPEEDS, *,
@@ -151,15 +156,15 @@ def headway(policy: Policy, leader_speeds: Sequence[float] = LEADER_SPEEDS, *,
         parts.append(_track(r, 2, t, EGO_LENGTH + START_HEADWAY * v, v, 0.0))
     ds = _scenarios(parts, rate, road_length=1000.0 + 80.0 * duration)
     rows, per_ego = _drive(policy, ds, [f"{r}/1" for r in recs])
-    s = _settled(rows, SETTLE_WINDOW)
-    changes = per_ego.set_index("recording_id")["lane_changes"]
+    s = _settled(rows, recs, SETTLE_WINDOW)
+    changes = _lane_changes(per_ego, recs)
     out = []
-    for r, v in zip(recs, leader_speeds, strict=True):
-        following = bool(s.loc[r, "leader_throughout"] and changes[r] == 0
-                         and abs(s.loc[r, "speed"] - v) < FOLLOWING_TOLERANCE)
-        gap = float(s.loc[r, "gap"])
+    for i, v in enumerate(leader_speeds):
+        following = bool(s["leader"][i] and changes[i] == 0
+                         and abs(s["speed"][i] - v) < FOLLOWING_TOLERANCE)
+        gap = float(s["gap"][i])
         out.append({"leader_speed": float(v), "gap": gap if np.isfinite(gap) else None,
-                    "headway": gap / float(s.loc[r, "speed"]) if following else None,
+                    "headway": gap / float(s["speed"][i]) if following else None,
                     "following": following})
     return out
 
@@ -190,9 +195,9 @@ def lane_change(policy: Policy, gaps: Sequence[float] = LANE_CHANGE_GAPS, *,
                 track += 1
     ds = _scenarios(parts, rate, road_length=1000.0 + 80.0 * duration)
     _, per_ego = _drive(policy, ds, [f"{r}/1" for r in recs])
-    changes = per_ego.set_index("recording_id")["lane_changes"]
-    return [{"gap": None if g is None else float(g), "lane_changes": int(changes[r])}
-            for r, g in zip(recs, runs, strict=True)]
+    changes = _lane_changes(per_ego, recs)
+    return [{"gap": None if g is None else float(g), "lane_changes": int(changes[i])}
+            for i, g in enumerate(runs)]
 
 
 def probe(policy: Policy, *, free_start_speeds: Sequence[float] = FREE_START_SPEEDS,
