@@ -122,9 +122,43 @@ def _run_recalibrate(args: argparse.Namespace) -> int:
                         culture=data.culture, fraction=args.fraction, progress=not args.json)
     model.save(args.output)
     emit(_summary(model, args.output, started, mode=args.mode,
-                  test_error=one_step_error(model, data.test) if len(data.test) else None),
-         args, _human)
+                  test_error=one_step_error(model, data.test) if len(data.test) else None,
+                  changed_parameters=changed_parameters(archetype, model),
+                  probes=_probes(archetype, model)),
+         args, _human_recalibrate)
     return 0
+
+
+def changed_parameters(before: Any, after: Any) -> dict[str, Any]:
+    """How many numbers of ``after``'s tensors differ from ``before``'s (bit for bit), per
+    tensor, out of how many: a w-only recalibration changes lon.w and lat.w alone."""
+    a, b = before.state_dict(), after.state_dict()
+    per = {k: int(v.numel() if k not in a or a[k].shape != v.shape else (a[k] != v).sum())
+           for k, v in b.items()}
+    per = {k: n for k, n in sorted(per.items()) if n}
+    return {"count": sum(per.values()), "of": int(sum(v.numel() for v in b.values())),
+            "tensors": per}
+
+
+def _probes(archetype: Any, model: Any) -> dict[str, Any]:
+    """The behavioural probes (docs/simulator.md) of both drivers and, in words, the change."""
+    from dlirl.sim.probes import describe_change, probe
+
+    before, after = probe(archetype.policy()), probe(model.policy())
+    return {"archetype": before.to_json(), "recalibrated": after.to_json(),
+            "change": describe_change(before, after)}
+
+
+def _human_recalibrate(r: dict[str, Any]) -> str:
+    from dlirl.sim.probes import ProbeReport, format_report
+
+    c, p = r["changed_parameters"], r["probes"]
+    before, after = ProbeReport(**p["archetype"]), ProbeReport(**p["recalibrated"])
+    return "\n".join([_human(r).rsplit("\n", 1)[0],
+                      f"changed parameters: {c['count']:,} of {c['of']:,} "
+                      f"({', '.join(c['tensors']) or 'none'})",
+                      format_report(before, "archetype"), format_report(after, "recalibrated"),
+                      f"the recalibrated driver {p['change']}", _human(r).rsplit("\n", 1)[1]])
 
 
 def _run_localized(args: argparse.Namespace) -> int:
