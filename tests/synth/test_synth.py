@@ -23,8 +23,10 @@ SEED = 7
 
 @pytest.fixture(scope="module")
 def cultures() -> dict[str, Dataset]:
-    """Each built-in preset simulated once for one observed minute."""
-    return {name: synthesize(name, MINUTES, SEED, progress=False) for name in list_presets()}
+    """Each built-in full preset (not the shifts of one: test_shift_presets.py) simulated once
+    for one observed minute."""
+    return {name: synthesize(name, MINUTES, SEED, progress=False) for name in list_presets()
+            if load_preset(name).base is None}
 
 
 def _lane_change_share(ds: Dataset) -> float:
@@ -286,3 +288,19 @@ def test_shift_preferences_scales_only_the_drivers_preferences() -> None:
         shift_preferences(base, {"maxSpeedLat": 2.0}, name="x")
     with pytest.raises(ConfigError, match="speedFactor"):  # 1.15 x 3 is out of range
         shift_preferences(base, {"speedFactor": 3.0}, name="x")
+
+
+def test_the_null_shift_is_another_draw_and_a_speed_shift_drives_slower(
+        cultures: dict[str, Dataset]) -> None:
+    germany = cultures["germany"]
+    null = synthesize("germany-null", MINUTES, SEED, progress=False)
+    slower = synthesize("germany-speedfactor", MINUTES, SEED, progress=False)
+    assert null.meta.extra["seed"] == SEED and null.meta.extra["sumo_seed"] == SEED + 1
+    assert germany.meta.extra["sumo_seed"] == SEED
+    # the same culture drawn anew: other vehicles, the same kind of traffic
+    assert not germany.tracks[["x", "vx"]].head(1000).equals(null.tracks[["x", "vx"]].head(1000))
+    assert null.tracks["vx"].mean() == pytest.approx(germany.tracks["vx"].mean(), rel=0.1)
+    # desired speeds x 0.8 (trucks, already slower, keep theirs): cars clearly slower
+    cars = {n: d.tracks[d.tracks["vehicle_class"] == "car"]["vx"].median()
+            for n, d in (("germany", germany), ("slower", slower))}
+    assert cars["slower"] < 0.9 * cars["germany"]

@@ -195,7 +195,7 @@ def _run(preset: CulturePreset, folder: Path, seed: int, dt: float, warmup: floa
     args = ["--net-file", "road.net.xml", "--route-files", routes.name,
             "--begin", "0", "--end", _fmt(end), "--step-length", _fmt(dt),
             "--lateral-resolution", _fmt(float(preset.sim["lateral_resolution"])),
-            "--seed", str(seed), "--time-to-teleport", _fmt(TELEPORT_AFTER), "--collision.action", "warn",
+            "--seed", str((seed + preset.seed_offset) % 2**31), "--time-to-teleport", _fmt(TELEPORT_AFTER), "--collision.action", "warn",
             "--fcd-output", "fcd.csv", "--fcd-output.attributes", FCD_ATTRIBUTES,
             "--fcd-output.filter-edges.input-file", "observed.txt",
             "--fcd-output.skip-empty", "true", "--device.fcd.begin", _fmt(warmup),
@@ -218,6 +218,7 @@ def _run(preset: CulturePreset, folder: Path, seed: int, dt: float, warmup: floa
     ds.meta.extra.update({
         "generator": "dlirl synth (SUMO, IDM + SL2015)",
         "preset": preset.name, "preset_source": Path(preset.source).name, "seed": seed,
+        "sumo_seed": (seed + preset.seed_offset) % 2**31,
         "minutes": (end - warmup) / 60.0, "warmup_s": warmup, "step_length_s": dt,
     })
     return ds

@@ -8,13 +8,20 @@ lcSpeedGain, lcAssertive, lcKeepRight, lcImpatience``; ``maxSpeedLat``), so a SU
 them as they are. Built-in presets live in ``dlirl/synth/presets/``; copy one, change it and
 pass its path. Every value is checked (``dlirl.validation``): a missing, unknown, mistyped or
 out-of-range key is one ConfigError line naming the file and the key.
+
+A *shift* file names a ``base`` preset and multiplies its drivers' preference parameters by the
+factors of its ``[shift]`` table (``shift_preferences``); ``seed_offset`` (in either kind of
+file) is added to SUMO's seed, so that the null shift ``germany-null`` is germany drawn anew
+with the same ``--seed``. The built-in shifts of germany change one preference each
+(docs/cultures.md, "Preference shifts").
 """
 
 from __future__ import annotations
 
+import difflib
 import tomllib
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -121,6 +128,8 @@ class CulturePreset:
     drivers: tuple[DriverType, ...]
     source: str = ""  # file the preset came from
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
+    seed_offset: int = 0  # added to SUMO's seed: another draw of the same culture
+    base: str | None = None  # the preset a shift file shifts (None: a full preset)
 
 
 def _presets_dir() -> Any:
@@ -134,9 +143,20 @@ def list_presets() -> list[str]:
 
 
 def load_preset(name_or_path: str | Path) -> CulturePreset:
-    """A built-in preset by name (``germany``) or a preset TOML file by path, validated."""
+    """A built-in preset by name (``germany``) or a preset TOML file by path, validated; a
+    shift file (one with a ``base`` key) is resolved against its base."""
+    data, source, default_name, folder = _read_preset(name_or_path)
+    if "base" in data:
+        return _parse_shift(data, source=source, default_name=default_name, folder=folder)
+    return parse_preset(data, source=source, default_name=default_name)
+
+
+def _read_preset(name_or_path: str | Path) -> tuple[dict[str, Any], str, str, Path | None]:
+    """The parsed TOML of a preset, its source label, its default name and its folder (None
+    for a built-in: a built-in shift's base is a built-in)."""
     text_name = str(name_or_path)
     path = Path(name_or_path)
+    folder: Path | None = None
     if text_name in list_presets():
         res = _presets_dir().joinpath(f"{text_name}.toml")
         text, source, default_name = res.read_text(encoding="utf-8"), f"{text_name}.toml", text_name
@@ -144,14 +164,14 @@ def load_preset(name_or_path: str | Path) -> CulturePreset:
         if not path.is_file():
             raise ConfigError(f"{path}: no such preset file")
         text, source, default_name = path.read_text(encoding="utf-8"), str(path), path.stem
+        folder = path.parent
     else:
         raise ConfigError(f"unknown culture {text_name!r}: not a built-in preset "
                           f"({', '.join(list_presets())}) nor a .toml file")
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text), source, default_name, folder
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: not valid TOML ({exc})") from None
-    return parse_preset(data, source=source, default_name=default_name)
 
 
 def _in_range(lo: float, hi: float, lo_inc: bool, hi_inc: bool) -> Callable[[float], float]:
@@ -217,10 +237,12 @@ _Cars = _section("cars", CAR_KEYS)
 _Driver = _section("drivers", DRIVER_KEYS)
 _DriverName = Annotated[StrictStr, AfterValidator(_driver_name)]
 #: A preset file: the sections and their keys come from the range tables above.
+_SeedOffset = Annotated[StrictInt, Field(ge=0, lt=2**31)]
 _PresetFile = create_model(
     "PresetFile", __base__=_SharesSumToOne,
     name=(StrictStr | None, None),
     description=(StrictStr, ""),
+    seed_offset=(_SeedOffset, 0),
     road=(_section("road", ROAD_KEYS, _RoadChecks), Field(description="a [road] table")),
     demand=(_section("demand", DEMAND_KEYS), Field(description="a [demand] table")),
     sim=(_Sim, _Sim.model_validate({})),
@@ -244,7 +266,7 @@ def parse_preset(data: dict[str, Any], *, source: str = "preset",
                     for k, v in d["drivers"].items())
     return CulturePreset(name=name, description=d["description"], road=d["road"],
                          demand=d["demand"], sim=d["sim"], cars=d["cars"], trucks=d["trucks"],
-                         drivers=drivers, source=source, raw=data)
+                         drivers=drivers, source=source, raw=data, seed_offset=d["seed_offset"])
 
 
 #: Driver parameters that are preferences (what a driver wants, not what the vehicle can do):
@@ -269,3 +291,48 @@ def shift_preferences(preset: CulturePreset, factors: dict[str, float], name: st
                            for k, v in table.items()}
                        for d, table in preset.raw["drivers"].items()}
     return parse_preset(data, source=f"{preset.source} ({name})", default_name=name)
+
+
+_Factor = Annotated[StrictFloat, AfterValidator(_in_range(0.0, 10.0, False, True))]
+
+
+class _ShiftFile(Table):
+    """A shift file: a base preset and the factors of its drivers' preference parameters."""
+
+    name: StrictStr | None = None
+    description: StrictStr = ""
+    base: StrictStr = Field(description="the preset this file shifts: a built-in name or a "
+                                        "path relative to this file")
+    shift: dict[StrictStr, _Factor] = Field(default_factory=dict)
+    seed_offset: _SeedOffset = 0
+
+    @model_validator(mode="after")
+    def _preferences(self) -> _ShiftFile:
+        for key in self.shift:
+            if key not in PREFERENCE_KEYS:
+                close = difflib.get_close_matches(key, PREFERENCE_KEYS, n=1, cutoff=0.8)
+                hint = f"did you mean {close[0]!r}?" if close else f"known: {', '.join(PREFERENCE_KEYS)}"
+                raise key_error(f"shift.{key}", f"not a preference parameter ({hint})")
+        return self
+
+
+def _parse_shift(data: dict[str, Any], *, source: str, default_name: str,
+                 folder: Path | None) -> CulturePreset:
+    """A shift file's preset: its base with the [shift] factors applied (shift_preferences);
+    ``base`` is the base preset's name."""
+    d = validate(_ShiftFile, data, where=source)
+    name = check_name(d.name if d.name is not None else default_name, f"{source}: name: preset name")
+    base_ref = d.base
+    if base_ref not in list_presets() and folder is not None and (folder / base_ref).exists():
+        base_ref = str(folder / base_ref)
+    try:
+        base_data, base_source, base_name, _ = _read_preset(base_ref)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: base: {exc}") from None
+    if "base" in base_data:  # one level only: no chains, no cycles
+        raise ConfigError(f"{source}: base: {d.base!r} is itself a shift; name a full preset")
+    base = parse_preset(base_data, source=base_source, default_name=base_name)
+    shifted = shift_preferences(base, d.shift, name)
+    raw = dict(shifted.raw, description=d.description, seed_offset=d.seed_offset)
+    return replace(shifted, description=d.description, source=source, raw=raw,
+                   seed_offset=d.seed_offset, base=base.name)
