@@ -258,13 +258,15 @@ def describe_change(before: ProbeReport, after: ProbeReport) -> str:
 
 def format_report(r: ProbeReport, label: str = "") -> str:
     """A few human lines for a ProbeReport."""
-    from dlirl.cliutil import fmt
+
+    def q(x: float | None, spec: str, unit: str) -> str:
+        return "n/a" if x is None else f"{x:{spec}} {unit}"
 
     head = f"{label}: " if label else ""
     speeds = ", ".join(f"{x['start_speed']:g} -> {x['speed']:.1f}" for x in r.free_road)
-    heads = ", ".join(f"{x['leader_speed']:g} m/s: {fmt(x['headway'], '.2f')} s" for x in r.headway)
-    lines = [f"{head}free-road speed {fmt(r.free_road_speed, '.1f')} m/s (from start speeds "
-             f"{speeds} m/s), time headway {fmt(r.time_headway, '.2f')} s ({heads}), accepted "
-             f"lane-change gap {fmt(r.accepted_gap, '.0f')} m"]
+    heads = ", ".join(f"{x['leader_speed']:g} m/s: {q(x['headway'], '.2f', 's')}" for x in r.headway)
+    lines = [f"{head}free-road speed {q(r.free_road_speed, '.1f', 'm/s')} (from start speeds "
+             f"{speeds} m/s), time headway {q(r.time_headway, '.2f', 's')} ({heads}), accepted "
+             f"lane-change gap {q(r.accepted_gap, '.0f', 'm')}"]
     lines += [f"  note: {n}" for n in r.notes]
     return "\n".join(lines)
