@@ -466,9 +466,6 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
         weight = torch.tensor([best / n_veh])
         w, steps = _fit_w_adam(lambda w: loss(w, all_rows, weight), w0, lr=lr,  # noqa: B023
                                max_steps=max_steps, tol=tol)
-        # Adam's stopping rule leaves w about 10 % short in norm (the softmax temperature is a
-        # flat direction); L-BFGS takes it to the optimum, as in the cross-validation above
-        w = _fit_w_lbfgs(lambda w: loss(w, all_rows, weight), w, 1)[0]  # noqa: B023
         with torch.no_grad():
             net.w[0] = w
         history.append({"axis": AXES[k], "steps": steps, "prior": best,
