@@ -37,6 +37,10 @@ def test_idm_settles_at_its_desired_speed_from_every_start() -> None:
     for r in runs:
         assert r["settled"]
         assert r["speed"] == pytest.approx(30.0, abs=0.1)
+    rep = probe(idm_policy(), leader_speeds=(15.0,))
+    assert rep.free_road_speed == pytest.approx(30.0, abs=0.1) and rep.notes[:1] == [
+        "lane change: it changed lanes into none of the platoon gaps, nor with empty adjacent "
+        "lanes: no gap acceptance to read"]
 
 
 def test_idm_equilibrium_gap_behind_a_constant_leader_is_the_closed_form() -> None:
@@ -54,10 +58,10 @@ def test_constant_velocity_keeps_its_start_speed_and_headway() -> None:
     assert [r["speed"] for r in free_road(cv, (12.0, 33.0))] == pytest.approx([12.0, 33.0], abs=1e-9)
     for r in headway(cv, (10.0, 20.0)):
         assert r["following"] and r["headway"] == pytest.approx(START_HEADWAY, abs=1e-6)
-    rep = probe(cv)
-    # no one preferred speed: the settled speeds spread over the starts
-    assert rep.free_road_spread == pytest.approx(rep.free_road[-1]["start_speed"]
-                                                 - rep.free_road[0]["start_speed"])
+    rep = probe(cv, free_start_speeds=(12.0, 33.0), leader_speeds=(10.0,), duration=20.0)
+    # no one preferred speed: it ends where it started, so there is no free-road speed to read
+    assert rep.free_road_spread == pytest.approx(21.0) and rep.free_road_speed is None
+    assert any("no one preferred speed" in n for n in rep.notes)
 
 
 class HardBrake:

@@ -59,9 +59,14 @@ def test_recalibration_recovers_a_known_w() -> None:
     rng = np.random.default_rng(0)
     w_star = [torch.from_numpy(rng.normal(0.0, 1.0, 12).astype(np.float32)) for _ in range(2)]
     target = softmax_target(archetype, states, w_star, seed=1)
-    model = recalibrate(archetype, target, prior=0.0)  # the plain likelihood fit, defaults
+    # the plain likelihood fit, run to convergence: with the default tol (1e-5) Adam stops
+    # while the norm of w (the softmax temperature, a flat direction) is still 10-22 % short
+    model = recalibrate(archetype, target, prior=0.0, tol=1e-9, max_steps=20000)
     for net, arch, ws in zip(model.axes(), archetype.axes(), w_star, strict=True):
         w, w0 = net.w.detach()[0], arch.w.detach()[0]
+        print(f"|w|/|w*| {float(w.norm() / ws.norm()):.3f}, cosine "
+              f"{float(w @ ws / (w.norm() * ws.norm())):.4f}, |w - w*|/|w*| "
+              f"{float((w - ws).norm() / ws.norm()):.3f}")
         assert float((w0 - ws).norm() / ws.norm()) > 1.0  # the archetype's w is far from it
         assert float(w.norm() / ws.norm()) == pytest.approx(1.0, abs=0.1)
         assert float(w @ ws / (w.norm() * ws.norm())) > 0.99  # within 10 % in direction

@@ -46,6 +46,8 @@ LANE_CHANGE_DURATION = 20.0  # s
 SETTLE_WINDOW = 10.0  # s at the end over which the settled values are averaged
 #: m/s: a run counts as settled where its speed moved less than this over the settle window
 SETTLED_DRIFT = 0.5
+#: m/s: the free-road speed is read only where every run settled within this of the others
+SPREAD_MAX = 1.0
 #: m/s: a run counts as following where its speed is within this of the leader's
 FOLLOWING_TOLERANCE = 0.5
 
@@ -55,8 +57,9 @@ class ProbeReport:
     """A driver's probes. Per run: ``free_road`` (start speed, settled speed, its drift over
     the settle window, settled), ``headway`` (leader speed, settled gap, headway, following)
     and ``lane_change`` (platoon gap, lane changes). The summaries: ``free_road_speed`` (mean
-    settled speed, m/s), ``free_road_spread`` (max - min over the starts: near 0 for a driver
-    with one preferred speed), ``time_headway`` (mean over the leader speeds it follows at, s),
+    settled speed, m/s; None unless every run settled within SPREAD_MAX of the others),
+    ``free_road_spread`` (max - min of the runs' speeds: near 0 for a driver with one
+    preferred speed), ``time_headway`` (mean over the leader speeds it follows at, s),
     ``accepted_gap`` (m, None where it changed lanes into no gap) and ``notes``: why a summary
     is missing."""
 
@@ -64,7 +67,7 @@ class ProbeReport:
     headway: list[dict[str, Any]]
     lane_change: list[dict[str, Any]]
     free_road_speed: float | None
-    free_road_spread: float | None
+    free_road_spread: float
     time_headway: float | None
     accepted_gap: float | None
     notes: list[str] = field(default_factory=list)
@@ -209,10 +212,16 @@ def probe(policy: Policy, *, free_start_speeds: Sequence[float] = FREE_START_SPE
     hw = headway(policy, leader_speeds, duration=duration)
     lc = lane_change(policy, lane_change_gaps)
     notes = []
-    settled = [r["speed"] for r in fr if r["settled"]]
-    if len(settled) < len(fr):
-        notes.append(f"free road: {len(fr) - len(settled)} of {len(fr)} runs still changed speed "
+    speeds = [r["speed"] for r in fr]
+    spread = float(np.ptp(speeds))
+    unsettled = sum(not r["settled"] for r in fr)
+    if unsettled:
+        notes.append(f"free road: {unsettled} of {len(fr)} runs still changed speed "
                      f"by {SETTLED_DRIFT} m/s or more over the last {SETTLE_WINDOW:g} s")
+    elif spread > SPREAD_MAX:
+        notes.append(f"free road: no one preferred speed, it settles at {min(speeds):.1f} to "
+                     f"{max(speeds):.1f} m/s depending on its start")
+    one_speed = not unsettled and spread <= SPREAD_MAX
     heads = [r["headway"] for r in hw if r["headway"] is not None]
     if len(heads) < len(hw):
         notes.append(f"headway: behind {len(hw) - len(heads)} of {len(hw)} leaders it did not "
@@ -225,8 +234,8 @@ def probe(policy: Policy, *, free_start_speeds: Sequence[float] = FREE_START_SPE
                         ", nor with empty adjacent lanes: no gap acceptance to read"))
     return ProbeReport(
         free_road=fr, headway=hw, lane_change=lc,
-        free_road_speed=float(np.mean(settled)) if settled else None,
-        free_road_spread=float(np.ptp(settled)) if settled else None,
+        free_road_speed=float(np.mean(speeds)) if one_speed else None,
+        free_road_spread=spread,
         time_headway=float(np.mean(heads)) if heads else None,
         accepted_gap=float(min(taken)) if taken else None, notes=notes)
 
