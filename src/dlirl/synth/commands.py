@@ -34,7 +34,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def _human(r: dict[str, Any]) -> str:
     if "presets" in r:
-        return "\n".join(f"{p['name']:10s} {p['description']}" for p in r["presets"])
+        width = max((len(p["name"]) for p in r["presets"]), default=0)
+        return "\n".join(f"{p['name']:{width}s} {p['description']}" for p in r["presets"])
     return (f"wrote {r['output']} ({r['format']}): culture {r['culture']}, seed {r['seed']}, "
             f"{r['minutes']:g} min, {r['vehicles']} vehicles, {r['rows']} rows, "
             f"{r['km_driven']:.1f} km in {r['wall_s']:.1f} s")
