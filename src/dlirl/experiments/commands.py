@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from dlirl.cliutil import POSITIVE_INT, add_json_flag, emit, output
+from dlirl.errors import ConfigError
 from dlirl.experiments.config import load_config
 from dlirl.experiments.metric_registry import DEFAULT_HEADLINE, REGISTRY
 
@@ -21,7 +22,11 @@ SUMMARY_DIAGNOSTICS = ("one_step.rmse_ax", "one_step.rmse_ay")
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("experiment", help="run a deployment comparison from a TOML config")
     p.add_argument("config", type=Path, help="experiment TOML (see docs/experiments.md)")
-    p.add_argument("-o", "--out", type=Path, required=True, help="experiment folder (resumes)")
+    p.add_argument("-o", "--out", type=Path, default=None,
+                   help="experiment folder (resumes; required unless --plan)")
+    p.add_argument("--plan", action="store_true",
+                   help="print the runs, samples, km and an estimated wall time; run nothing "
+                   "(dataset paths may be missing)")
     _runner_flags(p)
     p.set_defaults(func=_experiment)
     d = sub.add_parser("demo", help="the main job: germany -> china, usa and NGSIM I-80")
@@ -58,6 +63,14 @@ def _run(config_path: Path, args: argparse.Namespace) -> int:
 
 
 def _experiment(args: argparse.Namespace) -> int:
+    if args.plan:
+        from dlirl.experiments.plan import human, plan_experiment
+
+        cfg = load_config(args.config, check_paths=False)
+        emit(plan_experiment(cfg, workers=args.workers or 2), args, human)
+        return 0
+    if args.out is None:
+        raise ConfigError("experiment: -o/--out is required (or give --plan)")
     return _run(args.config, args)
 
 

@@ -224,6 +224,10 @@ class TrainSettings(Table):
     recalibration_prior: float | str = "auto"  # dlirl.train.dlirl.recalibrate(prior=...)
     # the state every model sees: a FeatureSchema.named name (TOML key `schema`)
     feature_schema: StrictStr = Field("paper", alias="schema")
+    # the archetype's state encoder: dlirl.models.dlirl.ENCODERS (the CLI's --encoder)
+    encoder: StrictStr = "small"
+    # where torch trains and infers (dlirl.torchdevice.resolve_device); not in the cache keys
+    device: Literal["cpu", "cuda", "auto"] = "cpu"
 
     @field_validator("feature_schema")
     @classmethod
@@ -231,6 +235,13 @@ class TrainSettings(Table):
         from dlirl.features.schema import SCHEMA_NAMES
 
         return _one_of(value, SCHEMA_NAMES, "state schema")
+
+    @field_validator("encoder")
+    @classmethod
+    def _encoder(cls, value: str) -> str:
+        from dlirl.models.dlirl import ENCODERS
+
+        return _one_of(value, ENCODERS, "encoder")
 
     @field_validator("recalibration_prior", mode="before")
     @classmethod
@@ -308,8 +319,9 @@ def parse_config(doc: dict[str, Any], *, base_dir: Path = Path("."),
     return cfg.model_copy(update={"base_dir": str(base_dir)})
 
 
-def load_config(path: str | Path) -> ExperimentConfig:
-    """Read and validate an experiment TOML file."""
+def load_config(path: str | Path, *, check_paths: bool = True) -> ExperimentConfig:
+    """Read and validate an experiment TOML file (``check_paths=False``: dataset and raw paths
+    may be missing, for ``--plan``)."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: no such config file")
@@ -318,6 +330,6 @@ def load_config(path: str | Path) -> ExperimentConfig:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
     try:
-        return parse_config(doc, base_dir=path.parent.resolve())
+        return parse_config(doc, base_dir=path.parent.resolve(), check_paths=check_paths)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None

@@ -202,7 +202,8 @@ def run_key(spec: RunSpec, ctx: Context) -> str:
                          "archetypes": {k: Path(v).name for k, v in ctx.archetypes.items()},
                          "data": Path(ctx.cultures[spec.target][1]).name,
                          "egos": ctx.egos[spec.target],
-                         "train": ctx.train, "sim": ctx.sim, "v": CODE_VERSION})
+                         "train": {k: v for k, v in ctx.train.items() if k != "device"},
+                         "sim": ctx.sim, "v": CODE_VERSION})
 
 
 def _select_keys(keys: list[str], spec: RunSpec) -> list[str]:
@@ -380,20 +381,29 @@ def run_all(specs: list[RunSpec], ctx: Context, *, backend: str = "local", worke
 
 
 # ------------------------------------------------------------------------- experiment
-def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True) -> Context:
+def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True,
+            stages: list[dict[str, Any]] | None = None) -> Context:
     """Cultures, features, archetypes, and the reference drives and profiles of the targets'
-    test egos."""
+    test egos. ``stages`` collects each step's wall time and size (OUT/timing.json, the input
+    of the rates behind ``dlirl experiment --plan``: dlirl.experiments.plan)."""
     from dlirl.models.checkpoint import load_policy
+    from dlirl.models.dlirl import DlirlConfig
     from dlirl.train import train_archetype
 
+    stages = [] if stages is None else stages
     cache = out / "cache"
     schema = FeatureSchema.named(cfg.train.feature_schema)
     cultures: dict[str, tuple[str, str, bool]] = {}
     steps = [cfg.source, *cfg.targets]
     for spec in tqdm(steps, desc="cultures", unit="culture", disable=not progress):
+        t0 = time.perf_counter()
         ds_path = prepare_culture(spec, cache, progress=False)
+        t1 = time.perf_counter()
         feat_path = prepare_features(ds_path, cache, schema=schema, split_seed=cfg.split_seed,
                                      test_share=cfg.test_share)
+        stages += [{"stage": "culture", "name": spec.name, "s": t1 - t0,
+                    "source": spec.to_json()},
+                   {"stage": "features", "name": spec.name, "s": time.perf_counter() - t1}]
         if spec is not cfg.source and cfg.schemes.vehicles:  # checkable only now, before any run
             have = len(set(Samples.load(feat_path / "train.npz").vehicle_keys().tolist()))
             if max(cfg.schemes.vehicles) > have:
@@ -406,19 +416,25 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True) -> Conte
     archetypes: dict[str, str] = {}
     for mode in cfg.schemes.cumulants:
         # the recalibration prior does not change the archetype
-        train_key = {k: v for k, v in cfg.train.__dict__.items() if k != "recalibration_prior"}
+        # nor does the device (it changes where, not what, is computed)
+        train_key = {k: v for k, v in cfg.train.__dict__.items()
+                     if k not in ("recalibration_prior", "device")}
         key = content_hash({"data": Path(cultures["__source__"][1]).name, "mode": mode,
                             "train": train_key, "v": CODE_VERSION})
         path = cache / "archetypes" / key
         if not (path / "model.json").is_file():
+            t0 = time.perf_counter()
             ckpt = cache / "archetypes" / f"{key}.checkpoints"
             model = train_archetype(src.train, src.val, cumulants=mode,
                                     epochs=cfg.train.archetype_epochs,
                                     batch_size=cfg.train.batch_size,
                                     seed=cfg.train.archetype_seed, checkpoint_dir=ckpt,
+                                    config=DlirlConfig(encoder=cfg.train.encoder),
                                     resume=ckpt.exists(), progress=progress)
             model.save(path)
             shutil.rmtree(ckpt, ignore_errors=True)
+            stages.append({"stage": "archetype", "name": mode, "s": time.perf_counter() - t0,
+                           "samples": len(src.train), "epochs": cfg.train.archetype_epochs})
         load_policy(path)  # fail early on a bad archetype
         archetypes[mode] = str(path)
     egos: dict[str, list[str]] = {}
@@ -438,8 +454,10 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True) -> Conte
                     default=1)
         targets[tgt.name] = {"name": tgt.name, "lanes": lanes,
                              "lateral": not tgt.longitudinal_only}
+        t0 = time.perf_counter()
         prepare_reference(ds, Path(cultures[tgt.name][1]).name, tgt.name, chosen, schema,
                           cache / "reference")
+        stages.append({"stage": "reference", "name": tgt.name, "s": time.perf_counter() - t0})
     sim = {"egos": cfg.sim.egos, "stochastic": bool(cfg.sim.stochastic),
            "realism_rollouts": cfg.metrics.realism_rollouts,
            "realism_seed": cfg.seeds[0]}
@@ -491,11 +509,20 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, backend: str = "lo
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "config.json", cfg.to_json())
     workers = workers or max(1, min(2, os.cpu_count() or 1))
-    ctx = prepare(cfg, out, progress=progress)
+    stages: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    ctx = prepare(cfg, out, progress=progress, stages=stages)
     specs = plan_runs(cfg)
+    t1 = time.perf_counter()
     results = run_all(specs, ctx, backend=backend, workers=workers, address=address,
                       progress=progress)
+    t2 = time.perf_counter()
     metrics = build_metrics(cfg, ctx, results)
     write_json(out / "metrics.json", metrics)
     write_report(out, cfg, ctx, metrics)
+    t3 = time.perf_counter()
+    # wall times of this invocation (a resumed one skips what the cache holds)
+    write_json(out / "timing.json", {"prepare_s": t1 - t0, "stages": stages, "runs_s": t2 - t1,
+                                     "runs": len(specs), "workers": workers, "backend": backend,
+                                     "finish_s": t3 - t2, "wall_s": t3 - t0})
     return metrics
