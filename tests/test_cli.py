@@ -323,3 +323,36 @@ def test_messages_do_not_leak_python(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert "meta.json: missing key 'recordings'" in err
     assert "1-2 % of the" in build_parser().format_help()
     assert "%%" not in build_parser().format_help()
+
+
+def _helps(parser: object) -> dict[str, str | None]:
+    sub = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")  # type: ignore[attr-defined]
+    return {c.dest: c.help for c in sub._choices_actions}
+
+
+def test_help_lists_every_command_with_the_modules_own_help() -> None:
+    from dlirl.cli import COMMANDS
+
+    full, listed = _helps(build_parser()), _helps(build_parser([]))
+    assert list(full) == list(listed) == list(COMMANDS)  # same commands, same order
+    assert listed == full
+
+
+def test_help_imports_no_heavy_module() -> None:
+    """``dlirl --help`` stays fast because it imports none of numpy, pandas, scipy or torch;
+    the timing is in BENCHMARKS.md, not here."""
+    code = ("import sys, contextlib, io\nfrom dlirl.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()):\n    rc = main(['--help'])\n"
+            "print(rc, sorted(m for m in ('numpy', 'pandas', 'scipy', 'torch', 'pyarrow') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    assert out.stdout.split() == ["0", "[]"]
+
+
+def test_a_command_still_gets_its_full_parser(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["train", "--help"]) == 0
+    assert "recalibrate" in capsys.readouterr().out
+    assert main(["--version"]) == 0
+    assert main(["nonsense"]) == 2
+    assert "invalid choice: 'nonsense'" in capsys.readouterr().err

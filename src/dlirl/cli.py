@@ -9,23 +9,35 @@ import os
 import signal
 import sys
 import threading
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import NoReturn
 
 from dlirl import __version__
 from dlirl.errors import DlirlError
 
-#: Modules that each define ``register(subparsers)``; each command sets ``func(args) -> int``.
-COMMAND_MODULES: tuple[str, ...] = (
-    "dlirl.data.commands",
-    "dlirl.synth.commands",
-    "dlirl.features.commands",
-    "dlirl.culture.commands",
-    "dlirl.train.commands",
-    "dlirl.sim.commands",
-    "dlirl.experiments.commands",
-    "dlirl.report.commands",
-)
+#: Every command: its name, the module whose ``register(subparsers)`` defines it (each command
+#: sets ``func(args) -> int``) and its one-line help. ``dlirl --help`` lists them from here
+#: without importing any module (numpy, pandas, torch take a second or more to import); only
+#: the module of the command that runs is imported. tests/test_cli.py checks that these helps
+#: are the modules' own.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "ingest": ("dlirl.data.commands",
+               "convert raw highD/AD4CHE/NGSIM/SUMO FCD data to a canonical dataset folder"),
+    "data": ("dlirl.data.commands", "inspect canonical and built-in datasets"),
+    "synth": ("dlirl.synth.commands", "make a synthetic driving culture with SUMO"),
+    "features": ("dlirl.features.commands",
+                 "samples (s, a, s', a') of a canonical dataset, split by vehicle or recording"),
+    "profile": ("dlirl.culture.commands",
+                "culture profile of a canonical dataset (logs or rollouts)"),
+    "compare": ("dlirl.culture.commands", "compare two culture profiles (or datasets)"),
+    "train": ("dlirl.train.commands", "train the DLIRL archetype, recalibrate w, or train the "
+              "localized LSTM baseline"),
+    "simulate": ("dlirl.sim.commands", "drive egos with a model in logged traffic (closed loop)"),
+    "experiment": ("dlirl.experiments.commands", "run a deployment comparison from a TOML config"),
+    "demo": ("dlirl.experiments.commands", "the main job: germany -> china, usa and NGSIM I-80"),
+    "report": ("dlirl.report.commands", "re-render OUT/report.html from OUT/metrics.json"),
+}
+COMMAND_MODULES: tuple[str, ...] = tuple(dict.fromkeys(m for m, _ in COMMANDS.values()))
 
 #: Exit code when the reader of stdout went away (``dlirl data info ... | head``), as for SIGPIPE.
 BROKEN_PIPE = 141
@@ -36,15 +48,28 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"dlirl: error: {message}\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(commands: Iterable[str] | None = None) -> argparse.ArgumentParser:
+    """The parser with the full definitions of ``commands`` (default: all); every other
+    command is only listed, with its help, and its module is not imported."""
     parser = _Parser(prog="dlirl", description="Drive like the locals: learn a driving archetype "
                      "in a data-rich culture, recalibrate its culture vector from 1-2 % of the "
                      "local data, and prove it in closed loop.")
     parser.add_argument("--version", action="version", version=f"dlirl {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).register(sub)
+    full = set(COMMAND_MODULES) if commands is None else {
+        COMMANDS[c][0] for c in commands if c in COMMANDS}
+    for name, (module, help_) in COMMANDS.items():
+        if module not in full:
+            sub.add_parser(name, help=help_)
+        elif name not in sub.choices:  # one register() adds all of its module's commands
+            importlib.import_module(module).register(sub)
     return parser
+
+
+def _command(argv: Sequence[str]) -> str | None:
+    """The command named on the line: the first word that is not an option (the top level has
+    only --help and --version)."""
+    return next((a for a in argv if not a.startswith("-")), None)
 
 
 def _os_error(exc: OSError, args: argparse.Namespace) -> str:
@@ -84,7 +109,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _main(argv: Sequence[str] | None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = _command(argv)
+    parser = build_parser([] if command is None else [command])
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help, --version, or a usage error already printed as one line
