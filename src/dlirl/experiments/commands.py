@@ -40,6 +40,9 @@ def _runner_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", choices=("local", "ray"), default="local")
     p.add_argument("--workers", type=POSITIVE_INT, default=None, help="processes (default: 2)")
     p.add_argument("--address", default=None, help="Ray cluster address (default: local Ray)")
+    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default=None,
+                   help="where torch trains and infers (default: the config's [train] device, "
+                   "else cpu)")
     p.add_argument("--force", action="store_true",
                    help="write into OUT even if it is a non-empty folder that is not a dlirl "
                    "experiment (nothing in it is deleted; docs/safety.md)")
@@ -51,6 +54,9 @@ def _run(config_path: Path, args: argparse.Namespace) -> int:
 
     output(args, "experiment", config_path, attr="out")  # resumes its own folder only
     cfg = load_config(config_path)  # validated before any run starts
+    if args.device is not None:
+        cfg = cfg.model_copy(update={"train": cfg.train.model_copy(
+            update={"device": args.device})})
     t0 = time.perf_counter()
     metrics = run_experiment(cfg, args.out, backend=args.backend, workers=args.workers,
                              address=args.address, progress=True)

@@ -235,6 +235,7 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
     from dlirl.models.policy import one_step_errors
     from dlirl.sim import simulate
     from dlirl.sim.drives import drives_table
+    from dlirl.torchdevice import policy_to, resolve_device
 
     key = run_key(spec, ctx)
     run_dir = ctx.out / "runs" / key
@@ -271,6 +272,7 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
     if sch.dlirl:
         assert model_dir is not None
         info["w"] = culture_vector(load_model(model_dir, kind="dlirl"))
+    policy = policy_to(policy, resolve_device(ctx.train.get("device", "cpu")))
     if lon_only and not sch.reference:  # the references drive the log / a = 0 as they are
         policy = LongitudinalOnly(policy)
     one_step = one_step_errors(policy, data.test) if sch.one_step else None
@@ -332,10 +334,24 @@ def tuple_key(key: str) -> tuple[str, int]:
 
 
 # ---------------------------------------------------------------------------- executor
+def _execute_on_node(spec: RunSpec, ctx: Context) -> tuple[dict[str, Any], str]:
+    """A Ray task: the run's result and the id of the Ray node that ran it."""
+    import ray
+
+    return execute_run(spec, ctx), ray.get_runtime_context().get_node_id()
+
+
+#: Ray retries a run whose worker process or node dies this many times (the run's folder is
+#: written atomically, so a retry starts clean); a run that raises is not retried.
+RAY_RETRIES = 3
+
+
 def run_all(specs: list[RunSpec], ctx: Context, *, backend: str = "local", workers: int = 1,
             address: str | None = None, progress: bool = True,
-            on_result: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
-    """Execute ``specs`` (skipping cached ones) and return their results in spec order."""
+            on_result: Callable[[dict[str, Any]], None] | None = None,
+            nodes: dict[str, str] | None = None) -> list[dict[str, Any]]:
+    """Execute ``specs`` (skipping cached ones) and return their results in spec order.
+    ``nodes`` collects, on Ray, the node that ran each run (run key -> node id)."""
     results: dict[int, dict[str, Any]] = {}
     todo = []
     for i, spec in enumerate(specs):
@@ -360,12 +376,15 @@ def run_all(specs: list[RunSpec], ctx: Context, *, backend: str = "local", worke
             ray.init(address=address, num_cpus=None if address else workers,
                      include_dashboard=False, log_to_driver=False,
                      runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
-        remote = ray.remote(num_cpus=1)(execute_run)
+        remote = ray.remote(num_cpus=1, max_retries=RAY_RETRIES)(_execute_on_node)
         pending = {remote.remote(specs[i], ctx): i for i in todo}
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
             for ref in ready:
-                done(pending.pop(ref), ray.get(ref))
+                res, node = ray.get(ref)
+                if nodes is not None:
+                    nodes[res["key"]] = node
+                done(pending.pop(ref), res)
     elif workers > 1 and len(todo) > 1:
         with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
                                  initializer=die_with_parent,
@@ -430,6 +449,7 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True,
                                     batch_size=cfg.train.batch_size,
                                     seed=cfg.train.archetype_seed, checkpoint_dir=ckpt,
                                     config=DlirlConfig(encoder=cfg.train.encoder),
+                                    device=cfg.train.device,
                                     resume=ckpt.exists(), progress=progress)
             model.save(path)
             shutil.rmtree(ckpt, ignore_errors=True)
@@ -504,7 +524,9 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, backend: str = "lo
     """Run (or resume) the whole experiment; write metrics.json and report.html."""
     from dlirl.experiments.metrics import build_metrics
     from dlirl.report.html import write_report
+    from dlirl.torchdevice import resolve_device
 
+    resolve_device(cfg.train.device, what="train.device")  # before anything is written
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "config.json", cfg.to_json())
@@ -514,8 +536,9 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, backend: str = "lo
     ctx = prepare(cfg, out, progress=progress, stages=stages)
     specs = plan_runs(cfg)
     t1 = time.perf_counter()
+    nodes: dict[str, str] = {}
     results = run_all(specs, ctx, backend=backend, workers=workers, address=address,
-                      progress=progress)
+                      progress=progress, nodes=nodes)
     t2 = time.perf_counter()
     metrics = build_metrics(cfg, ctx, results)
     write_json(out / "metrics.json", metrics)
@@ -524,5 +547,6 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, backend: str = "lo
     # wall times of this invocation (a resumed one skips what the cache holds)
     write_json(out / "timing.json", {"prepare_s": t1 - t0, "stages": stages, "runs_s": t2 - t1,
                                      "runs": len(specs), "workers": workers, "backend": backend,
+                                     "nodes": nodes,
                                      "finish_s": t3 - t2, "wall_s": t3 - t0})
     return metrics

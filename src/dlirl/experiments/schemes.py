@@ -94,7 +94,8 @@ def _fit_recalibrated(x: FitInput) -> Fitted:
     archetype = load_model(Path(x.archetypes[spec.cumulants]), kind="dlirl")
     return Fitted(model=recalibrate(archetype, x.train, seed=spec.seed, mode=spec.mode,
                                     prior=x.settings["recalibration_prior"],
-                                    culture=spec.target, fraction=spec.fraction))
+                                    culture=spec.target, fraction=spec.fraction,
+                                    device=x.settings.get("device", "cpu")))
 
 
 def _fit_localized(x: FitInput) -> Fitted:
@@ -104,7 +105,8 @@ def _fit_localized(x: FitInput) -> Fitted:
     share = len(x.keys) / len(x.data.train_keys())
     return Fitted(model=train_localized(
         x.train, x.data.val_share(share, x.spec.seed), epochs=int(x.settings["localized_epochs"]),
-        batch_size=int(x.settings["batch_size"]), seed=x.spec.seed, progress=False))
+        batch_size=int(x.settings["batch_size"]), seed=x.spec.seed, progress=False,
+        device=x.settings.get("device", "cpu")))
 
 
 def _fit_idm(x: FitInput) -> Fitted:

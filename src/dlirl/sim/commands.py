@@ -46,6 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--world-range", type=NON_NEGATIVE, default=None,
                    help="metres ahead/behind an ego within which logged vehicles are simulated "
                    "(0 = all of the recording; default: the features' sensing range, 150)")
+    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu",
+                   help="where the model's inference runs: cpu (default), cuda, or auto")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -64,7 +66,9 @@ def _human(r: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     from dlirl.data.dataset import Dataset
     from dlirl.sim import DEFAULT_WORLD_RANGE, REFERENCE_NAMES, reference_policy, simulate
+    from dlirl.torchdevice import policy_to, resolve_device
 
+    device = resolve_device(args.device)  # a missing GPU fails before anything is read
     model_path = None if args.model in REFERENCE_NAMES else args.model
     output(args, "rollouts", model_path, args.dataset, args.split_manifest, attr="out")
     dataset = Dataset.open(args.dataset)
@@ -74,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
         from dlirl.models.checkpoint import load_policy
 
         policy = load_policy(args.model)
+    policy = policy_to(policy, device)
     vehicles = None
     if args.split != "all":
         from dlirl.features.splits import Split, make_split

@@ -76,9 +76,11 @@ def _run_archetype(args: argparse.Namespace) -> int:
     from dlirl.errors import ConfigError
     from dlirl.io import check_output
     from dlirl.models.dlirl import DlirlConfig
+    from dlirl.torchdevice import resolve_device
     from dlirl.train.data import load_split_samples
     from dlirl.train.dlirl import one_step_error, train_archetype
 
+    resolve_device(args.device)  # a missing GPU fails before any data is read
     output(args, "model", args.dataset)
     ckpt = args.checkpoint_dir or Path(f"{args.output}.ckpt")
     check_output(ckpt, "checkpoint", inputs=(args.dataset,), force=args.force,
@@ -98,7 +100,7 @@ def _run_archetype(args: argparse.Namespace) -> int:
                             checkpoint_dir=ckpt, resume=args.resume, patience=args.patience,
                             config=DlirlConfig(encoder=args.encoder), culture=data.culture,
                             progress=not args.json, ax_prev_dropout=args.ax_prev_dropout,
-                            drop_prev_action=args.drop_prev_action)
+                            drop_prev_action=args.drop_prev_action, device=args.device)
     model.save(args.output)
     emit(_summary(model, args.output, started, checkpoint_dir=str(ckpt),
                   test_error=one_step_error(model, data.test) if len(data.test) else None),
@@ -108,9 +110,11 @@ def _run_archetype(args: argparse.Namespace) -> int:
 
 def _run_recalibrate(args: argparse.Namespace) -> int:
     from dlirl.models.checkpoint import load_model
+    from dlirl.torchdevice import resolve_device
     from dlirl.train.data import load_split_samples
     from dlirl.train.dlirl import one_step_error, recalibrate
 
+    resolve_device(args.device)  # a missing GPU fails before any data is read
     output(args, "model", args.archetype, args.dataset)
     started = time.perf_counter()
     archetype = load_model(args.archetype, kind="dlirl")
@@ -119,7 +123,8 @@ def _run_recalibrate(args: argparse.Namespace) -> int:
     train, _, _ = data.fraction(args.fraction, args.seed, what="recalibration",
                                     min_samples=MIN_SAMPLES["recalibration"])
     model = recalibrate(archetype, train, seed=args.seed, mode=args.mode, prior=args.prior,
-                        culture=data.culture, fraction=args.fraction, progress=not args.json)
+                        culture=data.culture, fraction=args.fraction, progress=not args.json,
+                        device=args.device)
     model.save(args.output)
     emit(_summary(model, args.output, started, mode=args.mode,
                   test_error=one_step_error(model, data.test) if len(data.test) else None),
@@ -128,10 +133,12 @@ def _run_recalibrate(args: argparse.Namespace) -> int:
 
 
 def _run_localized(args: argparse.Namespace) -> int:
+    from dlirl.torchdevice import resolve_device
     from dlirl.train.data import load_split_samples
     from dlirl.train.dlirl import one_step_error
     from dlirl.train.localized import train_localized
 
+    resolve_device(args.device)  # a missing GPU fails before any data is read
     output(args, "model", args.dataset)
     started = time.perf_counter()
     data = load_split_samples(args.dataset, schema=_schema(args), split_seed=args.split_seed,
@@ -142,12 +149,18 @@ def _run_localized(args: argparse.Namespace) -> int:
                             seed=args.seed, patience=args.patience, culture=data.culture,
                             fraction=args.fraction, progress=not args.json,
                             ax_prev_dropout=args.ax_prev_dropout,
-                            drop_prev_action=args.drop_prev_action)
+                            drop_prev_action=args.drop_prev_action, device=args.device)
     model.save(args.output)
     emit(_summary(model, args.output, started,
                   test_error=one_step_error(model, data.test) if len(data.test) else None),
          args, _human)
     return 0
+
+
+def _device_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu",
+                   help="where torch trains: cpu (default), cuda, or auto (cuda where torch "
+                   "sees a GPU)")
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -181,6 +194,7 @@ def _trainer_flags(p: argparse.ArgumentParser, func: Any) -> None:
                    "frame of this share of the training samples, drawn each epoch (default 0)")
     p.add_argument("--drop-prev-action", action="store_true",
                    help="leave ax_prev/ay_prev out of the model's state altogether")
+    _device_flag(p)
     _common(p)
     _epochs(p, 30)
     p.set_defaults(func=func)
@@ -219,6 +233,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="mode w: weight of the prior keeping w near the archetype's, per target "
                    "vehicle; 'auto' (default) picks one per axis by cross-validation over the "
                    "target's vehicles; 0 = the paper's plain fit")
+    _device_flag(r)
     _common(r)
     r.set_defaults(func=_run_recalibrate)
 

@@ -96,8 +96,8 @@ class PrevActionDropout:
         """``states`` [B, W, F] with the previous action of ``rows`` [B] set to the mean."""
         if self.p == 0:
             return states
-        where = rows[:, None, None] & self.columns[None, None, :]
-        return torch.where(where, self.neutral, states)
+        where = (rows[:, None, None] & self.columns[None, None, :]).to(states.device)
+        return torch.where(where, self.neutral.to(states.device), states)
 
 
 #: The perturbations of ``sensitivities``: name -> what moves.

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +22,7 @@ from dlirl.models.cumulants import (
 )
 from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel
 from dlirl.models.transform import input_statistics
+from dlirl.torchdevice import resolve_device
 from dlirl.train import AUTO_AXES, CV_FOLDS, PRIOR_GRID, RECALIBRATION_PRIOR, check_prior
 from dlirl.train.copycat import PrevActionDropout, for_schema, without_prev_action
 from dlirl.train.loop import fit
@@ -53,6 +54,12 @@ class Batch:
     def __len__(self) -> int:
         return int(self.actions.shape[0])
 
+    def to(self, device: torch.device) -> Batch:
+        """The batch on ``device`` (itself on the CPU)."""
+        if device.type == "cpu":
+            return self
+        return Batch(**{f.name: _to(getattr(self, f.name), device) for f in fields(self)})
+
     def take(self, idx: torch.Tensor) -> Batch:
         return Batch(self.states[idx], self.next_states[idx], self.actions[idx],
                      self.next_actions[idx], self.has_next[idx],
@@ -61,6 +68,13 @@ class Batch:
                      None if self.group is None else self.group[idx],
                      tuple((lo[idx], hi[idx], fr[idx]) for lo, hi, fr in self.labels),
                      tuple((a[idx], n[idx]) for a, n in self.bins))
+
+
+def _to(v: Any, device: torch.device) -> Any:
+    """A tensor, a (nested) tuple of tensors or None, on ``device``."""
+    if isinstance(v, tuple):
+        return tuple(_to(x, device) for x in v)
+    return None if v is None else v.to(device)
 
 
 def _t(a: np.ndarray) -> torch.Tensor:
@@ -178,6 +192,7 @@ def train_archetype(
     progress: bool = True,
     ax_prev_dropout: float = 0.0,
     drop_prev_action: bool = False,
+    device: str = "cpu",
 ) -> DlirlModel:
     """Learn the archetype Ψ (and Φ or w) on the source culture; returns the best-validation model.
 
@@ -214,6 +229,9 @@ def train_archetype(
     tb = make_batch(model, train, group_ids)
     vb = make_batch(model, val)
     vb.group = None
+    dev = resolve_device(device)  # ``device``: cpu, cuda or auto (dlirl.torchdevice)
+    model.to(dev)
+    tb, vb = tb.to(dev), vb.to(dev)
     dropout = PrevActionDropout(ax_prev_dropout, train.schema, train.states, seed)
 
     def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
@@ -243,6 +261,7 @@ def train_archetype(
                   on_epoch=dropout.start_epoch)
     for p in model.parameters():
         p.requires_grad_(True)
+    model.to("cpu")
     model.meta = _meta(train, val, role="archetype", culture=culture, fraction=1.0, seed=seed,
                        history=history, trainable_parameters=len_params(params),
                        prev_action=prev_action)
@@ -268,6 +287,7 @@ def recalibrate(
     culture: str | None = None,
     fraction: float | None = None,
     progress: bool = False,
+    device: str = "cpu",
 ) -> DlirlModel:
     """Fit the culture vector w of ``archetype`` on target samples; returns a NEW model.
 
@@ -283,7 +303,10 @@ def recalibrate(
 
     mode "w+head": w and both Ψ output heads, "full": everything (ablations; minibatch epochs
     at ``finetune_lr`` with early stopping on a held-out tenth of the target samples).
+    ``device`` (cpu, cuda, auto) runs these two on a GPU; mode "w", a 24-number problem on
+    precomputed Ψ grids, stays on the CPU.
     """
+    dev = resolve_device(device)
     if mode not in ("w", "w+head", "full"):
         raise ConfigError(f"mode must be 'w', 'w+head' or 'full', not {mode!r}")
     prior = check_prior(prior)
@@ -326,12 +349,15 @@ def recalibrate(
             p.requires_grad_(True)
         rng = np.random.default_rng(seed)
         val_idx = rng.random(len(tb)) < 0.1 if len(tb) >= 20 else np.zeros(len(tb), bool)
+        model.to(dev)
+        tb = tb.to(dev)
         fit_b = tb.take(torch.from_numpy(np.flatnonzero(~val_idx)))
         val_b = tb.take(torch.from_numpy(np.flatnonzero(val_idx))) if val_idx.any() else fit_b
         history = fit(model, params, len(fit_b), lambda idx: dlirl_loss(model, fit_b.take(idx)),
                       lambda: evaluate(model, val_b), epochs=epochs, batch_size=128,
                       lr=finetune_lr, seed=seed, patience=3, checkpoint_dir=None,
                       resume=False, progress=progress, identity={}, desc=f"recalibrate {mode}")
+        model.to("cpu")
     n_trainable = len_params(params)
     for p in model.parameters():
         p.requires_grad_(True)

@@ -10,6 +10,7 @@ import torch
 from dlirl.features.samples import Samples
 from dlirl.models.localized import LocalizedConfig, LocalizedModel
 from dlirl.models.transform import input_statistics
+from dlirl.torchdevice import resolve_device
 from dlirl.train.copycat import PrevActionDropout, without_prev_action
 from dlirl.train.dlirl import EVAL_CHUNK, _meta, len_params
 from dlirl.train.loop import fit
@@ -42,12 +43,15 @@ def train_localized(
     progress: bool = True,
     ax_prev_dropout: float = 0.0,
     drop_prev_action: bool = False,
+    device: str = "cpu",
 ) -> LocalizedModel:
     """Train the LSTM baseline by MSE on standardised (ax, ay); returns the best-validation model.
 
     Its ``residual_std`` (m/s², per axis) is the std of the training residuals.
-    ``drop_prev_action`` and ``ax_prev_dropout`` as in ``train_archetype``.
+    ``drop_prev_action`` and ``ax_prev_dropout`` as in ``train_archetype``; ``device``: cpu,
+    cuda or auto (dlirl.torchdevice), the model is returned on the CPU.
     """
+    dev = resolve_device(device)
     if drop_prev_action:
         train, val = without_prev_action(train), without_prev_action(val)
     train.schema.check_compatible(val.schema, what="validation samples")
@@ -58,9 +62,12 @@ def train_localized(
     a_std = np.maximum(a.std(axis=0), 1e-3) if len(a) else np.ones(2)
     model = LocalizedModel(train.schema, config, input_mean=mean, input_std=std,
                            action_mean=a_mean, action_std=a_std)
-    xs, ys = _t(train.states), (_t(train.actions) - model.action_mean) / model.action_std
+    model.to(dev)
+    xs = _t(train.states).to(dev)
+    ys = (_t(train.actions).to(dev) - model.action_mean) / model.action_std
     vs = val if len(val) else train
-    xv, yv = _t(vs.states), (_t(vs.actions) - model.action_mean) / model.action_std
+    xv = _t(vs.states).to(dev)
+    yv = (_t(vs.actions).to(dev) - model.action_mean) / model.action_std
 
     dropout = PrevActionDropout(ax_prev_dropout, train.schema, train.states, seed)
 
@@ -82,7 +89,8 @@ def train_localized(
                   batch_size=batch_size, lr=lr, seed=seed, patience=patience,
                   checkpoint_dir=checkpoint_dir, resume=resume, progress=progress,
                   identity=identity, desc="localized", on_epoch=dropout.start_epoch)
-    resid = _predict(model, _t(train.states)) - _t(train.actions)
+    resid = _predict(model, xs).cpu() - _t(train.actions)
+    model.to("cpu")
     model.residual_std.copy_(resid.std(dim=0) if len(resid) > 1 else torch.zeros(2))
     model.meta = _meta(train, val, role="localized", culture=culture, fraction=fraction, seed=seed,
                        history=history, trainable_parameters=len_params(params),
