@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from dlirl.cliutil import POSITIVE_INT, add_json_flag, emit, output
+from dlirl.errors import ConfigError
 from dlirl.experiments.config import load_config
 from dlirl.experiments.metric_registry import DEFAULT_HEADLINE, REGISTRY
 
@@ -21,7 +22,11 @@ SUMMARY_DIAGNOSTICS = ("one_step.rmse_ax", "one_step.rmse_ay")
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("experiment", help="run a deployment comparison from a TOML config")
     p.add_argument("config", type=Path, help="experiment TOML (see docs/experiments.md)")
-    p.add_argument("-o", "--out", type=Path, required=True, help="experiment folder (resumes)")
+    p.add_argument("-o", "--out", type=Path, default=None,
+                   help="experiment folder (resumes; required unless --plan)")
+    p.add_argument("--plan", action="store_true",
+                   help="print the runs, samples, km and an estimated wall time; run nothing "
+                   "(dataset paths may be missing)")
     _runner_flags(p)
     p.set_defaults(func=_experiment)
     d = sub.add_parser("demo", help="the main job: germany -> china, usa and NGSIM I-80")
@@ -35,6 +40,9 @@ def _runner_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", choices=("local", "ray"), default="local")
     p.add_argument("--workers", type=POSITIVE_INT, default=None, help="processes (default: 2)")
     p.add_argument("--address", default=None, help="Ray cluster address (default: local Ray)")
+    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default=None,
+                   help="where torch trains and infers (default: the config's [train] device, "
+                   "else cpu)")
     p.add_argument("--force", action="store_true",
                    help="write into OUT even if it is a non-empty folder that is not a dlirl "
                    "experiment (nothing in it is deleted; docs/safety.md)")
@@ -47,6 +55,9 @@ def _run(config_path: Path, args: argparse.Namespace) -> int:
 
     output(args, "experiment", config_path, attr="out")  # resumes its own folder only
     cfg = load_config(config_path)  # validated before any run starts
+    if args.device is not None:
+        cfg = cfg.model_copy(update={"train": cfg.train.model_copy(
+            update={"device": args.device})})
     t0 = time.perf_counter()
     metrics = run_experiment(cfg, args.out, backend=args.backend, workers=args.workers,
                              address=args.address, progress=True, report=write_report)
@@ -59,6 +70,14 @@ def _run(config_path: Path, args: argparse.Namespace) -> int:
 
 
 def _experiment(args: argparse.Namespace) -> int:
+    if args.plan:
+        from dlirl.experiments.plan import human, plan_experiment
+
+        cfg = load_config(args.config, check_paths=False)
+        emit(plan_experiment(cfg, workers=args.workers or 2), args, human)
+        return 0
+    if args.out is None:
+        raise ConfigError("experiment: -o/--out is required (or give --plan)")
     return _run(args.config, args)
 
 

@@ -203,7 +203,8 @@ def run_key(spec: RunSpec, ctx: Context) -> str:
                          "archetypes": {k: Path(v).name for k, v in ctx.archetypes.items()},
                          "data": Path(ctx.cultures[spec.target][1]).name,
                          "egos": ctx.egos[spec.target],
-                         "train": ctx.train, "sim": ctx.sim, "v": CODE_VERSION})
+                         "train": {k: v for k, v in ctx.train.items() if k != "device"},
+                         "sim": ctx.sim, "v": CODE_VERSION})
 
 
 def _select_keys(keys: list[str], spec: RunSpec) -> list[str]:
@@ -235,6 +236,7 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
     from dlirl.models.policy import one_step_errors
     from dlirl.sim import simulate
     from dlirl.sim.drives import drives_table
+    from dlirl.torchdevice import policy_to, resolve_device
 
     key = run_key(spec, ctx)
     run_dir = ctx.out / "runs" / key
@@ -271,6 +273,7 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
     if sch.dlirl:
         assert model_dir is not None
         info["w"] = culture_vector(load_model(model_dir, kind="dlirl"))
+    policy = policy_to(policy, resolve_device(ctx.train.get("device", "cpu")))
     if lon_only and not sch.reference:  # the references drive the log / a = 0 as they are
         policy = LongitudinalOnly(policy)
     one_step = one_step_errors(policy, data.test) if sch.one_step else None
@@ -326,10 +329,24 @@ def tuple_key(key: str) -> tuple[str, int]:
 
 
 # ---------------------------------------------------------------------------- executor
+def _execute_on_node(spec: RunSpec, ctx: Context) -> tuple[dict[str, Any], str]:
+    """A Ray task: the run's result and the id of the Ray node that ran it."""
+    import ray
+
+    return execute_run(spec, ctx), ray.get_runtime_context().get_node_id()
+
+
+#: Ray retries a run whose worker process or node dies this many times (the run's folder is
+#: written atomically, so a retry starts clean); a run that raises is not retried.
+RAY_RETRIES = 3
+
+
 def run_all(specs: list[RunSpec], ctx: Context, *, backend: str = "local", workers: int = 1,
             address: str | None = None, progress: bool = True,
-            on_result: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
-    """Execute ``specs`` (skipping cached ones) and return their results in spec order."""
+            on_result: Callable[[dict[str, Any]], None] | None = None,
+            nodes: dict[str, str] | None = None) -> list[dict[str, Any]]:
+    """Execute ``specs`` (skipping cached ones) and return their results in spec order.
+    ``nodes`` collects, on Ray, the node that ran each run (run key -> node id)."""
     results: dict[int, dict[str, Any]] = {}
     todo = []
     for i, spec in enumerate(specs):
@@ -354,12 +371,15 @@ def run_all(specs: list[RunSpec], ctx: Context, *, backend: str = "local", worke
             ray.init(address=address, num_cpus=None if address else workers,
                      include_dashboard=False, log_to_driver=False,
                      runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
-        remote = ray.remote(num_cpus=1)(execute_run)
+        remote = ray.remote(num_cpus=1, max_retries=RAY_RETRIES)(_execute_on_node)
         pending = {remote.remote(specs[i], ctx): i for i in todo}
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
             for ref in ready:
-                done(pending.pop(ref), ray.get(ref))
+                res, node = ray.get(ref)
+                if nodes is not None:
+                    nodes[res["key"]] = node
+                done(pending.pop(ref), res)
     elif workers > 1 and len(todo) > 1:
         with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
                                  initializer=die_with_parent,
@@ -375,20 +395,29 @@ def run_all(specs: list[RunSpec], ctx: Context, *, backend: str = "local", worke
 
 
 # ------------------------------------------------------------------------- experiment
-def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True) -> Context:
+def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True,
+            stages: list[dict[str, Any]] | None = None) -> Context:
     """Cultures, features, archetypes, and the reference drives and profiles of the targets'
-    test egos."""
+    test egos. ``stages`` collects each step's wall time and size (OUT/timing.json, the input
+    of the rates behind ``dlirl experiment --plan``: dlirl.experiments.plan)."""
     from dlirl.models.checkpoint import load_policy
+    from dlirl.models.dlirl import DlirlConfig
     from dlirl.train import train_archetype
 
+    stages = [] if stages is None else stages
     cache = out / "cache"
     schema = FeatureSchema.named(cfg.train.feature_schema)
     cultures: dict[str, tuple[str, str, bool]] = {}
     steps = [cfg.source, *cfg.targets]
     for spec in tqdm(steps, desc="cultures", unit="culture", disable=not progress):
+        t0 = time.perf_counter()
         ds_path = prepare_culture(spec, cache, progress=False)
+        t1 = time.perf_counter()
         feat_path = prepare_features(ds_path, cache, schema=schema, split_seed=cfg.split_seed,
                                      test_share=cfg.test_share)
+        stages += [{"stage": "culture", "name": spec.name, "s": t1 - t0,
+                    "source": spec.to_json()},
+                   {"stage": "features", "name": spec.name, "s": time.perf_counter() - t1}]
         if spec is not cfg.source and cfg.schemes.vehicles:  # checkable only now, before any run
             have = len(set(Samples.load(feat_path / "train.npz").vehicle_keys().tolist()))
             if max(cfg.schemes.vehicles) > have:
@@ -401,19 +430,26 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True) -> Conte
     archetypes: dict[str, str] = {}
     for mode in cfg.schemes.cumulants:
         # the recalibration prior does not change the archetype
-        train_key = {k: v for k, v in cfg.train.__dict__.items() if k != "recalibration_prior"}
+        # nor does the device (it changes where, not what, is computed)
+        train_key = {k: v for k, v in cfg.train.__dict__.items()
+                     if k not in ("recalibration_prior", "device")}
         key = content_hash({"data": Path(cultures["__source__"][1]).name, "mode": mode,
                             "train": train_key, "v": CODE_VERSION})
         path = cache / "archetypes" / key
         if not (path / "model.json").is_file():
+            t0 = time.perf_counter()
             ckpt = cache / "archetypes" / f"{key}.checkpoints"
             model = train_archetype(src.train, src.val, cumulants=mode,
                                     epochs=cfg.train.archetype_epochs,
                                     batch_size=cfg.train.batch_size,
                                     seed=cfg.train.archetype_seed, checkpoint_dir=ckpt,
+                                    config=DlirlConfig(encoder=cfg.train.encoder),
+                                    device=cfg.train.device,
                                     resume=ckpt.exists(), progress=progress)
             model.save(path)
             shutil.rmtree(ckpt, ignore_errors=True)
+            stages.append({"stage": "archetype", "name": mode, "s": time.perf_counter() - t0,
+                           "samples": len(src.train), "epochs": cfg.train.archetype_epochs})
         load_policy(path)  # fail early on a bad archetype
         archetypes[mode] = str(path)
     egos: dict[str, list[str]] = {}
@@ -433,8 +469,10 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True) -> Conte
                     default=1)
         targets[tgt.name] = {"name": tgt.name, "lanes": lanes,
                              "lateral": not tgt.longitudinal_only}
+        t0 = time.perf_counter()
         prepare_reference(ds, Path(cultures[tgt.name][1]).name, tgt.name, chosen, schema,
                           cache / "reference")
+        stages.append({"stage": "reference", "name": tgt.name, "s": time.perf_counter() - t0})
     sim = {"egos": cfg.sim.egos, "stochastic": bool(cfg.sim.stochastic),
            "realism_rollouts": cfg.metrics.realism_rollouts,
            "realism_seed": cfg.seeds[0]}
@@ -481,20 +519,45 @@ ReportWriter = Callable[[Path, ExperimentConfig, Context, dict[str, Any]], objec
 
 def run_experiment(cfg: ExperimentConfig, out: str | Path, *, backend: str = "local",
                    workers: int | None = None, address: str | None = None,
+<<<<<<< HEAD
                    progress: bool = True, report: ReportWriter | None = None) -> dict[str, Any]:
     """Run (or resume) the whole experiment; write metrics.json, then OUT/report.html with
     ``report`` where given (dlirl.report.html.write_report: the report sits above the
     experiments in the flow, so its caller passes it in)."""
+=======
+                   progress: bool = True) -> dict[str, Any]:
+    """Run (or resume) the whole experiment; write metrics.json and report.html."""
+    from dlirl.experiments.metrics import build_metrics
+    from dlirl.report.html import write_report
+    from dlirl.torchdevice import resolve_device
+
+    resolve_device(cfg.train.device, what="train.device")  # before anything is written
+>>>>>>> h12
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "config.json", cfg.to_json())
     workers = workers or max(1, min(2, os.cpu_count() or 1))
-    ctx = prepare(cfg, out, progress=progress)
+    stages: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    ctx = prepare(cfg, out, progress=progress, stages=stages)
     specs = plan_runs(cfg)
+    t1 = time.perf_counter()
+    nodes: dict[str, str] = {}
     results = run_all(specs, ctx, backend=backend, workers=workers, address=address,
-                      progress=progress)
+                      progress=progress, nodes=nodes)
+    t2 = time.perf_counter()
     metrics = build_metrics(cfg, ctx, results)
     write_json(out / "metrics.json", metrics)
+<<<<<<< HEAD
     if report is not None:
         report(out, cfg, ctx, metrics)
+=======
+    write_report(out, cfg, ctx, metrics)
+    t3 = time.perf_counter()
+    # wall times of this invocation (a resumed one skips what the cache holds)
+    write_json(out / "timing.json", {"prepare_s": t1 - t0, "stages": stages, "runs_s": t2 - t1,
+                                     "runs": len(specs), "workers": workers, "backend": backend,
+                                     "nodes": nodes,
+                                     "finish_s": t3 - t2, "wall_s": t3 - t0})
+>>>>>>> h12
     return metrics
