@@ -519,20 +519,13 @@ ReportWriter = Callable[[Path, ExperimentConfig, Context, dict[str, Any]], objec
 
 def run_experiment(cfg: ExperimentConfig, out: str | Path, *, backend: str = "local",
                    workers: int | None = None, address: str | None = None,
-<<<<<<< HEAD
                    progress: bool = True, report: ReportWriter | None = None) -> dict[str, Any]:
     """Run (or resume) the whole experiment; write metrics.json, then OUT/report.html with
     ``report`` where given (dlirl.report.html.write_report: the report sits above the
     experiments in the flow, so its caller passes it in)."""
-=======
-                   progress: bool = True) -> dict[str, Any]:
-    """Run (or resume) the whole experiment; write metrics.json and report.html."""
-    from dlirl.experiments.metrics import build_metrics
-    from dlirl.report.html import write_report
     from dlirl.torchdevice import resolve_device
 
     resolve_device(cfg.train.device, what="train.device")  # before anything is written
->>>>>>> h12
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "config.json", cfg.to_json())
@@ -548,16 +541,12 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, backend: str = "lo
     t2 = time.perf_counter()
     metrics = build_metrics(cfg, ctx, results)
     write_json(out / "metrics.json", metrics)
-<<<<<<< HEAD
     if report is not None:
         report(out, cfg, ctx, metrics)
-=======
-    write_report(out, cfg, ctx, metrics)
     t3 = time.perf_counter()
     # wall times of this invocation (a resumed one skips what the cache holds)
     write_json(out / "timing.json", {"prepare_s": t1 - t0, "stages": stages, "runs_s": t2 - t1,
                                      "runs": len(specs), "workers": workers, "backend": backend,
                                      "nodes": nodes,
                                      "finish_s": t3 - t2, "wall_s": t3 - t0})
->>>>>>> h12
     return metrics

@@ -300,17 +300,18 @@ class DlirlPolicy:
         self.model = model.eval()
         self.schema = model.schema
         self.group = group
+        self.device = torch.device("cpu")  # dlirl.torchdevice.policy_to moves it
         self._lon = model.lon.grid.numpy().copy()
         self._lat = model.lat.grid.numpy().copy()
 
     def _probs(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
-        x = check_states(obs.states, self.schema)
+        x = check_states(obs.states, self.schema).to(self.device)
         with torch.inference_mode():
             x = self.model.transform(x)
         g = 0 if self.model.config.n_groups == 1 and self.group is None else self.group
         lat = _axis_pool().submit(_axis_probs, self.model.lat, x, g)
         lon = _axis_probs(self.model.lon, x, g)
-        return lon, lat.result()
+        return lon.cpu(), lat.result().cpu()
 
     def probs(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
         """π per axis ([B, A_lon], [B, A_lat]) as numpy."""
@@ -322,7 +323,8 @@ class DlirlPolicy:
         p_lon, p_lat = self._probs(obs)
         if not stochastic:  # the expected action under π, per axis
             with torch.inference_mode():
-                a = torch.stack([p_lon @ self.model.lon.grid, p_lat @ self.model.lat.grid], dim=-1)
+                a = torch.stack([p_lon @ self.model.lon.grid.cpu(),
+                                 p_lat @ self.model.lat.grid.cpu()], dim=-1)
             return a.numpy().astype(np.float32)
         rng = rng or np.random.default_rng()
         return np.stack([sample_bins(p_lon.numpy(), self._lon, rng),

@@ -83,13 +83,14 @@ class LocalizedPolicy:
     def __init__(self, model: LocalizedModel) -> None:
         self.model = model.eval()
         self.schema = model.schema
+        self.device = torch.device("cpu")  # dlirl.torchdevice.policy_to moves it
 
     def act(self, obs: Observation, *, stochastic: bool = False,
             rng: np.random.Generator | None = None) -> np.ndarray:
-        x = check_states(obs.states, self.schema)
+        x = check_states(obs.states, self.schema).to(self.device)
         with torch.inference_mode():
-            a = self.model(x).numpy().astype(np.float32)
+            a = self.model(x).cpu().numpy().astype(np.float32)
         if stochastic:
             rng = rng or np.random.default_rng()
-            a = a + rng.standard_normal(a.shape).astype(np.float32) * self.model.residual_std.numpy()
+            a = a + rng.standard_normal(a.shape).astype(np.float32) * self.model.residual_std.cpu().numpy()
         return a
