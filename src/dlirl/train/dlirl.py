@@ -21,10 +21,12 @@ from dlirl.models.cumulants import (
     state_cumulants,
 )
 from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel
+from dlirl.models.policy import Policy
 from dlirl.models.transform import input_statistics
 from dlirl.train import AUTO_AXES, CV_FOLDS, PRIOR_GRID, RECALIBRATION_PRIOR, check_prior
 from dlirl.train.copycat import PrevActionDropout, for_schema, without_prev_action
 from dlirl.train.loop import fit
+from dlirl.train.selection import epoch_selection
 
 #: The state columns the readable (state-mode) cumulants are computed from.
 STATE_CUMULANT_COLUMNS = ("vx", "vy", "ax_prev", "ay_prev") + tuple(f"ttc_{d}" for d in DIRECTIONS)
@@ -178,6 +180,7 @@ def train_archetype(
     progress: bool = True,
     ax_prev_dropout: float = 0.0,
     drop_prev_action: bool = False,
+    validate: Callable[[Policy], float] | None = None,
 ) -> DlirlModel:
     """Learn the archetype Ψ (and Φ or w) on the source culture; returns the best-validation model.
 
@@ -189,6 +192,10 @@ def train_archetype(
     on the samples' schema without ax_prev/ay_prev (the model's schema then lacks them);
     ``ax_prev_dropout`` blanks them in that share of the training samples, drawn anew each
     epoch (validation sees them all).
+
+    ``validate(policy)`` (e.g. a dlirl.train.selection.ClosedLoopValidator on the source's
+    validation vehicles): the epoch and early stopping are chosen by it, lower is better,
+    instead of the validation loss (docs/models.md, "Model selection").
     """
     cfg = replace(config or DlirlConfig(), cumulants=cumulants, n_groups=n_groups)
     if drop_prev_action:
@@ -235,12 +242,15 @@ def train_archetype(
     identity = {"kind": "dlirl-archetype", "config": cfg.to_json(), "seed": seed, "lr": lr,
                 "batch_size": batch_size, "patience": patience,
                 "data": _meta(train, val)["samples_sha256"], "prev_action": prev_action}
+    by_driving, fixed = epoch_selection(validate, model)
+    if validate is not None:
+        identity["selection"] = "fixed-epochs" if fixed else "closed-loop"
     vb_eval = vb if len(vb) else tb
     history = fit(model, params, len(tb), batch_loss,
                   lambda: evaluate(model, vb_eval), epochs=epochs, batch_size=batch_size, lr=lr,
                   seed=seed, patience=patience, checkpoint_dir=checkpoint_dir, resume=resume,
                   progress=progress, identity=identity, desc="archetype",
-                  on_epoch=dropout.start_epoch)
+                  on_epoch=dropout.start_epoch, validate=by_driving, fixed_epochs=fixed)
     for p in model.parameters():
         p.requires_grad_(True)
     model.meta = _meta(train, val, role="archetype", culture=culture, fraction=1.0, seed=seed,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -9,10 +10,12 @@ import torch
 
 from dlirl.features.samples import Samples
 from dlirl.models.localized import LocalizedConfig, LocalizedModel
+from dlirl.models.policy import Policy
 from dlirl.models.transform import input_statistics
 from dlirl.train.copycat import PrevActionDropout, without_prev_action
 from dlirl.train.dlirl import EVAL_CHUNK, _meta, len_params
 from dlirl.train.loop import fit
+from dlirl.train.selection import epoch_selection
 
 
 def _t(a: np.ndarray) -> torch.Tensor:
@@ -42,11 +45,13 @@ def train_localized(
     progress: bool = True,
     ax_prev_dropout: float = 0.0,
     drop_prev_action: bool = False,
+    validate: Callable[[Policy], float] | None = None,
 ) -> LocalizedModel:
     """Train the LSTM baseline by MSE on standardised (ax, ay); returns the best-validation model.
 
     Its ``residual_std`` (m/s², per axis) is the std of the training residuals.
-    ``drop_prev_action`` and ``ax_prev_dropout`` as in ``train_archetype``.
+    ``drop_prev_action``, ``ax_prev_dropout`` and ``validate`` (closed-loop selection) as in
+    ``train_archetype``.
     """
     if drop_prev_action:
         train, val = without_prev_action(train), without_prev_action(val)
@@ -78,10 +83,14 @@ def train_localized(
     identity = {"kind": "localized", "config": model.config.to_json(), "seed": seed, "lr": lr,
                 "batch_size": batch_size, "patience": patience,
                 "data": _meta(train, val)["samples_sha256"], "prev_action": prev_action}
+    by_driving, fixed = epoch_selection(validate, model)
+    if validate is not None:
+        identity["selection"] = "fixed-epochs" if fixed else "closed-loop"
     history = fit(model, params, len(train), batch_loss, val_loss, epochs=epochs,
                   batch_size=batch_size, lr=lr, seed=seed, patience=patience,
                   checkpoint_dir=checkpoint_dir, resume=resume, progress=progress,
-                  identity=identity, desc="localized", on_epoch=dropout.start_epoch)
+                  identity=identity, desc="localized", on_epoch=dropout.start_epoch,
+                  validate=by_driving, fixed_epochs=fixed)
     resid = _predict(model, _t(train.states)) - _t(train.actions)
     model.residual_std.copy_(resid.std(dim=0) if len(resid) > 1 else torch.zeros(2))
     model.meta = _meta(train, val, role="localized", culture=culture, fraction=fraction, seed=seed,

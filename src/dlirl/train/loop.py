@@ -24,6 +24,7 @@ from dlirl.models.checkpoint import (
     restore_optimizer,
     save_training_state,
 )
+from dlirl.train.selection import CRITERION
 
 LAST = "last"
 
@@ -55,14 +56,19 @@ def fit(
     identity: dict[str, Any],
     desc: str = "train",
     on_epoch: Callable[[int], None] | None = None,
+    validate: Callable[[], dict[str, float]] | None = None,
+    fixed_epochs: bool = False,
 ) -> list[dict[str, float]]:
     """Train ``params`` of ``model`` with Adam; leave the best-validation parameters in ``model``.
 
     ``batch_loss(index)`` returns the loss of the training rows ``index`` and its parts;
     ``val_loss()`` the validation loss. ``identity`` (config, data hash, seed) is stored in the
     checkpoint and must match on resume. ``on_epoch(e)`` is called before epoch e (0-based)
-    starts, also after a resume (e.g. to reseed a data augmentation). Returns the per-epoch
-    history.
+    starts, also after a resume (e.g. to reseed a data augmentation). ``validate()`` (closed-loop
+    selection, dlirl.train.selection) returns the epoch's figures for its history row; their
+    ``val_closed_loop`` replaces the validation loss as the criterion of the best epoch and of
+    early stopping. ``fixed_epochs``: no early stopping, the last epoch is kept (the rule for
+    amounts without validation vehicles, docs/models.md). Returns the per-epoch history.
     """
     if epochs < 1:
         raise ConfigError(f"epochs must be >= 1, not {epochs}")
@@ -107,18 +113,22 @@ def fit(
         model.eval()
         with torch.no_grad():
             val = float(val_loss())
-        if not np.isfinite(val):
-            raise ConfigError(f"training diverged at epoch {epoch + 1} (validation loss {val}); "
+            figures = validate() if validate is not None else {}
+        crit = figures.get(CRITERION, val)
+        if not (np.isfinite(val) and np.isfinite(crit)):
+            raise ConfigError(f"training diverged at epoch {epoch + 1} (validation loss {val}"
+                              f"{f', closed-loop score {crit}' if figures else ''}); "
                               "try a lower learning rate")
-        row = {"epoch": epoch + 1, **{k: v / n_batches for k, v in sums.items()}, "val_loss": val}
+        row = {"epoch": epoch + 1, **{k: v / n_batches for k, v in sums.items()}, "val_loss": val,
+               **figures}
         history.append(row)
-        if val < best_val:
-            best_val, bad_epochs = val, 0
+        if fixed_epochs or crit < best_val:
+            best_val, bad_epochs = crit, 0
             best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
         else:
             bad_epochs += 1
         stopped = bad_epochs >= patience
-        bar.set_postfix(val=f"{val:.4f}", best=f"{best_val:.4f}")
+        bar.set_postfix(val=f"{crit:.4f}", best=f"{best_val:.4f}")
         if ckpt is not None:
             tensors = {**_state(model, "model"),
                        **{f"best.{k}": v.contiguous() for k, v in best_state.items()}}
