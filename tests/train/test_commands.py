@@ -115,3 +115,30 @@ def test_corrupt_or_foreign_archetype(data: dict[str, Path], archetype: Path,
                        "0.5", "-o", str(tmp_path / "out")], capsys)
     assert rc == 2 and "missing model.json" in err
     assert not (tmp_path / "out").exists()
+
+
+def test_localized_chooses_its_epoch_by_driving(data: dict[str, Path],
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    out = data["root"] / "loc-driven"
+    rc, stdout, _ = _run(["train", "localized", str(data["tgt"]), "--fraction", "1",
+                          "--epochs", "2", "--selection", "closed-loop", "-o", str(out),
+                          "--json"], capsys)
+    assert rc == 0
+    hist = json.loads((out / "model.json").read_text())["history"]
+    assert len(hist) == 2
+    for h in hist:  # 3 validation vehicles of the 70/10/20 split, free road: no collision
+        assert h["val_egos"] == 3 and h["val_at_fault"] == 0
+        assert h["val_closed_loop"] == h["val_ade_m"] > 0
+
+
+def test_closed_loop_selection_needs_a_dataset(data: dict[str, Path],
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    feats = data["root"] / "feats-sel"
+    write_features(data["tgt"], feats, progress=False)
+    rc, _, err = _run(["train", "localized", str(feats), "--fraction", "1", "--epochs", "1",
+                       "--selection", "closed-loop", "-o", str(data["root"] / "x")], capsys)
+    assert rc == 2 and len(err.strip().splitlines()) == 1
+    assert "canonical dataset, not a features folder" in err
+    rc, _, err = _run(["train", "localized", str(data["tgt"]), "--fraction", "1",
+                       "--selection", "driving", "-o", str(data["root"] / "x")], capsys)
+    assert rc == 2 and "'loss', 'closed-loop'" in err

@@ -23,7 +23,6 @@ from dlirl.train.selection import (
     COLLISION_PENALTY_M,
     CRITERION,
     ClosedLoopValidator,
-    check_selection,
     epoch_selection,
 )
 
@@ -108,13 +107,6 @@ def test_too_few_validation_egos_are_not_usable() -> None:
     assert not none.usable
     with pytest.raises(ConfigError, match="no validation egos"):
         none.evaluate(ReplayPolicy(FeatureSchema()))
-
-
-def test_bad_selection_names_the_choices() -> None:
-    assert check_selection("closed-loop") == "closed-loop"
-    with pytest.raises(ConfigError, match=r"selection: unknown value 'driving' \(known: loss, "
-                                          r"closed-loop\)"):
-        check_selection("driving")
 
 
 # --------------------------------------------------------------------------- the chosen epoch

@@ -224,6 +224,39 @@ class TrainSettings(Table):
     recalibration_prior: float | str = "auto"  # dlirl.train.dlirl.recalibrate(prior=...)
     # the state every model sees: a FeatureSchema.named name (TOML key `schema`)
     feature_schema: StrictStr = Field("paper", alias="schema")
+    # training that recovers from its own errors (dlirl.train.recovery.RECOVERY_METHODS), for
+    # the archetype's Ψ and the localized LSTM; recalibration of w never uses it
+    recovery: StrictStr = "none"
+    # how the archetype and the localized LSTM choose their epoch (dlirl.train.selection):
+    # the validation loss, or driving the validation vehicles in closed loop
+    selection: StrictStr = "loss"
+
+    @field_validator("recovery")
+    @classmethod
+    def _recovery(cls, value: str) -> str:
+        from dlirl.train.recovery import RECOVERY_METHODS
+
+        return _one_of(value, RECOVERY_METHODS, "recovery method")
+
+    @field_validator("selection")
+    @classmethod
+    def _selection(cls, value: str) -> str:
+        from dlirl.train import SELECTIONS
+
+        return _one_of(value, SELECTIONS, "selection")
+
+    @model_validator(mode="after")
+    def _recovery_state(self) -> TrainSettings:
+        from dlirl.features.schema import FeatureSchema
+
+        # the recovery targets are spacing-based: the state must see the gap (the experiment
+        # always has the culture's dataset, the other need of check_recovery)
+        if self.recovery != "none" and "gap_front" not in FeatureSchema.named(
+                self.feature_schema).columns:
+            raise key_error("recovery", f"{self.recovery!r} needs a state with the front gap "
+                                        f"(schema driving or car-following, not "
+                                        f"{self.feature_schema!r})")
+        return self
 
     @field_validator("feature_schema")
     @classmethod

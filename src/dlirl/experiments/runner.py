@@ -40,7 +40,7 @@ from dlirl import __version__
 from dlirl.data.dataset import Dataset
 from dlirl.errors import ConfigError, DlirlError
 from dlirl.experiments.config import CultureSpec, ExperimentConfig
-from dlirl.experiments.schemes import AGENTS_SUFFIX, SCHEMES, FitInput, scheme
+from dlirl.experiments.schemes import AGENTS_SUFFIX, SCHEMES, FitInput, scheme, trainer_options
 from dlirl.features.samples import Samples
 from dlirl.features.schema import FeatureSchema
 from dlirl.io import atomic_dir, atomic_file, write_json
@@ -412,11 +412,15 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True) -> Conte
         path = cache / "archetypes" / key
         if not (path / "model.json").is_file():
             ckpt = cache / "archetypes" / f"{key}.checkpoints"
+            # closed-loop selection on the source's validation vehicles
+            options = trainer_options(cfg.train.__dict__, src.dataset_path, src.val,
+                                      longitudinal_only=cfg.source.longitudinal_only,
+                                      seed=cfg.train.archetype_seed)
             model = train_archetype(src.train, src.val, cumulants=mode,
                                     epochs=cfg.train.archetype_epochs,
                                     batch_size=cfg.train.batch_size,
                                     seed=cfg.train.archetype_seed, checkpoint_dir=ckpt,
-                                    resume=ckpt.exists(), progress=progress)
+                                    resume=ckpt.exists(), progress=progress, **options)
             model.save(path)
             shutil.rmtree(ckpt, ignore_errors=True)
         load_policy(path)  # fail early on a bad archetype

@@ -97,14 +97,47 @@ def _fit_recalibrated(x: FitInput) -> Fitted:
                                     culture=spec.target, fraction=spec.fraction))
 
 
+def trainer_options(settings: dict[str, Any], dataset_path: str | Path | None, val: Samples,
+                    *, longitudinal_only: bool, seed: int) -> dict[str, Any]:
+    """The ``selection`` and ``recovery`` keywords of train_archetype and train_localized for a
+    culture (``settings``: the ``[train]`` table): closed-loop selection drives ``val``'s
+    vehicles in the culture's dataset (a seeded choice of them; with fewer than two the
+    trainer runs its epochs without early stopping, docs/models.md), recovery gets the dataset
+    to drive in. Keywords at their defaults are left out. ``dataset_path`` None: no dataset
+    (a features folder), which closed-loop selection cannot do without."""
+    from dlirl.data.dataset import Dataset
+    from dlirl.errors import ConfigError
+
+    out: dict[str, Any] = {}
+    closed_loop = settings["selection"] == "closed-loop"
+    if closed_loop and dataset_path is None:
+        raise ConfigError("selection closed-loop drives the validation vehicles in their "
+                          "dataset: give a canonical dataset, not a features folder")
+    needs = closed_loop or settings["recovery"] != "none"
+    dataset = Dataset.open(dataset_path) if needs and dataset_path is not None else None
+    if closed_loop:
+        from dlirl.train.selection import ClosedLoopValidator
+
+        assert dataset is not None
+        out["validate"] = ClosedLoopValidator(dataset, val.vehicle_keys(), seed=seed,
+                                              longitudinal_only=longitudinal_only,
+                                              schema=val.schema)
+    if settings["recovery"] != "none":
+        out.update(recovery=settings["recovery"], dataset=dataset)
+    return out
+
+
 def _fit_localized(x: FitInput) -> Fitted:
     from dlirl.train import train_localized
 
     assert x.train is not None
     share = len(x.keys) / len(x.data.train_keys())
+    val = x.data.val_share(share, x.spec.seed)
     return Fitted(model=train_localized(
-        x.train, x.data.val_share(share, x.spec.seed), epochs=int(x.settings["localized_epochs"]),
-        batch_size=int(x.settings["batch_size"]), seed=x.spec.seed, progress=False))
+        x.train, val, epochs=int(x.settings["localized_epochs"]),
+        batch_size=int(x.settings["batch_size"]), seed=x.spec.seed, progress=False,
+        **trainer_options(x.settings, x.data.dataset_path, val,
+                          longitudinal_only=x.data.longitudinal_only, seed=x.spec.seed)))
 
 
 def _fit_idm(x: FitInput) -> Fitted:

@@ -9,8 +9,8 @@ from typing import Any
 
 from dlirl.errors import ConfigError
 
-__all__ = ["AUTO_AXES", "CV_FOLDS", "PRIOR_GRID", "RECALIBRATION_PRIOR", "check_prior",
-           "one_step_error", "recalibrate", "train_archetype", "train_localized"]
+__all__ = ["AUTO_AXES", "CV_FOLDS", "PRIOR_GRID", "RECALIBRATION_PRIOR", "SELECTIONS",
+           "check_prior", "one_step_error", "recalibrate", "train_archetype", "train_localized"]
 
 #: Strengths of the prior that keeps a recalibrated w near the archetype's
 #: (dlirl.train.dlirl.recalibrate): ``prior="auto"`` picks one by cross-validation over the
@@ -26,6 +26,9 @@ AUTO_AXES = ("lon",)
 #: The prior of "auto" off AUTO_AXES, and with a single target vehicle (nothing to
 #: cross-validate on).
 RECALIBRATION_PRIOR = 0.03
+#: How the archetype and the localized LSTM choose their epoch: the validation loss, or the
+#: closed-loop score on validation egos (dlirl.train.selection; docs/models.md).
+SELECTIONS = ("loss", "closed-loop")
 
 
 def check_prior(value: object) -> float | str:

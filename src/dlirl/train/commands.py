@@ -72,6 +72,19 @@ def _dropout(text: str) -> float:
     return p
 
 
+def _options(args: argparse.Namespace, val: Any, schema: Any, seed: int) -> dict[str, Any]:
+    """``--selection`` and ``--recovery`` as trainer keywords (dlirl.experiments.schemes):
+    closed-loop selection drives the validation vehicles of DATASET, longitudinally only
+    where the state has no lateral motion (no ``vy``: the car-following schema)."""
+    from dlirl.experiments.schemes import trainer_options
+    from dlirl.train.data import MANIFEST
+
+    features = (Path(args.dataset) / MANIFEST).is_file()
+    return trainer_options({"selection": args.selection, "recovery": args.recovery},
+                           None if features else args.dataset, val,
+                           longitudinal_only="vy" not in schema.columns, seed=seed)
+
+
 def _run_archetype(args: argparse.Namespace) -> int:
     from dlirl.errors import ConfigError
     from dlirl.io import check_output
@@ -98,7 +111,8 @@ def _run_archetype(args: argparse.Namespace) -> int:
                             checkpoint_dir=ckpt, resume=args.resume, patience=args.patience,
                             config=DlirlConfig(encoder=args.encoder), culture=data.culture,
                             progress=not args.json, ax_prev_dropout=args.ax_prev_dropout,
-                            drop_prev_action=args.drop_prev_action)
+                            drop_prev_action=args.drop_prev_action,
+                            **_options(args, data.val, data.train.schema, args.seed))
     model.save(args.output)
     emit(_summary(model, args.output, started, checkpoint_dir=str(ckpt),
                   test_error=one_step_error(model, data.test) if len(data.test) else None),
@@ -142,7 +156,8 @@ def _run_localized(args: argparse.Namespace) -> int:
                             seed=args.seed, patience=args.patience, culture=data.culture,
                             fraction=args.fraction, progress=not args.json,
                             ax_prev_dropout=args.ax_prev_dropout,
-                            drop_prev_action=args.drop_prev_action)
+                            drop_prev_action=args.drop_prev_action,
+                            **_options(args, val, train.schema, args.seed))
     model.save(args.output)
     emit(_summary(model, args.output, started,
                   test_error=one_step_error(model, data.test) if len(data.test) else None),
@@ -172,6 +187,8 @@ def _epochs(p: argparse.ArgumentParser, default: int) -> None:
 def _trainer_flags(p: argparse.ArgumentParser, func: Any) -> None:
     """The flags of the two commands that train networks from scratch."""
     from dlirl.features.commands import add_schema_flag
+    from dlirl.train import SELECTIONS
+    from dlirl.train.recovery import RECOVERY_METHODS
 
     add_schema_flag(p)
     p.add_argument("--no-lane-state", action="store_true",
@@ -181,6 +198,14 @@ def _trainer_flags(p: argparse.ArgumentParser, func: Any) -> None:
                    "frame of this share of the training samples, drawn each epoch (default 0)")
     p.add_argument("--drop-prev-action", action="store_true",
                    help="leave ax_prev/ay_prev out of the model's state altogether")
+    p.add_argument("--selection", choices=SELECTIONS, default="loss",
+                   help="choose the epoch (and stop early) by the validation loss, or by driving "
+                   "the validation vehicles in closed loop: ADE, or spacing RMSE without lateral "
+                   "state, + 20 m per at-fault collision (default loss; DATASET must be a "
+                   "canonical dataset)")
+    p.add_argument("--recovery", choices=RECOVERY_METHODS, default="none",
+                   help="training that recovers from its own errors: perturbed histories, "
+                   "DAgger in log replay, or an unrolled multi-step loss (default none)")
     _common(p)
     _epochs(p, 30)
     p.set_defaults(func=func)

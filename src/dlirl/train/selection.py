@@ -20,8 +20,6 @@ from dlirl.errors import ConfigError, DataFormatError
 from dlirl.features.schema import FeatureSchema
 from dlirl.models.policy import Policy
 
-#: How a trainer chooses its epoch: the validation loss, or the closed-loop score.
-SELECTIONS = ("loss", "closed-loop")
 #: Metres added to an ego's error when it runs into the vehicle ahead (beyond what its own log
 #: does): a crash costs as much as drifting 20 m from the log, about the error of a poor but
 #: crash-free model on the built-in I-80 data (BENCHMARKS.md).
@@ -35,13 +33,6 @@ MIN_VALIDATION_EGOS = 2
 CRITERION = "val_closed_loop"
 #: Seconds of log kept around the egos' span when the dataset is cut to their time window.
 _MARGIN_S = 5.0
-
-
-def check_selection(value: str) -> str:
-    """``value`` if it is one of SELECTIONS, else a one-line ConfigError naming the choices."""
-    if value not in SELECTIONS:
-        raise ConfigError(f"selection: unknown value {value!r} (known: {', '.join(SELECTIONS)})")
-    return value
 
 
 def _keys(df: pd.DataFrame) -> np.ndarray:
