@@ -60,10 +60,30 @@ def test_good_config_plans_every_scheme_amount_and_seed() -> None:
     ({"schemes__cumulants": ["magic"]}, "schemes.cumulants"),
     ({"train": {"recalibration_prior": -0.1}}, "train.recalibration_prior"),
     ({"train": {"recalibration_prior": "strong"}}, "train.recalibration_prior"),
+    ({"train": {"selection": "driving"}}, "train.selection"),
+    ({"train": {"recovery": "magic"}}, "train.recovery"),
+    ({"train": {"recovery": "dagger"}}, "train.recovery"),  # the paper state has no gap
 ])
 def test_bad_values_name_their_key(changes: dict, key: str) -> None:
     with pytest.raises(ConfigError, match=key.replace("[", r"\[").replace("]", r"\]")):
         parse_config(_with(**changes))
+
+
+def test_selection_and_recovery_default_off_and_bad_ones_name_the_choices() -> None:
+    assert (parse_config(GOOD).train.selection, parse_config(GOOD).train.recovery) == ("loss",
+                                                                                       "none")
+    cfg = parse_config(_with(train={"selection": "closed-loop", "recovery": "unroll",
+                                    "schema": "car-following"}))
+    assert (cfg.train.selection, cfg.train.recovery) == ("closed-loop", "unroll")
+    with pytest.raises(ConfigError, match=r"^train\.selection: unknown selection 'driving' "
+                                          r"\(known: loss, closed-loop\)$"):
+        parse_config(_with(train={"selection": "driving"}))
+    with pytest.raises(ConfigError, match=r"^train\.recovery: unknown recovery method 'magic' "
+                                          r"\(known: none, perturb, dagger, unroll\)$"):
+        parse_config(_with(train={"recovery": "magic"}))
+    with pytest.raises(ConfigError, match=r"^train\.recovery: 'perturb' needs a state with the "
+                                          r"front gap .*not 'paper'"):
+        parse_config(_with(train={"recovery": "perturb"}))
 
 
 def test_cli_bad_config_exits_2_with_one_line_before_any_run(tmp_path: Path) -> None:

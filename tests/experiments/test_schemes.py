@@ -87,3 +87,42 @@ def test_an_unknown_scheme_or_agents_value_is_one_clear_error() -> None:
         _cfg(sim={"agents": ["log", "human"]})
     with pytest.raises(ConfigError, match=r"metrics\.realism_rollouts"):
         parse_config({**BASE, "metrics": {"realism_rollouts": 4}}, check_paths=False)
+
+
+def test_trainer_options_drive_the_validation_vehicles(tmp_path) -> None:
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+
+    from dlirl.data.dataset import Dataset
+    from dlirl.experiments.schemes import trainer_options
+    from dlirl.features.extract import extract_samples
+    from dlirl.features.schema import FeatureSchema
+    from dlirl.train.selection import ClosedLoopValidator
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))
+    from trainkit import toy_dataset
+
+    path = toy_dataset(6, 8, seed=0).write(tmp_path / "toy")
+    samples = extract_samples(Dataset.open(path), FeatureSchema())
+    keys = samples.vehicle_keys()
+    val = samples.select(np.isin(keys, ["r1/2", "r1/5", "r1/6"]))
+    settings = {"selection": "loss", "recovery": "none"}
+    assert trainer_options(settings, path, val, longitudinal_only=False, seed=0) == {}
+    opts = trainer_options({**settings, "selection": "closed-loop"}, path, val,
+                           longitudinal_only=True, seed=0)
+    v = opts.pop("validate")
+    assert opts == {} and isinstance(v, ClosedLoopValidator)
+    assert v.egos == ["r1/2", "r1/5", "r1/6"] and v.usable and v.longitudinal_only
+    # the localized LSTM at a small amount: one validation vehicle, nothing to select by
+    one = trainer_options({**settings, "selection": "closed-loop"}, path,
+                          val.select(val.vehicle_keys() == "r1/5"), longitudinal_only=False,
+                          seed=0)["validate"]
+    assert one.egos == ["r1/5"] and not one.usable
+    rec = trainer_options({**settings, "recovery": "dagger"}, path, val,
+                          longitudinal_only=False, seed=0)
+    assert rec["recovery"] == "dagger" and isinstance(rec["dataset"], Dataset)
+    with pytest.raises(ConfigError, match="not a features folder"):
+        trainer_options({**settings, "selection": "closed-loop"}, None, val,
+                        longitudinal_only=False, seed=0)
