@@ -120,9 +120,9 @@ def test_corrupt_or_foreign_archetype(data: dict[str, Path], archetype: Path,
 def test_localized_chooses_its_epoch_by_driving(data: dict[str, Path],
                                                 capsys: pytest.CaptureFixture[str]) -> None:
     out = data["root"] / "loc-driven"
-    rc, stdout, _ = _run(["train", "localized", str(data["tgt"]), "--fraction", "1",
-                          "--epochs", "2", "--selection", "closed-loop", "-o", str(out),
-                          "--json"], capsys)
+    rc, _, _ = _run(["train", "localized", str(data["tgt"]), "--fraction", "1",
+                     "--epochs", "2", "--selection", "closed-loop", "-o", str(out),
+                     "--json"], capsys)
     assert rc == 0
     hist = json.loads((out / "model.json").read_text())["history"]
     assert len(hist) == 2
