@@ -1,8 +1,10 @@
-"""Car following on the built-in NGSIM I-80 lane-1 data in closed loop, and what the learned
-models' actions respond to.
+"""Car following on the built-in NGSIM I-80 lane-1 data in closed loop, the same models driven
+on SUMO `usa` car following (transfer), and what the learned models' actions respond to.
 
     .venv/bin/python benchmarks/bench_car_following.py [--epochs 3] [--localized-epochs N]
-        [--archetype-epochs N] [--test-share 0.3] [--val-share 0.1] [--seed 0] [--json]
+        [--archetype-epochs N] [--schema car-following] [--recovery none [perturb ...]]
+        [--selection loss|closed-loop] [--usa-minutes 3] [--usa-egos 40] [--no-transfer]
+        [--cache out/bench-cache] [--test-share 0.3] [--val-share 0.1] [--seed 0] [--json]
 
 Split by time block, because a platoon's vehicles are correlated: the vehicles that enter in the
 last ``--test-share`` of the recording's time are the test egos, those entering in the
@@ -14,8 +16,16 @@ Per model: spacing RMSE (m; while the ego has a logged leader, its simulated gap
 gap, which is the logged minus the simulated position), speed RMSE (m/s), min speed, at-fault
 collisions, clipped share, ADE, and the ratios of the two RMSEs to the better calibrated IDM
 (the lower spacing RMSE of the one-step and the spacing fit on these test egos). Models: replay
-(the floor), constant velocity, IDM one-step, IDM spacing-calibrated, the localized LSTM at 100 %
-and the DLIRL archetype (learned cumulants) trained on I-80.
+(the floor), constant velocity, IDM one-step, IDM spacing-calibrated, and per ``--recovery``
+method the localized LSTM at 100 % and the DLIRL archetype (learned cumulants) trained on
+I-80, each choosing its epoch by ``--selection`` (closed-loop: dlirl.train.selection on the
+validation block's vehicles, driven before the test block).
+
+Transfer (unless ``--no-transfer``): the same models, trained on I-80, drive ``--usa-egos``
+cars of SUMO's ``usa`` culture (``--usa-minutes`` of it, seed 0, cached in ``--cache``) that
+keep their lane throughout, longitudinally only, behind their logged leaders. The reference
+is the better I-80 IDM; the oracle is the true IDM of each ego's SUMO driver type (the
+preset's accel, decel, tau, minGap; v0 = speedFactor x the speed limit), driven per type.
 
 Sensitivity (dlirl.train.copycat.sensitivities; BENCHMARKS.md): on the test samples, the change
 of the mean predicted ax (m/s²) when ax_prev gets -1 m/s² in the last frame / in every frame,
@@ -41,14 +51,17 @@ from dlirl.data.dataset import Dataset
 from dlirl.experiments.evaluate import LongitudinalOnly
 from dlirl.features.extract import extract_samples
 from dlirl.features.resample import resample
-from dlirl.features.schema import FeatureSchema
-from dlirl.models.idm import calibrate_idm
+from dlirl.features.schema import SCHEMA_NAMES, FeatureSchema
+from dlirl.models.idm import IDMParams, IDMPolicy, calibrate_idm
 from dlirl.models.policy import Policy
 from dlirl.sim import ConstantVelocityPolicy, ReplayPolicy, simulate
-from dlirl.train import train_archetype, train_localized
+from dlirl.train import SELECTIONS, train_archetype, train_localized
 from dlirl.train.copycat import sensitivities
+from dlirl.train.recovery import RECOVERY_METHODS
+from dlirl.train.selection import CRITERION, ClosedLoopValidator
 
 LEARNED = ("localized LSTM 100 %", "DLIRL archetype")
+ORACLE = "true SUMO IDM (oracle)"
 
 
 def time_blocks(ds: Dataset, test_share: float, val_share: float) -> tuple[dict[str, list[str]], float]:
@@ -74,35 +87,87 @@ def logged_leader_gaps(ds: Dataset, rate: float) -> pd.DataFrame:
     x, length = rs["x"].to_numpy(), rs["length"].to_numpy()
     gap = np.full(len(rs), np.nan)
     gap[:-1] = np.where(same, x[1:] - x[:-1] - (length[1:] + length[:-1]) / 2, np.nan)
-    return pd.DataFrame({"track_id": rs["track_id"].to_numpy(),
+    return pd.DataFrame({"recording_id": rs["recording_id"].astype(str).to_numpy(),
+                         "track_id": rs["track_id"].to_numpy(),
                          "step": np.rint(rs["t"].to_numpy() * rate).astype(np.int64),
                          "x_log": x, "vx_log": rs["vx"].to_numpy(), "gap_log": gap})
 
 
-def closed_loop(policy: Policy, ds: Dataset, test: list[str], log: pd.DataFrame,
+def closed_loop(drivers: list[tuple[Policy, list[str]]], ds: Dataset, log: pd.DataFrame,
                 rate: float) -> dict[str, Any]:
-    res = simulate(policy, ds, vehicles=test, agents="log", progress=False)
-    tr = res.rollouts.tracks
-    tr = tr[tr["simulated"]]
-    m = pd.DataFrame({"track_id": tr["track_id"].to_numpy(),
-                      "step": np.rint(tr["t"].to_numpy() * rate).astype(np.int64),
-                      "x": tr["x"].to_numpy(), "vx": tr["vx"].to_numpy()}).merge(
-        log, on=["track_id", "step"], how="left", validate="one_to_one")
+    """Figures of the egos of every (policy, ego keys) pair driven in ``ds``, pooled (one pair
+    per model; the oracle drives each SUMO driver type's egos with its own IDM)."""
+    merged, per_ego = [], []
+    for policy, egos in drivers:
+        res = simulate(policy, ds, egos=egos, agents="log", progress=False)
+        tr = res.rollouts.tracks
+        tr = tr[tr["simulated"]]
+        merged.append(pd.DataFrame({
+            "recording_id": tr["recording_id"].astype(str).to_numpy(),
+            "track_id": tr["track_id"].to_numpy(),
+            "step": np.rint(tr["t"].to_numpy() * rate).astype(np.int64),
+            "x": tr["x"].to_numpy(), "vx": tr["vx"].to_numpy()}).merge(
+            log, on=["recording_id", "track_id", "step"], how="left", validate="one_to_one"))
+        per_ego.append(res.per_ego)
+    m, pe = pd.concat(merged, ignore_index=True), pd.concat(per_ego, ignore_index=True)
     led = np.isfinite(m["gap_log"].to_numpy())
     pos_err = (m["x_log"] - m["x"]).to_numpy()
     spd_err = (m["vx"] - m["vx_log"]).to_numpy()
-    t = res.totals
+    steps = int(pe["steps"].sum())
     return {
         "spacing_rmse_m": float(np.sqrt(np.mean(pos_err[led] ** 2))),
         "speed_rmse_mps": float(np.sqrt(np.mean(spd_err ** 2))),
-        "min_speed_mps": float(tr["vx"].min()),
-        "at_fault_collisions": int(res.per_ego["collision_ahead"].sum()),
-        "at_fault_collision_rate": float(t["at_fault_collision_rate"]),
-        "clipped_share": float(t["clipped_share"]),
-        "ade_m": float(t["ade_mean"]),
-        "egos": int(t["egos"]), "ego_steps": int(t["ego_steps"]),
-        "led_share": float(led.mean()),
+        "min_speed_mps": float(m["vx"].min()),
+        "at_fault_collisions": int(pe["collision_ahead"].sum()),
+        "at_fault_collision_rate": float(pe["collision_ahead"].mean()),
+        "clipped_share": float(pe["clipped_actions"].sum() / steps) if steps else 0.0,
+        "ade_m": float(pe.loc[pe["steps"] > 0, "ade_m"].mean()),
+        "egos": len(pe), "ego_steps": steps, "led_share": float(led.mean()),
     }
+
+
+def sumo_usa(minutes: float, cache: str) -> Dataset:
+    """SUMO's ``usa`` culture, seed 0, synthesised once into ``cache`` (the experiments'
+    culture cache)."""
+    from pathlib import Path
+
+    from dlirl.experiments.config import CultureSpec
+    from dlirl.experiments.runner import prepare_culture
+
+    spec = CultureSpec.model_validate({"preset": "usa", "minutes": float(minutes), "seed": 0})
+    return Dataset.open(prepare_culture(spec, Path(cache)))
+
+
+def lane_keeping_cars(ds: Dataset, n: int, seed: int) -> list[str]:
+    """A seeded choice of ``n`` cars that keep one lane throughout (car following only)."""
+    tr = ds.tracks
+    g = tr.groupby(["recording_id", "track_id"])
+    one = (g["lane_id"].nunique() == 1) & (g["vehicle_class"].first() == "car")
+    keys = sorted(f"{r}/{k}" for r, k in one[one].index)
+    rng = np.random.default_rng(seed)
+    return sorted(rng.choice(keys, size=min(n, len(keys)), replace=False).tolist())
+
+
+def oracle_drivers(ds: Dataset, egos: list[str], schema: FeatureSchema
+                   ) -> list[tuple[Policy, list[str]]]:
+    """Per SUMO driver type of the ``usa`` preset, its true IDM and its egos."""
+    from dlirl.synth.preset import load_preset
+
+    preset = load_preset("usa")
+    limit = float(preset.road["speed_limit"])
+    tr = ds.tracks
+    types = tr.groupby(["recording_id", "track_id"])["driver_type"].first()
+    kind = {f"{r}/{k}": str(d) for (r, k), d in types.items()}
+    out: list[tuple[Policy, list[str]]] = []
+    for d in preset.drivers:
+        mine = [e for e in egos if kind.get(e) == d.name]
+        if mine:
+            p = d.params
+            params = IDMParams(v0=float(p["speedFactor"]) * limit, T=float(p["tau"]),
+                               s0=float(p["minGap"]), a_max=float(p["accel"]),
+                               b=float(p["decel"]))
+            out.append((LongitudinalOnly(IDMPolicy(params, schema)), mine))
+    return out
 
 
 def main() -> int:
@@ -110,6 +175,14 @@ def main() -> int:
     ap.add_argument("--epochs", type=int, default=3, help="epochs of both learned models")
     ap.add_argument("--localized-epochs", type=int, default=None)
     ap.add_argument("--archetype-epochs", type=int, default=None)
+    ap.add_argument("--schema", choices=SCHEMA_NAMES, default="car-following")
+    ap.add_argument("--recovery", nargs="+", choices=RECOVERY_METHODS, default=["none"],
+                    help="recovery methods to compare (each trains both learned models)")
+    ap.add_argument("--selection", choices=SELECTIONS, default="loss")
+    ap.add_argument("--usa-minutes", type=float, default=3.0)
+    ap.add_argument("--usa-egos", type=int, default=40)
+    ap.add_argument("--no-transfer", action="store_true", help="skip the SUMO usa transfer")
+    ap.add_argument("--cache", default="out/bench-cache", help="where SUMO's usa is kept")
     ap.add_argument("--test-share", type=float, default=0.3)
     ap.add_argument("--val-share", type=float, default=0.1)
     ap.add_argument("--seed", type=int, default=0)
@@ -117,7 +190,7 @@ def main() -> int:
     args = ap.parse_args()
     started = time.perf_counter()
     ds = load_builtin("ngsim-i80-lane1")
-    schema = FeatureSchema()
+    schema = FeatureSchema.named(args.schema)
     rate = schema.decision_rate_hz
     blocks, t_test = time_blocks(ds, args.test_share, args.val_share)
     samples = extract_samples(ds, schema)
@@ -137,38 +210,53 @@ def main() -> int:
         timings[name] = time.perf_counter() - t0
         return out
 
+    # training sees only the log before the test block: recovery rollouts and the closed-loop
+    # validation of the validation block's vehicles too
+    past = ds.filter(t_max=t_test)
+    options: dict[str, Any] = {}
+    if args.selection == "closed-loop":
+        options["validate"] = ClosedLoopValidator(past, blocks["val"], seed=args.seed,
+                                                  longitudinal_only=True, schema=schema)
     idm1 = timed("IDM one-step", lambda: calibrate_idm(part["train"], lateral=False))
     idms = timed("IDM spacing", lambda: calibrate_idm(part["train"], lateral=False,
                                                         method="spacing"))
-    loc = timed(LEARNED[0], lambda: train_localized(part["train"], part["val"], epochs=le,
-                                                    seed=args.seed, progress=False))
-    arch = timed(LEARNED[1], lambda: train_archetype(part["train"], part["val"], epochs=ae,
-                                                     seed=args.seed, progress=False))
     models: dict[str, Policy] = {
         "replay": ReplayPolicy(schema), "constant velocity": ConstantVelocityPolicy(schema),
         "IDM one-step": idm1, "IDM spacing": idms,
-        LEARNED[0]: loc.policy(), LEARNED[1]: arch.policy(),
     }
+    learned: dict[str, Any] = {}
+    for method in args.recovery:
+        # the recovery keywords exist once the recovery methods are merged: "none" passes none
+        kw = dict(options, **({"recovery": method, "dataset": past} if method != "none" else {}))
+        tag = f" [{method}]" if len(args.recovery) > 1 else ""
+        learned[LEARNED[0] + tag] = timed(LEARNED[0] + tag, lambda kw=kw: train_localized(
+            part["train"], part["val"], epochs=le, seed=args.seed, progress=False, **kw))
+        learned[LEARNED[1] + tag] = timed(LEARNED[1] + tag, lambda kw=kw: train_archetype(
+            part["train"], part["val"], epochs=ae, seed=args.seed, progress=False, **kw))
+    models.update({name: m.policy() for name, m in learned.items()})
     rows: dict[str, dict[str, Any]] = {}
     for name, pol in models.items():
         driven = pol if name in ("replay", "constant velocity") else LongitudinalOnly(pol)
-        rows[name] = closed_loop(driven, ds, blocks["test"], log, rate)
-        if name.startswith("IDM") or name in LEARNED:
+        rows[name] = closed_loop([(driven, blocks["test"])], ds, log, rate)
+        if name.startswith("IDM") or name in learned:
             rows[name]["sensitivity"] = sensitivities(pol, part["test"])
     better = min(("IDM one-step", "IDM spacing"), key=lambda n: rows[n]["spacing_rmse_m"])
-    for r in rows.values():
-        r["spacing_ratio"] = r["spacing_rmse_m"] / rows[better]["spacing_rmse_m"]
-        r["speed_ratio"] = r["speed_rmse_mps"] / rows[better]["speed_rmse_mps"]
-    result = {
-        "data": "ngsim-i80-lane1", "schema": list(schema.columns),
+    _ratios(rows, better)
+    result: dict[str, Any] = {
+        "data": "ngsim-i80-lane1", "schema": args.schema, "recovery": args.recovery,
+        "selection": args.selection,
         "split": {b: len(v) for b, v in blocks.items()} | {"t_test_s": t_test},
         "samples": {b: len(p) for b, p in part.items()},
         "epochs": {"localized": le, "archetype": ae},
-        "chosen_epoch": {LEARNED[0]: _best_epoch(loc.meta), LEARNED[1]: _best_epoch(arch.meta)},
+        "chosen_epoch": {name: _best_epoch(m.meta) for name, m in learned.items()},
         "idm": {"one-step": asdict(idm1.params), "spacing": asdict(idms.params), "better": better},
-        "models": rows, "train_s": timings, "wall_s": time.perf_counter() - started,
-        "load_avg": os.getloadavg(), "cpus": os.cpu_count(),
+        "models": rows,
     }
+    if not args.no_transfer:
+        result["transfer"] = timed("transfer", lambda: transfer(
+            {n: models[n] for n in (better, *learned)}, better, args, schema))
+    result |= {"train_s": timings, "wall_s": time.perf_counter() - started,
+               "load_avg": os.getloadavg(), "cpus": os.cpu_count()}
     if args.json:
         json.dump(result, sys.stdout, indent=2)
         print()
@@ -177,31 +265,75 @@ def main() -> int:
     return 0
 
 
+def transfer(models: dict[str, Policy], better: str, args: argparse.Namespace,
+             schema: FeatureSchema) -> dict[str, Any]:
+    """The I-80 models on SUMO usa car following, against the I-80 IDM and the true IDM."""
+    usa = sumo_usa(args.usa_minutes, args.cache)
+    egos = lane_keeping_cars(usa, args.usa_egos, args.seed)
+    log = logged_leader_gaps(usa, schema.decision_rate_hz)
+    rows = {name: closed_loop([(LongitudinalOnly(p), egos)], usa, log, schema.decision_rate_hz)
+            for name, p in models.items()}
+    rows[ORACLE] = closed_loop(oracle_drivers(usa, egos, schema), usa, log,
+                               schema.decision_rate_hz)
+    _ratios(rows, better)
+    for r in rows.values():
+        r["oracle_spacing_ratio"] = r["spacing_rmse_m"] / rows[ORACLE]["spacing_rmse_m"]
+        r["oracle_speed_ratio"] = r["speed_rmse_mps"] / rows[ORACLE]["speed_rmse_mps"]
+    return {"data": f"SUMO usa, {args.usa_minutes:g} min, seed 0", "egos": len(egos),
+            "reference": better, "models": rows}
+
+
+def _ratios(rows: dict[str, dict[str, Any]], better: str) -> None:
+    for r in rows.values():
+        r["spacing_ratio"] = r["spacing_rmse_m"] / rows[better]["spacing_rmse_m"]
+        r["speed_ratio"] = r["speed_rmse_mps"] / rows[better]["speed_rmse_mps"]
+
+
 def _best_epoch(meta: dict[str, Any]) -> int | None:
-    """The epoch whose parameters training kept (the lowest validation loss)."""
+    """The epoch whose parameters training kept (the lowest criterion: the closed-loop score
+    under closed-loop selection, else the validation loss; the last one without validation
+    egos)."""
     h = meta.get("history") or []
-    return int(min(h, key=lambda r: r["val_loss"])["epoch"]) if h else None
+    if not h:
+        return None
+    key = CRITERION if CRITERION in h[0] else "val_loss"
+    return int(min(h, key=lambda r: r[key])["epoch"])
 
 
 def _table(r: dict[str, Any]) -> str:
-    lines = [f"I-80 lane 1, time-block split {r['split']}, samples {r['samples']}, "
-             f"better IDM: {r['idm']['better']}",
-             f"{'model':<22}{'spacing m':>10}{'speed m/s':>10}{'x IDM':>12}{'min v':>7}"
-             f"{'at-fault':>9}{'clipped':>8}{'ADE m':>7}"]
-    for name, m in r["models"].items():
-        lines.append(f"{name:<22}{m['spacing_rmse_m']:>10.2f}{m['speed_rmse_mps']:>10.2f}"
-                     f"{m['spacing_ratio']:>6.2f}/{m['speed_ratio']:<5.2f}{m['min_speed_mps']:>7.2f}"
-                     f"{m['at_fault_collisions']:>9d}{m['clipped_share']:>8.3f}{m['ade_m']:>7.2f}")
+    lines = [f"I-80 lane 1, schema {r['schema']}, selection {r['selection']}, time-block split "
+             f"{r['split']}, samples {r['samples']}, better IDM: {r['idm']['better']}, chosen "
+             f"epochs {r['chosen_epoch']}", *_rows(r["models"])]
     lines.append(f"\nsensitivity of the mean predicted ax (m/s²) on {r['samples']['test']} test samples")
-    lines.append(f"{'model':<22}{'ax_prev last':>13}{'ax_prev all':>12}{'vx all':>8}"
+    lines.append(f"{'model':<30}{'ax_prev last':>13}{'ax_prev all':>12}{'vx all':>8}"
                  f"{'gap / 2':>9}")
     for name, m in r["models"].items():
         s = m.get("sensitivity")
         if s:
-            lines.append(f"{name:<22}{s['ax_prev_last']:>+13.3f}{s['ax_prev_all']:>+12.3f}"
+            lines.append(f"{name:<30}{s['ax_prev_last']:>+13.3f}{s['ax_prev_all']:>+12.3f}"
                          f"{s['vx_all']:>+8.3f}{s['gap_half']:>+9.3f}")
+    if "transfer" in r:
+        t = r["transfer"]
+        lines.append(f"\ntrained on I-80, driven on {t['data']} car following ({t['egos']} "
+                     f"lane-keeping cars, longitudinal only); x IDM = x {t['reference']} "
+                     "calibrated on I-80; x oracle = x the true IDM per driver type")
+        lines += _rows(t["models"], oracle=True)
     lines.append(f"\nwall {r['wall_s']:.0f} s (training {r['train_s']}), load {r['load_avg']}")
     return "\n".join(lines)
+
+
+def _rows(models: dict[str, dict[str, Any]], oracle: bool = False) -> list[str]:
+    lines = [f"{'model':<30}{'spacing m':>10}{'speed m/s':>10}{'x IDM':>12}"
+             + (f"{'x oracle':>12}" if oracle else "")
+             + f"{'min v':>7}{'at-fault':>9}{'clipped':>8}{'ADE m':>7}"]
+    for name, m in models.items():
+        lines.append(f"{name:<30}{m['spacing_rmse_m']:>10.2f}{m['speed_rmse_mps']:>10.2f}"
+                     f"{m['spacing_ratio']:>6.2f}/{m['speed_ratio']:<5.2f}"
+                     + (f"{m['oracle_spacing_ratio']:>6.2f}/{m['oracle_speed_ratio']:<5.2f}"
+                        if oracle else "")
+                     + f"{m['min_speed_mps']:>7.2f}{m['at_fault_collisions']:>9d}"
+                     f"{m['clipped_share']:>8.3f}{m['ade_m']:>7.2f}")
+    return lines
 
 
 if __name__ == "__main__":

@@ -88,8 +88,9 @@ class IDMPolicy:
         self.schema = schema
         self.meta = dict(meta or {})
         self._ivx = schema.index("vx")
-        self._ivy = schema.index("vy")
         self._ioff = schema.index("lane_offset") if "lane_offset" in schema.columns else None
+        # lane keeping needs the lane state; without it (car-following) ay stays 0
+        self._ivy = schema.index("vy") if self._ioff is not None else -1
 
     def act(self, obs: Observation, *, stochastic: bool = False,
             rng: np.random.Generator | None = None) -> np.ndarray:
