@@ -248,7 +248,7 @@ def main() -> int:
         "split": {b: len(v) for b, v in blocks.items()} | {"t_test_s": t_test},
         "samples": {b: len(p) for b, p in part.items()},
         "epochs": {"localized": le, "archetype": ae},
-        "chosen_epoch": {name: _best_epoch(m.meta) for name, m in learned.items()},
+        "chosen_epoch": {name: best_epoch(m.meta) for name, m in learned.items()},
         "idm": {"one-step": asdict(idm1.params), "spacing": asdict(idms.params), "better": better},
         "models": rows,
     }
@@ -289,7 +289,7 @@ def _ratios(rows: dict[str, dict[str, Any]], better: str) -> None:
         r["speed_ratio"] = r["speed_rmse_mps"] / rows[better]["speed_rmse_mps"]
 
 
-def _best_epoch(meta: dict[str, Any]) -> int | None:
+def best_epoch(meta: dict[str, Any]) -> int | None:
     """The epoch whose parameters training kept (the lowest criterion: the closed-loop score
     under closed-loop selection, else the validation loss; the last one without validation
     egos)."""

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from bench_car_following import best_epoch
 from dlirl.data.dataset import Dataset
 from dlirl.errors import DataFormatError
 from dlirl.experiments.config import CultureSpec
@@ -108,7 +109,8 @@ def main() -> int:
             "km": float(sum(data.vehicle_km.get(k, 0.0) for k in keys)),
             "archetype": {**drive(arch.policy()),
                           "sensitivity": sensitivities(arch.policy(), data.test),
-                          "epochs_run": len(arch.meta["history"])},
+                          "epochs_run": len(arch.meta["history"]),
+                          "chosen_epoch": best_epoch(arch.meta)},
             "idm": drive(idm), "train_s": t1 - t0, "idm_s": t2 - t1,
         })
     result = {"source": f"SUMO germany, {args.minutes:g} min, seed 0", "schema": args.schema,
