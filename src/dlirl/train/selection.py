@@ -87,6 +87,8 @@ class ClosedLoopValidator:
             return
         started = replay.per_ego[replay.per_ego["steps"] > 0]
         able = sorted(_keys(started).tolist())
+        if not able:
+            return
         rng = np.random.default_rng(seed)
         self.egos = sorted(rng.choice(able, size=min(egos, len(able)), replace=False).tolist())
         self.dataset = self._cut(ds, self.egos)
