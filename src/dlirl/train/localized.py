@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -9,11 +10,13 @@ import torch
 
 from dlirl.features.samples import Samples
 from dlirl.models.localized import LocalizedConfig, LocalizedModel
+from dlirl.models.policy import Policy
 from dlirl.models.transform import input_statistics
 from dlirl.torchdevice import resolve_device
 from dlirl.train.copycat import PrevActionDropout, without_prev_action
 from dlirl.train.dlirl import EVAL_CHUNK, _meta, len_params
 from dlirl.train.loop import fit
+from dlirl.train.selection import epoch_selection
 
 
 def _t(a: np.ndarray) -> torch.Tensor:
@@ -44,12 +47,14 @@ def train_localized(
     ax_prev_dropout: float = 0.0,
     drop_prev_action: bool = False,
     device: str = "cpu",
+    validate: Callable[[Policy], float] | None = None,
 ) -> LocalizedModel:
     """Train the LSTM baseline by MSE on standardised (ax, ay); returns the best-validation model.
 
     Its ``residual_std`` (m/s², per axis) is the std of the training residuals.
-    ``drop_prev_action`` and ``ax_prev_dropout`` as in ``train_archetype``; ``device``: cpu,
-    cuda or auto (dlirl.torchdevice), the model is returned on the CPU.
+    ``drop_prev_action``, ``ax_prev_dropout`` and ``validate`` (closed-loop selection) as in
+    ``train_archetype``; ``device``: cpu, cuda or auto (dlirl.torchdevice), the model is
+    returned on the CPU.
     """
     dev = resolve_device(device)
     if drop_prev_action:
@@ -85,10 +90,14 @@ def train_localized(
     identity = {"kind": "localized", "config": model.config.to_json(), "seed": seed, "lr": lr,
                 "batch_size": batch_size, "patience": patience,
                 "data": _meta(train, val)["samples_sha256"], "prev_action": prev_action}
+    by_driving, fixed = epoch_selection(validate, model)
+    if validate is not None:
+        identity["selection"] = "fixed-epochs" if fixed else "closed-loop"
     history = fit(model, params, len(train), batch_loss, val_loss, epochs=epochs,
                   batch_size=batch_size, lr=lr, seed=seed, patience=patience,
                   checkpoint_dir=checkpoint_dir, resume=resume, progress=progress,
-                  identity=identity, desc="localized", on_epoch=dropout.start_epoch)
+                  identity=identity, desc="localized", on_epoch=dropout.start_epoch,
+                  validate=by_driving, fixed_epochs=fixed)
     resid = _predict(model, xs).cpu() - _t(train.actions)
     model.to("cpu")
     model.residual_std.copy_(resid.std(dim=0) if len(resid) > 1 else torch.zeros(2))
