@@ -48,12 +48,11 @@ import pandas as pd
 
 from dlirl.data.builtin import load_builtin
 from dlirl.data.dataset import Dataset
-from dlirl.experiments.evaluate import LongitudinalOnly
 from dlirl.features.extract import extract_samples
 from dlirl.features.resample import resample
 from dlirl.features.schema import SCHEMA_NAMES, FeatureSchema
 from dlirl.models.idm import IDMParams, IDMPolicy, calibrate_idm
-from dlirl.models.policy import Policy
+from dlirl.models.policy import LongitudinalOnly, Policy
 from dlirl.sim import ConstantVelocityPolicy, ReplayPolicy, simulate
 from dlirl.train import SELECTIONS, train_archetype, train_localized
 from dlirl.train.copycat import sensitivities

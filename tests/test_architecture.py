@@ -1,6 +1,6 @@
 """The import structure of src/dlirl (docs/architecture.md): no cycle between modules, and no
 module importing a package above it in the flow
-data → synth → features → models → train / sim → culture → experiments → report → CLI.
+data → synth → features → models → sim → train → culture → experiments → report → CLI.
 
 Imports are read with ast, not by importing: at module level, inside functions (lazy imports)
 and under ``if TYPE_CHECKING`` (annotations only, never executed), listed separately.
@@ -18,14 +18,14 @@ from pathlib import Path
 import dlirl
 
 SRC = Path(dlirl.__file__).parent
-#: The flow, lowest first; a module may import its own rank and below. train and sim share a
-#: rank but neither imports the other. Rank 0: the package's top-level helpers (errors, io,
+#: The flow, lowest first; a module may import its own rank and below. train sits above sim:
+#: closed-loop selection and recovery training drive the simulator. Rank 0: the package's top-level helpers (errors, io,
 #: names, ...), which every layer uses; the CLI (dlirl.cli and each package's ``commands``)
 #: sits on top and wires every layer; dlirl.testing (the tests' builders) above it: nothing
 #: in the package imports it.
-CLI_RANK = 9
-RANKS = {"data": 1, "synth": 2, "features": 3, "models": 4, "train": 5, "sim": 5,
-         "culture": 6, "experiments": 7, "report": 8, "testing": CLI_RANK + 1}
+CLI_RANK = 10
+RANKS = {"data": 1, "synth": 2, "features": 3, "models": 4, "sim": 5, "train": 6,
+         "culture": 7, "experiments": 8, "report": 9, "testing": CLI_RANK + 1}
 
 
 @dataclass(frozen=True)
@@ -132,7 +132,7 @@ def _layer(module: str) -> str:
 
 
 def upward(imp: Import) -> bool:
-    """Whether ``imp`` reaches above its module in the flow (or across train / sim)."""
+    """Whether ``imp`` reaches above its module in the flow (or across packages of one rank)."""
     r_src, r_dst = rank(imp.source), rank(imp.target)
     return r_dst > r_src or (r_src == r_dst < CLI_RANK and r_src > 0
                              and _layer(imp.source) != _layer(imp.target))
@@ -183,7 +183,7 @@ def test_upward_imports_are_those_above_in_the_flow() -> None:
         return Import(a, b, "module", 1)
 
     assert upward(imp("dlirl.experiments.runner", "dlirl.report.html"))
-    assert upward(imp("dlirl.sim.engine", "dlirl.train.loop"))  # across train / sim
+    assert upward(imp("dlirl.sim.engine", "dlirl.train.loop"))  # train sits above sim
     assert upward(imp("dlirl.io", "dlirl.data.dataset"))
     assert not upward(imp("dlirl.report.html", "dlirl.experiments.runner"))
     assert not upward(imp("dlirl.experiments.commands", "dlirl.report.html"))  # the CLI

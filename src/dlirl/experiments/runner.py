@@ -230,10 +230,9 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
     torch.set_num_threads(1)  # one thread per worker: deterministic and no oversubscription
     from dlirl.culture.compare import compare
     from dlirl.culture.profile import CultureProfile, profile
-    from dlirl.experiments.evaluate import LongitudinalOnly
     from dlirl.experiments.metric_registry import TargetInfo, evaluate_run, realism_score
     from dlirl.models.checkpoint import load_model, load_policy
-    from dlirl.models.policy import one_step_errors
+    from dlirl.models.policy import LongitudinalOnly, one_step_errors
     from dlirl.sim import simulate
     from dlirl.sim.drives import drives_table
     from dlirl.torchdevice import policy_to, resolve_device

@@ -52,3 +52,18 @@ def one_step_errors(policy: Policy, samples: Samples, *, batch: int = 8192) -> d
     err = pred.astype(np.float64) - samples.actions.astype(np.float64)
     return {"rmse_ax": float(np.sqrt(np.mean(err[:, 0] ** 2))),
             "rmse_ay": float(np.sqrt(np.mean(err[:, 1] ** 2)))}
+
+
+class LongitudinalOnly:
+    """Drives a policy's ax and holds the lane (ay = 0): for targets whose data has no lateral
+    motion (NGSIM I-80 lane 1), where a lateral model has nothing to be judged on."""
+
+    def __init__(self, policy: Policy) -> None:
+        self.inner = policy
+        self.schema: FeatureSchema = policy.schema
+
+    def act(self, obs: Observation, *, stochastic: bool = False,
+            rng: np.random.Generator | None = None) -> np.ndarray:
+        a = np.array(self.inner.act(obs, stochastic=stochastic, rng=rng), dtype=np.float32)
+        a[:, 1] = 0.0
+        return a

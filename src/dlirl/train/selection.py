@@ -127,7 +127,7 @@ class ClosedLoopValidator:
     def evaluate(self, policy: Policy) -> dict[str, float]:
         """The figures of ``policy`` on the validation egos: ``score``, ``ade_m``,
         ``spacing_rmse_m``, ``at_fault`` (count), ``egos``, ``min_speed_mps``."""
-        from dlirl.experiments.evaluate import LongitudinalOnly
+        from dlirl.models.policy import LongitudinalOnly
         from dlirl.sim import simulate
 
         if not self.egos:
