@@ -76,15 +76,20 @@ class ProbeReport:
         return asdict(self)
 
 
-def _track(rec: str, track: int, t: np.ndarray, x0: float, v: float, y: float,
-           length: float = EGO_LENGTH) -> pd.DataFrame:
-    """One vehicle at constant speed ``v`` along x from ``x0``, at lateral ``y``."""
+def _track(rec: str, track: int, t: np.ndarray, x0: float | np.ndarray, v: float,
+           y: float | np.ndarray) -> pd.DataFrame:
+    """Vehicles at constant speed ``v`` along x from ``x0`` at lateral ``y`` (scalars, or arrays
+    of one value per vehicle), numbered from ``track`` on."""
+    x0, y = np.broadcast_arrays(np.atleast_1d(np.asarray(x0, np.float64)),
+                                np.atleast_1d(np.asarray(y, np.float64)))
+    n, k = x0.size, t.size
+    tt = np.tile(t, n)
     return pd.DataFrame({
-        "recording_id": rec, "track_id": track, "frame": np.arange(t.size, dtype=np.int64),
-        "t": t, "x": x0 + v * t, "y": y, "vx": v, "vy": 0.0, "ax": 0.0, "ay": 0.0,
-        "length": length, "width": EGO_WIDTH, "lane_id": int(assign_lanes(np.array([y]),
-                                                                          LANE_BOUNDARIES)[0]),
-        "vehicle_class": "car"})
+        "recording_id": rec, "track_id": np.repeat(np.arange(track, track + n), k),
+        "frame": np.tile(np.arange(k, dtype=np.int64), n), "t": tt,
+        "x": np.repeat(x0, k) + v * tt, "y": np.repeat(y, k), "vx": v, "vy": 0.0, "ax": 0.0,
+        "ay": 0.0, "length": EGO_LENGTH, "width": EGO_WIDTH,
+        "lane_id": np.repeat(assign_lanes(y, LANE_BOUNDARIES), k), "vehicle_class": "car"})
 
 
 def _scenarios(parts: list[pd.DataFrame], rate: float, road_length: float) -> Dataset:
@@ -191,11 +196,8 @@ def lane_change(policy: Policy, gaps: Sequence[float] = LANE_CHANGE_GAPS, *,
         pitch = g + EGO_LENGTH
         # the ego sits in the middle of a gap: its bumpers (g - L) / 2 from the platoon's
         x0 = np.arange(-np.ceil(behind / pitch), np.ceil(ahead / pitch) + 1) * pitch + pitch / 2
-        track = 3
-        for y in (LANE_WIDTH, -LANE_WIDTH):
-            for x in x0:
-                parts.append(_track(r, track, t, float(x), v, y))
-                track += 1
+        lanes = np.repeat([LANE_WIDTH, -LANE_WIDTH], x0.size)
+        parts.append(_track(r, 3, t, np.tile(x0, 2), v, lanes))
     ds = _scenarios(parts, rate, road_length=1000.0 + 80.0 * duration)
     _, per_ego = _drive(policy, ds, [f"{r}/1" for r in recs])
     changes = _lane_changes(per_ego, recs)
