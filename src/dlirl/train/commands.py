@@ -154,11 +154,11 @@ def _human_recalibrate(r: dict[str, Any]) -> str:
 
     c, p = r["changed_parameters"], r["probes"]
     before, after = ProbeReport(**p["archetype"]), ProbeReport(**p["recalibrated"])
-    return "\n".join([_human(r).rsplit("\n", 1)[0],
-                      f"changed parameters: {c['count']:,} of {c['of']:,} "
-                      f"({', '.join(c['tensors']) or 'none'})",
+    summary, took = _human(r).rsplit("\n", 1)
+    return "\n".join([summary, f"changed parameters: {c['count']:,} of {c['of']:,} "
+                               f"({', '.join(c['tensors']) or 'none'})",
                       format_report(before, "archetype"), format_report(after, "recalibrated"),
-                      f"the recalibrated driver {p['change']}", _human(r).rsplit("\n", 1)[1]])
+                      f"the recalibrated driver {p['change']}", took])
 
 
 def _run_localized(args: argparse.Namespace) -> int:
