@@ -2,8 +2,8 @@
 (the demo's): ``OUT/runs/*/timing.json`` + ``result.json`` give each scheme's fit seconds (a
 constant plus seconds per training sample, per sample-epoch for the localized LSTM), its
 simulation and realism seconds per ego-step and its other seconds; ``OUT/timing.json`` (written
-by the runner) gives the features, archetype and reference rates and the metrics + report
-seconds per run. Prints the table; ``--write`` stores it in
+by the runner, in a fresh folder) gives the features and archetype rates and the metrics +
+report seconds per run. Prints the table; ``--write`` stores it in
 src/dlirl/experiments/plan_rates.json with the date and machine given.
 
     .venv/bin/python benchmarks/plan_rates.py demo-out --measured "2026-12-15 07:28 UTC" \
@@ -61,11 +61,14 @@ def fit_prepare(out: Path) -> dict[str, float]:
     import pyarrow.parquet as pq
 
     t = json.loads(path.read_text())
-    got: dict[str, float] = {"finish_s_per_run": round(t["finish_s"] / max(t["runs"], 1), 4)}
     arch = [s for s in t["stages"] if s["stage"] == "archetype"]
-    if arch:
-        got["archetype_sample_epochs_per_s.small"] = round(
-            sum(s["samples"] * s["epochs"] for s in arch) / sum(s["s"] for s in arch))
+    if not arch:  # the archetypes came from the cache: a resumed folder times nothing useful
+        print(f"{path}: not a fresh experiment (no archetype trained); stage rates kept")
+        return {}
+    encoder = json.loads((out / "config.json").read_text())["train"].get("encoder", "small")
+    got: dict[str, float] = {"finish_s_per_run": round(t["finish_s"] / max(t["runs"], 1), 4)}
+    got[f"archetype_sample_epochs_per_s.{encoder}"] = round(
+        sum(s["samples"] * s["epochs"] for s in arch) / sum(s["s"] for s in arch))
     feats = [s for s in t["stages"] if s["stage"] == "features"]
     rows = 0
     for cult in (out / "cache" / "cultures").glob("*/tracks.parquet"):
