@@ -163,3 +163,16 @@ def test_cluster_gives_the_local_results_and_never_redoes_a_run(
         r: stamps[r] for r in results[1:]}
     assert _metrics(out) == _metrics(local)
     assert ray.is_initialized()
+
+
+def test_head_refuses_to_start_without_a_token(tmp_path: Path) -> None:
+    """What docs/experiments.md tells a new user: the installed Ray wants a cluster token."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_AUTH")}
+    env.update(HOME=str(tmp_path), RAY_USAGE_STATS_ENABLED="0")  # no ~/.ray/auth_token
+    (port,) = _free_ports(1)
+    out = subprocess.run([RAY, "start", "--head", "--node-ip-address", "127.0.0.1", "--port",
+                          str(port), "--num-cpus", "1", "--include-dashboard", "false",
+                          "--temp-dir", str(Path("/tmp") / f"dlirl-ray-{os.getpid()}-t")],
+                         env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode != 0
+    assert "ray get-auth-token --generate" in out.stdout + out.stderr
