@@ -21,8 +21,8 @@ from dlirl.features.schema import FeatureSchema
 from dlirl.models.policy import Policy
 
 #: Metres added to an ego's error when it runs into the vehicle ahead (beyond what its own log
-#: does): a crash costs as much as drifting 20 m from the log, about the error of a poor but
-#: crash-free model on the built-in I-80 data (BENCHMARKS.md).
+#: does): a crash costs as much as drifting 20 m from the log, about the spacing RMSE of
+#: driving at constant velocity on the built-in I-80 test egos (21 m, BENCHMARKS.md).
 COLLISION_PENALTY_M = 20.0
 #: At most this many validation egos, a seeded choice: enough to rank epochs, cheap per epoch.
 VALIDATION_EGOS = 20
