@@ -110,6 +110,14 @@ def headway_from_gaps(gap_front: np.ndarray, vx: np.ndarray) -> np.ndarray:
         return np.where(v > MIN_HEADWAY_SPEED, gap / v, np.nan)
 
 
+def state_headway(gap: np.ndarray, vx: np.ndarray) -> np.ndarray:
+    """The state's ``headway_d`` (s): the state's gap (clipped to [0, GAP_MAX]) over the ego's
+    speed, at most HEADWAY_MAX (also for a stopped ego)."""
+    g, v = np.asarray(gap, np.float64), np.asarray(vx, np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(v * HEADWAY_MAX > g, g / v, HEADWAY_MAX)
+
+
 def ttc_from_gaps(gaps: np.ndarray, closing: np.ndarray) -> np.ndarray:
     """TTC (s): gap/closing where closing > 0, TTC_CAP where not closing (and as upper bound),
     0 where the gap is <= 0 (overlap), TTC_ABSENT where the gap is NaN (no neighbour)."""
@@ -388,14 +396,12 @@ def _neighbour_values(world: World, d: str, nb: np.ndarray, gap: np.ndarray,
     present = nb >= 0
     j = np.where(present, nb, 0)
     g = np.where(present, np.clip(np.nan_to_num(gap), 0.0, GAP_MAX), GAP_MAX)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        headway = np.where(ego_vx * HEADWAY_MAX > g, g / ego_vx, HEADWAY_MAX)
     return {
         f"gap_{d}": g,
         f"rel_speed_{d}": np.where(present, np.nan_to_num(closing), 0.0),
         f"vx_{d}": np.where(present, np.asarray(world.vx, np.float64)[j], ego_vx),
         f"ax_{d}": np.where(present, np.asarray(world.ax_prev, np.float64)[j], 0.0),
-        f"headway_{d}": headway,
+        f"headway_{d}": state_headway(g, ego_vx),
         f"{d}_valid": present.astype(np.float64),
     }
 

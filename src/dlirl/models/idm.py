@@ -88,7 +88,7 @@ class IDMPolicy:
         self.schema = schema
         self.meta = dict(meta or {})
         self._ivx = schema.index("vx")
-        self._ivy = schema.index("vy")
+        self._ivy = schema.index("vy") if "vy" in schema.columns else None  # car-following
         self._ioff = schema.index("lane_offset") if "lane_offset" in schema.columns else None
 
     def act(self, obs: Observation, *, stochastic: bool = False,
@@ -99,7 +99,8 @@ class IDMPolicy:
         if self._ioff is None:
             ay = np.zeros_like(ax)
         else:
-            ay = -self.params.k_p * last[:, self._ioff] - self.params.k_d * last[:, self._ivy]
+            vy = last[:, self._ivy] if self._ivy is not None else 0.0
+            ay = -self.params.k_p * last[:, self._ioff] - self.params.k_d * vy
         out = np.stack([ax, ay], axis=1)
         if stochastic:
             rng = rng or np.random.default_rng()

@@ -159,7 +159,8 @@ class BatchSim:
     def __init__(self, log: LogIndex, segs: np.ndarray, schema: FeatureSchema, *,
                  agents: Agents = "log", idm: IDMParams | None = None,
                  world_range: float | None = DEFAULT_WORLD_RANGE,
-                 limits: MotionLimits | None = None, clip_exempt: bool = False) -> None:
+                 limits: MotionLimits | None = None, clip_exempt: bool = False,
+                 record_states: bool = False) -> None:
         self.log, self.schema = log, schema
         self.limits = limits if limits is not None else MotionLimits()
         self.clip_exempt = clip_exempt  # count the actions the limits would change, apply them raw
@@ -226,6 +227,9 @@ class BatchSim:
         self.fol_close = np.full((b, m), np.nan)
         self.followers_captured = np.zeros(b, dtype=np.int64)
         self.frames: list[_Frames] = []
+        # (egos, j, what they observed) per decision, where the caller wants the states
+        self.observed: list[tuple[np.ndarray, int, Observation]] | None = (
+            [] if record_states else None)
         self.events: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # ego, t, partner
 
     # ------------------------------------------------------------------ lanes
@@ -434,7 +438,10 @@ class BatchSim:
 
     def observation(self) -> Observation:
         a = self.acting()
-        return Observation(states=self.window[a], gaps=self.gaps[a], closing_speeds=self.closing[a])
+        obs = Observation(states=self.window[a], gaps=self.gaps[a], closing_speeds=self.closing[a])
+        if self.observed is not None:  # fancy indexing made copies: nothing to copy again
+            self.observed.append((a, self.j, obs))
+        return obs
 
     def log_actions(self) -> np.ndarray:
         """The log's actions [B_alive, 2] at the current frame (for the replay reference)."""
@@ -505,6 +512,23 @@ class BatchSim:
 
 # ----------------------------------------------------------------- results
 @dataclass
+class ObservedStates:
+    """What the egos observed at each decision (``simulate(..., record_states=True)``), one row
+    per ego and decision: its recording and track, the log's time ``t`` of the decision frame,
+    ``step`` (0 = the first decision, taken at the logged place), the rollout, and the
+    policy's input (states [M, W, F], gaps and closing speeds [M, 8])."""
+
+    recording_id: np.ndarray
+    track_id: np.ndarray
+    t: np.ndarray
+    step: np.ndarray
+    rollout: np.ndarray
+    states: np.ndarray
+    gaps: np.ndarray
+    closing_speeds: np.ndarray
+
+
+@dataclass
 class SimResult:
     """What ``simulate`` returns: rollouts (a canonical dataset at the decision rate), one row
     of metrics per ego and rollout, the totals, every collision event, and the timing (wall
@@ -515,6 +539,7 @@ class SimResult:
     totals: dict[str, Any]
     collisions: pd.DataFrame = field(default_factory=pd.DataFrame)
     timing: dict[str, Any] = field(default_factory=dict)
+    observed: ObservedStates | None = None
 
     def write(self, out_dir: str | Path) -> Path:
         """Write atomically: the rollouts dataset folder (tracks.parquet, meta.json) holding
@@ -599,6 +624,7 @@ def simulate(
     idm: IDMParams | None = None,
     batch_size: int = 4096,
     pipeline: bool = False,
+    record_states: bool = False,
 ) -> SimResult:
     """Drive egos with ``policy`` in the logged traffic of ``dataset`` (closed loop).
 
@@ -615,6 +641,8 @@ def simulate(
     other (same results for a deterministic policy; a stochastic one draws its samples in
     another, still seeded, order). Off by default: on the 2-core development machine it did
     not beat the plain loop (the stepping's many small numpy calls hold the GIL).
+    ``record_states`` keeps every decision's observation in ``SimResult.observed`` (for
+    DAgger, dlirl.train.recovery).
     """
     if agents not in ("log", "idm"):
         raise ConfigError(f"agents: unknown value {agents!r} (known: log, idm)")
@@ -653,7 +681,7 @@ def simulate(
         idx = order[start:start + batch_size]
         halves = [idx[0::2], idx[1::2]] if pipeline and idx.size >= 2 else [idx]
         sims = [BatchSim(log, segs[h], schema, agents=agents, idm=idm, world_range=world_range,
-                         clip_exempt=exempt) for h in halves]
+                         clip_exempt=exempt, record_states=record_states) for h in halves]
         for sim in sims:
             sim.warmup()
         if len(sims) == 1:
@@ -799,7 +827,26 @@ def _assemble(parts: list[tuple[np.ndarray, BatchSim]], log: LogIndex, meta: Dat
     ds = Dataset(tracks=tracks, meta=rollout_meta)
     ds.validate()
     return SimResult(rollouts=ds, per_ego=per_ego, totals=totals, collisions=collisions,
-                     timing=timing)
+                     timing=timing, observed=_observed(parts, log, schema, rollout))
+
+
+def _observed(parts: list[tuple[np.ndarray, BatchSim]], log: LogIndex, schema: FeatureSchema,
+              rollout: np.ndarray) -> ObservedStates | None:
+    """The recorded observations of every batch, or None where none were recorded."""
+    rec = [(idx, sim, a, j, obs) for idx, sim in parts if sim.observed is not None
+           for a, j, obs in sim.observed]
+    if not rec:
+        return None
+    names = np.asarray(log.rec_names, dtype=object)
+    cat = np.concatenate
+    return ObservedStates(
+        recording_id=cat([names[sim.rec[a]] for _, sim, a, _, _ in rec]).astype(str),
+        track_id=cat([sim.track[a] for _, sim, a, _, _ in rec]),
+        t=cat([log.t[sim.row0[a] + j] for _, sim, a, j, _ in rec]),
+        step=cat([np.full(a.size, j - (schema.window - 1), np.int64) for _, _, a, j, _ in rec]),
+        rollout=cat([rollout[idx][a] for idx, _, a, _, _ in rec]),
+        states=cat([o.states for *_, o in rec]), gaps=cat([o.gaps for *_, o in rec]),
+        closing_speeds=cat([o.closing_speeds for *_, o in rec]))
 
 
 def _totals(per_ego: pd.DataFrame, rollouts: int, info: dict[str, Any]) -> dict[str, Any]:

@@ -9,7 +9,8 @@ from typing import Any
 
 from dlirl.errors import ConfigError
 
-__all__ = ["AUTO_AXES", "CV_FOLDS", "PRIOR_GRID", "RECALIBRATION_PRIOR", "check_prior",
+__all__ = ["AUTO_AXES", "CV_FOLDS", "PRIOR_GRID", "RECALIBRATION_PRIOR", "RECOVERY_METHODS",
+           "check_prior",
            "one_step_error", "recalibrate", "train_archetype", "train_localized"]
 
 #: Strengths of the prior that keeps a recalibrated w near the archetype's
@@ -26,6 +27,9 @@ AUTO_AXES = ("lon",)
 #: The prior of "auto" off AUTO_AXES, and with a single target vehicle (nothing to
 #: cross-validate on).
 RECALIBRATION_PRIOR = 0.03
+#: The recovery methods of the trainers of states (dlirl.train.recovery, which exports them;
+#: kept here so that the CLI lists them without importing numpy and torch).
+RECOVERY_METHODS: tuple[str, ...] = ("none", "perturb", "dagger", "unroll")
 
 
 def check_prior(value: object) -> float | str:

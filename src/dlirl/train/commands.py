@@ -72,6 +72,23 @@ def _dropout(text: str) -> float:
     return p
 
 
+def _recovery_dataset(args: argparse.Namespace) -> Any:
+    """The canonical dataset that ``--recovery`` drives in, or None where it needs none."""
+    from dlirl.errors import ConfigError
+    from dlirl.train.data import MANIFEST
+    from dlirl.train.recovery import NEEDS_DATASET
+
+    if args.recovery not in NEEDS_DATASET:
+        return None
+    if (Path(args.dataset) / MANIFEST).is_file():
+        raise ConfigError(f"{args.dataset}: --recovery {args.recovery} drives the training "
+                          "vehicles in their dataset; give the canonical dataset, not a "
+                          "features folder")
+    from dlirl.data.dataset import Dataset
+
+    return Dataset.open(args.dataset)
+
+
 def _run_archetype(args: argparse.Namespace) -> int:
     from dlirl.errors import ConfigError
     from dlirl.io import check_output
@@ -98,7 +115,8 @@ def _run_archetype(args: argparse.Namespace) -> int:
                             checkpoint_dir=ckpt, resume=args.resume, patience=args.patience,
                             config=DlirlConfig(encoder=args.encoder), culture=data.culture,
                             progress=not args.json, ax_prev_dropout=args.ax_prev_dropout,
-                            drop_prev_action=args.drop_prev_action)
+                            drop_prev_action=args.drop_prev_action, recovery=args.recovery,
+                            dataset=_recovery_dataset(args))
     model.save(args.output)
     emit(_summary(model, args.output, started, checkpoint_dir=str(ckpt),
                   test_error=one_step_error(model, data.test) if len(data.test) else None),
@@ -142,7 +160,8 @@ def _run_localized(args: argparse.Namespace) -> int:
                             seed=args.seed, patience=args.patience, culture=data.culture,
                             fraction=args.fraction, progress=not args.json,
                             ax_prev_dropout=args.ax_prev_dropout,
-                            drop_prev_action=args.drop_prev_action)
+                            drop_prev_action=args.drop_prev_action, recovery=args.recovery,
+                            dataset=_recovery_dataset(args))
     model.save(args.output)
     emit(_summary(model, args.output, started,
                   test_error=one_step_error(model, data.test) if len(data.test) else None),
@@ -181,6 +200,13 @@ def _trainer_flags(p: argparse.ArgumentParser, func: Any) -> None:
                    "frame of this share of the training samples, drawn each epoch (default 0)")
     p.add_argument("--drop-prev-action", action="store_true",
                    help="leave ax_prev/ay_prev out of the model's state altogether")
+    from dlirl.train import RECOVERY_METHODS
+
+    p.add_argument("--recovery", choices=RECOVERY_METHODS, default="none",
+                   help="recovery training (docs/models.md): perturbed histories, DAgger in the "
+                   "log-replay simulator (needs a canonical dataset) or the unrolled loss; "
+                   "the perturb, dagger and unroll methods need the front gap in the state "
+                   "(--schema driving or car-following; default none)")
     _common(p)
     _epochs(p, 30)
     p.set_defaults(func=func)

@@ -6,7 +6,7 @@ import copy
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -25,6 +25,10 @@ from dlirl.models.transform import input_statistics
 from dlirl.train import AUTO_AXES, CV_FOLDS, PRIOR_GRID, RECALIBRATION_PRIOR, check_prior
 from dlirl.train.copycat import PrevActionDropout, for_schema, without_prev_action
 from dlirl.train.loop import fit
+from dlirl.train.recovery import Recovery, RecoveryOptions
+
+if TYPE_CHECKING:
+    from dlirl.data.dataset import Dataset
 
 #: The state columns the readable (state-mode) cumulants are computed from.
 STATE_CUMULANT_COLUMNS = ("vx", "vy", "ax_prev", "ay_prev") + tuple(f"ttc_{d}" for d in DIRECTIONS)
@@ -178,6 +182,9 @@ def train_archetype(
     progress: bool = True,
     ax_prev_dropout: float = 0.0,
     drop_prev_action: bool = False,
+    recovery: str = "none",
+    dataset: Dataset | None = None,
+    recovery_options: RecoveryOptions | None = None,
 ) -> DlirlModel:
     """Learn the archetype Ψ (and Φ or w) on the source culture; returns the best-validation model.
 
@@ -189,6 +196,11 @@ def train_archetype(
     on the samples' schema without ax_prev/ay_prev (the model's schema then lacks them);
     ``ax_prev_dropout`` blanks them in that share of the training samples, drawn anew each
     epoch (validation sees them all).
+
+    ``recovery`` (dlirl.train.recovery, docs/models.md "Recovery training"): "perturb" or
+    "dagger" add recovery samples to the minibatches (without a next step, so outside the
+    inverse-TD term); "dagger" drives the training vehicles in ``dataset``, the training
+    culture's Dataset; ``recovery_options`` their settings (RecoveryOptions' defaults).
     """
     cfg = replace(config or DlirlConfig(), cumulants=cumulants, n_groups=n_groups)
     if drop_prev_action:
@@ -205,8 +217,9 @@ def train_archetype(
     elif group_ids is not None:
         group_ids = None
     train.schema.check_compatible(val.schema, what="validation samples")
+    rec = Recovery(recovery, train, dataset=dataset, seed=seed, options=recovery_options)
     torch.manual_seed(seed)
-    mean, std = input_statistics(train.states, train.schema)
+    mean, std = input_statistics(rec.states_for_statistics(), train.schema)
     pm = ps = None
     if cfg.cumulants == "state":
         pm, ps = cumulant_statistics(state_cumulants(train.states, train.next_states, train.schema))
@@ -215,8 +228,20 @@ def train_archetype(
     vb = make_batch(model, val)
     vb.group = None
     dropout = PrevActionDropout(ax_prev_dropout, train.schema, train.states, seed)
+    n_train = len(tb)
+
+    def on_epoch(epoch: int) -> None:
+        nonlocal tb
+        dropout.start_epoch(epoch)
+        if rec.start_epoch(epoch, model.policy) and rec.samples is not None:
+            model.train()  # the rollouts put it in eval mode
+            groups = None if group_ids is None else np.r_[group_ids, group_ids[rec.source]]
+            tb = make_batch(model, Samples.concat([train, rec.samples]), groups)
 
     def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        extra = rec.rows(len(idx))  # recovery rows follow the training rows in tb
+        if extra is not None and extra.size:
+            idx = torch.cat([idx, torch.from_numpy(extra + n_train)])
         b = tb.take(idx)
         if dropout.p:  # the same rows blanked in s and s' (Ψ(s', a') of the ITD target)
             rows = dropout.rows(len(b))
@@ -234,18 +259,19 @@ def train_archetype(
     prev_action = {"dropout": dropout.p, "dropped": drop_prev_action}
     identity = {"kind": "dlirl-archetype", "config": cfg.to_json(), "seed": seed, "lr": lr,
                 "batch_size": batch_size, "patience": patience,
-                "data": _meta(train, val)["samples_sha256"], "prev_action": prev_action}
+                "data": _meta(train, val)["samples_sha256"], "prev_action": prev_action,
+                **rec.identity()}
     vb_eval = vb if len(vb) else tb
-    history = fit(model, params, len(tb), batch_loss,
+    history = fit(model, params, n_train, batch_loss,
                   lambda: evaluate(model, vb_eval), epochs=epochs, batch_size=batch_size, lr=lr,
                   seed=seed, patience=patience, checkpoint_dir=checkpoint_dir, resume=resume,
                   progress=progress, identity=identity, desc="archetype",
-                  on_epoch=dropout.start_epoch)
+                  on_epoch=on_epoch)
     for p in model.parameters():
         p.requires_grad_(True)
     model.meta = _meta(train, val, role="archetype", culture=culture, fraction=1.0, seed=seed,
                        history=history, trainable_parameters=len_params(params),
-                       prev_action=prev_action)
+                       prev_action=prev_action, recovery=rec.meta())
     return model.eval()
 
 

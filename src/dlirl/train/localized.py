@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -13,6 +14,10 @@ from dlirl.models.transform import input_statistics
 from dlirl.train.copycat import PrevActionDropout, without_prev_action
 from dlirl.train.dlirl import EVAL_CHUNK, _meta, len_params
 from dlirl.train.loop import fit
+from dlirl.train.recovery import Recovery, RecoveryOptions
+
+if TYPE_CHECKING:
+    from dlirl.data.dataset import Dataset
 
 
 def _t(a: np.ndarray) -> torch.Tensor:
@@ -42,18 +47,23 @@ def train_localized(
     progress: bool = True,
     ax_prev_dropout: float = 0.0,
     drop_prev_action: bool = False,
+    recovery: str = "none",
+    dataset: Dataset | None = None,
+    recovery_options: RecoveryOptions | None = None,
 ) -> LocalizedModel:
     """Train the LSTM baseline by MSE on standardised (ax, ay); returns the best-validation model.
 
     Its ``residual_std`` (m/s², per axis) is the std of the training residuals.
-    ``drop_prev_action`` and ``ax_prev_dropout`` as in ``train_archetype``.
+    ``drop_prev_action``, ``ax_prev_dropout``, ``recovery``, ``dataset`` and
+    ``recovery_options`` as in ``train_archetype``.
     """
     if drop_prev_action:
         train, val = without_prev_action(train), without_prev_action(val)
     train.schema.check_compatible(val.schema, what="validation samples")
+    rec = Recovery(recovery, train, dataset=dataset, seed=seed, options=recovery_options)
     torch.manual_seed(seed)
-    mean, std = input_statistics(train.states, train.schema)
-    a = np.asarray(train.actions, np.float64)
+    mean, std = input_statistics(rec.states_for_statistics(), train.schema)
+    a = np.asarray(rec.actions_for_statistics(), np.float64)
     a_mean = a.mean(axis=0) if len(a) else np.zeros(2)
     a_std = np.maximum(a.std(axis=0), 1e-3) if len(a) else np.ones(2)
     model = LocalizedModel(train.schema, config, input_mean=mean, input_std=std,
@@ -63,8 +73,21 @@ def train_localized(
     xv, yv = _t(vs.states), (_t(vs.actions) - model.action_mean) / model.action_std
 
     dropout = PrevActionDropout(ax_prev_dropout, train.schema, train.states, seed)
+    n_train = len(train)
+
+    def on_epoch(epoch: int) -> None:
+        nonlocal xs, ys
+        dropout.start_epoch(epoch)
+        if rec.start_epoch(epoch, model.policy) and rec.samples is not None:
+            model.train()  # the rollouts put it in eval mode
+            xs = torch.cat([xs[:n_train], _t(rec.samples.states)])
+            ys = torch.cat([ys[:n_train],
+                            (_t(rec.samples.actions) - model.action_mean) / model.action_std])
 
     def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        extra = rec.rows(len(idx))  # recovery rows follow the training rows in xs, ys
+        if extra is not None and extra.size:
+            idx = torch.cat([idx, torch.from_numpy(extra + n_train)])
         x = dropout.apply(xs[idx], dropout.rows(len(idx))) if dropout.p else xs[idx]
         loss = ((model.forward_std(x) - ys[idx]) ** 2).mean()
         return loss, {"loss": float(loss.detach())}
@@ -77,14 +100,15 @@ def train_localized(
     prev_action = {"dropout": dropout.p, "dropped": drop_prev_action}
     identity = {"kind": "localized", "config": model.config.to_json(), "seed": seed, "lr": lr,
                 "batch_size": batch_size, "patience": patience,
-                "data": _meta(train, val)["samples_sha256"], "prev_action": prev_action}
-    history = fit(model, params, len(train), batch_loss, val_loss, epochs=epochs,
+                "data": _meta(train, val)["samples_sha256"], "prev_action": prev_action,
+                **rec.identity()}
+    history = fit(model, params, n_train, batch_loss, val_loss, epochs=epochs,
                   batch_size=batch_size, lr=lr, seed=seed, patience=patience,
                   checkpoint_dir=checkpoint_dir, resume=resume, progress=progress,
-                  identity=identity, desc="localized", on_epoch=dropout.start_epoch)
+                  identity=identity, desc="localized", on_epoch=on_epoch)
     resid = _predict(model, _t(train.states)) - _t(train.actions)
     model.residual_std.copy_(resid.std(dim=0) if len(resid) > 1 else torch.zeros(2))
     model.meta = _meta(train, val, role="localized", culture=culture, fraction=fraction, seed=seed,
                        history=history, trainable_parameters=len_params(params),
-                       prev_action=prev_action)
+                       prev_action=prev_action, recovery=rec.meta())
     return model.eval()
