@@ -55,8 +55,8 @@ from dlirl.models.idm import IDMParams, IDMPolicy, calibrate_idm
 from dlirl.models.policy import LongitudinalOnly, Policy
 from dlirl.sim import ConstantVelocityPolicy, ReplayPolicy, simulate
 from dlirl.train import SELECTIONS, train_archetype, train_localized
+from dlirl.train.choices import RECOVERY_METHODS
 from dlirl.train.copycat import sensitivities
-from dlirl.train.recovery import RECOVERY_METHODS
 from dlirl.train.selection import CRITERION, ClosedLoopValidator
 
 LEARNED = ("localized LSTM 100 %", "DLIRL archetype")

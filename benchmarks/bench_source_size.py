@@ -45,8 +45,8 @@ from dlirl.models.policy import Policy
 from dlirl.sim import simulate
 from dlirl.sim.drives import drives_table, reference_drives
 from dlirl.train import SELECTIONS, train_archetype
+from dlirl.train.choices import RECOVERY_METHODS
 from dlirl.train.copycat import sensitivities
-from dlirl.train.recovery import RECOVERY_METHODS
 
 FIGURES = ("ade", "wasserstein.vx", "at_fault_collisions_per_100km")
 

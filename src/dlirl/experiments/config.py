@@ -238,14 +238,14 @@ class TrainSettings(Table):
     @field_validator("recovery")
     @classmethod
     def _recovery(cls, value: str) -> str:
-        from dlirl.train.recovery import RECOVERY_METHODS
+        from dlirl.train.choices import RECOVERY_METHODS
 
         return _one_of(value, RECOVERY_METHODS, "recovery method")
 
     @field_validator("selection")
     @classmethod
     def _selection(cls, value: str) -> str:
-        from dlirl.train.selection import SELECTIONS
+        from dlirl.train.choices import SELECTIONS
 
         return _one_of(value, SELECTIONS, "selection")
 

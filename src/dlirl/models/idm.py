@@ -119,7 +119,8 @@ class IDMPolicy:
         if self._ioff is None:
             ay = np.zeros_like(ax)
         else:
-            ay = -self.params.k_p * last[:, self._ioff] - self.params.k_d * last[:, self._ivy]
+            vy = last[:, self._ivy] if self._ivy is not None else 0.0
+            ay = -self.params.k_p * last[:, self._ioff] - self.params.k_d * vy
         out = np.stack([ax, ay], axis=1)
         if stochastic:
             rng = rng or np.random.default_rng()

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from dlirl.train.choices import RECOVERY_METHODS, SELECTIONS
 from dlirl.train.prior import (
     AUTO_AXES,
     CV_FOLDS,
@@ -15,7 +16,8 @@ from dlirl.train.prior import (
     check_prior,
 )
 
-__all__ = ["AUTO_AXES", "CV_FOLDS", "PRIOR_GRID", "RECALIBRATION_PRIOR", "check_prior",
+__all__ = ["AUTO_AXES", "CV_FOLDS", "PRIOR_GRID", "RECALIBRATION_PRIOR", "RECOVERY_METHODS",
+           "SELECTIONS", "check_prior",
            "one_step_error", "recalibrate", "train_archetype", "train_localized"]
 
 

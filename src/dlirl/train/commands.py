@@ -234,8 +234,7 @@ def _epochs(p: argparse.ArgumentParser, default: int) -> None:
 def _trainer_flags(p: argparse.ArgumentParser, func: Any) -> None:
     """The flags of the two commands that train networks from scratch."""
     from dlirl.features.commands import add_schema_flag
-    from dlirl.train.recovery import RECOVERY_METHODS
-    from dlirl.train.selection import SELECTIONS
+    from dlirl.train.choices import RECOVERY_METHODS, SELECTIONS
 
     add_schema_flag(p)
     p.add_argument("--no-lane-state", action="store_true",
@@ -252,8 +251,10 @@ def _trainer_flags(p: argparse.ArgumentParser, func: Any) -> None:
                    "state, + 20 m per at-fault collision (default loss; DATASET must be a "
                    "canonical dataset)")
     p.add_argument("--recovery", choices=RECOVERY_METHODS, default="none",
-                   help="training that recovers from its own errors: perturbed histories, "
-                   "DAgger in log replay, or an unrolled multi-step loss (default none)")
+                   help="recovery training (docs/models.md): perturbed histories, DAgger in the "
+                   "log-replay simulator (needs a canonical dataset) or the unrolled loss; "
+                   "the perturb, dagger and unroll methods need the front gap in the state "
+                   "(--schema driving or car-following; default none)")
     _common(p)
     _epochs(p, 30)
     p.set_defaults(func=func)

@@ -20,9 +20,6 @@ from dlirl.errors import ConfigError, DataFormatError
 from dlirl.features.schema import FeatureSchema
 from dlirl.models.policy import Policy
 
-#: How the archetype and the localized LSTM choose their epoch: the validation loss, or the
-#: closed-loop score on validation egos (docs/models.md).
-SELECTIONS = ("loss", "closed-loop")
 #: Metres added to an ego's error when it runs into the vehicle ahead (beyond what its own log
 #: does): a crash costs as much as drifting 20 m from the log, about the spacing RMSE of
 #: driving at constant velocity on the built-in I-80 test egos (21 m, BENCHMARKS.md).

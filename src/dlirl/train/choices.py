@@ -1,0 +1,11 @@
+"""The named choices of the trainers of states (a leaf module: the CLI and the experiment
+config list them without importing numpy, pandas or torch)."""
+
+from __future__ import annotations
+
+#: Training that recovers from its own errors (dlirl.train.recovery, dlirl.train.unroll;
+#: docs/models.md, "Recovery training" and "Multi-step loss").
+RECOVERY_METHODS: tuple[str, ...] = ("none", "perturb", "dagger", "unroll")
+#: How the archetype and the localized LSTM choose their epoch: the validation loss, or the
+#: closed-loop score on validation egos (dlirl.train.selection; docs/models.md).
+SELECTIONS: tuple[str, ...] = ("loss", "closed-loop")
