@@ -296,7 +296,7 @@ def dagger_samples(policy: Policy, dataset: Dataset, train: Samples, idm: IDMPar
     chosen = np.sort(rng.choice(keys, size=min(egos, keys.size), replace=False))
     driver = policy
     if not schema.lane_state:
-        from dlirl.experiments.evaluate import LongitudinalOnly
+        from dlirl.models.policy import LongitudinalOnly
 
         driver = LongitudinalOnly(policy)
     res = simulate(driver, dataset, egos=chosen.tolist(), agents="log", progress=False,
