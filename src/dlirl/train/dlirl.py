@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from dlirl.data.dataset import Dataset
 from dlirl.errors import ConfigError
 from dlirl.features.samples import Samples
 from dlirl.features.schema import DIRECTIONS
@@ -25,6 +26,7 @@ from dlirl.models.transform import input_statistics
 from dlirl.train import AUTO_AXES, CV_FOLDS, PRIOR_GRID, RECALIBRATION_PRIOR, check_prior
 from dlirl.train.copycat import PrevActionDropout, for_schema, without_prev_action
 from dlirl.train.loop import fit
+from dlirl.train.unroll import UNROLL_HORIZON, UNROLL_WEIGHT, unroll_hooks
 
 #: The state columns the readable (state-mode) cumulants are computed from.
 STATE_CUMULANT_COLUMNS = ("vx", "vy", "ax_prev", "ay_prev") + tuple(f"ttc_{d}" for d in DIRECTIONS)
@@ -178,6 +180,10 @@ def train_archetype(
     progress: bool = True,
     ax_prev_dropout: float = 0.0,
     drop_prev_action: bool = False,
+    recovery: str = "none",
+    dataset: Dataset | None = None,
+    unroll_horizon: int = UNROLL_HORIZON,
+    unroll_weight: float = UNROLL_WEIGHT,
 ) -> DlirlModel:
     """Learn the archetype Ψ (and Φ or w) on the source culture; returns the best-validation model.
 
@@ -189,6 +195,10 @@ def train_archetype(
     on the samples' schema without ax_prev/ay_prev (the model's schema then lacks them);
     ``ax_prev_dropout`` blanks them in that share of the training samples, drawn anew each
     epoch (validation sees them all).
+
+    ``recovery="unroll"``: each batch adds ``unroll_weight`` times the multi-step loss of
+    dlirl.train.unroll (``unroll_horizon`` decision steps through the ego dynamics, the
+    neighbours of ``dataset``, the training culture's Dataset, replaying their logs).
     """
     cfg = replace(config or DlirlConfig(), cumulants=cumulants, n_groups=n_groups)
     if drop_prev_action:
@@ -215,6 +225,15 @@ def train_archetype(
     vb = make_batch(model, val)
     vb.group = None
     dropout = PrevActionDropout(ax_prev_dropout, train.schema, train.states, seed)
+    extra_loss, unroll_epoch = unroll_hooks(
+        recovery, dataset, train, lambda s: model.expected_action(s)[:, 0],
+        horizon=unroll_horizon, weight=unroll_weight, seed=seed)
+    unroll = {"horizon": unroll_horizon, "weight": unroll_weight} if extra_loss else None
+
+    def on_epoch(epoch: int) -> None:
+        dropout.start_epoch(epoch)
+        if unroll_epoch is not None:
+            unroll_epoch(epoch)
 
     def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         b = tb.take(idx)
@@ -234,18 +253,19 @@ def train_archetype(
     prev_action = {"dropout": dropout.p, "dropped": drop_prev_action}
     identity = {"kind": "dlirl-archetype", "config": cfg.to_json(), "seed": seed, "lr": lr,
                 "batch_size": batch_size, "patience": patience,
-                "data": _meta(train, val)["samples_sha256"], "prev_action": prev_action}
+                "data": _meta(train, val)["samples_sha256"], "prev_action": prev_action,
+                **({"unroll": unroll} if unroll else {})}
     vb_eval = vb if len(vb) else tb
     history = fit(model, params, len(tb), batch_loss,
                   lambda: evaluate(model, vb_eval), epochs=epochs, batch_size=batch_size, lr=lr,
                   seed=seed, patience=patience, checkpoint_dir=checkpoint_dir, resume=resume,
                   progress=progress, identity=identity, desc="archetype",
-                  on_epoch=dropout.start_epoch)
+                  on_epoch=on_epoch, extra_loss=extra_loss)
     for p in model.parameters():
         p.requires_grad_(True)
     model.meta = _meta(train, val, role="archetype", culture=culture, fraction=1.0, seed=seed,
                        history=history, trainable_parameters=len_params(params),
-                       prev_action=prev_action)
+                       prev_action=prev_action, **({"unroll": unroll} if unroll else {}))
     return model.eval()
 
 

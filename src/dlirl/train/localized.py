@@ -7,12 +7,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dlirl.data.dataset import Dataset
 from dlirl.features.samples import Samples
 from dlirl.models.localized import LocalizedConfig, LocalizedModel
 from dlirl.models.transform import input_statistics
 from dlirl.train.copycat import PrevActionDropout, without_prev_action
 from dlirl.train.dlirl import EVAL_CHUNK, _meta, len_params
 from dlirl.train.loop import fit
+from dlirl.train.unroll import UNROLL_HORIZON, UNROLL_WEIGHT, unroll_hooks
 
 
 def _t(a: np.ndarray) -> torch.Tensor:
@@ -42,11 +44,16 @@ def train_localized(
     progress: bool = True,
     ax_prev_dropout: float = 0.0,
     drop_prev_action: bool = False,
+    recovery: str = "none",
+    dataset: Dataset | None = None,
+    unroll_horizon: int = UNROLL_HORIZON,
+    unroll_weight: float = UNROLL_WEIGHT,
 ) -> LocalizedModel:
     """Train the LSTM baseline by MSE on standardised (ax, ay); returns the best-validation model.
 
     Its ``residual_std`` (m/s², per axis) is the std of the training residuals.
-    ``drop_prev_action`` and ``ax_prev_dropout`` as in ``train_archetype``.
+    ``drop_prev_action``, ``ax_prev_dropout`` and ``recovery="unroll"`` (with ``dataset``,
+    ``unroll_horizon``, ``unroll_weight``) as in ``train_archetype``.
     """
     if drop_prev_action:
         train, val = without_prev_action(train), without_prev_action(val)
@@ -63,6 +70,15 @@ def train_localized(
     xv, yv = _t(vs.states), (_t(vs.actions) - model.action_mean) / model.action_std
 
     dropout = PrevActionDropout(ax_prev_dropout, train.schema, train.states, seed)
+    extra_loss, unroll_epoch = unroll_hooks(recovery, dataset, train, lambda s: model(s)[:, 0],
+                                            horizon=unroll_horizon, weight=unroll_weight,
+                                            seed=seed)
+    unroll = {"horizon": unroll_horizon, "weight": unroll_weight} if extra_loss else None
+
+    def on_epoch(epoch: int) -> None:
+        dropout.start_epoch(epoch)
+        if unroll_epoch is not None:
+            unroll_epoch(epoch)
 
     def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         x = dropout.apply(xs[idx], dropout.rows(len(idx))) if dropout.p else xs[idx]
@@ -77,14 +93,16 @@ def train_localized(
     prev_action = {"dropout": dropout.p, "dropped": drop_prev_action}
     identity = {"kind": "localized", "config": model.config.to_json(), "seed": seed, "lr": lr,
                 "batch_size": batch_size, "patience": patience,
-                "data": _meta(train, val)["samples_sha256"], "prev_action": prev_action}
+                "data": _meta(train, val)["samples_sha256"], "prev_action": prev_action,
+                **({"unroll": unroll} if unroll else {})}
     history = fit(model, params, len(train), batch_loss, val_loss, epochs=epochs,
                   batch_size=batch_size, lr=lr, seed=seed, patience=patience,
                   checkpoint_dir=checkpoint_dir, resume=resume, progress=progress,
-                  identity=identity, desc="localized", on_epoch=dropout.start_epoch)
+                  identity=identity, desc="localized", on_epoch=on_epoch,
+                  extra_loss=extra_loss)
     resid = _predict(model, _t(train.states)) - _t(train.actions)
     model.residual_std.copy_(resid.std(dim=0) if len(resid) > 1 else torch.zeros(2))
     model.meta = _meta(train, val, role="localized", culture=culture, fraction=fraction, seed=seed,
                        history=history, trainable_parameters=len_params(params),
-                       prev_action=prev_action)
+                       prev_action=prev_action, **({"unroll": unroll} if unroll else {}))
     return model.eval()

@@ -55,14 +55,16 @@ def fit(
     identity: dict[str, Any],
     desc: str = "train",
     on_epoch: Callable[[int], None] | None = None,
+    extra_loss: Callable[[], tuple[torch.Tensor, dict[str, float]]] | None = None,
 ) -> list[dict[str, float]]:
     """Train ``params`` of ``model`` with Adam; leave the best-validation parameters in ``model``.
 
     ``batch_loss(index)`` returns the loss of the training rows ``index`` and its parts;
     ``val_loss()`` the validation loss. ``identity`` (config, data hash, seed) is stored in the
     checkpoint and must match on resume. ``on_epoch(e)`` is called before epoch e (0-based)
-    starts, also after a resume (e.g. to reseed a data augmentation). Returns the per-epoch
-    history.
+    starts, also after a resume (e.g. to reseed a data augmentation). ``extra_loss()``, where
+    given, is called once per batch and added to that batch's loss (e.g. the unrolled loss of
+    dlirl.train.unroll); its parts join the history. Returns the per-epoch history.
     """
     if epochs < 1:
         raise ConfigError(f"epochs must be >= 1, not {epochs}")
@@ -98,6 +100,9 @@ def fit(
         sums: dict[str, float] = {}
         for b in range(0, n_train, batch_size):
             loss, parts = batch_loss(order[b:b + batch_size])
+            if extra_loss is not None:
+                extra, extra_parts = extra_loss()
+                loss, parts = loss + extra, {**parts, **extra_parts}
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
