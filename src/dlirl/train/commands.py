@@ -72,6 +72,22 @@ def _dropout(text: str) -> float:
     return p
 
 
+def _recovery_dataset(args: argparse.Namespace) -> Any:
+    """The canonical dataset behind DATASET where ``--recovery`` drives in its logged
+    traffic, else None."""
+    if args.recovery == "none":
+        return None
+    from dlirl.data.dataset import Dataset
+    from dlirl.errors import ConfigError
+    from dlirl.train.data import MANIFEST
+
+    if (Path(args.dataset) / MANIFEST).is_file():
+        raise ConfigError(f"{args.dataset}: --recovery {args.recovery} drives in the logged "
+                          "traffic, so DATASET must be a canonical dataset folder, not a "
+                          "features folder")
+    return Dataset.open(args.dataset)
+
+
 def _run_archetype(args: argparse.Namespace) -> int:
     from dlirl.errors import ConfigError
     from dlirl.io import check_output
@@ -98,7 +114,8 @@ def _run_archetype(args: argparse.Namespace) -> int:
                             checkpoint_dir=ckpt, resume=args.resume, patience=args.patience,
                             config=DlirlConfig(encoder=args.encoder), culture=data.culture,
                             progress=not args.json, ax_prev_dropout=args.ax_prev_dropout,
-                            drop_prev_action=args.drop_prev_action)
+                            drop_prev_action=args.drop_prev_action, recovery=args.recovery,
+                            dataset=_recovery_dataset(args))
     model.save(args.output)
     emit(_summary(model, args.output, started, checkpoint_dir=str(ckpt),
                   test_error=one_step_error(model, data.test) if len(data.test) else None),
@@ -142,7 +159,8 @@ def _run_localized(args: argparse.Namespace) -> int:
                             seed=args.seed, patience=args.patience, culture=data.culture,
                             fraction=args.fraction, progress=not args.json,
                             ax_prev_dropout=args.ax_prev_dropout,
-                            drop_prev_action=args.drop_prev_action)
+                            drop_prev_action=args.drop_prev_action, recovery=args.recovery,
+                            dataset=_recovery_dataset(args))
     model.save(args.output)
     emit(_summary(model, args.output, started,
                   test_error=one_step_error(model, data.test) if len(data.test) else None),
@@ -181,6 +199,10 @@ def _trainer_flags(p: argparse.ArgumentParser, func: Any) -> None:
                    "frame of this share of the training samples, drawn each epoch (default 0)")
     p.add_argument("--drop-prev-action", action="store_true",
                    help="leave ax_prev/ay_prev out of the model's state altogether")
+    p.add_argument("--recovery", choices=("none", "unroll"), default="none",
+                   help="training that survives its own mistakes: 'unroll' adds a loss over "
+                   "3-s drives through the ego dynamics in the logged traffic (needs a "
+                   "canonical DATASET and a schema with the front gap; default none)")
     _common(p)
     _epochs(p, 30)
     p.set_defaults(func=func)
