@@ -5,7 +5,9 @@ does not."""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,7 +26,7 @@ from dlirl.models.dlirl import DlirlModel
 from dlirl.models.localized import LocalizedModel
 from dlirl.sim import simulate
 from dlirl.train.localized import train_localized
-from dlirl.train.unroll import Episodes, UnrolledLoss, frame_state
+from dlirl.train.unroll import Episodes, UnrolledLoss, frame_state, single_thread
 
 CF = FeatureSchema.named("car-following")
 DRIVING = FeatureSchema.named("driving")
@@ -50,7 +52,7 @@ def dataset(tracks: Sequence[tuple[int, np.ndarray, np.ndarray, np.ndarray]],
             "ay": np.gradient(vy, 1 / rate), "length": length(tid), "width": 1.8,
             "lane_id": assign_lanes(y, BOUNDS), "vehicle_class": "car"}))
     meta = DatasetMeta(source_format="test", culture="testland", recordings={
-        "r1": RecordingMeta(frame_rate=rate, lane_boundaries=BOUNDS, road_length=5000.0,
+        "r1": RecordingMeta(frame_rate=rate, lane_boundaries=BOUNDS, road_length=20000.0,
                             speed_limit=None, x_start=-500.0)})
     ds = Dataset(tracks=sort_tracks(pd.concat(parts, ignore_index=True)), meta=meta)
     ds.validate()
@@ -195,14 +197,15 @@ def test_the_draws_are_seeded_and_restart_with_each_epoch() -> None:
         return model(s)[:, 0]
 
     a, b, c = (UnrolledLoss(ds, keys, CF, horizon=5, seed=s) for s in (0, 0, 1))
-    la = [a(act)[0].item() for _ in range(3)]
-    assert la == [b(act)[0].item() for _ in range(3)]
-    assert la[0] != c(act)[0].item()
-    assert la[0] != la[1]  # each call draws new episodes
-    a.start_epoch(0)
-    assert a(act)[0].item() == la[0]
-    a.start_epoch(1)
-    assert a(act)[0].item() != la[0]
+    with torch.no_grad(), single_thread():
+        la = [a(act)[0].item() for _ in range(3)]
+        assert la == [b(act)[0].item() for _ in range(3)]
+        assert la[0] != c(act)[0].item()
+        assert la[0] != la[1]  # each call draws new episodes
+        a.start_epoch(0)
+        assert a(act)[0].item() == la[0]
+        a.start_epoch(1)
+        assert a(act)[0].item() != la[0]
 
 
 def test_gradients_reach_every_parameter_of_both_models() -> None:
@@ -225,38 +228,46 @@ def test_gradients_reach_every_parameter_of_both_models() -> None:
                 assert p.grad is not None and p.grad.abs().sum() > 0, name
 
 
+#: The pairs of ``pairs``: the leader's speed at t = 0 (m/s) and its constant acceleration (m/s²).
+PAIRS = ((14.0, -0.2), (11.0, -0.1), (16.0, 0.0), (13.0, 0.1), (18.0, 0.2))
+S0, T_GAP = 2.0, 1.2  # the followers' gap: S0 + T_GAP · v, bumper to bumper
+T_END = 30.0
+
+
 def pairs(shift: float = 0.0) -> Dataset:
-    """Five leader (odd id) / follower (even id) pairs on separate lanes and places, 60 s at
-    5 Hz: the leader at a constant 10-22 m/s, the follower at the same speed at the gap its
-    driver keeps, bumper to bumper 2 m + 1.2 s · v; with ``shift`` the follower is that much
-    farther back."""
-    t = np.arange(301) * DT
+    """Five leader (odd id) / follower (even id) pairs on their own stretches of road, 30 s at
+    5 Hz. Each leader drives at a constant acceleration; its follower has the same
+    acceleration and keeps exactly the gap its driver wants, S0 + T_GAP · v (so it is T_GAP · a
+    slower). A perfect demonstration: nothing in it shows how to get back to that gap. With
+    ``shift`` the follower is that much farther back (same speeds)."""
+    t = np.arange(round(T_END / DT) + 1) * DT
     tracks = []
-    for k, v in enumerate((10.0, 13.0, 16.0, 19.0, 22.0)):
-        lane, x0 = 1 + k % 3, 1500.0 * k
-        gap = 2.0 + 1.2 * v
+    for k, (v0, a) in enumerate(PAIRS):
+        lane, x0 = 1 + k % 3, 2000.0 * k
         y = np.full(t.size, LANE_Y[lane])
-        x_lead = x0 + v * t
+        x_lead = x0 + v0 * t + 0.5 * a * t**2
+        v_follow = v0 - T_GAP * a + a * t
         bumpers = (length(2 * k + 1) + length(2 * k + 2)) / 2
-        tracks += [(2 * k + 1, t, x_lead, y), (2 * k + 2, t, x_lead - bumpers - gap - shift, y)]
+        tracks += [(2 * k + 1, t, x_lead, y),
+                   (2 * k + 2, t, x_lead - bumpers - (S0 + T_GAP * v_follow) - shift, y)]
     return dataset(tracks)
 
 
 def final_gap_error(model: LocalizedModel, shift: float) -> np.ndarray:
-    """Per follower, driven from ``shift`` m behind its place: the gap minus the gap its
-    driver keeps, averaged over the last 10 s of the drive (m)."""
+    """Per follower, driven in closed loop from ``shift`` m behind its place: how far it still
+    is behind its place (m), i.e. its gap minus its driver's logged gap, over the last 5 s."""
     from dlirl.experiments.evaluate import LongitudinalOnly
 
-    res = simulate(LongitudinalOnly(model.policy()), pairs(shift), vehicles=[
-        f"r1/{k}" for k in (2, 4, 6, 8, 10)], progress=False)
+    with single_thread():
+        res = simulate(LongitudinalOnly(model.policy()), pairs(shift),
+                       vehicles=[f"r1/{2 * k + 2}" for k in range(len(PAIRS))], progress=False)
     tr = res.rollouts.tracks
-    tr = tr[tr["t"] >= 50.0]
-    tid = tr["track_id"].to_numpy()
-    k = tid // 2 - 1  # pair k
-    v = np.array([10.0, 13.0, 16.0, 19.0, 22.0])[k]
-    bumpers = (length(tid - 1) + length(tid)) / 2
-    gap = 1500.0 * k + v * tr["t"].to_numpy() - tr["x"].to_numpy() - bumpers
-    return np.bincount(k, gap - (2.0 + 1.2 * v)) / np.bincount(k)
+    tr = tr[tr["t"] >= T_END - 5.0]
+    logged = pairs().tracks.merge(tr[["track_id", "frame"]], on=["track_id", "frame"])
+    k = tr["track_id"].to_numpy() // 2 - 1
+    assert np.array_equal(logged["track_id"].to_numpy(), tr["track_id"].to_numpy())
+    behind = logged["x"].to_numpy() - tr["x"].to_numpy()
+    return np.bincount(k, behind) / np.bincount(k)
 
 
 @pytest.fixture(scope="module")
@@ -264,20 +275,47 @@ def follower_models() -> dict[str, LocalizedModel]:
     ds = pairs()
     s = extract_samples(ds, CF)
     train = s.select(s.track_id % 2 == 0)  # the followers
-    common: dict[str, Any] = {"epochs": 40, "seed": 0, "progress": False, "patience": 100}
-    return {"clone": train_localized(train, train, **common),
-            "unroll": train_localized(train, train, recovery="unroll", dataset=ds, **common)}
+    common: dict[str, Any] = {"epochs": 30, "seed": 0, "progress": False, "patience": 100}
+    with single_thread():  # tiny networks: threads cost more than they give
+        return {"clone": train_localized(train, train, **common),
+                "unroll": train_localized(train, train, recovery="unroll", dataset=ds,
+                                          **common)}
 
 
-def test_unrolled_training_returns_to_the_drivers_gap_where_cloning_does_not(
+def test_unrolled_training_returns_to_the_logged_gap_where_cloning_does_not(
         follower_models: dict[str, LocalizedModel]) -> None:
-    shift = 4.0
-    clone = final_gap_error(follower_models["clone"], shift)
-    unroll = final_gap_error(follower_models["unroll"], shift)
-    # cloning learnt "do nothing": it keeps whatever gap it starts at
-    assert np.abs(clone).min() > 0.6 * shift
-    # trained through its own dynamics it closes most of the 4 m
-    assert np.abs(unroll).max() < 0.3 * shift
+    for shift in (4.0, -4.0):  # behind and ahead of its place
+        clone = np.abs(final_gap_error(follower_models["clone"], shift))
+        unroll = np.abs(final_gap_error(follower_models["unroll"], shift))
+        # cloning learnt to repeat the logged acceleration: most followers end farther off
+        # than they started
+        assert np.median(clone) > abs(shift), clone
+        # trained through its own dynamics, every follower closes most of the 4 m
+        assert unroll.max() < 0.25 * abs(shift), unroll
     history = follower_models["unroll"].meta["history"]
     assert "unroll_position" in history[0] and "unroll_speed" in history[0]
     assert follower_models["unroll"].meta["unroll"] == {"horizon": 15, "weight": 1.0}
+
+
+def test_the_train_cli_takes_recovery_unroll_on_a_canonical_dataset_only(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from dlirl.cli import main
+    from dlirl.features.commands import write_features
+
+    data = pairs().write(tmp_path / "pairs")
+    out = tmp_path / "model"
+    assert main(["train", "localized", str(data), "--fraction", "1", "--schema",
+                 "car-following", "--recovery", "unroll", "--epochs", "1", "-o", str(out),
+                 "--json"]) == 0
+    meta = json.loads((out / "model.json").read_text())
+    assert meta["unroll"] == {"horizon": 15, "weight": 1.0}
+    assert "unroll_speed" in meta["history"][0]
+    write_features(data, tmp_path / "feats", schema_name="car-following", progress=False)
+    capsys.readouterr()
+    assert main(["train", "localized", str(tmp_path / "feats"), "--fraction", "1", "--schema",
+                 "car-following", "--recovery", "unroll", "-o", str(tmp_path / "m2")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "canonical dataset folder, not a features folder" in err
+    assert main(["train", "localized", str(data), "--fraction", "1", "--recovery", "unroll",
+                 "-o", str(tmp_path / "m3")]) == 2
+    assert "front gap" in capsys.readouterr().err

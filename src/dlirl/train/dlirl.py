@@ -26,7 +26,7 @@ from dlirl.models.transform import input_statistics
 from dlirl.train import AUTO_AXES, CV_FOLDS, PRIOR_GRID, RECALIBRATION_PRIOR, check_prior
 from dlirl.train.copycat import PrevActionDropout, for_schema, without_prev_action
 from dlirl.train.loop import fit
-from dlirl.train.unroll import UNROLL_HORIZON, UNROLL_WEIGHT, unroll_hooks
+from dlirl.train.unroll import UNROLL_HORIZON, UNROLL_WEIGHT, single_thread, unroll_hooks
 
 #: The state columns the readable (state-mode) cumulants are computed from.
 STATE_CUMULANT_COLUMNS = ("vx", "vy", "ax_prev", "ay_prev") + tuple(f"ttc_{d}" for d in DIRECTIONS)
@@ -256,11 +256,12 @@ def train_archetype(
                 "data": _meta(train, val)["samples_sha256"], "prev_action": prev_action,
                 **({"unroll": unroll} if unroll else {})}
     vb_eval = vb if len(vb) else tb
-    history = fit(model, params, len(tb), batch_loss,
-                  lambda: evaluate(model, vb_eval), epochs=epochs, batch_size=batch_size, lr=lr,
-                  seed=seed, patience=patience, checkpoint_dir=checkpoint_dir, resume=resume,
-                  progress=progress, identity=identity, desc="archetype",
-                  on_epoch=on_epoch, extra_loss=extra_loss)
+    with single_thread(extra_loss is not None):
+        history = fit(model, params, len(tb), batch_loss,
+                      lambda: evaluate(model, vb_eval), epochs=epochs, batch_size=batch_size,
+                      lr=lr, seed=seed, patience=patience, checkpoint_dir=checkpoint_dir,
+                      resume=resume, progress=progress, identity=identity, desc="archetype",
+                      on_epoch=on_epoch, extra_loss=extra_loss)
     for p in model.parameters():
         p.requires_grad_(True)
     model.meta = _meta(train, val, role="archetype", culture=culture, fraction=1.0, seed=seed,

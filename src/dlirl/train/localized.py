@@ -14,7 +14,7 @@ from dlirl.models.transform import input_statistics
 from dlirl.train.copycat import PrevActionDropout, without_prev_action
 from dlirl.train.dlirl import EVAL_CHUNK, _meta, len_params
 from dlirl.train.loop import fit
-from dlirl.train.unroll import UNROLL_HORIZON, UNROLL_WEIGHT, unroll_hooks
+from dlirl.train.unroll import UNROLL_HORIZON, UNROLL_WEIGHT, single_thread, unroll_hooks
 
 
 def _t(a: np.ndarray) -> torch.Tensor:
@@ -95,11 +95,12 @@ def train_localized(
                 "batch_size": batch_size, "patience": patience,
                 "data": _meta(train, val)["samples_sha256"], "prev_action": prev_action,
                 **({"unroll": unroll} if unroll else {})}
-    history = fit(model, params, len(train), batch_loss, val_loss, epochs=epochs,
-                  batch_size=batch_size, lr=lr, seed=seed, patience=patience,
-                  checkpoint_dir=checkpoint_dir, resume=resume, progress=progress,
-                  identity=identity, desc="localized", on_epoch=on_epoch,
-                  extra_loss=extra_loss)
+    with single_thread(extra_loss is not None):
+        history = fit(model, params, len(train), batch_loss, val_loss, epochs=epochs,
+                      batch_size=batch_size, lr=lr, seed=seed, patience=patience,
+                      checkpoint_dir=checkpoint_dir, resume=resume, progress=progress,
+                      identity=identity, desc="localized", on_epoch=on_epoch,
+                      extra_loss=extra_loss)
     resid = _predict(model, _t(train.states)) - _t(train.actions)
     model.residual_std.copy_(resid.std(dim=0) if len(resid) > 1 else torch.zeros(2))
     model.meta = _meta(train, val, role="localized", culture=culture, fraction=fraction, seed=seed,

@@ -21,7 +21,8 @@ defined twice.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,11 +55,12 @@ UNROLL_HORIZON = 15
 UNROLL_WEIGHT = 1.0
 #: Episodes per minibatch.
 UNROLL_BATCH = 32
-#: Error scales of the loss: (position error / 10 m)² + (speed error / 1 m/s)². With the
-#: neighbours' logs fixed, the position error is the spacing error to the logged leader. The
-#: speed term weighs more per unit, so that a model closes a gap smoothly instead of surging
-#: (10 m behind costs as much as 1 m/s too slow).
-POSITION_SCALE = 10.0
+#: Error scales of the loss: (position error / 4 m)² + (speed error / 1 m/s)². With the
+#: neighbours' logs fixed, the position error is the spacing error to the logged leader. At
+#: 10 m the position term was too weak to pull a follower back to its gap (on the pairs of
+#: tests/train/test_unroll.py it closed 1 m of 4 in 25 s; at 4 m it closes 85 %); the speed
+#: term still weighs more per unit, so a gap is closed without a surge.
+POSITION_SCALE = 4.0
 SPEED_SCALE = 1.0
 #: Std of the perturbation of an episode's start: the ego's logged window shifted by a
 #: position (m) and a speed (m/s) offset (its speeds and positions stay consistent), so that
@@ -328,6 +330,21 @@ class UnrolledLoss:
         spd = (((v - ep.vx[rows]) / SPEED_SCALE) ** 2).mean()
         loss = (pos + spd).to(torch.float32)
         return loss, {"unroll_position": float(pos.detach()), "unroll_speed": float(spd.detach())}
+
+
+@contextmanager
+def single_thread(on: bool = True) -> Iterator[None]:
+    """torch on one thread inside (where ``on``): an unroll is a chain of small operations,
+    whose thread barriers cost more than they give. On the 2-core development machine under
+    load, one unrolled batch of the localized LSTM took 1.7 s of CPU with 2 threads and 0.05 s
+    with 1."""
+    threads = torch.get_num_threads()
+    if on:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def unroll_hooks(recovery: str, dataset: Dataset | None, train: Samples, action_fn: ActionFn,
