@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from dlirl.data.dataset import Dataset
 from dlirl.errors import ConfigError
 from dlirl.features.samples import Samples
 from dlirl.features.schema import DIRECTIONS
@@ -32,6 +33,13 @@ from dlirl.train.selection import epoch_selection
 
 if TYPE_CHECKING:
     from dlirl.data.dataset import Dataset
+from dlirl.train.unroll import (
+    UNROLL_HORIZON,
+    UNROLL_WEIGHT,
+    check_unroll_device,
+    single_thread,
+    unroll_hooks,
+)
 
 #: The state columns the readable (state-mode) cumulants are computed from.
 STATE_CUMULANT_COLUMNS = ("vx", "vy", "ax_prev", "ay_prev") + tuple(f"ttc_{d}" for d in DIRECTIONS)
@@ -203,6 +211,8 @@ def train_archetype(
     recovery: str = "none",
     dataset: Dataset | None = None,
     recovery_options: RecoveryOptions | None = None,
+    unroll_horizon: int = UNROLL_HORIZON,
+    unroll_weight: float = UNROLL_WEIGHT,
 ) -> DlirlModel:
     """Learn the archetype Ψ (and Φ or w) on the source culture; returns the best-validation model.
 
@@ -222,6 +232,9 @@ def train_archetype(
     "dagger" add recovery samples to the minibatches (without a next step, so outside the
     inverse-TD term); "dagger" drives the training vehicles in ``dataset``, the training
     culture's Dataset; ``recovery_options`` their settings (RecoveryOptions' defaults).
+    ``recovery="unroll"``: each batch adds ``unroll_weight`` times the multi-step loss of
+    dlirl.train.unroll (``unroll_horizon`` decision steps through the ego dynamics, the
+    neighbours of ``dataset``, the training culture's Dataset, replaying their logs).
     """
     cfg = replace(config or DlirlConfig(), cumulants=cumulants, n_groups=n_groups)
     if drop_prev_action:
@@ -249,6 +262,7 @@ def train_archetype(
     vb = make_batch(model, val)
     vb.group = None
     dev = resolve_device(device)  # ``device``: cpu, cuda or auto (dlirl.torchdevice)
+    check_unroll_device(recovery, dev)
     model.to(dev)
     tb, vb = tb.to(dev), vb.to(dev)
     dropout = PrevActionDropout(ax_prev_dropout, train.schema, train.states, seed)
@@ -261,6 +275,13 @@ def train_archetype(
             model.train()  # the rollouts put it in eval mode
             groups = None if group_ids is None else np.r_[group_ids, group_ids[rec.source]]
             tb = make_batch(model, Samples.concat([train, rec.samples]), groups)
+        if unroll_epoch is not None:
+            unroll_epoch(epoch)
+
+    extra_loss, unroll_epoch = unroll_hooks(
+        recovery, dataset, train, lambda s: model.expected_action(s)[:, 0],
+        horizon=unroll_horizon, weight=unroll_weight, seed=seed)
+    unroll = {"horizon": unroll_horizon, "weight": unroll_weight} if extra_loss else None
 
     def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         extra = rec.rows(len(idx))  # recovery rows follow the training rows in tb
@@ -284,22 +305,25 @@ def train_archetype(
     identity = {"kind": "dlirl-archetype", "config": cfg.to_json(), "seed": seed, "lr": lr,
                 "batch_size": batch_size, "patience": patience,
                 "data": _meta(train, val)["samples_sha256"], "prev_action": prev_action,
-                **rec.identity()}
+                **rec.identity(), **({"unroll": unroll} if unroll else {})}
     by_driving, fixed = epoch_selection(validate, model)
     if validate is not None:
         identity["selection"] = "fixed-epochs" if fixed else "closed-loop"
     vb_eval = vb if len(vb) else tb
-    history = fit(model, params, n_train, batch_loss,
-                  lambda: evaluate(model, vb_eval), epochs=epochs, batch_size=batch_size, lr=lr,
-                  seed=seed, patience=patience, checkpoint_dir=checkpoint_dir, resume=resume,
-                  progress=progress, identity=identity, desc="archetype",
-                  on_epoch=on_epoch, validate=by_driving, fixed_epochs=fixed)
+    with single_thread(extra_loss is not None):
+        history = fit(model, params, n_train, batch_loss,
+                      lambda: evaluate(model, vb_eval), epochs=epochs, batch_size=batch_size,
+                      lr=lr, seed=seed, patience=patience, checkpoint_dir=checkpoint_dir,
+                      resume=resume, progress=progress, identity=identity, desc="archetype",
+                      on_epoch=on_epoch, validate=by_driving, fixed_epochs=fixed,
+                      extra_loss=extra_loss)
     for p in model.parameters():
         p.requires_grad_(True)
     model.to("cpu")
     model.meta = _meta(train, val, role="archetype", culture=culture, fraction=1.0, seed=seed,
                        history=history, trainable_parameters=len_params(params),
-                       prev_action=prev_action, recovery=rec.meta())
+                       prev_action=prev_action, recovery=rec.meta(),
+                       **({"unroll": unroll} if unroll else {}))
     return model.eval()
 
 

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from dlirl.data.dataset import Dataset
 from dlirl.features.samples import Samples
 from dlirl.models.localized import LocalizedConfig, LocalizedModel
 from dlirl.models.policy import Policy
@@ -22,6 +23,13 @@ from dlirl.train.selection import epoch_selection
 
 if TYPE_CHECKING:
     from dlirl.data.dataset import Dataset
+from dlirl.train.unroll import (
+    UNROLL_HORIZON,
+    UNROLL_WEIGHT,
+    check_unroll_device,
+    single_thread,
+    unroll_hooks,
+)
 
 
 def _t(a: np.ndarray) -> torch.Tensor:
@@ -56,15 +64,19 @@ def train_localized(
     recovery: str = "none",
     dataset: Dataset | None = None,
     recovery_options: RecoveryOptions | None = None,
+    unroll_horizon: int = UNROLL_HORIZON,
+    unroll_weight: float = UNROLL_WEIGHT,
 ) -> LocalizedModel:
     """Train the LSTM baseline by MSE on standardised (ax, ay); returns the best-validation model.
 
     Its ``residual_std`` (m/s², per axis) is the std of the training residuals.
     ``drop_prev_action``, ``ax_prev_dropout``, ``validate`` (closed-loop selection),
-    ``recovery``, ``dataset`` and ``recovery_options`` as in ``train_archetype``; ``device``:
-    cpu, cuda or auto (dlirl.torchdevice), the model is returned on the CPU.
+    ``recovery`` (with ``dataset``, ``recovery_options``, ``unroll_horizon``, ``unroll_weight``)
+    as in ``train_archetype``; ``device``: cpu, cuda or auto (dlirl.torchdevice), the model is
+    returned on the CPU.
     """
     dev = resolve_device(device)
+    check_unroll_device(recovery, dev)
     if drop_prev_action:
         train, val = without_prev_action(train), without_prev_action(val)
     train.schema.check_compatible(val.schema, what="validation samples")
@@ -94,6 +106,13 @@ def train_localized(
             xs = torch.cat([xs[:n_train], _t(rec.samples.states).to(dev)])
             ys = torch.cat([ys[:n_train], (_t(rec.samples.actions).to(dev) - model.action_mean)
                             / model.action_std])
+        if unroll_epoch is not None:
+            unroll_epoch(epoch)
+
+    extra_loss, unroll_epoch = unroll_hooks(recovery, dataset, train, lambda s: model(s)[:, 0],
+                                            horizon=unroll_horizon, weight=unroll_weight,
+                                            seed=seed)
+    unroll = {"horizon": unroll_horizon, "weight": unroll_weight} if extra_loss else None
 
     def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         extra = rec.rows(len(idx))  # recovery rows follow the training rows in xs, ys
@@ -112,19 +131,21 @@ def train_localized(
     identity = {"kind": "localized", "config": model.config.to_json(), "seed": seed, "lr": lr,
                 "batch_size": batch_size, "patience": patience,
                 "data": _meta(train, val)["samples_sha256"], "prev_action": prev_action,
-                **rec.identity()}
+                **rec.identity(), **({"unroll": unroll} if unroll else {})}
     by_driving, fixed = epoch_selection(validate, model)
     if validate is not None:
         identity["selection"] = "fixed-epochs" if fixed else "closed-loop"
-    history = fit(model, params, n_train, batch_loss, val_loss, epochs=epochs,
-                  batch_size=batch_size, lr=lr, seed=seed, patience=patience,
-                  checkpoint_dir=checkpoint_dir, resume=resume, progress=progress,
-                  identity=identity, desc="localized", on_epoch=on_epoch,
-                  validate=by_driving, fixed_epochs=fixed)
+    with single_thread(extra_loss is not None):
+        history = fit(model, params, n_train, batch_loss, val_loss, epochs=epochs,
+                      batch_size=batch_size, lr=lr, seed=seed, patience=patience,
+                      checkpoint_dir=checkpoint_dir, resume=resume, progress=progress,
+                      identity=identity, desc="localized", on_epoch=on_epoch,
+                      validate=by_driving, fixed_epochs=fixed, extra_loss=extra_loss)
     resid = _predict(model, xs[:n_train]).cpu() - _t(train.actions)
     model.to("cpu")
     model.residual_std.copy_(resid.std(dim=0) if len(resid) > 1 else torch.zeros(2))
     model.meta = _meta(train, val, role="localized", culture=culture, fraction=fraction, seed=seed,
                        history=history, trainable_parameters=len_params(params),
-                       prev_action=prev_action, recovery=rec.meta())
+                       prev_action=prev_action, recovery=rec.meta(),
+                       **({"unroll": unroll} if unroll else {}))
     return model.eval()

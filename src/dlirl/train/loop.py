@@ -58,6 +58,7 @@ def fit(
     on_epoch: Callable[[int], None] | None = None,
     validate: Callable[[], dict[str, float]] | None = None,
     fixed_epochs: bool = False,
+    extra_loss: Callable[[], tuple[torch.Tensor, dict[str, float]]] | None = None,
 ) -> list[dict[str, float]]:
     """Train ``params`` of ``model`` with Adam; leave the best-validation parameters in ``model``.
 
@@ -68,7 +69,9 @@ def fit(
     selection, dlirl.train.selection) returns the epoch's figures for its history row; their
     ``val_closed_loop`` replaces the validation loss as the criterion of the best epoch and of
     early stopping. ``fixed_epochs``: no early stopping, the last epoch is kept (the rule for
-    amounts without validation vehicles, docs/models.md). Returns the per-epoch history.
+    amounts without validation vehicles, docs/models.md). ``extra_loss()``, where given, is
+    called once per batch and added to that batch's loss (e.g. the unrolled loss of
+    dlirl.train.unroll); its parts join the history. Returns the per-epoch history.
     """
     if epochs < 1:
         raise ConfigError(f"epochs must be >= 1, not {epochs}")
@@ -104,6 +107,9 @@ def fit(
         sums: dict[str, float] = {}
         for b in range(0, n_train, batch_size):
             loss, parts = batch_loss(order[b:b + batch_size])
+            if extra_loss is not None:
+                extra, extra_parts = extra_loss()
+                loss, parts = loss + extra, {**parts, **extra_parts}
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
