@@ -353,11 +353,10 @@ def unroll_hooks(recovery: str, dataset: Dataset | None, train: Samples, action_
                             Callable[[int], None] | None]:
     """For a trainer: ``(extra_loss, start_epoch)`` of ``dlirl.train.loop.fit`` when
     ``recovery`` is "unroll" (the weighted unrolled loss over the training samples' vehicles
-    of ``dataset``), ``(None, None)`` for "none"; ConfigError for another value."""
-    if recovery == "none":
-        return None, None
+    of ``dataset``), ``(None, None)`` for the other methods (dlirl.train.recovery checks
+    them)."""
     if recovery != "unroll":
-        raise ConfigError(f"recovery must be one of 'none', 'unroll', not {recovery!r}")
+        return None, None
     if not weight >= 0:
         raise ConfigError(f"unroll weight must be >= 0, not {weight!r}")
     check_unroll(train.schema, dataset)
