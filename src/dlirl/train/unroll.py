@@ -338,9 +338,11 @@ def single_thread(on: bool = True) -> Iterator[None]:
     whose thread barriers cost more than they give. On the 2-core development machine under
     load, one unrolled batch of the localized LSTM took 1.7 s of CPU with 2 threads and 0.05 s
     with 1."""
+    if not on:
+        yield
+        return
     threads = torch.get_num_threads()
-    if on:
-        torch.set_num_threads(1)
+    torch.set_num_threads(1)
     try:
         yield
     finally:
