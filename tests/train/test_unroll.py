@@ -132,7 +132,7 @@ def test_schemas_without_a_front_gap_and_a_missing_dataset_are_refused() -> None
         UnrolledLoss(None, keys, CF)  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="no training vehicle has 104 consecutive"):
         UnrolledLoss(ds, keys, CF, horizon=100)
-    with pytest.raises(ConfigError, match="recovery must be one of"):
+    with pytest.raises(ConfigError, match="unknown method 'unrol'"):
         train_localized(*[extract_samples(ds, CF)] * 2, epochs=1, recovery="unrol", dataset=ds,
                         progress=False)
 
@@ -256,7 +256,7 @@ def pairs(shift: float = 0.0) -> Dataset:
 def final_gap_error(model: LocalizedModel, shift: float) -> np.ndarray:
     """Per follower, driven in closed loop from ``shift`` m behind its place: how far it still
     is behind its place (m), i.e. its gap minus its driver's logged gap, over the last 5 s."""
-    from dlirl.experiments.evaluate import LongitudinalOnly
+    from dlirl.models.policy import LongitudinalOnly
 
     with single_thread():
         res = simulate(LongitudinalOnly(model.policy()), pairs(shift),
@@ -315,7 +315,7 @@ def test_the_train_cli_takes_recovery_unroll_on_a_canonical_dataset_only(
     assert main(["train", "localized", str(tmp_path / "feats"), "--fraction", "1", "--schema",
                  "car-following", "--recovery", "unroll", "-o", str(tmp_path / "m2")]) == 2
     err = capsys.readouterr().err.strip()
-    assert "\n" not in err and "canonical dataset folder, not a features folder" in err
+    assert "\n" not in err and "pass the canonical dataset (a features folder" in err
     assert main(["train", "localized", str(data), "--fraction", "1", "--recovery", "unroll",
                  "-o", str(tmp_path / "m3")]) == 2
     assert "front gap" in capsys.readouterr().err
