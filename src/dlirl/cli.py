@@ -33,6 +33,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("dlirl.train.commands", "train the DLIRL archetype, recalibrate w, or train the "
               "localized LSTM baseline"),
     "simulate": ("dlirl.sim.commands", "drive egos with a model in logged traffic (closed loop)"),
+    "probe": ("dlirl.sim.commands",
+              "read a driver's preferences off its driving in scripted scenarios"),
     "experiment": ("dlirl.experiments.commands", "run a deployment comparison from a TOML config"),
     "demo": ("dlirl.experiments.commands", "the main job: germany -> china, usa and NGSIM I-80"),
     "report": ("dlirl.report.commands", "re-render OUT/report.html from OUT/metrics.json"),

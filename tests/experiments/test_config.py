@@ -62,16 +62,21 @@ def test_good_config_plans_every_scheme_amount_and_seed() -> None:
     ({"train": {"recalibration_prior": "strong"}}, "train.recalibration_prior"),
     ({"train": {"selection": "driving"}}, "train.selection"),
     ({"train": {"recovery": "magic"}}, "train.recovery"),
-    ({"train": {"recovery": "dagger"}}, "train.recovery"),  # the paper state has no gap
+    ({"train": {"recovery": "dagger", "schema": "paper"}}, "train.recovery"),  # no gap there
 ])
 def test_bad_values_name_their_key(changes: dict, key: str) -> None:
     with pytest.raises(ConfigError, match=key.replace("[", r"\[").replace("]", r"\]")):
         parse_config(_with(**changes))
 
 
-def test_selection_and_recovery_default_off_and_bad_ones_name_the_choices() -> None:
-    assert (parse_config(GOOD).train.selection, parse_config(GOOD).train.recovery) == ("loss",
-                                                                                       "none")
+def test_selection_and_recovery_default_to_the_measured_best_and_bad_ones_name_the_choices(
+        ) -> None:
+    # closed-loop selection and perturbed histories drove best (BENCHMARKS.md); the paper
+    # state has no gap to perturb, so it trains without recovery unless told otherwise
+    assert (parse_config(GOOD).train.selection, parse_config(GOOD).train.recovery) == (
+        "closed-loop", "perturb")
+    paper = parse_config(_with(train={"schema": "paper"})).train
+    assert (paper.selection, paper.recovery) == ("closed-loop", "none")
     cfg = parse_config(_with(train={"selection": "closed-loop", "recovery": "unroll",
                                     "schema": "car-following"}))
     assert (cfg.train.selection, cfg.train.recovery) == ("closed-loop", "unroll")
@@ -83,7 +88,7 @@ def test_selection_and_recovery_default_off_and_bad_ones_name_the_choices() -> N
         parse_config(_with(train={"recovery": "magic"}))
     with pytest.raises(ConfigError, match=r"^train\.recovery: 'perturb' needs a state with the "
                                           r"front gap .*not 'paper'"):
-        parse_config(_with(train={"recovery": "perturb"}))
+        parse_config(_with(train={"recovery": "perturb", "schema": "paper"}))
 
 
 def test_cli_bad_config_exits_2_with_one_line_before_any_run(tmp_path: Path) -> None:
@@ -408,7 +413,8 @@ def test_a_target_name_is_accepted_exactly_when_it_is_a_safe_slug(name: str) -> 
 
 def test_the_state_schema_is_chosen_by_name_and_checked() -> None:
     base = {"source": {"preset": "germany"}, "targets": [{"preset": "china"}]}
-    assert parse_config(base).train.feature_schema == "paper"  # the paper's state by default
+    assert parse_config(base).train.feature_schema == "driving"  # it drives best by default
+    assert parse_config({**base, "train": {"schema": "paper"}}).train.feature_schema == "paper"
     assert parse_config({**base, "train": {"schema": "driving"}}).train.feature_schema == "driving"
     with pytest.raises(ConfigError, match=r"^train\.schema: unknown state schema 'gaps' \(known: "
                                           r"paper, driving, car-following\)$"):

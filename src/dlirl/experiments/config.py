@@ -223,17 +223,31 @@ class TrainSettings(Table):
     archetype_seed: Seed = 0
     recalibration_prior: float | str = "auto"  # dlirl.train.dlirl.recalibrate(prior=...)
     # the state every model sees: a FeatureSchema.named name (TOML key `schema`)
-    feature_schema: StrictStr = Field("paper", alias="schema")
+    # (default driving: it drives best, BENCHMARKS.md "The driving state in closed loop")
+    feature_schema: StrictStr = Field("driving", alias="schema")
     # the archetype's state encoder: dlirl.models.dlirl.ENCODERS (the CLI's --encoder)
     encoder: StrictStr = "small"
     # where torch trains and infers (dlirl.torchdevice.resolve_device); not in the cache keys
     device: Literal["cpu", "cuda", "auto"] = "cpu"
     # training that recovers from its own errors (dlirl.train.recovery.RECOVERY_METHODS), for
-    # the archetype's Ψ and the localized LSTM; recalibration of w never uses it
-    recovery: StrictStr = "none"
+    # the archetype's Ψ and the localized LSTM; recalibration of w never uses it. Default:
+    # perturbed histories where the state sees the front gap, else none (_default_recovery)
+    recovery: StrictStr = "perturb"
     # how the archetype and the localized LSTM choose their epoch (dlirl.train.selection):
     # the validation loss, or driving the validation vehicles in closed loop
-    selection: StrictStr = "loss"
+    selection: StrictStr = "closed-loop"
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_recovery(cls, data: Any) -> Any:
+        """Without a ``recovery`` key: perturb (the measured best, BENCHMARKS.md) where the
+        state has the front gap it needs, none with the paper state."""
+        from dlirl.features.schema import SCHEMA_COLUMNS
+
+        if isinstance(data, dict) and "recovery" not in data:
+            cols = SCHEMA_COLUMNS.get(str(data.get("schema", "driving")), ())
+            data = {**data, "recovery": "perturb" if "gap_front" in cols else "none"}
+        return data
 
     @field_validator("recovery")
     @classmethod

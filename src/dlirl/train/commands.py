@@ -75,12 +75,17 @@ def _dropout(text: str) -> float:
 def _options(args: argparse.Namespace, val: Any, schema: Any, seed: int) -> dict[str, Any]:
     """``--selection`` and ``--recovery`` as trainer keywords (dlirl.experiments.schemes):
     closed-loop selection drives the validation vehicles of DATASET, longitudinally only
-    where the state has no lateral motion (no ``vy``: the car-following schema)."""
+    where the state has no lateral motion (no ``vy``: the car-following schema). Their
+    defaults are the ones that drive best (docs/models.md, "Recovery training"): perturbed
+    histories where the state sees the front gap, closed-loop selection where DATASET is a
+    canonical dataset (a features folder has no world to drive in: the validation loss)."""
     from dlirl.experiments.schemes import trainer_options
     from dlirl.train.data import MANIFEST
 
     features = (Path(args.dataset) / MANIFEST).is_file()
-    return trainer_options({"selection": args.selection, "recovery": args.recovery},
+    selection = args.selection or ("loss" if features else "closed-loop")
+    recovery = args.recovery or ("perturb" if "gap_front" in schema.columns else "none")
+    return trainer_options({"selection": selection, "recovery": recovery},
                            None if features else args.dataset, val,
                            longitudinal_only="vy" not in schema.columns, seed=seed)
 
@@ -245,16 +250,17 @@ def _trainer_flags(p: argparse.ArgumentParser, func: Any) -> None:
     p.add_argument("--drop-prev-action", action="store_true",
                    help="leave ax_prev/ay_prev out of the model's state altogether")
     _device_flag(p)
-    p.add_argument("--selection", choices=SELECTIONS, default="loss",
+    p.add_argument("--selection", choices=SELECTIONS, default=None,
                    help="choose the epoch (and stop early) by the validation loss, or by driving "
                    "the validation vehicles in closed loop: ADE, or spacing RMSE without lateral "
-                   "state, + 20 m per at-fault collision (default loss; DATASET must be a "
-                   "canonical dataset)")
-    p.add_argument("--recovery", choices=RECOVERY_METHODS, default="none",
+                   "state, + 20 m per at-fault collision (needs a canonical DATASET; default "
+                   "closed-loop there, loss on a features folder)")
+    p.add_argument("--recovery", choices=RECOVERY_METHODS, default=None,
                    help="recovery training (docs/models.md): perturbed histories, DAgger in the "
                    "log-replay simulator (needs a canonical dataset) or the unrolled loss; "
                    "the perturb, dagger and unroll methods need the front gap in the state "
-                   "(--schema driving or car-following; default none)")
+                   "(--schema driving or car-following; default perturb there, none with the "
+                   "paper state)")
     _common(p)
     _epochs(p, 30)
     p.set_defaults(func=func)
