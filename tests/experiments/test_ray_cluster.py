@@ -105,6 +105,7 @@ def cluster(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
     """A head and one worker node on 127.0.0.1; yields the head's address."""
     import ray
 
+    ray.shutdown()  # an earlier test's local Ray would stand in for the cluster
     # The installed Ray refuses `ray start --head` without a cluster token (made by
     # `ray get-auth-token --generate`); every node and the driver get it from RAY_AUTH_TOKEN,
     # so nothing is written under ~/.ray.
