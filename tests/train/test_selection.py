@@ -214,3 +214,14 @@ def test_without_validation_egos_training_runs_every_epoch_and_keeps_the_last(
     tensors, _ = load_training_state(tmp_path / "last")
     for k, v in model.named_parameters():  # (residual_std is set after training)
         torch.testing.assert_close(v, tensors[f"model.{k}"])  # the last epoch's parameters
+
+
+def test_decision_frames_half_a_step_off_the_grid_keep_their_own_keys(
+        validator: ClosedLoopValidator) -> None:
+    """At 5 Hz an ego can decide at t = 172.5, 172.7, 172.9 s; rint(t x 5) would give
+    862, 864, 864 (halves round to even) and pair one simulated frame with two logged ones."""
+    import pandas as pd
+
+    keys = validator._step(pd.DataFrame({"t": [172.5, 172.7, 172.9, 173.1]}))
+    assert len(set(keys.tolist())) == 4
+    assert np.array_equal(np.diff(keys), [2, 2, 2])  # one decision step = two keys

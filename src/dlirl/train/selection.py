@@ -107,7 +107,11 @@ class ClosedLoopValidator:
         return len(self.egos) >= MIN_VALIDATION_EGOS
 
     def _step(self, df: pd.DataFrame) -> np.ndarray:
-        return np.rint(df["t"].to_numpy(np.float64) * self.schema.decision_rate_hz).astype(np.int64)
+        """A key per decision frame, in half decision steps: an ego whose decision grid sits
+        half a step off the whole seconds (t = 172.5, 172.7, ... at 5 Hz) would get repeated
+        keys from rint(t x rate), which rounds halves to even."""
+        return np.rint(df["t"].to_numpy(np.float64) * self.schema.decision_rate_hz * 2
+                       ).astype(np.int64)
 
     @staticmethod
     def _cut(ds: Dataset, keys: list[str]) -> Dataset:
