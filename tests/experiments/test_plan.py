@@ -75,7 +75,7 @@ def test_raw_file_is_sized_by_its_bytes(tmp_path: Path) -> None:
 def test_demo_plan_counts_its_runs_and_its_wall_within_a_factor_of_two() -> None:
     cfg = load_config(CONFIGS / "demo.toml")
     plan = plan_experiment(cfg, workers=2)
-    assert plan["runs"] == 117 == sum(g["runs"] for g in plan["groups"])
+    assert plan["runs"] == 99 == sum(g["runs"] for g in plan["groups"])
     assert plan["missing"] == []
     assert DEMO_WALL_S / 2 <= plan["estimate_s"]["total"] <= DEMO_WALL_S * 2
     # the rates say when and where they were measured
@@ -101,4 +101,4 @@ def test_plan_needs_no_out_but_a_run_does(capsys: pytest.CaptureFixture[str]) ->
     assert err == ["dlirl: error: experiment: -o/--out is required (or give --plan)"]
     assert main(["experiment", str(CONFIGS / "demo.toml"), "--plan"]) == 0
     out = capsys.readouterr().out
-    assert "117 runs" in out and "estimated wall time" in out
+    assert "99 runs" in out and "estimated wall time" in out

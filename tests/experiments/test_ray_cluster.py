@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import secrets
 import shutil
 import signal
 import socket
@@ -101,16 +100,16 @@ def _wait_for_nodes(address: str, n: int, procs: list[subprocess.Popen[bytes]],
 
 
 @pytest.fixture
-def cluster(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
+def cluster(tmp_path: Path) -> Iterator[str]:
     """A head and one worker node on 127.0.0.1; yields the head's address."""
     import ray
 
     ray.shutdown()  # an earlier test's local Ray would stand in for the cluster
     # The installed Ray refuses `ray start --head` without a cluster token (made by
-    # `ray get-auth-token --generate`); every node and the driver get it from RAY_AUTH_TOKEN,
-    # so nothing is written under ~/.ray.
-    token = secrets.token_hex(32)
-    monkeypatch.setenv("RAY_AUTH_TOKEN", token)
+    # `ray get-auth-token --generate`); every node and the driver get it from RAY_AUTH_TOKEN
+    # (set for the session in conftest.py: Ray reads it once per process), so nothing is
+    # written under ~/.ray.
+    token = os.environ["RAY_AUTH_TOKEN"]
     env = {**os.environ, "RAY_AUTH_TOKEN": token, "RAY_USAGE_STATS_ENABLED": "0",
            "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
     gcs, client, agent_head, agent_worker = _free_ports(4)
