@@ -243,10 +243,11 @@ class TrainSettings(Table):
         """Without a ``recovery`` key: perturb (the measured best, BENCHMARKS.md) where the
         state has the front gap it needs, none with the paper state."""
         from dlirl.features.schema import SCHEMA_COLUMNS
+        from dlirl.train.choices import default_recovery
 
         if isinstance(data, dict) and "recovery" not in data:
             cols = SCHEMA_COLUMNS.get(str(data.get("schema", "driving")), ())
-            data = {**data, "recovery": "perturb" if "gap_front" in cols else "none"}
+            data = {**data, "recovery": default_recovery(cols)}
         return data
 
     @field_validator("recovery")

@@ -9,3 +9,10 @@ RECOVERY_METHODS: tuple[str, ...] = ("none", "perturb", "dagger", "unroll")
 #: How the archetype and the localized LSTM choose their epoch: the validation loss, or the
 #: closed-loop score on validation egos (dlirl.train.selection; docs/models.md).
 SELECTIONS: tuple[str, ...] = ("loss", "closed-loop")
+
+
+def default_recovery(columns: tuple[str, ...]) -> str:
+    """The recovery method a state with ``columns`` trains with when none is asked for:
+    perturbed histories (the measured best, docs/models.md) where it has the front gap they
+    perturb, else none (the paper state)."""
+    return "perturb" if "gap_front" in columns else "none"

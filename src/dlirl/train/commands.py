@@ -80,11 +80,12 @@ def _options(args: argparse.Namespace, val: Any, schema: Any, seed: int) -> dict
     histories where the state sees the front gap, closed-loop selection where DATASET is a
     canonical dataset (a features folder has no world to drive in: the validation loss)."""
     from dlirl.experiments.schemes import trainer_options
+    from dlirl.train.choices import default_recovery
     from dlirl.train.data import MANIFEST
 
     features = (Path(args.dataset) / MANIFEST).is_file()
     selection = args.selection or ("loss" if features else "closed-loop")
-    recovery = args.recovery or ("perturb" if "gap_front" in schema.columns else "none")
+    recovery = args.recovery or default_recovery(schema.columns)
     return trainer_options({"selection": selection, "recovery": recovery},
                            None if features else args.dataset, val,
                            longitudinal_only="vy" not in schema.columns, seed=seed)
