@@ -11,7 +11,7 @@ from dlirl.errors import ConfigError, DataFormatError, SchemaError
 from dlirl.features.resample import resample
 from dlirl.features.schema import FeatureSchema
 from dlirl.sim import ConstantVelocityPolicy, ReplayPolicy, simulate
-from dlirl.sim.engine import BatchSim
+from dlirl.sim.batch import BatchSim
 from dlirl.sim.log import LogIndex
 from dlirl.testing.sim import BOUNDS, LANE_Y, ScriptedPolicy, Track, grid, make_dataset
 
@@ -151,11 +151,11 @@ def test_idm_follower_brakes_by_the_model() -> None:
     seg = lg.vehicle_segments(5)
     sim = BatchSim(lg, seg.loc[seg["track_id"] == 1, "seg"].to_numpy(), FeatureSchema(), agents="idm")
     sim.warmup()
-    assert sim.fol_seg[0, 0] >= 0 and sim.fol_gap[0, 0] == pytest.approx(30.0)
+    assert sim.followers.seg[0, 0] >= 0 and sim.followers.gap[0, 0] == pytest.approx(30.0)
     sim.step(np.zeros((1, 2)))
     acc = -((32.0 / 30.0) ** 2)
-    assert sim.fol_vx[0, 0] == pytest.approx(20.0 + acc * 0.2)
-    assert sim.fol_x[0, 0] == pytest.approx(16.0 + 20.0 * 0.6 + (20.0 + acc * 0.2) * 0.2)
+    assert sim.followers.vx[0, 0] == pytest.approx(20.0 + acc * 0.2)
+    assert sim.followers.x[0, 0] == pytest.approx(16.0 + 20.0 * 0.6 + (20.0 + acc * 0.2) * 0.2)
 
 
 def test_stochastic_rollouts_are_seeded_and_separate(wavy_highd: Dataset) -> None:

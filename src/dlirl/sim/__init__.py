@@ -12,16 +12,14 @@ from __future__ import annotations
 
 import gymnasium
 
-from dlirl.sim.engine import (
+from dlirl.sim.batch import (
     ACTION_HIGH,
     ACTION_LOW,
     DEFAULT_WORLD_RANGE,
     JERK_MAX,
     BatchSim,
     MotionLimits,
-    SimResult,
     check_schema,
-    simulate,
 )
 from dlirl.sim.idm import IDMParams
 from dlirl.sim.references import (
@@ -31,6 +29,7 @@ from dlirl.sim.references import (
     ReplayPolicy,
     reference_policy,
 )
+from dlirl.sim.rollout import SimResult, simulate
 
 ENV_ID = "dlirl/HighwayReplay-v0"
 

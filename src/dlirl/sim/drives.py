@@ -16,8 +16,8 @@ import pandas as pd
 
 from dlirl.data.dataset import Dataset
 from dlirl.features.schema import FeatureSchema
-from dlirl.sim.engine import FOLLOWING_COLUMNS, TTC_COLUMNS, SimResult, simulate
 from dlirl.sim.references import ReplayPolicy
+from dlirl.sim.rollout import FOLLOWING_COLUMNS, TTC_COLUMNS, SimResult, simulate
 
 #: The columns of a drives table, in order.
 DRIVES_COLUMNS: tuple[str, ...] = (

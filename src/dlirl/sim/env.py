@@ -31,7 +31,7 @@ from dlirl.data.dataset import Dataset
 from dlirl.errors import ConfigError, DataFormatError
 from dlirl.features.resample import resample
 from dlirl.features.schema import FeatureSchema
-from dlirl.sim.engine import (
+from dlirl.sim.batch import (
     ACTION_HIGH,
     ACTION_LOW,
     DEFAULT_WORLD_RANGE,
@@ -92,9 +92,10 @@ class HighwayReplayEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         return {"recording_id": self.log.rec_names[int(sim.rec[0])], "track_id": int(sim.track[0]),
                 "t": float(self.log.t[sim.row0[0] + sim.j]), "x": float(sim.x[0]),
                 "y": float(sim.y[0]), "lane_id": int(sim.lane[0]),
-                "collided": bool(sim.last_collided[0]), "offroad": bool(sim.last_offroad[0]),
-                "distance_m": float(sim.distance[0]), "end_reason": str(sim.end_reason[0]),
-                "clipped_actions": int(sim.clipped[0])}
+                "collided": bool(sim.metrics.last_collided[0]),
+                "offroad": bool(sim.metrics.last_offroad[0]),
+                "distance_m": float(sim.metrics.distance[0]), "end_reason": str(sim.end_reason[0]),
+                "clipped_actions": int(sim.metrics.clipped[0])}
 
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
@@ -122,8 +123,8 @@ class HighwayReplayEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         a = np.asarray(action, dtype=np.float64).reshape(1, 2)  # the simulator limits it
         x0 = float(sim.x[0])
         sim.step(a)
-        collided = bool(sim.last_collided[0])
-        offroad = bool(sim.last_offroad[0])
+        collided = bool(sim.metrics.last_collided[0])
+        offroad = bool(sim.metrics.last_offroad[0])
         reward = self.progress_weight * (float(sim.x[0]) - x0)
         reward -= self.collision_penalty * collided + self.offroad_penalty * offroad
         terminated = collided or offroad

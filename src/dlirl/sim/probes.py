@@ -28,7 +28,7 @@ import pandas as pd
 
 from dlirl.data.dataset import Dataset, DatasetMeta, RecordingMeta, assign_lanes, sort_tracks
 from dlirl.models.policy import Policy
-from dlirl.sim.engine import simulate
+from dlirl.sim.rollout import simulate
 
 #: Three lanes of 3.75 m, left to right; the ego drives in the middle one, centred at y = 0.
 LANE_BOUNDARIES: tuple[float, ...] = (5.625, 1.875, -1.875, -5.625)
