@@ -310,3 +310,20 @@ def test_timing_is_kept_apart_from_the_totals(wavy_highd: Dataset) -> None:
     assert one.totals == two.totals  # no wall time in them
     assert not {"wall_s", "ego_steps_per_s", "km_per_s"} & set(one.totals)
     assert one.timing["wall_s"] > 0 and one.timing["ego_steps_per_s"] > 0
+
+
+def test_the_package_and_the_old_engine_path_export_the_same_names() -> None:
+    """The engine lives in parts (docs/architecture.md); what users import stays where it was."""
+    import dlirl.sim
+    from dlirl.sim import engine
+
+    assert set(dlirl.sim.__all__) == {
+        "ACTION_HIGH", "ACTION_LOW", "DEFAULT_WORLD_RANGE", "ENV_ID", "JERK_MAX",
+        "REFERENCE_NAMES", "BatchSim", "ConstantVelocityPolicy", "IDMParams", "LogAware",
+        "MotionLimits", "ReplayPolicy", "SimResult", "check_schema", "reference_policy",
+        "simulate"}
+    shared = set(dlirl.sim.__all__) & set(engine.__all__)
+    assert shared == {"ACTION_HIGH", "ACTION_LOW", "DEFAULT_WORLD_RANGE", "JERK_MAX", "BatchSim",
+                      "MotionLimits", "SimResult", "check_schema", "simulate"}
+    assert all(getattr(engine, n) is getattr(dlirl.sim, n) for n in shared)
+    assert {"CLIP_TOL", "TTC_COLUMNS", "FOLLOWING_COLUMNS", "clip_exempt"} <= set(engine.__all__)
