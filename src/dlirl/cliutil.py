@@ -24,6 +24,14 @@ def add_force_flag(p: argparse.ArgumentParser) -> None:
                    "(never an input or the current folder; docs/safety.md)")
 
 
+def add_output_flags(p: argparse.ArgumentParser, help: str, *, long: str = "--output",
+                     required: bool = True, **kw: Any) -> None:
+    """``-o`` / ``long``, what the command writes (``kw``: metavar, type), and ``--force``
+    beside it: ``output`` below checks the two together."""
+    p.add_argument("-o", long, required=required, help=help, **kw)
+    add_force_flag(p)
+
+
 def output(args: argparse.Namespace, kind: str, *inputs: str | Path | None,
            attr: str = "output", flag: str = "-o") -> Path:
     """``args.<attr>`` checked by ``dlirl.io.check_output`` against the command's inputs."""

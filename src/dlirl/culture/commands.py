@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from dlirl.cliutil import POSITIVE, add_force_flag, add_json_flag, emit, fmt, output
+from dlirl.cliutil import POSITIVE, add_json_flag, add_output_flags, emit, fmt, output
 from dlirl.errors import DataFormatError
 
 
@@ -103,8 +103,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                        "styles; TTC per direction and averaged; time headway; lane shares "
                        "(docs/profile.md).")
     p.add_argument("dataset", help="canonical dataset folder")
-    p.add_argument("-o", "--output", required=True, help="profile JSON to write")
-    add_force_flag(p)
+    add_output_flags(p, "profile JSON to write")
     p.add_argument("--plots", default=None, metavar="DIR",
                    help="also write densities.png, styles.png, ttc.png into DIR")
     p.add_argument("--rate", type=POSITIVE, default=None, metavar="HZ",
@@ -119,8 +118,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                        "0 everywhere for identical profiles.")
     c.add_argument("a", help="profile JSON or canonical dataset folder (e.g. the logs)")
     c.add_argument("b", help="profile JSON or canonical dataset folder (e.g. rollouts)")
-    c.add_argument("-o", "--output", required=True, help="comparison JSON to write")
-    add_force_flag(c)
+    add_output_flags(c, "comparison JSON to write")
     c.add_argument("--rate", type=POSITIVE, default=None, metavar="HZ",
                    help="resample datasets to this rate before profiling (default: native)")
     add_json_flag(c)

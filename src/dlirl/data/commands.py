@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from dlirl.cliutil import add_force_flag, add_json_flag, emit, output
+from dlirl.cliutil import add_json_flag, add_output_flags, emit, output
 from dlirl.data.builtin import is_builtin, list_builtin, load_builtin
 from dlirl.data.dataset import Dataset
 from dlirl.data.readers import READERS, read_raw
@@ -66,9 +66,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                        "canonical dataset folder")
     p.add_argument("--format", required=True, choices=list(READERS), help="raw data format")
     p.add_argument("src", metavar="SRC", help="a raw file or a folder of recordings")
-    p.add_argument("-o", "--output", required=True, metavar="OUT",
-                   help="canonical dataset folder to write (replaced atomically)")
-    add_force_flag(p)
+    add_output_flags(p, "canonical dataset folder to write (replaced atomically)", metavar="OUT")
     p.add_argument("--culture", default=None, help="culture label (default: highd germany, "
                    "ad4che china, ngsim usa, sumo-fcd unknown)")
     add_json_flag(p)

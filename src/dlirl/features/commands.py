@@ -11,8 +11,8 @@ from dlirl.cliutil import (
     POSITIVE_INT,
     SEED,
     SHARE,
-    add_force_flag,
     add_json_flag,
+    add_output_flags,
     emit,
     output,
 )
@@ -115,8 +115,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                        "(plus lane state unless --no-lane-state) and write samples shards per "
                        "split with a manifest and a summary.")
     p.add_argument("dataset", help="canonical dataset folder")
-    p.add_argument("-o", "--output", required=True, help="output folder")
-    add_force_flag(p)
+    add_output_flags(p, "output folder")
     add_schema_flag(p)
     p.add_argument("--no-lane-state", action="store_true",
                    help="the paper-exact 12-value state (no lane offset / edge distances)")

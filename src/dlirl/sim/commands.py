@@ -9,8 +9,8 @@ from dlirl.cliutil import (
     NON_NEGATIVE,
     POSITIVE_INT,
     SEED,
-    add_force_flag,
     add_json_flag,
+    add_output_flags,
     emit,
     fmt,
     output,
@@ -28,8 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "per_ego.parquet, collisions.parquet, totals.json and timing.json beside tracks.parquet.")
     p.add_argument("model", help="a model folder, or 'constant-velocity' / 'replay' (references)")
     p.add_argument("dataset", help="a canonical dataset folder")
-    p.add_argument("-o", "--out", required=True, metavar="ROLLOUTS", help="output folder")
-    add_force_flag(p)
+    add_output_flags(p, "output folder", long="--out", metavar="ROLLOUTS")
     p.add_argument("--split", choices=("all", "train", "val", "test"), default="all",
                    help="drive only the vehicles of this split (by vehicle, seeded; default all)")
     p.add_argument("--split-seed", type=SEED, default=0,

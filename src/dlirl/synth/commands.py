@@ -7,7 +7,7 @@ import dataclasses
 import time
 from typing import Any
 
-from dlirl.cliutil import SEED, add_force_flag, add_json_flag, emit, output
+from dlirl.cliutil import SEED, add_json_flag, add_output_flags, emit, output
 from dlirl.errors import ConfigError
 
 
@@ -22,8 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--minutes", type=float, default=10.0,
                    help="observed minutes after the warm-up (default 10)")
     p.add_argument("--seed", type=SEED, default=0, help="SUMO random seed (default 0)")
-    p.add_argument("-o", "--output", help="output folder (replaced atomically)")
-    add_force_flag(p)
+    add_output_flags(p, "output folder (replaced atomically)", required=False)
     p.add_argument("--format", choices=("canonical", "highd"), default="canonical",
                    help="canonical dataset (default) or a highD-layout recording at 25 Hz")
     p.add_argument("--list", action="store_true", help="list the built-in presets and exit")

@@ -12,8 +12,8 @@ from dlirl.cliutil import (
     POSITIVE,
     POSITIVE_INT,
     SEED,
-    add_force_flag,
     add_json_flag,
+    add_output_flags,
     emit,
     output,
 )
@@ -219,9 +219,8 @@ def _device_flag(p: argparse.ArgumentParser) -> None:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("-o", "--output", type=Path, required=True, metavar="MODEL",
-                   help="model folder to write (model.safetensors + model.json)")
-    add_force_flag(p)
+    add_output_flags(p, "model folder to write (model.safetensors + model.json)", type=Path,
+                     metavar="MODEL")
     p.add_argument("--seed", type=SEED, default=0, help="seed of initialisation, data order and "
                    "fraction draw (default 0)")
     p.add_argument("--split-seed", type=SEED, default=0,
