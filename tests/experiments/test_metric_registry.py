@@ -195,3 +195,67 @@ def test_the_docs_table_lists_every_registered_metric() -> None:
     doc = (Path(__file__).parents[2] / "docs" / "experiments.md").read_text()
     table = doc[doc.index("## Metrics"):]
     assert all(f"| `{m.name}` | {m.unit} | {m.kind} |" in table for m in METRICS)
+
+
+#: The registry as metrics.json, the report and the docs show it: (name, unit, lower is better,
+#: kind, applies only to) in order.
+REGISTERED = [
+    ("wasserstein.vx", "m/s", True, "distance", ""),
+    ("wasserstein.ax", "m/s²", True, "distance", ""),
+    ("wasserstein.vy", "m/s", True, "distance", "lateral"),
+    ("wasserstein.ay", "m/s²", True, "distance", "lateral"),
+    ("ttc.paper_wasserstein", "s", True, "distance", ""),
+    ("ttc.front_wasserstein", "s", True, "distance", ""),
+    ("ttc.lateral_wasserstein", "s", True, "distance", "multi_lane"),
+    ("time_headway.wasserstein", "s", True, "distance", ""),
+    ("lane_change.per_km_abs_diff", "1/km", True, "rate", "multi_lane"),
+    ("styles.rmse", "1", True, "distance", ""),
+    ("styles.rmse_v", "m/s", True, "distance", ""),
+    ("styles.rmse_a", "m/s²", True, "distance", ""),
+    ("ade", "m", True, "distance", ""),
+    ("following.spacing_rmse", "m", True, "distance", ""),
+    ("following.speed_rmse", "m/s", True, "distance", ""),
+    ("at_fault_collisions_per_100km_abs_diff", "1/100 km", True, "rate", ""),
+    ("at_fault_collisions_per_100km", "1/100 km", True, "rate", ""),
+    ("collisions_per_100km", "1/100 km", True, "rate", ""),
+    ("offroad_rate_abs_diff", "1", True, "rate", ""),
+    ("speed.mean_diff", "m/s", True, "signed", ""),
+    ("time_headway.median_diff", "s", True, "signed", ""),
+    ("accel.std_ax_diff", "m/s²", True, "signed", ""),
+    ("lane_change.per_km_diff", "1/km", True, "signed", "multi_lane"),
+    ("one_step.rmse_ax", "m/s²", True, "diagnostic", ""),
+    ("one_step.rmse_ay", "m/s²", True, "diagnostic", "lateral"),
+    *((f"realism.{f}", "1", False, "realism", "") for f in
+      ("speed", "accel", "lat_speed", "lat_accel", "gap", "ttc", "collision", "offroad",
+       "composite")),
+]
+
+
+def test_the_registry_lists_each_metric_with_its_unit_direction_and_kind() -> None:
+    got = [(m.name, m.unit, m.lower_is_better, m.kind,
+            "multi_lane" if m.multi_lane else "lateral" if m.lateral else "") for m in METRICS]
+    assert got == REGISTERED
+
+
+def test_the_wasserstein_entries_describe_and_head_their_quantity() -> None:
+    w1 = {m.name: (m.description.removeprefix("1-Wasserstein distance of "), m.short)
+          for m in METRICS if m.description.startswith("1-Wasserstein")}
+    assert w1 == {
+        "wasserstein.vx": ("the speed distributions", "W1 vx"),
+        "wasserstein.ax": ("the longitudinal acceleration distributions", "W1 ax"),
+        "wasserstein.vy": ("the lateral speed distributions", "W1 vy"),
+        "wasserstein.ay": ("the lateral acceleration distributions", "W1 ay"),
+        "ttc.paper_wasserstein": ("the paper's averaged TTC (mean over the present directions, "
+                                  "not closing = TTC_CAP)", "W1 TTC"),
+        "ttc.front_wasserstein": ("the TTC to the leader", "W1 TTCf"),
+        "ttc.lateral_wasserstein": ("the TTC to the neighbours left and right", "W1 TTClat"),
+        "time_headway.wasserstein": ("the time headway (bumper gap / speed, behind a leader)",
+                                     "W1 THW"),
+    }
+    # each measures its own quantity: the acceleration W1 sees only the acceleration change
+    ref = drive([20.0, 25.0])
+    cand = ref.copy()
+    cand["ax"] = cand["ax"] + 1.0
+    got = evaluate(ref, cand)["metrics"]
+    assert got["wasserstein.ax"] == pytest.approx(1.0)
+    assert got["wasserstein.vx"] == got["wasserstein.vy"] == got["wasserstein.ay"] == 0.0

@@ -308,30 +308,28 @@ REALISM_BINS: dict[str, tuple[float, float, int]] = {
 }
 REALISM_PSEUDOCOUNT = 0.1  # additive smoothing of each histogram bin (a count)
 
+def _w1_metric(name: str, unit: str, of: str, q: str, short: str, **kw: Any) -> Metric:
+    """A distance metric: the 1-Wasserstein distance of the histograms of ``q`` (HIST_BINS)."""
+    return Metric(name, unit, True, "distance", f"1-Wasserstein distance of {of}", _w1(q),
+                  short=short, **kw)
+
+
 _M = Metric
 METRICS: tuple[Metric, ...] = (
-    _M("wasserstein.vx", "m/s", True, "distance",
-       "1-Wasserstein distance of the speed distributions", _w1("vx"), short="W1 vx"),
-    _M("wasserstein.ax", "m/s²", True, "distance",
-       "1-Wasserstein distance of the longitudinal acceleration distributions", _w1("ax"),
-       short="W1 ax"),
-    _M("wasserstein.vy", "m/s", True, "distance",
-       "1-Wasserstein distance of the lateral speed distributions", _w1("vy"), lateral=True,
-       short="W1 vy"),
-    _M("wasserstein.ay", "m/s²", True, "distance",
-       "1-Wasserstein distance of the lateral acceleration distributions", _w1("ay"),
-       lateral=True, short="W1 ay"),
-    _M("ttc.paper_wasserstein", "s", True, "distance",
-       "1-Wasserstein distance of the paper's averaged TTC (mean over the present directions, "
-       "not closing = TTC_CAP)", _w1("ttc"), short="W1 TTC"),
-    _M("ttc.front_wasserstein", "s", True, "distance",
-       "1-Wasserstein distance of the TTC to the leader", _w1("ttc_front"), short="W1 TTCf"),
-    _M("ttc.lateral_wasserstein", "s", True, "distance",
-       "1-Wasserstein distance of the TTC to the neighbours left and right",
-       _w1("ttc_lateral"), multi_lane=True, short="W1 TTClat"),
-    _M("time_headway.wasserstein", "s", True, "distance",
-       "1-Wasserstein distance of the time headway (bumper gap / speed, behind a leader)",
-       _w1("thw"), short="W1 THW"),
+    _w1_metric("wasserstein.vx", "m/s", "the speed distributions", "vx", "W1 vx"),
+    _w1_metric("wasserstein.ax", "m/s²", "the longitudinal acceleration distributions", "ax",
+               "W1 ax"),
+    _w1_metric("wasserstein.vy", "m/s", "the lateral speed distributions", "vy", "W1 vy",
+               lateral=True),
+    _w1_metric("wasserstein.ay", "m/s²", "the lateral acceleration distributions", "ay",
+               "W1 ay", lateral=True),
+    _w1_metric("ttc.paper_wasserstein", "s", "the paper's averaged TTC (mean over the present "
+               "directions, not closing = TTC_CAP)", "ttc", "W1 TTC"),
+    _w1_metric("ttc.front_wasserstein", "s", "the TTC to the leader", "ttc_front", "W1 TTCf"),
+    _w1_metric("ttc.lateral_wasserstein", "s", "the TTC to the neighbours left and right",
+               "ttc_lateral", "W1 TTClat", multi_lane=True),
+    _w1_metric("time_headway.wasserstein", "s", "the time headway (bumper gap / speed, behind "
+               "a leader)", "thw", "W1 THW"),
     _M("lane_change.per_km_abs_diff", "1/km", True, "rate",
        "|lane changes per km driven, rollout - log|",
        lambda p: np.abs(_lc_per_km(p, "cand") - _lc_per_km(p, "ref")), multi_lane=True,
