@@ -23,7 +23,7 @@ from dlirl.models import limits
 from dlirl.models.cumulants import N_CUMULANTS
 from dlirl.models.format import TorchModelFile
 from dlirl.models.policy import Observation
-from dlirl.models.transform import InputTransform, check_states
+from dlirl.models.transform import check_states
 
 #: The authors' encoder ("paper") and the faster default ("small"), both measured in BENCHMARKS.md.
 ENCODERS: dict[str, tuple[tuple[str, int], ...]] = {
@@ -219,23 +219,16 @@ class DlirlModel(TorchModelFile, nn.Module):
 
     kind = "dlirl"
     config_class = DlirlConfig
-    phi_mean: torch.Tensor
-    phi_std: torch.Tensor
+    config: DlirlConfig
 
     def __init__(self, schema: FeatureSchema, config: DlirlConfig | None = None, *,
                  input_mean: np.ndarray | None = None, input_std: np.ndarray | None = None,
                  phi_mean: np.ndarray | None = None, phi_std: np.ndarray | None = None) -> None:
-        super().__init__()
-        self.schema = schema
-        self.config = config or DlirlConfig()
-        self.transform = InputTransform(schema, input_mean, input_std)
+        super().__init__(schema, config, input_mean=input_mean, input_std=input_std)
         self.lon = AxisNetwork(self.transform.out_features, self.config, self.config.lon_grid)
         self.lat = AxisNetwork(self.transform.out_features, self.config, self.config.lat_grid)
-        pm = np.zeros(N_CUMULANTS, np.float32) if phi_mean is None else np.asarray(phi_mean, np.float32)
-        ps = np.ones(N_CUMULANTS, np.float32) if phi_std is None else np.asarray(phi_std, np.float32)
-        self.register_buffer("phi_mean", torch.from_numpy(pm.copy()))
-        self.register_buffer("phi_std", torch.from_numpy(ps.copy()))
-        self.meta: dict[str, Any] = {}
+        self.phi_mean, self.phi_std = self.register_statistics("phi", phi_mean, phi_std,
+                                                               N_CUMULANTS)
 
     def axes(self) -> tuple[AxisNetwork, AxisNetwork]:
         return self.lon, self.lat

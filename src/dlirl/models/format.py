@@ -13,15 +13,18 @@ import re
 from pathlib import Path
 from typing import Any, ClassVar, Self
 
+import numpy as np
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
+from torch import nn
 
 from dlirl import __version__
 from dlirl.errors import ConfigError, DataFormatError, ModelFileError, short_repr
 from dlirl.features.schema import KNOWN_COLUMNS, FeatureSchema
 from dlirl.io import atomic_dir, read_json, write_json
 from dlirl.models import limits
+from dlirl.models.transform import InputTransform
 
 FORMAT = "dlirl-model"
 FORMAT_VERSION = 1
@@ -82,12 +85,33 @@ def save_model(model: Any, path: str | Path) -> Path:
     return path
 
 
-class TorchModelFile:
-    """``save`` and ``load`` of a torch model kind through this format (a mixin): the kind sets
-    ``kind`` and ``config_class`` (a config with ``from_json`` / ``to_json``)."""
+class TorchModelFile(nn.Module):
+    """The base of a torch model kind: what every kind holds (schema, config, the input
+    transform, provenance ``meta``) and its ``save`` and ``load`` through this format. The kind
+    sets ``kind`` and ``config_class`` (a config with ``from_json`` / ``to_json``)."""
 
     kind: ClassVar[str]
     config_class: ClassVar[Any]
+
+    def __init__(self, schema: FeatureSchema, config: Any = None, *,
+                 input_mean: np.ndarray | None = None, input_std: np.ndarray | None = None) -> None:
+        super().__init__()
+        self.schema = schema
+        self.config = config or self.config_class()
+        self.transform = InputTransform(schema, input_mean, input_std)
+        self.meta: dict[str, Any] = {}
+
+    def register_statistics(self, prefix: str, mean: np.ndarray | None, std: np.ndarray | None,
+                            n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Buffers ``<prefix>_mean`` and ``<prefix>_std`` [n], float32 (0 and 1 where None),
+        saved with the weights as the input statistics are; returned, for the kind to name them
+        (``self.phi_mean, self.phi_std = ...``)."""
+        out = []
+        for part, value, default in (("mean", mean, 0.0), ("std", std, 1.0)):
+            a = np.full(n, default, np.float32) if value is None else np.asarray(value, np.float32)
+            out.append(torch.from_numpy(a.copy()))
+            self.register_buffer(f"{prefix}_{part}", out[-1])
+        return out[0], out[1]
 
     def save(self, path: str | Path) -> None:
         """Write the model folder (model.safetensors + model.json) atomically."""

@@ -13,7 +13,7 @@ from dlirl.features.schema import FeatureSchema
 from dlirl.models import limits
 from dlirl.models.format import TorchModelFile
 from dlirl.models.policy import Observation
-from dlirl.models.transform import InputTransform, check_states
+from dlirl.models.transform import check_states
 
 
 @dataclass(frozen=True)
@@ -40,25 +40,18 @@ class LocalizedModel(TorchModelFile, nn.Module):
 
     kind = "localized"
     config_class = LocalizedConfig
-    action_mean: torch.Tensor
-    action_std: torch.Tensor
+    config: LocalizedConfig
     residual_std: torch.Tensor
 
     def __init__(self, schema: FeatureSchema, config: LocalizedConfig | None = None, *,
                  input_mean: np.ndarray | None = None, input_std: np.ndarray | None = None,
                  action_mean: np.ndarray | None = None, action_std: np.ndarray | None = None) -> None:
-        super().__init__()
-        self.schema = schema
-        self.config = config or LocalizedConfig()
-        self.transform = InputTransform(schema, input_mean, input_std)
+        super().__init__(schema, config, input_mean=input_mean, input_std=input_std)
         self.lstm = nn.LSTM(self.transform.out_features, self.config.hidden, batch_first=True)
         self.head = nn.Linear(self.config.hidden, 2)
-        am = np.zeros(2, np.float32) if action_mean is None else np.asarray(action_mean, np.float32)
-        ast = np.ones(2, np.float32) if action_std is None else np.asarray(action_std, np.float32)
-        self.register_buffer("action_mean", torch.from_numpy(am.copy()))
-        self.register_buffer("action_std", torch.from_numpy(ast.copy()))
+        self.action_mean, self.action_std = self.register_statistics("action", action_mean,
+                                                                     action_std, 2)
         self.register_buffer("residual_std", torch.zeros(2))
-        self.meta: dict[str, Any] = {}
 
     def forward_std(self, states: torch.Tensor) -> torch.Tensor:
         """Standardised action prediction [B, 2] from raw states [B, W, F]."""
