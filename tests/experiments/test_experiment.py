@@ -157,7 +157,7 @@ def test_interrupted_experiment_resumes_without_redoing_runs(
     real = runner.execute_run
     calls: list[str] = []
 
-    def interrupted(spec: runner.RunSpec, ctx: runner.Context) -> dict[str, Any]:
+    def interrupted(spec: runner.RunSpec, ctx: runner.Context) -> runner.RunResult:
         if len(calls) == 2:
             raise KeyboardInterrupt
         calls.append(spec.label)
@@ -170,7 +170,7 @@ def test_interrupted_experiment_resumes_without_redoing_runs(
 
     resumed: list[str] = []
 
-    def counting(spec: runner.RunSpec, ctx: runner.Context) -> dict[str, Any]:
+    def counting(spec: runner.RunSpec, ctx: runner.Context) -> runner.RunResult:
         resumed.append(spec.label)
         return real(spec, ctx)
 

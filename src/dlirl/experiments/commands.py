@@ -12,6 +12,7 @@ from dlirl.cliutil import POSITIVE_INT, add_json_flag, emit, output
 from dlirl.errors import ConfigError
 from dlirl.experiments.config import load_config
 from dlirl.experiments.metric_registry import DEFAULT_HEADLINE, REGISTRY
+from dlirl.experiments.workspace import Workspace
 
 DEMO_CONFIG = "demo.toml"
 
@@ -62,7 +63,8 @@ def _run(config_path: Path, args: argparse.Namespace) -> int:
     metrics = run_experiment(cfg, args.out, backend=args.backend, workers=args.workers,
                              address=args.address, progress=True, report=write_report)
     wall = time.perf_counter() - t0
-    out = {"report": str(args.out / "report.html"), "metrics": str(args.out / "metrics.json"),
+    ws = Workspace(args.out)
+    out = {"report": str(ws.report), "metrics": str(ws.metrics),
            "wall_s": round(wall, 1), "runs": len(metrics["runs"]),
            "summary": summary_rows(metrics)}
     emit(out, args, _human)

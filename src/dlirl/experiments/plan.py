@@ -18,6 +18,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from dlirl.data.dataset import META_FILE, TRACKS_FILE
 from dlirl.experiments.config import CultureSpec, ExperimentConfig
 from dlirl.features.schema import DECISION_RATE_HZ
 
@@ -51,9 +52,9 @@ def _dataset_size(path: Path) -> CultureSize:
     import numpy as np
     import pyarrow.parquet as pq
 
-    meta = json.loads((path / "meta.json").read_text())
+    meta = json.loads((path / META_FILE).read_text())
     rates = [float(r["frame_rate"]) for r in meta["recordings"].values()] or [25.0]
-    table = pq.read_table(path / "tracks.parquet", columns=["recording_id", "track_id", "vx"])
+    table = pq.read_table(path / TRACKS_FILE, columns=["recording_id", "track_id", "vx"])
     keys = np.char.add(table["recording_id"].to_numpy().astype(str),
                        table["track_id"].to_numpy().astype(str))
     fr = float(np.mean(rates))
@@ -79,7 +80,7 @@ def culture_size(spec: CultureSpec, rates: dict[str, Any]) -> CultureSize:
         return CultureSize(b["rows"], b["frame_rate"], b["vehicles"], b["km"], "measured")
     if spec.dataset is not None:
         p = Path(spec.dataset)
-        if (p / "tracks.parquet").is_file():
+        if (p / TRACKS_FILE).is_file():
             return _dataset_size(p)
         n = rates["nominal"]["highd"]  # a canonical folder of unknown origin: highD-like
         return CultureSize(n["rows"], n["frame_rate"], n["vehicles"], n["km"], "nominal highd",

@@ -1,21 +1,14 @@
 """The experiment runner: prepare the cultures, train the archetypes once, then run every
 scheme x amount x seed for every target in closed loop, each run cached by a hash of its inputs.
 
-Layout of an experiment folder::
-
-    OUT/cache/cultures/<hash>/       canonical datasets (synthetic, built-in or ingested)
-    OUT/cache/features/<hash>/       samples per split + manifest + vehicle table
-    OUT/cache/archetypes/<hash>/     archetype models, one per cumulant mode
-    OUT/cache/reference/<target>.*   the test egos' logged drives (parquet), their profile (json)
-    OUT/runs/<hash>/                 result.json, timing.json, profile.json, rollouts/ of one run
-    OUT/metrics.json, OUT/report.html
-
-The schemes and their labels come from dlirl.experiments.schemes; every scheme runs once per
+The experiment folder's layout is dlirl.experiments.workspace's (``Workspace``): the runner asks
+it for every path. The schemes and their labels come from dlirl.experiments.schemes; every scheme runs once per
 entry of ``sim.agents``. result.json holds no timing (timing.json beside it does), so that two
 runs of the same spec give identical bytes.
 
 A run whose result.json exists is not run again: an interrupted experiment resumes where it
-stopped. Runs execute in a local process pool or on Ray, with identical results.
+stopped. Runs execute in a local process pool or on Ray, with identical results; a run whose
+worker process dies is retried (``RUN_RETRIES``), a finished one never.
 """
 
 from __future__ import annotations
@@ -25,8 +18,10 @@ import json
 import os
 import shutil
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -38,13 +33,23 @@ from tqdm import tqdm
 
 from dlirl import __version__
 from dlirl.data.dataset import Dataset
-from dlirl.errors import ConfigError, DlirlError
+from dlirl.errors import ConfigError, DataFormatError, DlirlError
 from dlirl.experiments.config import CultureSpec, ExperimentConfig
 from dlirl.experiments.metrics import build_metrics, culture_vector
 from dlirl.experiments.schemes import AGENTS_SUFFIX, SCHEMES, FitInput, scheme, trainer_options
+from dlirl.experiments.workspace import (
+    SPLITS,
+    Cache,
+    FeaturesDir,
+    RunDir,
+    Workspace,
+    is_dataset,
+    is_model,
+    tracks_file,
+)
 from dlirl.features.samples import Samples
 from dlirl.features.schema import FeatureSchema
-from dlirl.io import atomic_dir, atomic_file, write_json
+from dlirl.io import atomic_dir, atomic_file, read_json, write_json
 from dlirl.procs import die_with_parent
 
 CODE_VERSION = f"dlirl-{__version__}"
@@ -77,8 +82,9 @@ def load_culture(spec: CultureSpec, *, progress: bool = False) -> Dataset:
 
 
 def prepare_culture(spec: CultureSpec, cache: Path, *, progress: bool = False) -> Path:
-    path = cache / "cultures" / content_hash({"spec": spec.to_json(), "v": CODE_VERSION})
-    if not (path / "meta.json").is_file():
+    """The culture's canonical dataset under the cache folder ``cache`` (made once)."""
+    path = Cache(cache).culture(content_hash({"spec": spec.to_json(), "v": CODE_VERSION}))
+    if not is_dataset(path):
         load_culture(spec, progress=progress).write(path)
     return path
 
@@ -118,11 +124,12 @@ def prepare_features(dataset_path: Path, cache: Path, *, schema: FeatureSchema,
     from dlirl.features.extract import extract_samples
     from dlirl.features.splits import make_split
 
-    meta_hash = hashlib.sha256((dataset_path / "tracks.parquet").read_bytes()).hexdigest()[:16]
+    meta_hash = hashlib.sha256(tracks_file(dataset_path).read_bytes()).hexdigest()[:16]
     key = {"data": meta_hash, "schema": schema.to_json(), "split_seed": split_seed,
            "test": test_share, "v": CODE_VERSION}
-    path = cache / "features" / content_hash(key)
-    if (path / "vehicles.json").is_file():
+    feats = Cache(cache).features(content_hash(key))
+    path = feats.path
+    if feats.vehicles.is_file():
         return path
     ds = Dataset.open(dataset_path)
     samples = extract_samples(ds, schema)
@@ -132,21 +139,23 @@ def prepare_features(dataset_path: Path, cache: Path, *, schema: FeatureSchema,
                   (veh["distance"].to_numpy() / 1000.0).tolist(), strict=True))
     keys = samples.vehicle_keys()
     with atomic_dir(path) as tmp:
-        for name in ("train", "val", "test"):
-            samples.select(np.isin(keys, list(split.keys(name)))).save(tmp / f"{name}.npz")
-        split.save(tmp / "manifest.json")
-        write_json(tmp / "vehicles.json", km)
+        staged = FeaturesDir(tmp)
+        for name in SPLITS:
+            samples.select(np.isin(keys, list(split.keys(name)))).save(staged.split(name))
+        split.save(staged.manifest)
+        write_json(staged.vehicles, km)
     return path
 
 
 def load_culture_data(name: str, dataset_path: Path, features_path: Path,
                       longitudinal_only: bool) -> CultureData:
+    feats = FeaturesDir(features_path)
     return CultureData(
         name=name, dataset_path=dataset_path,
-        train=Samples.load(features_path / "train.npz"),
-        val=Samples.load(features_path / "val.npz"),
-        test=Samples.load(features_path / "test.npz"),
-        vehicle_km=json.loads((features_path / "vehicles.json").read_text()),
+        train=Samples.load(feats.split("train")),
+        val=Samples.load(feats.split("val")),
+        test=Samples.load(feats.split("test")),
+        vehicle_km=json.loads(feats.vehicles.read_text()),
         longitudinal_only=longitudinal_only,
     )
 
@@ -174,6 +183,59 @@ class RunSpec:
     def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)
 
+    @classmethod
+    def from_json(cls, doc: dict[str, Any]) -> RunSpec:
+        return cls(**doc)
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What a run gives (``execute_run``), as OUT/runs/<key>/result.json holds it: its spec and
+    label, the amount of target data it used (fraction, vehicles, km, samples), the registry's
+    metrics, the per-ego statistics, the profile comparison with the logs, the simulator's
+    totals, the one-step errors (None where the scheme has none) and, for the DLIRL schemes,
+    the culture vector w per axis. No timing: two runs of one spec give identical bytes."""
+
+    spec: RunSpec
+    label: str
+    key: str
+    amount: dict[str, Any]
+    metrics: dict[str, Any]
+    ego_stats: dict[str, Any]
+    comparison: dict[str, Any]
+    sim_totals: dict[str, Any]
+    one_step: dict[str, Any] | None
+    w: dict[str, list[float]] | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        """The result.json document (keys in the order written since the first release)."""
+        doc: dict[str, Any] = {
+            "run": self.spec.to_json(), "label": self.label, "key": self.key,
+            "amount": self.amount, "metrics": self.metrics, "ego_stats": self.ego_stats,
+            "comparison": self.comparison, "sim_totals": self.sim_totals}
+        if self.w is not None:
+            doc["w"] = self.w
+        doc["one_step"] = self.one_step
+        return doc
+
+    @classmethod
+    def from_json(cls, doc: dict[str, Any]) -> RunResult:
+        return cls(spec=RunSpec.from_json(doc["run"]), label=doc["label"], key=doc["key"],
+                   amount=doc["amount"], metrics=doc["metrics"], ego_stats=doc["ego_stats"],
+                   comparison=doc["comparison"], sim_totals=doc["sim_totals"],
+                   one_step=doc.get("one_step"), w=doc.get("w"))
+
+    @classmethod
+    def read(cls, path: Path) -> RunResult:
+        """A result.json; DataFormatError naming the file and key where it is not one."""
+        doc = read_json(path, what="result.json")
+        try:
+            return cls.from_json(doc)
+        except KeyError as exc:
+            raise DataFormatError(f"not a run result: no {exc.args[0]!r}", file=path) from None
+        except TypeError as exc:
+            raise DataFormatError(f"not a run result ({exc})", file=path) from None
+
 
 def plan_runs(cfg: ExperimentConfig) -> list[RunSpec]:
     """Every run of the experiment, in a fixed order: per target and seed, every scheme of the
@@ -195,6 +257,18 @@ class Context:
     train: dict[str, Any]
     sim: dict[str, Any]  # egos, stochastic, realism_rollouts, realism_seed (agents: in RunSpec)
     targets: dict[str, dict[str, Any]]  # target -> TargetInfo fields (name, lanes, lateral)
+
+    @property
+    def ws(self) -> Workspace:
+        return Workspace(self.out)
+
+    def run_dir(self, spec: RunSpec) -> RunDir:
+        return self.ws.run(run_key(spec, self))
+
+    def finished(self, spec: RunSpec) -> RunResult | None:
+        """The spec's result where its run has finished (its result.json exists)."""
+        run = self.run_dir(spec)
+        return RunResult.read(run.result) if run.is_finished() else None
 
 
 def run_key(spec: RunSpec, ctx: Context) -> str:
@@ -219,7 +293,7 @@ def _select_keys(keys: list[str], spec: RunSpec) -> list[str]:
     return list(select_vehicles(keys, spec.vehicles, spec.seed))
 
 
-def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
+def execute_run(spec: RunSpec, ctx: Context) -> RunResult:
     """Fit (or load) the run's policy, drive the target's test egos, evaluate the rollouts
     against the logged drives through the metric registry.
 
@@ -237,10 +311,12 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
     from dlirl.sim.drives import drives_table
     from dlirl.torchdevice import policy_to, resolve_device
 
+    cached = ctx.finished(spec)
+    if cached is not None:
+        return cached
+    ws = ctx.ws
     key = run_key(spec, ctx)
-    run_dir = ctx.out / "runs" / key
-    if (run_dir / "result.json").is_file():
-        return dict(json.loads((run_dir / "result.json").read_text()))
+    run_dir = ws.run(key)
     t_start = time.perf_counter()
     sch = scheme(spec.scheme)
     ds_path, feat_path, lon_only = ctx.cultures[spec.target]
@@ -257,13 +333,13 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
                   "samples": len(train)}
     fitted = sch.fit(FitInput(spec=spec, data=data, train=train, keys=keys,
                               settings=ctx.train, archetypes=ctx.archetypes))
-    staging = ctx.out / "runs" / f".{key}.model"  # the run's trained model, kept beside it
+    staging = ws.run_staging_model(key)  # the run's trained model, kept beside it
     model_dir = fitted.model_dir
     if fitted.model is not None:
         fitted.model.save(staging)
         model_dir = staging
     t_fit = time.perf_counter()
-    info: dict[str, Any] = {}
+    w = None
     if fitted.policy is not None:
         policy: Any = fitted.policy
     else:
@@ -271,26 +347,24 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
         policy = load_policy(model_dir)
     if sch.dlirl:
         assert model_dir is not None
-        info["w"] = culture_vector(load_model(model_dir, kind="dlirl"))
+        w = culture_vector(load_model(model_dir, kind="dlirl"))
     policy = policy_to(policy, resolve_device(ctx.train.get("device", "cpu")))
     if lon_only and not sch.reference:  # the references drive the log / a = 0 as they are
         policy = LongitudinalOnly(policy)
     one_step = one_step_errors(policy, data.test) if sch.one_step else None
-    info["one_step"] = one_step
     dataset = Dataset.open(ds_path)
     egos = [tuple_key(k) for k in ctx.egos[spec.target]]
     result = simulate(policy, dataset, egos=egos, agents=spec.agents,  # type: ignore[arg-type]
                       stochastic=bool(ctx.sim["stochastic"]), seed=spec.seed, progress=False)
     t_sim = time.perf_counter()
-    ref_dir = ctx.out / "cache" / "reference"
-    reference = pd.read_parquet(ref_dir / f"{spec.target}.parquet")
+    ref_files = ws.cache.reference(spec.target)
+    reference = pd.read_parquet(ref_files.drives)
     target = TargetInfo(**ctx.targets[spec.target])
     evaluated = evaluate_run(reference, drives_table(result), result.per_ego, target=target,
                              one_step=one_step,
-                             reference_per_ego=pd.read_parquet(
-                                 ref_dir / f"{spec.target}.per_ego.parquet"))
+                             reference_per_ego=pd.read_parquet(ref_files.per_ego))
     prof = profile(result.rollouts)
-    ref = CultureProfile.from_json(json.loads((ref_dir / f"{spec.target}.json").read_text()))
+    ref = CultureProfile.from_json(json.loads(ref_files.profile.read_text()))
     cmp = compare(ref, prof)
     metrics = dict(evaluated["metrics"])  # the registry's metrics only (metric_registry.py)
     # the realism rollouts cost about a third of a run: the first seed's runs get them (every
@@ -304,22 +378,21 @@ def execute_run(spec: RunSpec, ctx: Context) -> dict[str, Any]:
                        stochastic=True, rollouts=k, seed=spec.seed, progress=False)
         metrics.update(realism_score(reference, drives_table(sto), sto.per_ego))
     t_end = time.perf_counter()
-    doc = {
-        "run": spec.to_json(), "label": spec.label, "key": key, "amount": amount,
-        "metrics": metrics, "ego_stats": evaluated["ego_stats"],
-        "comparison": cmp, "sim_totals": result.totals, **info,
-    }
+    res = RunResult(spec=spec, label=spec.label, key=key, amount=amount, metrics=metrics,
+                    ego_stats=evaluated["ego_stats"], comparison=cmp, sim_totals=result.totals,
+                    one_step=one_step, w=w)
     timing = {"run_wall_s": t_end - t_start, "fit_s": t_fit - t_start,
               "simulate_s": t_sim - t_fit, "realism_s": t_end - t_realism if k > 0 else 0.0,
               "sim": result.timing}
-    with atomic_dir(run_dir) as tmp:
+    with atomic_dir(run_dir.path) as tmp:
+        staged = RunDir(tmp)
         if model_dir == staging:
-            staging.rename(tmp / "model")
-        result.write(tmp / "rollouts")
-        write_json(tmp / "profile.json", prof.to_json())
-        write_json(tmp / "result.json", doc)
-        write_json(tmp / "timing.json", timing)
-    return doc
+            staging.rename(staged.model)
+        result.write(staged.rollouts)
+        write_json(staged.profile, prof.to_json())
+        write_json(staged.result, res.to_json())
+        write_json(staged.timing, timing)
+    return res
 
 
 def tuple_key(key: str) -> tuple[str, int]:
@@ -328,69 +401,123 @@ def tuple_key(key: str) -> tuple[str, int]:
 
 
 # ---------------------------------------------------------------------------- executor
-def _execute_on_node(spec: RunSpec, ctx: Context) -> tuple[dict[str, Any], str]:
+#: What executes one run in a worker (execute_run; the tests pass their own).
+Executor = Callable[[RunSpec, Context], RunResult]
+
+#: A run whose worker process (or Ray node) dies is run again at most this many times; a run
+#: that raises is not retried. Its folder is written atomically, so a retry starts clean, and
+#: a run whose result.json exists is never run again (docs/experiments.md, "Workers that die").
+RUN_RETRIES = 3
+
+
+def _run_once(execute: Executor, spec: RunSpec, ctx: Context) -> RunResult:
+    """A run in a worker: its result on disk where a former attempt finished it."""
+    return ctx.finished(spec) or execute(spec, ctx)
+
+
+def _run_on_node(execute: Executor, spec: RunSpec, ctx: Context) -> tuple[RunResult, str]:
     """A Ray task: the run's result and the id of the Ray node that ran it."""
     import ray
 
-    return execute_run(spec, ctx), ray.get_runtime_context().get_node_id()
+    return _run_once(execute, spec, ctx), ray.get_runtime_context().get_node_id()
 
 
-#: Ray retries a run whose worker process or node dies this many times (the run's folder is
-#: written atomically, so a retry starts clean); a run that raises is not retried.
-RAY_RETRIES = 3
+def _gave_up(specs: list[RunSpec]) -> DlirlError:
+    names = ", ".join(f"{s.target} {s.label} seed {s.seed}" for s in specs)
+    return DlirlError(f"the worker process died {RUN_RETRIES + 1} times running: {names}")
 
 
 def run_all(specs: list[RunSpec], ctx: Context, *, backend: str = "local", workers: int = 1,
             address: str | None = None, progress: bool = True,
-            on_result: Callable[[dict[str, Any]], None] | None = None,
-            nodes: dict[str, str] | None = None) -> list[dict[str, Any]]:
-    """Execute ``specs`` (skipping cached ones) and return their results in spec order.
-    ``nodes`` collects, on Ray, the node that ran each run (run key -> node id)."""
-    results: dict[int, dict[str, Any]] = {}
+            on_result: Callable[[RunResult], None] | None = None,
+            nodes: dict[str, str] | None = None,
+            execute: Executor | None = None) -> list[RunResult]:
+    """Execute ``specs`` (skipping finished ones) and return their results in spec order.
+    ``nodes`` collects, on Ray, the node that ran each run (run key -> node id). A run whose
+    worker dies is retried up to RUN_RETRIES times (the local pool with ``workers`` > 1 and
+    Ray; one worker runs in this process)."""
+    execute = execute or execute_run  # looked up now: tests replace runner.execute_run
+    results: dict[int, RunResult] = {}
     todo = []
     for i, spec in enumerate(specs):
-        cached = ctx.out / "runs" / run_key(spec, ctx) / "result.json"
-        if cached.is_file():
-            results[i] = json.loads(cached.read_text())
+        cached = ctx.finished(spec)
+        if cached is not None:
+            results[i] = cached
         else:
             todo.append(i)
     bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc="runs", unit="run",
                disable=not progress)
 
-    def done(i: int, res: dict[str, Any]) -> None:
+    def done(i: int, res: RunResult) -> None:
         results[i] = res
         bar.update(1)
         if on_result is not None:
             on_result(res)
 
     if backend == "ray":
-        import ray
-
-        if not ray.is_initialized():
-            ray.init(address=address, num_cpus=None if address else workers,
-                     include_dashboard=False, log_to_driver=False,
-                     runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
-        remote = ray.remote(num_cpus=1, max_retries=RAY_RETRIES)(_execute_on_node)
-        pending = {remote.remote(specs[i], ctx): i for i in todo}
-        while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1)
-            for ref in ready:
-                res, node = ray.get(ref)
-                if nodes is not None:
-                    nodes[res["key"]] = node
-                done(pending.pop(ref), res)
+        _run_ray(execute, specs, todo, ctx, workers, address, done, nodes)
     elif workers > 1 and len(todo) > 1:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
-                                 initializer=die_with_parent,
-                                 initargs=(os.getpid(),)) as pool:
-            futures = {pool.submit(execute_run, specs[i], ctx): i for i in todo}
-            for fut in as_completed(futures):
-                done(futures[fut], fut.result())
+        _run_pool(execute, specs, todo, ctx, workers, done)
     else:
         for i in todo:
-            done(i, execute_run(specs[i], ctx))
+            done(i, execute(specs[i], ctx))
     bar.close()
     return [results[i] for i in range(len(specs))]
+
+
+def _run_ray(execute: Executor, specs: list[RunSpec], todo: list[int], ctx: Context,
+             workers: int, address: str | None, done: Callable[[int, RunResult], None],
+             nodes: dict[str, str] | None) -> None:
+    import ray
+    from ray.exceptions import NodeDiedError, WorkerCrashedError
+
+    if not ray.is_initialized():
+        ray.init(address=address, num_cpus=None if address else workers,
+                 include_dashboard=False, log_to_driver=False,
+                 runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
+    # Ray runs a task again when its worker process or node dies (max_retries), not when it
+    # raises (retry_exceptions is off)
+    remote = ray.remote(num_cpus=1, max_retries=RUN_RETRIES)(_run_on_node)
+    pending = {remote.remote(execute, specs[i], ctx): i for i in todo}
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        for ref in ready:
+            i = pending.pop(ref)
+            try:
+                res, node = ray.get(ref)
+            except (WorkerCrashedError, NodeDiedError):
+                raise _gave_up([specs[i]]) from None
+            if nodes is not None:
+                nodes[res.key] = node
+            done(i, res)
+
+
+def _run_pool(execute: Executor, specs: list[RunSpec], todo: list[int], ctx: Context,
+              workers: int, done: Callable[[int, RunResult], None]) -> None:
+    """A process pool. A worker that dies breaks the pool and every run still in it: the pool
+    is rebuilt and those runs resubmitted, each at most RUN_RETRIES times (a run that finished
+    before the break is read from its folder, never run again)."""
+    broken_in: Counter[int] = Counter()  # run -> pools that broke while it was in them
+    left = list(todo)
+    while left:
+        broken: list[int] = []
+        with ProcessPoolExecutor(max_workers=min(workers, len(left)),
+                                 mp_context=get_context("spawn"), initializer=die_with_parent,
+                                 initargs=(os.getpid(),)) as pool:
+            futures = {pool.submit(_run_once, execute, specs[i], ctx): i for i in left}
+            for fut in as_completed(futures):
+                try:
+                    res = fut.result()
+                except BrokenProcessPool:
+                    broken.append(futures[fut])
+                    continue
+                done(futures[fut], res)
+        broken.sort()
+        broken_in.update(broken)
+        over = [specs[i] for i in broken if broken_in[i] > RUN_RETRIES]
+        if over:
+            raise _gave_up(over)
+        left = broken
 
 
 # ------------------------------------------------------------------------- experiment
@@ -404,21 +531,22 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True,
     from dlirl.train import train_archetype
 
     stages = [] if stages is None else stages
-    cache = out / "cache"
+    cache = Workspace(out).cache
     schema = FeatureSchema.named(cfg.train.feature_schema)
     cultures: dict[str, tuple[str, str, bool]] = {}
     steps = [cfg.source, *cfg.targets]
     for spec in tqdm(steps, desc="cultures", unit="culture", disable=not progress):
         t0 = time.perf_counter()
-        ds_path = prepare_culture(spec, cache, progress=False)
+        ds_path = prepare_culture(spec, cache.root, progress=False)
         t1 = time.perf_counter()
-        feat_path = prepare_features(ds_path, cache, schema=schema, split_seed=cfg.split_seed,
-                                     test_share=cfg.test_share)
+        feat_path = prepare_features(ds_path, cache.root, schema=schema,
+                                     split_seed=cfg.split_seed, test_share=cfg.test_share)
         stages += [{"stage": "culture", "name": spec.name, "s": t1 - t0,
                     "source": spec.to_json()},
                    {"stage": "features", "name": spec.name, "s": time.perf_counter() - t1}]
         if spec is not cfg.source and cfg.schemes.vehicles:  # checkable only now, before any run
-            have = len(set(Samples.load(feat_path / "train.npz").vehicle_keys().tolist()))
+            train = Samples.load(FeaturesDir(feat_path).split("train"))
+            have = len(set(train.vehicle_keys().tolist()))
             if max(cfg.schemes.vehicles) > have:
                 raise ConfigError(f"schemes.vehicles: {max(cfg.schemes.vehicles)} vehicles asked "
                                   f"for, but target {spec.name!r} has {have} training vehicles")
@@ -434,10 +562,10 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True,
                      if k not in ("recalibration_prior", "device")}
         key = content_hash({"data": Path(cultures["__source__"][1]).name, "mode": mode,
                             "train": train_key, "v": CODE_VERSION})
-        path = cache / "archetypes" / key
-        if not (path / "model.json").is_file():
+        path = cache.archetype(key)
+        if not is_model(path):
             t0 = time.perf_counter()
-            ckpt = cache / "archetypes" / f"{key}.checkpoints"
+            ckpt = cache.archetype_checkpoints(key)
             # closed-loop selection on the source's validation vehicles
             options = trainer_options(cfg.train.__dict__, src.dataset_path, src.val,
                                       longitudinal_only=cfg.source.longitudinal_only,
@@ -474,7 +602,7 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True,
                              "lateral": not tgt.longitudinal_only}
         t0 = time.perf_counter()
         prepare_reference(ds, Path(cultures[tgt.name][1]).name, tgt.name, chosen, schema,
-                          cache / "reference")
+                          cache)
         stages.append({"stage": "reference", "name": tgt.name, "s": time.perf_counter() - t0})
     sim = {"egos": cfg.sim.egos, "stochastic": bool(cfg.sim.stochastic),
            "realism_rollouts": cfg.metrics.realism_rollouts,
@@ -484,27 +612,27 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True,
 
 
 def prepare_reference(ds: Dataset, data_key: str, target: str, egos: list[str],
-                      schema: FeatureSchema, ref_dir: Path) -> None:
-    """``ref_dir/<target>.parquet``: the logged drives of the test egos, measured as the
-    rollouts are (the log replayed in the simulator, dlirl.sim.drives); ``<target>.json``:
-    their profile; ``<target>.per_ego.parquet``: the replay's per-ego table (the log's own
-    collisions). Rebuilt when the data, the egos or the code change (``<target>.key``)."""
+                      schema: FeatureSchema, cache: Cache) -> None:
+    """The target's reference files (``Cache.reference``): the logged drives of the test egos,
+    measured as the rollouts are (the log replayed in the simulator, dlirl.sim.drives), their
+    profile, and the replay's per-ego table (the log's own collisions). Rebuilt when the data,
+    the egos or the code change (the key file, written last)."""
     from dlirl.culture.profile import profile
     from dlirl.sim.drives import reference_drives
 
     key = content_hash({"data": data_key, "egos": egos, "schema": schema.to_json(),
                         "v": CODE_VERSION})
-    key_path = ref_dir / f"{target}.key"
-    if (key_path.is_file() and key_path.read_text() == key
-            and (ref_dir / f"{target}.per_ego.parquet").is_file()):
+    files = cache.reference(target)
+    if (files.key.is_file() and files.key.read_text() == key
+            and files.per_ego.is_file()):
         return
     drives, replay = reference_drives(ds, [tuple_key(k) for k in egos], schema)
-    with atomic_file(ref_dir / f"{target}.parquet", "wb") as fh:
+    with atomic_file(files.drives, "wb") as fh:
         drives.to_parquet(fh, index=False)
-    with atomic_file(ref_dir / f"{target}.per_ego.parquet", "wb") as fh:
+    with atomic_file(files.per_ego, "wb") as fh:
         replay.per_ego.to_parquet(fh, index=False)
-    write_json(ref_dir / f"{target}.json", profile(replay.rollouts).to_json())
-    with atomic_file(key_path) as fh:  # last: the pair above is complete
+    write_json(files.profile, profile(replay.rollouts).to_json())
+    with atomic_file(files.key) as fh:  # last: the files above are complete
         fh.write(key)
 
 
@@ -530,8 +658,9 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, backend: str = "lo
 
     resolve_device(cfg.train.device, what="train.device")  # before anything is written
     out = Path(out)
+    ws = Workspace(out)
     out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "config.json", cfg.to_json())
+    write_json(ws.config, cfg.to_json())
     workers = workers or max(1, min(2, os.cpu_count() or 1))
     stages: list[dict[str, Any]] = []
     t0 = time.perf_counter()
@@ -542,14 +671,13 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, backend: str = "lo
     results = run_all(specs, ctx, backend=backend, workers=workers, address=address,
                       progress=progress, nodes=nodes)
     t2 = time.perf_counter()
-    metrics = build_metrics(cfg, ctx, results)
-    write_json(out / "metrics.json", metrics)
+    metrics = build_metrics(cfg, ctx, [r.to_json() for r in results])
+    write_json(ws.metrics, metrics)
     if report is not None:
         report(out, cfg, ctx, metrics)
     t3 = time.perf_counter()
     # wall times of this invocation (a resumed one skips what the cache holds)
-    write_json(out / "timing.json", {"prepare_s": t1 - t0, "stages": stages, "runs_s": t2 - t1,
-                                     "runs": len(specs), "workers": workers, "backend": backend,
-                                     "nodes": nodes,
-                                     "finish_s": t3 - t2, "wall_s": t3 - t0})
+    write_json(ws.timing, {"prepare_s": t1 - t0, "stages": stages, "runs_s": t2 - t1,
+                           "runs": len(specs), "workers": workers, "backend": backend,
+                           "nodes": nodes, "finish_s": t3 - t2, "wall_s": t3 - t0})
     return metrics

@@ -7,6 +7,7 @@ from __future__ import annotations
 import base64
 import io
 import json
+import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,13 +23,10 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import NullFormatter
 
 from dlirl.experiments.schemes import AGENTS_SUFFIX
+from dlirl.experiments.workspace import FeaturesDir, Workspace
 
 #: Label suffix of the runs whose surrounding traffic are reactive IDM followers.
 IDM_AGENTS_SUFFIX = AGENTS_SUFFIX["idm"]
-
-#: The logged drives of a target's test egos (a drives table), where the runner caches them.
-REFERENCE_DRIVES = "{target}.parquet"
-
 
 class Missing(Exception):
     """An input of a figure is not in the experiment folder (or not in metrics.json)."""
@@ -39,27 +37,29 @@ class Sources:
     """Where the figures read from: the experiment folder and, when the runner calls, each
     target's dataset and features folders (``Context.cultures``)."""
 
-    out: Path
+    ws: Workspace
     cultures: Mapping[str, tuple[str, str, bool]] = field(default_factory=dict)
 
-    def path(self, *parts: str) -> Path:
-        """OUT/<parts>; names come from metrics.json, so none may lead outside OUT."""
-        p = self.out.joinpath(*parts)
-        if not p.resolve().is_relative_to(self.out.resolve()):
-            raise Missing(f"{'/'.join(parts)!r} is not a path inside the experiment folder")
+    def name(self, p: Path) -> str:
+        """``p`` as OUT/...; run keys and target names come from metrics.json, so none may
+        lead outside OUT."""
+        rel = Path(os.path.relpath(p, self.ws.out)).as_posix()
+        if not p.resolve().is_relative_to(self.ws.out.resolve()):
+            raise Missing(f"{rel!r} is not a path inside the experiment folder")
+        return f"OUT/{rel}"
+
+    def existing(self, p: Path) -> Path:
+        """``p`` where it is a file inside OUT; else Missing saying which."""
+        shown = self.name(p)
+        if not p.is_file():
+            raise Missing(f"{shown} is missing")
         return p
 
-    def read_json(self, *parts: str) -> dict[str, Any]:
-        p = self.path(*parts)
-        if not p.is_file():
-            raise Missing(f"OUT/{'/'.join(parts)} is missing")
-        return dict(json.loads(p.read_text()))
+    def read_json(self, p: Path) -> dict[str, Any]:
+        return dict(json.loads(self.existing(p).read_text()))
 
-    def read_parquet(self, *parts: str) -> pd.DataFrame:
-        p = self.path(*parts)
-        if not p.is_file():
-            raise Missing(f"OUT/{'/'.join(parts)} is missing")
-        return pd.read_parquet(p)
+    def read_parquet(self, p: Path) -> pd.DataFrame:
+        return pd.read_parquet(self.existing(p))
 
 
 FigureMaker = Callable[[Sources, dict[str, Any], str, list[dict[str, Any]]], Figure]
@@ -106,27 +106,27 @@ def _pick(runs: list[dict[str, Any]], scheme: str, *, prefer_fraction: float | N
 
 
 def _rollouts(src: Sources, run: dict[str, Any]) -> pd.DataFrame:
-    return src.read_parquet("runs", str(run["key"]), "rollouts", "tracks.parquet")
+    return src.read_parquet(src.ws.run(str(run["key"])).tracks)
 
 
 def _profile(src: Sources, run: dict[str, Any]) -> dict[str, Any]:
-    return src.read_json("runs", str(run["key"]), "profile.json")
+    return src.read_json(src.ws.run(str(run["key"])).profile)
 
 
 def _reference(src: Sources, target: str) -> dict[str, Any]:
-    return src.read_json("cache", "reference", f"{target}.json")
+    return src.read_json(src.ws.cache.reference(target).profile)
 
 
 def _logged_drive(src: Sources, target: str, rec: str, track: int) -> pd.DataFrame:
     """The logged drive of one test ego at the decision rate, with ax/ay the action of each
     step and TTC ahead: from the cached reference drives table, else from the dataset."""
-    ref = src.path("cache", "reference", REFERENCE_DRIVES.format(target=target))
+    ref = src.ws.cache.reference(target).drives
+    shown = src.name(ref)
     if ref.is_file():
         df = pd.read_parquet(ref)
         return df[(df["recording_id"].astype(str) == rec) & (df["track_id"] == track)]
     if target not in src.cultures:
-        raise Missing(f"OUT/cache/reference/{REFERENCE_DRIVES.format(target=target)} (the "
-                      "logged drives of the test egos) is missing")
+        raise Missing(f"{shown} (the logged drives of the test egos) is missing")
     from dlirl.data.dataset import Dataset
     from dlirl.experiments.runner import logged_egos
     from dlirl.features.samples import Samples
@@ -136,7 +136,7 @@ def _logged_drive(src: Sources, target: str, rec: str, track: int) -> pd.DataFra
     # As for the rollouts: ax/ay = the action a_t, TTC ahead from the features of the logs.
     log = log.assign(ax=log["action_ax"].fillna(log["ax_prev"]),
                      ay=log["action_ay"].fillna(log["ay_prev"]))
-    test = Samples.load(Path(feat_path) / "test.npz")
+    test = Samples.load(FeaturesDir(Path(feat_path)).split("test"))
     mine = (test.recording_id == rec) & (test.track_id == track)
     ttc = pd.Series(test.states[mine, -1, test.schema.index("ttc_front")], index=test.t[mine])
     log["ttc_front"] = log["t"].map(ttc)

@@ -22,6 +22,7 @@ from matplotlib.figure import Figure
 
 from dlirl.errors import DataFormatError, DlirlError
 from dlirl.experiments.metric_registry import DEFAULT_HEADLINE
+from dlirl.experiments.workspace import Workspace
 from dlirl.io import atomic_file, read_json
 from dlirl.report import figures as F
 
@@ -82,28 +83,28 @@ def write_report(out: Path, cfg: ExperimentConfig, ctx: Context,
     """Write OUT/report.html (self-contained) at the end of an experiment; return its path.
     Everything shown comes from ``metrics`` (its ``config`` too) and the experiment folder;
     ``ctx`` adds where the targets' datasets are (the sample case's logs)."""
-    return _write(Path(out), metrics, F.Sources(Path(out), dict(ctx.cultures)))
+    return _write(metrics, F.Sources(Workspace(Path(out)), dict(ctx.cultures)))
 
 
 def render_report(out: Path) -> Path:
     """Re-render OUT/report.html from OUT/metrics.json and the run folders; return its path."""
-    out = Path(out)
-    path = out / "metrics.json"
+    ws = Workspace(Path(out))
+    path = ws.metrics
     if not path.is_file():
         raise DlirlError(f"{out}: no metrics.json (not a finished experiment folder)")
     doc = read_json(path, what="metrics.json")
     if not isinstance(doc, dict) or not isinstance(doc.get("targets"), list):
         raise DataFormatError("not a metrics.json: no 'targets' list", file=path)
     try:
-        return _write(out, doc, F.Sources(out))
+        return _write(doc, F.Sources(ws))
     except (KeyError, TypeError, AttributeError) as exc:
         raise DataFormatError(f"unexpected content ({type(exc).__name__}: {exc})",
                               file=path) from None
 
 
-def _write(out: Path, metrics: dict[str, Any], src: F.Sources) -> Path:
+def _write(metrics: dict[str, Any], src: F.Sources) -> Path:
     page = render_html(metrics, draw_figures(metrics, src))
-    path = out / "report.html"
+    path = src.ws.report
     with atomic_file(path) as fh:
         fh.write(page)
     return path
