@@ -417,9 +417,13 @@ def findings(boot: Bootstrap, agg: dict[str, Any], applicable: dict[str, list[st
         names = applicable.get(target, [])
         if not names:
             lines.append("No headline metric differs between the schemes on this target.")
-        replay, idm = by_label.get("replay", {}).get("none"), None
-        idm_label = by_label.get("calibrated IDM", {})
-        if idm_label:
+        # the groups by scheme name (dlirl.experiments.schemes), the logged traffic; the labels
+        # are the registry's
+        replay_key = _find(boot, target, "", "replay", akey="none")
+        replay = None if replay_key is None else by_label[replay_key[1]][replay_key[2]]
+        idm_key, idm = _find(boot, target, "", "idm"), None
+        if idm_key is not None:
+            idm_label = by_label[idm_key[1]]
             idm = idm_label.get("f=1") or idm_label[sorted(idm_label)[-1]]
         if replay is not None and idm is not None:
             bad = [m for m in names if m in replay["metrics"] and m in idm["metrics"]
@@ -432,8 +436,9 @@ def findings(boot: Bootstrap, agg: dict[str, Any], applicable: dict[str, list[st
                 if not bad else
                 "Replay exceeds " f"{100 * REPLAY_FLOOR:g} % of the calibrated IDM on "
                 + ", ".join(bad) + ": part of these errors is measurement, not driving.")
-        for label in sorted(lab for lab in verdict_doc.get(target, {})
-                            if lab.startswith("cross-cultural")):
+        cross = {k[1] for k in boot.groups if k[0] == target
+                 and _scheme(boot, k)["scheme"] == "cross"}
+        for label in sorted(lab for lab in verdict_doc.get(target, {}) if lab in cross):
             by_amount = verdict_doc[target][label]
             fr = [(by_label[label][a]["fraction"], a) for a in by_amount
                   if by_label[label][a]["fraction"] is not None]

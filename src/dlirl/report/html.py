@@ -22,6 +22,8 @@ from matplotlib.figure import Figure
 
 from dlirl.errors import DataFormatError, DlirlError
 from dlirl.experiments.metric_registry import DEFAULT_HEADLINE
+from dlirl.experiments.runner import RunSpec
+from dlirl.experiments.schemes import SCHEMES
 from dlirl.experiments.workspace import Workspace
 from dlirl.io import atomic_file, read_json
 from dlirl.report import figures as F
@@ -60,9 +62,23 @@ VERDICT_KEYS = (("vs_direct", "D", "direct deployment"),
                 ("vs_localized_full", "L", "the localized LSTM with 100 % of the data"))
 VERDICT_MARKS = {"better": "+", "worse": "−", "indistinguishable": "≈"}
 
-#: Scheme rows in this order (by label prefix), then any others by name.
-SCHEME_ORDER = ("replay", "constant velocity", "direct", "cross-cultural", "ablation",
-                "localized LSTM", "calibrated IDM")
+
+
+def scheme_label(name: str, cumulants: str | None = None, agents: str = "log") -> str:
+    """The label the scheme registry gives the runs of scheme ``name`` (metrics.json keys its
+    aggregates by label)."""
+    return RunSpec("", name, cumulants, None, None, None, 0, agents).label
+
+
+def _label_start(name: str) -> str:
+    """What every label of scheme ``name`` starts with, whatever its cumulants and mode."""
+    hole = "\0"
+    return RunSpec("", name, hole, hole, None, None, 0).label.split(hole)[0]
+
+
+#: Scheme rows in the registry's order (matched by the start of their labels), then any
+#: others by name.
+SCHEME_ORDER = tuple(_label_start(name) for name in SCHEMES)
 AGENTS_TITLES = {"log": "Other traffic replayed from the logs",
                  "idm": "Reactive IDM followers around the ego"}
 
@@ -190,15 +206,16 @@ def _references(by_label: Mapping[str, Any], label: str, akey: str
                 ) -> dict[str, Mapping[str, Any] | None]:
     """The amount entries each verdict compares with (None where the experiment has none)."""
     base, agents = F.split_label(label)
-    suffix = F.IDM_AGENTS_SUFFIX if agents == "idm" else ""
-    mode = re.search(r"\(([^()]*)\)$", base)
-    direct = by_label.get(f"direct ({mode.group(1)}){suffix}") if mode else None
+    mode = re.search(r"\(([^()]*)\)$", base)  # the cumulant mode, as the labels show it
+    direct = by_label.get(scheme_label("direct", mode.group(1), agents)) if mode else None
     if direct is None:  # schemes without a cumulant mode: the first direct deployment
         direct = next((by_label[lab] for lab in sorted(by_label)
-                       if lab.startswith("direct (") and F.split_label(lab)[1] == agents), None)
+                       if lab.startswith(_label_start("direct"))
+                       and F.split_label(lab)[1] == agents), None)
     return {"vs_direct": (direct or {}).get("none"),
-            "vs_idm": by_label.get(f"calibrated IDM{suffix}", {}).get(akey),
-            "vs_localized_full": by_label.get(f"localized LSTM{suffix}", {}).get("f=1")}
+            "vs_idm": by_label.get(scheme_label("idm", agents=agents), {}).get(akey),
+            "vs_localized_full": by_label.get(scheme_label("localized", agents=agents),
+                                              {}).get("f=1")}
 
 
 def judge(stated: str | None, cand: Mapping[str, Any] | None,
