@@ -385,7 +385,7 @@ def execute_run(spec: RunSpec, ctx: Context) -> RunResult:
               "simulate_s": t_sim - t_fit, "realism_s": t_end - t_realism if k > 0 else 0.0,
               "sim": result.timing}
     with atomic_dir(run_dir.path) as tmp:
-        staged = RunDir(tmp)
+        staged = RunDir.at(tmp)
         if model_dir == staging:
             staging.rename(staged.model)
         result.write(staged.rollouts)

@@ -15,7 +15,7 @@ file lives; none of them spells the layout itself::
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from dlirl.data.dataset import META_FILE, TRACKS_FILE
@@ -55,39 +55,25 @@ class ReferenceFiles:
 
 @dataclass(frozen=True)
 class RunDir:
-    """The folder of one run."""
+    """The folder of one run (``RunDir.at(path)``); a run whose ``result`` exists is finished."""
 
     path: Path
+    result: Path  # result.json: the run's record (no timing)
+    timing: Path  # timing.json: its wall times
+    profile: Path  # profile.json: the rollouts' culture profile
+    rollouts: Path  # the simulator's output folder
+    tracks: Path  # the rollouts' tracks (a canonical dataset's tracks file)
+    model: Path  # the model the run trained, where it trained one
+
+    @classmethod
+    def at(cls, path: Path) -> RunDir:
+        return cls(path=path, result=path / "result.json", timing=path / "timing.json",
+                   profile=path / "profile.json", rollouts=path / "rollouts",
+                   tracks=path / "rollouts" / TRACKS_FILE, model=path / "model")
 
     @property
     def key(self) -> str:
         return self.path.name
-
-    @property
-    def result(self) -> Path:
-        """result.json: the run's record (no timing); a run that has it is finished."""
-        return self.path / "result.json"
-
-    @property
-    def timing(self) -> Path:
-        return self.path / "timing.json"
-
-    @property
-    def profile(self) -> Path:
-        return self.path / "profile.json"
-
-    @property
-    def rollouts(self) -> Path:
-        return self.path / "rollouts"
-
-    @property
-    def tracks(self) -> Path:
-        """The rollouts' tracks (a canonical dataset's tracks file)."""
-        return self.rollouts / TRACKS_FILE
-
-    @property
-    def model(self) -> Path:
-        return self.path / "model"
 
     def is_finished(self) -> bool:
         return self.result.is_file()
@@ -127,38 +113,23 @@ class Workspace:
     """An experiment folder ``out``: where each of its files lives."""
 
     out: Path
+    config: Path = field(init=False)  # the config as run
+    metrics: Path = field(init=False)
+    report: Path = field(init=False)
+    timing: Path = field(init=False)  # wall times of the last invocation
+    cache: Cache = field(init=False)
+    runs: Path = field(init=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "out", Path(self.out))
-
-    # ------------------------------------------------------------------------ top level
-    @property
-    def config(self) -> Path:
-        return self.out / "config.json"
-
-    @property
-    def metrics(self) -> Path:
-        return self.out / "metrics.json"
-
-    @property
-    def report(self) -> Path:
-        return self.out / "report.html"
-
-    @property
-    def timing(self) -> Path:
-        return self.out / "timing.json"
-
-    @property
-    def cache(self) -> Cache:
-        return Cache(self.out / "cache")
-
-    # ----------------------------------------------------------------------------- runs
-    @property
-    def runs(self) -> Path:
-        return self.out / "runs"
+        out = Path(self.out)
+        for name, value in (("out", out), ("config", out / "config.json"),
+                            ("metrics", out / "metrics.json"), ("report", out / "report.html"),
+                            ("timing", out / "timing.json"), ("cache", Cache(out / "cache")),
+                            ("runs", out / "runs")):
+            object.__setattr__(self, name, value)  # frozen: set once, here
 
     def run(self, key: str) -> RunDir:
-        return RunDir(self.runs / key)
+        return RunDir.at(self.runs / key)
 
     def run_staging_model(self, key: str) -> Path:
         """Where a run's trained model is saved before the run's folder is written (hidden:
@@ -167,7 +138,7 @@ class Workspace:
 
     def finished_runs(self) -> list[RunDir]:
         """The run folders holding a result, sorted by key."""
-        return [RunDir(p.parent) for p in sorted(self.runs.glob("*/result.json"))]
+        return [RunDir.at(p.parent) for p in sorted(self.runs.glob("*/result.json"))]
 
 
 def is_dataset(path: Path) -> bool:
