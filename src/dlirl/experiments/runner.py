@@ -1,10 +1,10 @@
 """The experiment runner: prepare the cultures, train the archetypes once, then run every
 scheme x amount x seed for every target in closed loop, each run cached by a hash of its inputs.
 
-The experiment folder's layout is dlirl.experiments.workspace's (``Workspace``): the runner asks
-it for every path. The schemes and their labels come from dlirl.experiments.schemes; every scheme runs once per
-entry of ``sim.agents``. result.json holds no timing (timing.json beside it does), so that two
-runs of the same spec give identical bytes.
+Every path of the experiment folder comes from dlirl.experiments.workspace (``Workspace``). The
+schemes and their labels come from dlirl.experiments.schemes; every scheme runs once per entry
+of ``sim.agents``. A run gives a ``RunResult`` (its result.json); result.json holds no timing
+(timing.json beside it does), so that two runs of the same spec give identical bytes.
 
 A run whose result.json exists is not run again: an interrupted experiment resumes where it
 stopped. Runs execute in a local process pool or on Ray, with identical results; a run whose

@@ -28,6 +28,7 @@ from dlirl.experiments.workspace import FeaturesDir, Workspace
 #: Label suffix of the runs whose surrounding traffic are reactive IDM followers.
 IDM_AGENTS_SUFFIX = AGENTS_SUFFIX["idm"]
 
+
 class Missing(Exception):
     """An input of a figure is not in the experiment folder (or not in metrics.json)."""
 

@@ -63,7 +63,6 @@ VERDICT_KEYS = (("vs_direct", "D", "direct deployment"),
 VERDICT_MARKS = {"better": "+", "worse": "−", "indistinguishable": "≈"}
 
 
-
 def scheme_label(name: str, cumulants: str | None = None, agents: str = "log") -> str:
     """The label the scheme registry gives the runs of scheme ``name`` (metrics.json keys its
     aggregates by label)."""
