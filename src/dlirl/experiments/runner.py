@@ -434,8 +434,8 @@ def run_all(specs: list[RunSpec], ctx: Context, *, backend: str = "local", worke
             execute: Executor | None = None) -> list[RunResult]:
     """Execute ``specs`` (skipping finished ones) and return their results in spec order.
     ``nodes`` collects, on Ray, the node that ran each run (run key -> node id). A run whose
-    worker dies is retried up to RUN_RETRIES times (the local pool with ``workers`` > 1 and
-    Ray; one worker runs in this process)."""
+    worker dies is retried up to RUN_RETRIES times (on Ray, and on the local pool: ``workers``
+    > 1 and more than one run to do; otherwise the runs execute in this process)."""
     execute = execute or execute_run  # looked up now: tests replace runner.execute_run
     results: dict[int, RunResult] = {}
     todo = []
