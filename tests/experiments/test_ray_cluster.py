@@ -1,9 +1,9 @@
 """``--backend ray --address ADDR`` against a real Ray cluster: a head started with
 ``ray start --head`` on the loopback address and one worker node joined with
 ``ray start --address``, as a user starts them (docs/experiments.md, "A Ray cluster"). The
-runs on the cluster give the local pool's metrics, and a finished run is never redone. The
-cluster is stopped by its process groups (never ``ray stop``, which would stop every Ray of
-the machine), also when the test fails."""
+runs on the cluster give the local pool's metrics, a finished run is never redone, and a run
+whose worker process dies runs again. The cluster is stopped by its process groups (never
+``ray stop``, which would stop every Ray of the machine), also when the test fails."""
 
 from __future__ import annotations
 
@@ -163,6 +163,23 @@ def test_cluster_gives_the_local_results_and_never_redoes_a_run(
         r: stamps[r] for r in results[1:]}
     assert _metrics(out) == _metrics(local)
     assert ray.is_initialized()
+
+
+def test_a_run_whose_worker_dies_on_the_cluster_runs_again(cluster: str, tmp_path: Path) -> None:
+    """A worker process that dies mid-run (os._exit, runkit.py) is replaced and the run sent
+    again (runner.RUN_RETRIES); the runs that had finished are never run again."""
+    import runkit  # tests/experiments: on the nodes' PYTHONPATH too
+
+    ctx = runkit.context(tmp_path)
+    ctx.sim.update(die_seed=1, wait_for=[0])
+    specs = runkit.specs(3)
+    runkit.execute(specs[2], ctx)  # finished before
+    (tmp_path / "executed.log").unlink()
+    results = runner.run_all(specs, ctx, backend="ray", address=cluster, progress=False,
+                             execute=runkit.execute)
+    assert [r.metrics["ade"] for r in results] == [0.0, 1.0, 2.0]
+    assert runkit.executed(tmp_path) == [0, 1, 1]
+    assert (tmp_path / "died-1").read_text() == "1"
 
 
 def test_head_refuses_to_start_without_a_token(tmp_path: Path) -> None:

@@ -1,20 +1,15 @@
 """The experiment folder (Workspace), the run records (RunResult) and run_all's handling of
-workers that die: a run whose worker process dies is run again, a finished run never is.
-
-The runs here are stand-ins (``_execute``): each writes its result.json through the workspace
-as execute_run does, so that run_all's retrying and skipping are tested without training or
-simulating anything. The pool's workers import this module (spawn), Ray's get it by value."""
+workers that die: a run whose worker process dies is run again, a finished run never is. The
+runs are the stand-ins of runkit.py."""
 
 from __future__ import annotations
 
 import json
-import os
-import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import pytest
+import runkit
 
 from dlirl.errors import DataFormatError, DlirlError
 from dlirl.experiments import runner
@@ -35,54 +30,6 @@ OLD_RESULT: dict[str, Any] = {
     "w": {"ax": [0.25] * 12, "ay": [-0.5] * 12},
     "one_step": {"rmse_ax": 0.75, "rmse_ay": 0.0625},
 }
-
-
-def _ctx(out: Path) -> Context:
-    return Context(out=out, cultures={"china": ("ds", "feats", False)}, archetypes={},
-                   egos={"china": ["r/1"]}, train={}, sim={}, targets={})
-
-
-def spec_of(seed: int) -> RunSpec:
-    return RunSpec("china", "localized", None, None, 1.0, None, seed)
-
-
-def _specs(n: int) -> list[RunSpec]:
-    return [spec_of(seed) for seed in range(n)]
-
-
-def _result(spec: RunSpec, ctx: Context) -> RunResult:
-    return RunResult(spec=spec, label=spec.label, key=run_key(spec, ctx),
-                     amount={"fraction": spec.fraction, "vehicles": 1, "km": 0.5,
-                             "samples": 10},
-                     metrics={"ade": float(spec.seed)}, ego_stats={}, comparison={},
-                     sim_totals={}, one_step=None)
-
-
-def _execute(spec: RunSpec, ctx: Context) -> RunResult:
-    """A stand-in run: logs that it ran; the run of seed ``ctx.sim['die_seed']`` kills its
-    process on its first attempt (``ctx.sim['die_times']`` attempts), then finishes. It dies
-    once the runs of ``ctx.sim['wait_for']`` have finished: none is cut off in another worker
-    (the pool ends them all when one dies), so that each runs exactly once."""
-    log = ctx.out / "executed.log"
-    with log.open("a") as fh:  # O_APPEND: one whole line per execution, also across processes
-        fh.write(f"{spec.seed}\n")
-    if spec.seed == ctx.sim.get("die_seed"):
-        marks = ctx.out / f"died-{spec.seed}"
-        died = int(marks.read_text()) if marks.exists() else 0
-        if died < int(ctx.sim.get("die_times", 1)):
-            marks.write_text(str(died + 1))
-            others = [ctx.run_dir(spec_of(s)).result for s in ctx.sim.get("wait_for", [])]
-            deadline = time.monotonic() + 60.0
-            while not all(p.is_file() for p in others) and time.monotonic() < deadline:
-                time.sleep(0.02)
-            os._exit(3)  # the worker process dies: no exception reaches the pool
-    res = _result(spec, ctx)
-    write_json(ctx.run_dir(spec).result, res.to_json())
-    return res
-
-
-def _executed(out: Path) -> list[int]:
-    return sorted(int(x) for x in (out / "executed.log").read_text().split())
 
 
 def _never(spec: RunSpec, ctx: Context) -> RunResult:
@@ -112,8 +59,8 @@ def test_the_workspace_finds_a_folder_written_before(tmp_path: Path) -> None:
     """The layout as the runner spelled it before the Workspace: the same paths, and its
     finished run is taken from the folder, byte for byte, without running it."""
     out = tmp_path / "exp"
-    ctx = _ctx(out)
-    spec = _specs(1)[0]
+    ctx = runkit.context(out)
+    spec = runkit.specs(1)[0]
     key = run_key(spec, ctx)
     run = out / "runs" / key
     run.mkdir(parents=True)
@@ -145,29 +92,29 @@ def test_the_workspace_finds_a_folder_written_before(tmp_path: Path) -> None:
 # ------------------------------------------------------------------------- dying runs
 def test_pool_retries_a_run_whose_worker_dies_and_never_redoes_finished_runs(
         tmp_path: Path) -> None:
-    ctx = _ctx(tmp_path)
+    ctx = runkit.context(tmp_path)
     ctx.sim.update(die_seed=2, wait_for=[0, 1, 3])
-    specs = _specs(5)
-    _execute(specs[4], ctx)  # finished before: never run again
+    specs = runkit.specs(5)
+    runkit.execute(specs[4], ctx)  # finished before: never run again
     (tmp_path / "executed.log").unlink()
-    results = run_all(specs, ctx, workers=2, progress=False, execute=_execute)
+    results = run_all(specs, ctx, workers=2, progress=False, execute=runkit.execute)
     assert [r.metrics["ade"] for r in results] == [0.0, 1.0, 2.0, 3.0, 4.0]
     # seed 2 died once and ran again; the others ran once (a run whose future the break
     # took after it had finished is read from its folder), the finished one not at all
-    assert _executed(tmp_path) == [0, 1, 2, 2, 3]
+    assert runkit.executed(tmp_path) == [0, 1, 2, 2, 3]
     assert len(Workspace(tmp_path).finished_runs()) == 5
 
 
 def test_pool_gives_up_on_a_run_that_always_kills_its_worker(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(runner, "RUN_RETRIES", 1)
-    ctx = _ctx(tmp_path)
+    ctx = runkit.context(tmp_path)
     ctx.sim.update(die_seed=1, die_times=99, wait_for=[0])
     with pytest.raises(DlirlError, match=r"died 2 times running: china localized LSTM seed 1"):
-        run_all(_specs(2), ctx, workers=2, progress=False, execute=_execute)
+        run_all(runkit.specs(2), ctx, workers=2, progress=False, execute=runkit.execute)
     assert (tmp_path / "died-1").read_text() == "2"  # the first attempt and one retry
     assert [r.key for r in Workspace(tmp_path).finished_runs()] == [
-        run_key(_specs(2)[0], ctx)]
+        run_key(runkit.specs(2)[0], ctx)]
 
 
 @pytest.mark.slow
@@ -176,17 +123,17 @@ def test_ray_retries_a_run_whose_worker_dies(tmp_path: Path) -> None:
     from ray import cloudpickle
 
     ray.shutdown()  # a Ray of an earlier test may be connected to a cluster
-    cloudpickle.register_pickle_by_value(sys.modules[__name__])  # Ray's workers lack tests/
-    ctx = _ctx(tmp_path)
+    cloudpickle.register_pickle_by_value(runkit)  # Ray's workers lack tests/ on their path
+    ctx = runkit.context(tmp_path)
     ctx.sim.update(die_seed=1, wait_for=[0])
-    specs = _specs(3)
-    _execute(specs[2], ctx)
+    specs = runkit.specs(3)
+    runkit.execute(specs[2], ctx)
     (tmp_path / "executed.log").unlink()
     try:
         results = run_all(specs, ctx, backend="ray", workers=2, progress=False,
-                          execute=_execute)
+                          execute=runkit.execute)
     finally:
         ray.shutdown()
-        cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
+        cloudpickle.unregister_pickle_by_value(runkit)
     assert [r.metrics["ade"] for r in results] == [0.0, 1.0, 2.0]
-    assert _executed(tmp_path) == [0, 1, 1]
+    assert runkit.executed(tmp_path) == [0, 1, 1]
