@@ -1,7 +1,7 @@
 """Stand-in runs for the tests of run_all (test_run_all.py, test_ray_cluster.py): each writes
 its result.json through the workspace as execute_run does, so that retrying and skipping are
 tested without training or simulating anything. The pool's workers import this module (spawn
-passes them sys.path); Ray's workers get it by value (``cloudpickle.register_pickle_by_value``)."""
+passes them sys.path), the Ray cluster's nodes from their PYTHONPATH."""
 
 from __future__ import annotations
 

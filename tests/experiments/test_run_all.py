@@ -115,25 +115,3 @@ def test_pool_gives_up_on_a_run_that_always_kills_its_worker(
     assert (tmp_path / "died-1").read_text() == "2"  # the first attempt and one retry
     assert [r.key for r in Workspace(tmp_path).finished_runs()] == [
         run_key(runkit.specs(2)[0], ctx)]
-
-
-@pytest.mark.slow
-def test_ray_retries_a_run_whose_worker_dies(tmp_path: Path) -> None:
-    import ray
-    from ray import cloudpickle
-
-    ray.shutdown()  # a Ray of an earlier test may be connected to a cluster
-    cloudpickle.register_pickle_by_value(runkit)  # Ray's workers lack tests/ on their path
-    ctx = runkit.context(tmp_path)
-    ctx.sim.update(die_seed=1, wait_for=[0])
-    specs = runkit.specs(3)
-    runkit.execute(specs[2], ctx)
-    (tmp_path / "executed.log").unlink()
-    try:
-        results = run_all(specs, ctx, backend="ray", workers=2, progress=False,
-                          execute=runkit.execute)
-    finally:
-        ray.shutdown()
-        cloudpickle.unregister_pickle_by_value(runkit)
-    assert [r.metrics["ade"] for r in results] == [0.0, 1.0, 2.0]
-    assert runkit.executed(tmp_path) == [0, 1, 1]
