@@ -3,8 +3,10 @@ on SUMO `usa` car following (transfer), and what the learned models' actions res
 
     .venv/bin/python benchmarks/bench_car_following.py [--epochs 3] [--localized-epochs N]
         [--archetype-epochs N] [--schema car-following] [--recovery none [perturb ...]]
-        [--selection loss|closed-loop] [--usa-minutes 3] [--usa-egos 40] [--no-transfer]
-        [--cache out/bench-cache] [--test-share 0.3] [--val-share 0.1] [--seed 0] [--json]
+        [--selection loss|closed-loop] [--models localized archetype] [--speed-std 2]
+        [--gap-std 3] [--unroll-horizon 15] [--unroll-weight 1] [--usa-minutes 3]
+        [--usa-egos 40] [--no-transfer] [--cache out/bench-cache] [--test-share 0.3]
+        [--val-share 0.1] [--seed 0] [--json]
 
 Split by time block, because a platoon's vehicles are correlated: the vehicles that enter in the
 last ``--test-share`` of the recording's time are the test egos, those entering in the
@@ -19,7 +21,11 @@ collisions, clipped share, ADE, and the ratios of the two RMSEs to the better ca
 (the floor), constant velocity, IDM one-step, IDM spacing-calibrated, and per ``--recovery``
 method the localized LSTM at 100 % and the DLIRL archetype (learned cumulants) trained on
 I-80, each choosing its epoch by ``--selection`` (closed-loop: dlirl.train.selection on the
-validation block's vehicles, driven before the test block).
+validation block's vehicles, driven before the test block). ``--models`` trains only some of
+the two; ``--speed-std``, ``--gap-std`` (perturbed histories, dlirl.train.recovery.RecoveryOptions),
+``--unroll-horizon`` and ``--unroll-weight`` (the unrolled loss) are the recovery settings
+compared in BENCHMARKS.md: choose them by ``validation`` (the chosen epoch's closed-loop score
+on the validation egos), never by the test figures.
 
 Transfer (unless ``--no-transfer``): the same models, trained on I-80, drive ``--usa-egos``
 cars of SUMO's ``usa`` culture (``--usa-minutes`` of it, seed 0, cached in ``--cache``) that
@@ -57,7 +63,9 @@ from dlirl.sim import ConstantVelocityPolicy, ReplayPolicy, simulate
 from dlirl.train import SELECTIONS, train_archetype, train_localized
 from dlirl.train.choices import RECOVERY_METHODS
 from dlirl.train.copycat import sensitivities
+from dlirl.train.recovery import RecoveryOptions
 from dlirl.train.selection import CRITERION, ClosedLoopValidator
+from dlirl.train.unroll import UNROLL_HORIZON, UNROLL_WEIGHT
 
 LEARNED = ("localized LSTM 100 %", "DLIRL archetype")
 ORACLE = "true SUMO IDM (oracle)"
@@ -178,6 +186,17 @@ def main() -> int:
     ap.add_argument("--recovery", nargs="+", choices=RECOVERY_METHODS, default=["none"],
                     help="recovery methods to compare (each trains both learned models)")
     ap.add_argument("--selection", choices=SELECTIONS, default="loss")
+    ap.add_argument("--models", nargs="+", choices=("localized", "archetype"),
+                    default=["localized", "archetype"], help="which learned models to train")
+    defaults = RecoveryOptions()
+    ap.add_argument("--speed-std", type=float, default=defaults.speed_std,
+                    help="m/s, perturbed histories' speed deviation")
+    ap.add_argument("--gap-std", type=float, default=defaults.gap_std,
+                    help="m, perturbed histories' further position deviation")
+    ap.add_argument("--unroll-horizon", type=int, default=UNROLL_HORIZON,
+                    help="decision steps of the unrolled loss")
+    ap.add_argument("--unroll-weight", type=float, default=UNROLL_WEIGHT,
+                    help="weight of the unrolled loss")
     ap.add_argument("--usa-minutes", type=float, default=3.0)
     ap.add_argument("--usa-egos", type=int, default=40)
     ap.add_argument("--no-transfer", action="store_true", help="skip the SUMO usa transfer")
@@ -213,6 +232,8 @@ def main() -> int:
     # validation of the validation block's vehicles too
     past = ds.filter(t_max=t_test)
     options: dict[str, Any] = {}
+    rec_kw = {"recovery_options": RecoveryOptions(speed_std=args.speed_std, gap_std=args.gap_std),
+              "unroll_horizon": args.unroll_horizon, "unroll_weight": args.unroll_weight}
     if args.selection == "closed-loop":
         options["validate"] = ClosedLoopValidator(past, blocks["val"], seed=args.seed,
                                                   longitudinal_only=True, schema=schema)
@@ -226,12 +247,15 @@ def main() -> int:
     learned: dict[str, Any] = {}
     for method in args.recovery:
         # the recovery keywords exist once the recovery methods are merged: "none" passes none
-        kw = dict(options, **({"recovery": method, "dataset": past} if method != "none" else {}))
+        kw = dict(options, **({"recovery": method, "dataset": past, **rec_kw}
+                              if method != "none" else {}))
         tag = f" [{method}]" if len(args.recovery) > 1 else ""
-        learned[LEARNED[0] + tag] = timed(LEARNED[0] + tag, lambda kw=kw: train_localized(
-            part["train"], part["val"], epochs=le, seed=args.seed, progress=False, **kw))
-        learned[LEARNED[1] + tag] = timed(LEARNED[1] + tag, lambda kw=kw: train_archetype(
-            part["train"], part["val"], epochs=ae, seed=args.seed, progress=False, **kw))
+        if "localized" in args.models:
+            learned[LEARNED[0] + tag] = timed(LEARNED[0] + tag, lambda kw=kw: train_localized(
+                part["train"], part["val"], epochs=le, seed=args.seed, progress=False, **kw))
+        if "archetype" in args.models:
+            learned[LEARNED[1] + tag] = timed(LEARNED[1] + tag, lambda kw=kw: train_archetype(
+                part["train"], part["val"], epochs=ae, seed=args.seed, progress=False, **kw))
     models.update({name: m.policy() for name, m in learned.items()})
     rows: dict[str, dict[str, Any]] = {}
     for name, pol in models.items():
@@ -248,6 +272,10 @@ def main() -> int:
         "samples": {b: len(p) for b, p in part.items()},
         "epochs": {"localized": le, "archetype": ae},
         "chosen_epoch": {name: best_epoch(m.meta) for name, m in learned.items()},
+        "validation": {name: chosen_validation(m.meta) for name, m in learned.items()},
+        "recovery_settings": {"speed_std": args.speed_std, "gap_std": args.gap_std,
+                              "unroll_horizon": args.unroll_horizon,
+                              "unroll_weight": args.unroll_weight},
         "idm": {"one-step": asdict(idm1.params), "spacing": asdict(idms.params), "better": better},
         "models": rows,
     }
@@ -299,10 +327,22 @@ def best_epoch(meta: dict[str, Any]) -> int | None:
     return int(min(h, key=lambda r: r[key])["epoch"])
 
 
+def chosen_validation(meta: dict[str, Any]) -> dict[str, float] | None:
+    """The closed-loop validation figures of the kept epoch (score, spacing RMSE, at-fault
+    egos), by which settings are chosen; None without closed-loop selection."""
+    h = meta.get("history") or []
+    if not h or CRITERION not in h[0]:
+        return None
+    best = min(h, key=lambda r: r[CRITERION])
+    return {"score": best[CRITERION], "spacing_rmse_m": best.get("val_spacing_rmse_m", np.nan),
+            "at_fault": best.get("val_at_fault", np.nan)}
+
+
 def _table(r: dict[str, Any]) -> str:
     lines = [f"I-80 lane 1, schema {r['schema']}, selection {r['selection']}, time-block split "
              f"{r['split']}, samples {r['samples']}, better IDM: {r['idm']['better']}, chosen "
-             f"epochs {r['chosen_epoch']}", *_rows(r["models"])]
+             f"epochs {r['chosen_epoch']}", f"validation (chosen epoch) {r['validation']}",
+             *_rows(r["models"])]
     lines.append(f"\nsensitivity of the mean predicted ax (m/s²) on {r['samples']['test']} test samples")
     lines.append(f"{'model':<30}{'ax_prev last':>13}{'ax_prev all':>12}{'vx all':>8}"
                  f"{'gap / 2':>9}")

@@ -203,7 +203,7 @@ def test_check_recovery_names_the_value_and_the_choices(platoons) -> None:  # ty
     assert check_recovery("dagger", DRIVING, ds) == "dagger"
     assert check_recovery("none", FeatureSchema(), None) == "none"
     with pytest.raises(ConfigError, match=r"unknown method 'replay' \(choose from none, perturb, "
-                                          r"dagger, unroll\)"):
+                                          r"dagger, unroll, perturb\+unroll\)"):
         check_recovery("replay", CF, ds)
     with pytest.raises(ConfigError, match=r"'perturb' needs the front gap.*paper"):
         check_recovery("perturb", FeatureSchema(), ds)

@@ -25,8 +25,16 @@ from dlirl.features.schema import FeatureSchema
 from dlirl.models.dlirl import DlirlModel
 from dlirl.models.localized import LocalizedModel
 from dlirl.sim import simulate
+from dlirl.models.idm import IDMParams
 from dlirl.train.localized import train_localized
-from dlirl.train.unroll import Episodes, UnrolledLoss, frame_state, single_thread
+from dlirl.train.recovery import RecoveryOptions
+from dlirl.train.unroll import (
+    Episodes,
+    UnrolledLoss,
+    check_unroll_device,
+    frame_state,
+    single_thread,
+)
 
 CF = FeatureSchema.named("car-following")
 DRIVING = FeatureSchema.named("driving")
@@ -123,6 +131,10 @@ def test_the_state_function_on_the_i80_log_equals_the_training_samples() -> None
                                rtol=1e-6, atol=1e-6)
 
 
+#: The pairs' labeller for perturbed histories: their drivers' gap S0 + T_GAP · v.
+PAIRS_LABELLER = RecoveryOptions(idm=IDMParams(v0=30.0, T=1.2, s0=2.0, a_max=1.5, b=2.0))
+
+
 def test_schemas_without_a_front_gap_and_a_missing_dataset_are_refused() -> None:
     ds = traffic()
     keys = np.array(["r1/1"])
@@ -132,9 +144,15 @@ def test_schemas_without_a_front_gap_and_a_missing_dataset_are_refused() -> None
         UnrolledLoss(None, keys, CF)  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="no training vehicle has 104 consecutive"):
         UnrolledLoss(ds, keys, CF, horizon=100)
+    samples = extract_samples(ds, CF)
     with pytest.raises(ConfigError, match="unknown method 'unrol'"):
-        train_localized(*[extract_samples(ds, CF)] * 2, epochs=1, recovery="unrol", dataset=ds,
+        train_localized(samples, samples, epochs=1, recovery="unrol", dataset=ds,
                         progress=False)
+    # the combination needs what both of its parts need
+    with pytest.raises(ConfigError, match="'perturb\\+unroll' drives the training vehicles"):
+        train_localized(samples, samples, epochs=1, recovery="perturb+unroll", progress=False)
+    with pytest.raises(ConfigError, match="'perturb\\+unroll' trains on the CPU only"):
+        check_unroll_device("perturb+unroll", torch.device("cuda"))
 
 
 def logged_actions(ep: Episodes, first: torch.Tensor
@@ -279,7 +297,10 @@ def follower_models() -> dict[str, LocalizedModel]:
     with single_thread():  # tiny networks: threads cost more than they give
         return {"clone": train_localized(train, train, **common),
                 "unroll": train_localized(train, train, recovery="unroll", dataset=ds,
-                                          **common)}
+                                          **common),
+                "perturb+unroll": train_localized(train, train, recovery="perturb+unroll",
+                                                  dataset=ds, recovery_options=PAIRS_LABELLER,
+                                                  **common)}
 
 
 def test_unrolled_training_returns_to_the_logged_gap_where_cloning_does_not(
@@ -295,6 +316,41 @@ def test_unrolled_training_returns_to_the_logged_gap_where_cloning_does_not(
     history = follower_models["unroll"].meta["history"]
     assert "unroll_position" in history[0] and "unroll_speed" in history[0]
     assert follower_models["unroll"].meta["unroll"] == {"horizon": 15, "weight": 1.0}
+
+
+def test_perturbed_histories_with_the_unrolled_loss_return_to_the_logged_gap(
+        follower_models: dict[str, LocalizedModel]) -> None:
+    both = follower_models["perturb+unroll"]
+    for shift in (4.0, -4.0):
+        err = np.abs(final_gap_error(both, shift))
+        assert err.max() < 0.25 * abs(shift), err
+    # both parts ran: the perturbed copies (half the samples, the default share) joined the
+    # minibatches and every batch added the unrolled loss
+    meta = both.meta
+    n = int((extract_samples(pairs(), CF).track_id % 2 == 0).sum())
+    assert meta["recovery"]["method"] == "perturb+unroll"
+    assert 0.4 * n < meta["recovery"]["augmented_samples"] <= 0.55 * n
+    assert meta["recovery"]["options"] == {"share": 0.5, "speed_std": 2.0, "gap_std": 3.0,
+                                           "ramp_s": 2.0}
+    assert meta["recovery"]["idm"]["calibration"] == "given"
+    assert meta["unroll"] == {"horizon": 15, "weight": 1.0}
+    assert "unroll_position" in meta["history"][0]
+
+
+def test_the_combination_with_a_zero_unroll_weight_is_perturb() -> None:
+    """With weight 0 the unrolled loss adds nothing: the same parameters as ``perturb``, so the
+    combination trains on exactly perturb's minibatches; with weight 1 it does not."""
+    ds = pairs()
+    s = extract_samples(ds, CF)
+    common: dict[str, Any] = {"epochs": 2, "seed": 1, "progress": False, "dataset": ds,
+                              "recovery_options": PAIRS_LABELLER}
+    with single_thread():
+        perturb = train_localized(s, s, recovery="perturb", **common)
+        zero = train_localized(s, s, recovery="perturb+unroll", unroll_weight=0.0, **common)
+        one = train_localized(s, s, recovery="perturb+unroll", **common)
+    for (k, p), q in zip(perturb.state_dict().items(), zero.state_dict().values(), strict=True):
+        assert p.equal(q), k
+    assert not perturb.state_dict()["head.weight"].equal(one.state_dict()["head.weight"])
 
 
 def test_the_train_cli_takes_recovery_unroll_on_a_canonical_dataset_only(

@@ -5,10 +5,16 @@ from __future__ import annotations
 
 #: Training that recovers from its own errors (dlirl.train.recovery, dlirl.train.unroll;
 #: docs/models.md, "Recovery training" and "Multi-step loss").
-RECOVERY_METHODS: tuple[str, ...] = ("none", "perturb", "dagger", "unroll")
+#: "perturb+unroll" trains on the perturbed histories and adds the unrolled loss.
+RECOVERY_METHODS: tuple[str, ...] = ("none", "perturb", "dagger", "unroll", "perturb+unroll")
 #: How the archetype and the localized LSTM choose their epoch: the validation loss, or the
 #: closed-loop score on validation egos (dlirl.train.selection; docs/models.md).
 SELECTIONS: tuple[str, ...] = ("loss", "closed-loop")
+
+
+def recovery_parts(method: str) -> tuple[str, ...]:
+    """The single methods a recovery method combines ("perturb+unroll" -> perturb, unroll)."""
+    return tuple(method.split("+"))
 
 
 def default_recovery(columns: tuple[str, ...]) -> str:

@@ -13,6 +13,9 @@ states with recovery targets (``recovery=`` of ``train_archetype`` and ``train_l
   drives training vehicles in the log-replay simulator; the states it visits join the
   training set.
 
+``perturb+unroll`` trains on the perturbed histories and adds the multi-step loss of
+dlirl.train.unroll (``unroll``) to every minibatch.
+
 Both label with one rule (``recovery_targets``), spacing- and speed-based, not "return to the
 logged position" (which teaches catch-up surges): the logged action plus the change that a
 car-following model makes for the changed gap and speeds, a* = a_log + IDM(s) - IDM(s_log),
@@ -42,7 +45,7 @@ from dlirl.features.schema import (
 from dlirl.features.state import state_headway, ttc_from_gaps
 from dlirl.models.idm import IDMParams, calibrate_idm, idm_acceleration
 from dlirl.models.policy import Policy
-from dlirl.train.choices import RECOVERY_METHODS
+from dlirl.train.choices import RECOVERY_METHODS, recovery_parts
 
 if TYPE_CHECKING:
     from dlirl.data.dataset import Dataset
@@ -77,10 +80,11 @@ def check_recovery(method: str, schema: FeatureSchema, dataset: Dataset | None) 
     if method not in RECOVERY_METHODS:
         raise ConfigError(f"recovery: unknown method {method!r} (choose from "
                           f"{', '.join(RECOVERY_METHODS)})")
-    if method in NEEDS_GAP and "gap_front" not in schema.columns:
+    parts = recovery_parts(method)
+    if any(m in NEEDS_GAP for m in parts) and "gap_front" not in schema.columns:
         raise ConfigError(f"recovery {method!r} needs the front gap in the state (the driving or "
                           f"car-following schema); the schema {schema.name or 'given'} has none")
-    if method in NEEDS_DATASET and dataset is None:
+    if any(m in NEEDS_DATASET for m in parts) and dataset is None:
         raise ConfigError(f"recovery {method!r} drives the training vehicles in their dataset: "
                           "pass the canonical dataset (a features folder has no world)")
     return method
@@ -130,8 +134,8 @@ class RecoveryOptions:
     def to_json(self, method: str) -> dict[str, Any]:
         """The options ``method`` uses."""
         keys = {"perturb": ("share", "speed_std", "gap_std", "ramp_s"),
-                "dagger": ("rounds", "egos", "steps")}.get(method, ())
-        return {k: getattr(self, k) for k in keys}
+                "dagger": ("rounds", "egos", "steps")}
+        return {k: getattr(self, k) for m in recovery_parts(method) for k in keys.get(m, ())}
 
 
 def labelling_idm(train: Samples) -> tuple[IDMParams, str]:
@@ -356,13 +360,13 @@ class Recovery:
             self.idm, self.idm_source = self.options.idm, "given"
         else:
             self.idm, self.idm_source = labelling_idm(train)
-        if self.method == "perturb":
+        if "perturb" in recovery_parts(self.method):
             self._add(*perturbed_samples(train, self.idm, self.options, seed))
 
     @property
     def active(self) -> bool:
         """Whether this module adds samples (``unroll`` is dlirl.train.unroll's)."""
-        return self.method in ("perturb", "dagger")
+        return bool({"perturb", "dagger"} & set(recovery_parts(self.method)))
 
     def _add(self, s: Samples, source: np.ndarray) -> None:
         self.samples = s if self.samples is None else Samples.concat([self.samples, s])

@@ -44,6 +44,7 @@ from dlirl.features.schema import (
 )
 from dlirl.features.state import compute_state, gaps_and_closing, neighbour_rows, world_from_rows
 from dlirl.sim.engine import MotionLimits
+from dlirl.train.choices import recovery_parts
 
 #: Decision steps of one unroll: 15 steps = 3 s at 5 Hz, two time headways of car following.
 #: A speed error shows in the spacing only after a few steps (1 m/s is 0.2 m a step), and
@@ -354,10 +355,10 @@ def unroll_hooks(recovery: str, dataset: Dataset | None, train: Samples, action_
                  ) -> tuple[Callable[[], tuple[torch.Tensor, dict[str, float]]] | None,
                             Callable[[int], None] | None]:
     """For a trainer: ``(extra_loss, start_epoch)`` of ``dlirl.train.loop.fit`` when
-    ``recovery`` is "unroll" (the weighted unrolled loss over the training samples' vehicles
+    ``recovery`` is "unroll" or "perturb+unroll" (the weighted unrolled loss over the training samples' vehicles
     of ``dataset``), ``(None, None)`` for the other methods (dlirl.train.recovery checks
     them)."""
-    if recovery != "unroll":
+    if "unroll" not in recovery_parts(recovery):
         return None, None
     if not weight >= 0:
         raise ConfigError(f"unroll weight must be >= 0, not {weight!r}")
@@ -376,6 +377,6 @@ def unroll_hooks(recovery: str, dataset: Dataset | None, train: Samples, action_
 def check_unroll_device(recovery: str, device: torch.device) -> None:
     """The unroll's episodes live on the CPU: ConfigError for ``recovery="unroll"`` on another
     device (one line, naming the fix)."""
-    if recovery == "unroll" and device.type != "cpu":
-        raise ConfigError(f"recovery 'unroll' trains on the CPU only (its episodes are CPU "
+    if "unroll" in recovery_parts(recovery) and device.type != "cpu":
+        raise ConfigError(f"recovery {recovery!r} trains on the CPU only (its episodes are CPU "
                           f"tensors), not on {device.type}: use device cpu")
