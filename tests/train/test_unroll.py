@@ -23,9 +23,9 @@ from dlirl.features.resample import resample
 from dlirl.features.samples import Samples
 from dlirl.features.schema import FeatureSchema
 from dlirl.models.dlirl import DlirlModel
+from dlirl.models.idm import IDMParams
 from dlirl.models.localized import LocalizedModel
 from dlirl.sim import simulate
-from dlirl.models.idm import IDMParams
 from dlirl.train.localized import train_localized
 from dlirl.train.recovery import RecoveryOptions
 from dlirl.train.unroll import (
