@@ -84,7 +84,7 @@ def test_selection_and_recovery_default_to_the_measured_best_and_bad_ones_name_t
                                           r"\(known: loss, closed-loop\)$"):
         parse_config(_with(train={"selection": "driving"}))
     with pytest.raises(ConfigError, match=r"^train\.recovery: unknown recovery method 'magic' "
-                                          r"\(known: none, perturb, dagger, unroll\)$"):
+                                          r"\(known: none, perturb, dagger, unroll, perturb\+unroll\)$"):
         parse_config(_with(train={"recovery": "magic"}))
     with pytest.raises(ConfigError, match=r"^train\.recovery: 'perturb' needs a state with the "
                                           r"front gap .*not 'paper'"):

@@ -258,8 +258,8 @@ def _trainer_flags(p: argparse.ArgumentParser, func: Any) -> None:
                    "closed-loop there, loss on a features folder)")
     p.add_argument("--recovery", choices=RECOVERY_METHODS, default=None,
                    help="recovery training (docs/models.md): perturbed histories, DAgger in the "
-                   "log-replay simulator (needs a canonical dataset) or the unrolled loss; "
-                   "the perturb, dagger and unroll methods need the front gap in the state "
+                   "log-replay simulator (needs a canonical dataset), the unrolled loss, or "
+                   "perturb+unroll (both); all but none need the front gap in the state "
                    "(--schema driving or car-following; default perturb there, none with the "
                    "paper state)")
     _common(p)
