@@ -22,10 +22,11 @@ collisions, clipped share, ADE, and the ratios of the two RMSEs to the better ca
 method the localized LSTM at 100 % and the DLIRL archetype (learned cumulants) trained on
 I-80, each choosing its epoch by ``--selection`` (closed-loop: dlirl.train.selection on the
 validation block's vehicles, driven before the test block). ``--models`` trains only some of
-the two; ``--speed-std``, ``--gap-std`` (perturbed histories, dlirl.train.recovery.RecoveryOptions),
-``--unroll-horizon`` and ``--unroll-weight`` (the unrolled loss) are the recovery settings
-compared in BENCHMARKS.md: choose them by ``validation`` (the chosen epoch's closed-loop score
-on the validation egos), never by the test figures.
+the two. ``--speed-std``, ``--gap-std`` (perturbed histories,
+dlirl.train.recovery.RecoveryOptions), ``--unroll-horizon`` and ``--unroll-weight`` (the
+unrolled loss) are the recovery settings compared in BENCHMARKS.md: choose them by
+``validation`` (the kept epoch's closed-loop score on the validation egos), never by the test
+figures.
 
 Transfer (unless ``--no-transfer``): the same models, trained on I-80, drive ``--usa-egos``
 cars of SUMO's ``usa`` culture (``--usa-minutes`` of it, seed 0, cached in ``--cache``) that

@@ -355,9 +355,9 @@ def unroll_hooks(recovery: str, dataset: Dataset | None, train: Samples, action_
                  ) -> tuple[Callable[[], tuple[torch.Tensor, dict[str, float]]] | None,
                             Callable[[int], None] | None]:
     """For a trainer: ``(extra_loss, start_epoch)`` of ``dlirl.train.loop.fit`` when
-    ``recovery`` is "unroll" or "perturb+unroll" (the weighted unrolled loss over the training samples' vehicles
-    of ``dataset``), ``(None, None)`` for the other methods (dlirl.train.recovery checks
-    them)."""
+    ``recovery`` is "unroll" or "perturb+unroll" (the weighted unrolled loss over the training
+    samples' vehicles of ``dataset``), ``(None, None)`` for the other methods
+    (dlirl.train.recovery checks them and adds the perturbed histories)."""
     if "unroll" not in recovery_parts(recovery):
         return None, None
     if not weight >= 0:
