@@ -2,21 +2,28 @@
 of source data, against the calibrated IDM: where more source data stops helping.
 
     .venv/bin/python benchmarks/bench_source_size.py [--minutes 4] [--shares 0.25 0.5 1]
-        [--epochs 2] [--egos 40] [--schema driving] [--selection loss|closed-loop]
-        [--recovery none] [--cache out/bench-cache] [--seed 0] [--json]
+        [--epochs N] [--egos 40] [--schema S] [--selection loss|closed-loop] [--recovery R]
+        [--cache out/bench-cache] [--seed 0] [--out partial.json] [--json]
 
 SUMO's germany culture (``--minutes`` observed, seed 0; synthesised once into ``--cache``, the
-experiments' culture cache) is split by vehicle as the experiments split it (70 / 10 / 20 ...:
-test 30 %, validation 10 %, split seed 0). Per share of the training vehicles (nested: a smaller
-share's vehicles are part of a larger one's; the same share of the validation vehicles), the
-archetype (learned cumulants, ``--epochs``, its epoch chosen by ``--selection``, trained with
-``--recovery``) is deployed directly, and IDM is calibrated on the same vehicles (on spacing,
-as the experiments do; one-step where no car-following episode exists). Both drive the same
-``--egos`` test egos (a seeded choice) in log replay; the figures are the experiments' metrics
-(dlirl.experiments.metric_registry) against the logged drives: ADE (m), the speed
-distribution's 1-Wasserstein distance (m/s), at-fault collisions per 100 km (and the count).
-Beside them, the archetype's sensitivities (dlirl.train.copycat.sensitivities) on the test
-samples.
+experiments' culture cache) is split by vehicle as the experiments split it (test 30 %,
+validation 10 %, split seed 0). The training settings default to the demo's ``[train]`` table
+(src/dlirl/experiments/configs/demo.toml: its archetype epochs, state, batch size and encoder;
+selection by driving; the recovery method dlirl.train.choices.default_recovery picks for the
+state), each overridable. Per share of the training vehicles (nested: a smaller share's
+vehicles are part of a larger one's; the same share of the validation vehicles), the archetype
+(learned cumulants) is deployed directly, and IDM is calibrated on the same vehicles twice: on
+spacing, as the experiments do (started from the one-step fit and from the default guess, the
+better kept; the one-step fit where no car-following episode exists), and on the one-step
+error alone. All drive the same ``--egos`` test egos (a seeded choice) in log replay; the
+figures are the experiments' metrics (dlirl.experiments.metric_registry) against the logged
+drives: ADE (m), the speed distribution's 1-Wasserstein distance (m/s), at-fault collisions
+per 100 km (and the count), with the experiments' 90 % intervals (dlirl.experiments.metrics:
+a bootstrap over the test egos; the exact Poisson interval of the at-fault count) and the
+paired interval of archetype minus IDM on the same resampled egos (negative: the archetype is
+better). Beside them, the archetype's sensitivities (dlirl.train.copycat.sensitivities) on
+the test samples. ``--out`` is rewritten (atomically) after every share, so a long run keeps
+the shares it finished.
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ import json
 import os
 import sys
 import time
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -34,39 +42,79 @@ import numpy as np
 from bench_car_following import best_epoch
 from dlirl.data.dataset import Dataset
 from dlirl.errors import DataFormatError
-from dlirl.experiments.config import CultureSpec
-from dlirl.experiments.metric_registry import TargetInfo, evaluate_run
+from dlirl.experiments.config import CultureSpec, load_config
+from dlirl.experiments.metric_registry import REGISTRY, TargetInfo, evaluate_run
+from dlirl.experiments.metrics import Bootstrap
 from dlirl.experiments.runner import load_culture_data, prepare_culture, prepare_features
 from dlirl.experiments.schemes import trainer_options
 from dlirl.features.schema import SCHEMA_NAMES, FeatureSchema
 from dlirl.features.splits import select_fraction
+from dlirl.io import write_json
+from dlirl.models.dlirl import DlirlConfig
 from dlirl.models.idm import calibrate_idm
 from dlirl.models.policy import Policy
 from dlirl.sim import simulate
 from dlirl.sim.drives import drives_table, reference_drives
 from dlirl.train import SELECTIONS, train_archetype
-from dlirl.train.choices import RECOVERY_METHODS
+from dlirl.train.choices import RECOVERY_METHODS, default_recovery
 from dlirl.train.copycat import sensitivities
 
 FIGURES = ("ade", "wasserstein.vx", "at_fault_collisions_per_100km")
+MODELS = ("archetype", "idm", "idm_one_step")  # idm: the experiments' (spacing) calibration
+BOOTSTRAP, CONFIDENCE = 1000, 0.9  # the experiments' [metrics] defaults
+
+
+def demo_train() -> Any:
+    """The demo config's [train] table (validated, with its defaults)."""
+    with resources.as_file(resources.files("dlirl.experiments") / "configs" / "demo.toml") as p:
+        return load_config(Path(p), check_paths=False).train
+
+
+def _finite(x: float | None) -> float | None:
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+def with_intervals(runs: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per model: each figure's 90 % interval; for every model but the archetype, the paired
+    interval and verdict of archetype minus it (the experiments' Bootstrap over the same egos)."""
+    results = [{"run": {"target": "germany", "seed": 0, "fraction": 1.0}, "label": name,
+                "metrics": r["metrics"], "ego_stats": r["ego_stats"]} for name, r in runs.items()]
+    boot = Bootstrap(results, n=BOOTSTRAP, confidence=CONFIDENCE)
+    out: dict[str, dict[str, Any]] = {}
+    for name in runs:
+        key = ("germany", name, "f=1")
+        iv = {m: boot.interval(key, REGISTRY[m]) for m in FIGURES}
+        out[name] = {"interval": {m: None if v is None else [_finite(v[0]), _finite(v[1])]
+                                  for m, v in iv.items()}}
+        if name != "archetype":
+            arch = ("germany", "archetype", "f=1")
+            pair = {m: boot.paired(arch, key, REGISTRY[m]) for m in FIGURES}
+            out[name]["archetype_minus"] = {
+                m: None if v is None else [_finite(v[0]), _finite(v[1])] for m, v in pair.items()}
+            out[name]["verdict"] = {m: boot.verdict(arch, key, REGISTRY[m]) for m in FIGURES}
+    return out
 
 
 def main() -> int:
+    train_cfg = demo_train()
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--minutes", type=float, default=4.0)
     ap.add_argument("--shares", type=float, nargs="+", default=[0.25, 0.5, 1.0])
-    ap.add_argument("--epochs", type=int, default=2)
+    ap.add_argument("--epochs", type=int, default=train_cfg.archetype_epochs)
     ap.add_argument("--egos", type=int, default=40)
-    ap.add_argument("--schema", choices=SCHEMA_NAMES, default="driving")
-    ap.add_argument("--selection", choices=SELECTIONS, default="loss")
-    ap.add_argument("--recovery", choices=RECOVERY_METHODS, default="none")
+    ap.add_argument("--schema", choices=SCHEMA_NAMES, default=train_cfg.feature_schema)
+    ap.add_argument("--selection", choices=SELECTIONS, default=train_cfg.selection)
+    ap.add_argument("--recovery", choices=RECOVERY_METHODS, default=None,
+                    help="default: the state's (dlirl.train.choices.default_recovery)")
     ap.add_argument("--cache", default="out/bench-cache")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None, help="JSON rewritten after every share")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     started = time.perf_counter()
     cache = Path(args.cache)
     schema = FeatureSchema.named(args.schema)
+    recovery = args.recovery or default_recovery(schema.columns)
     spec = CultureSpec.model_validate({"preset": "germany", "minutes": args.minutes, "seed": 0})
     ds_path = prepare_culture(spec, cache)
     data = load_culture_data("germany", ds_path, prepare_features(
@@ -79,45 +127,57 @@ def main() -> int:
     lanes = max((max(len(rm.lane_boundaries) - 1, 1) for rm in ds.meta.recordings.values()),
                 default=1)
     target = TargetInfo(name="germany", lanes=lanes, lateral=True)
+    prep_s = time.perf_counter() - started
 
     def drive(policy: Policy) -> dict[str, Any]:
         res = simulate(policy, ds, egos=egos, agents="log", progress=False)
-        m = evaluate_run(reference, drives_table(res), res.per_ego, target=target,
-                         one_step=None, reference_per_ego=replay.per_ego)["metrics"]
-        return {**{k: m.get(k) for k in FIGURES},
+        run = evaluate_run(reference, drives_table(res), res.per_ego, target=target,
+                           one_step=None, reference_per_ego=replay.per_ego)
+        return {"metrics": {k: run["metrics"].get(k) for k in FIGURES},
+                "ego_stats": run["ego_stats"],
                 "at_fault": int(res.per_ego["collision_ahead"].sum()),
                 "min_speed_mps": float(res.rollouts.tracks["vx"].min())}
 
     train_keys = data.train_keys()
-    rows = []
+    result: dict[str, Any] = {
+        "source": f"SUMO germany, {args.minutes:g} min, seed 0", "schema": args.schema,
+        "selection": args.selection, "recovery": recovery, "epochs": args.epochs,
+        "test_egos": len(egos), "train_vehicles": len(train_keys), "prep_s": prep_s, "rows": []}
     for share in sorted(args.shares):
         keys = select_fraction(train_keys, share, args.seed)
         train, val = data.subset(keys), data.val_share(share, args.seed)
         t0 = time.perf_counter()
-        options = trainer_options({"selection": args.selection, "recovery": args.recovery},
+        options = trainer_options({"selection": args.selection, "recovery": recovery},
                                   ds_path, val, longitudinal_only=False, seed=args.seed)
-        arch = train_archetype(train, val, epochs=args.epochs, seed=args.seed, progress=False,
-                               **options)
+        arch = train_archetype(train, val, epochs=args.epochs, batch_size=train_cfg.batch_size,
+                               config=DlirlConfig(encoder=train_cfg.encoder), seed=args.seed,
+                               progress=False, **options)
         t1 = time.perf_counter()
         try:
             idm = calibrate_idm(train, method="spacing")
         except DataFormatError:  # no leader followed long enough
             idm = calibrate_idm(train)
         t2 = time.perf_counter()
-        rows.append({
+        runs = {"archetype": drive(arch.policy()), "idm": drive(idm),
+                "idm_one_step": drive(calibrate_idm(train))}
+        ivs = with_intervals(runs)
+        models = {name: {**{k: v for k, v in r.items() if k != "ego_stats"}, **ivs[name]}
+                  for name, r in runs.items()}
+        models["archetype"].update(sensitivity=sensitivities(arch.policy(), data.test),
+                                   epochs_run=len(arch.meta["history"]),
+                                   chosen_epoch=best_epoch(arch.meta))
+        result["rows"].append({
             "share": share, "vehicles": len(keys), "samples": len(train),
             "km": float(sum(data.vehicle_km.get(k, 0.0) for k in keys)),
-            "archetype": {**drive(arch.policy()),
-                          "sensitivity": sensitivities(arch.policy(), data.test),
-                          "epochs_run": len(arch.meta["history"]),
-                          "chosen_epoch": best_epoch(arch.meta)},
-            "idm": drive(idm), "train_s": t1 - t0, "idm_s": t2 - t1,
-        })
-    result = {"source": f"SUMO germany, {args.minutes:g} min, seed 0", "schema": args.schema,
-              "selection": args.selection, "recovery": args.recovery, "epochs": args.epochs,
-              "test_egos": len(egos), "train_vehicles": len(train_keys), "rows": rows,
-              "wall_s": time.perf_counter() - started, "load_avg": os.getloadavg(),
-              "cpus": os.cpu_count()}
+            **models, "idm_calibration": idm.meta["calibration"],
+            "train_s": t1 - t0, "idm_s": t2 - t1, "share_s": time.perf_counter() - t0,
+            "load_avg": os.getloadavg()})
+        result["wall_s"] = time.perf_counter() - started
+        if args.out:
+            write_json(args.out, result)
+    result.update(load_avg=os.getloadavg(), cpus=os.cpu_count())
+    if args.out:
+        write_json(args.out, result)
     if args.json:
         json.dump(result, sys.stdout, indent=2)
         print()
@@ -130,23 +190,34 @@ def _f(v: float | None, spec: str) -> str:
     return "n/a" if v is None else format(v, spec)
 
 
+def _iv(m: dict[str, Any], key: str, spec: str) -> str:
+    """'value [lo, hi]' of one figure."""
+    iv = m["interval"].get(key)
+    tail = "" if iv is None else f" [{_f(iv[0], spec)}, {_f(iv[1], spec)}]"
+    return _f(m["metrics"][key], spec) + tail
+
+
 def _table(r: dict[str, Any]) -> str:
     lines = [f"{r['source']}, schema {r['schema']}, selection {r['selection']}, recovery "
              f"{r['recovery']}, {r['epochs']} epochs, {r['test_egos']} test egos of germany's "
-             f"test split, of {r['train_vehicles']} training vehicles",
-             f"{'share':>6}{'veh':>5}{'km':>7} | {'ADE m':>7}{'W vx':>6}{'AF/100km':>9}{'AF':>4}"
-             f" | IDM {'ADE m':>7}{'W vx':>6}{'AF/100km':>9}{'AF':>4}"
-             f" | {'axp last':>9}{'axp all':>8}{'vx':>7}{'gap/2':>7}"]
+             f"test split, of {r['train_vehicles']} training vehicles; 90 % intervals"]
     for row in r["rows"]:
-        a, i, s = row["archetype"], row["idm"], row["archetype"]["sensitivity"]
-        lines.append(
-            f"{row['share']:>6.2f}{row['vehicles']:>5d}{row['km']:>7.1f} | "
-            f"{_f(a['ade'], '.2f'):>7}{_f(a['wasserstein.vx'], '.2f'):>6}"
-            f"{_f(a['at_fault_collisions_per_100km'], '.2f'):>9}{a['at_fault']:>4d} | "
-            f"    {_f(i['ade'], '.2f'):>7}{_f(i['wasserstein.vx'], '.2f'):>6}"
-            f"{_f(i['at_fault_collisions_per_100km'], '.2f'):>9}{i['at_fault']:>4d} | "
-            f"{s['ax_prev_last']:>+9.3f}{s['ax_prev_all']:>+8.3f}{s['vx_all']:>+7.3f}"
-            f"{s['gap_half']:>+7.3f}")
+        lines.append(f"\nshare {row['share']:g}: {row['vehicles']} vehicles, {row['km']:.1f} km, "
+                     f"{row['samples']} samples; archetype epoch {row['archetype']['chosen_epoch']}"
+                     f" of {row['archetype']['epochs_run']}, train {row['train_s']:.0f} s")
+        for name in MODELS:
+            m = row[name]
+            lines.append(f"  {name:<13} ADE {_iv(m, 'ade', '.2f'):<22} W vx "
+                         f"{_iv(m, 'wasserstein.vx', '.2f'):<20} AF/100km "
+                         f"{_iv(m, 'at_fault_collisions_per_100km', '.1f'):<20} AF {m['at_fault']}")
+            for key in FIGURES if name != "archetype" else ():
+                d = m["archetype_minus"][key]
+                if d is not None:
+                    lines.append(f"    archetype - {name} {key}: [{_f(d[0], '+.2f')}, "
+                                 f"{_f(d[1], '+.2f')}] {m['verdict'][key]}")
+        s = row["archetype"]["sensitivity"]
+        lines.append(f"  sensitivity ax_prev last {s['ax_prev_last']:+.3f} all "
+                     f"{s['ax_prev_all']:+.3f} vx {s['vx_all']:+.3f} gap/2 {s['gap_half']:+.3f}")
     lines.append(f"\nwall {r['wall_s']:.0f} s, load {r['load_avg']}")
     return "\n".join(lines)
 
