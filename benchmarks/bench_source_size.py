@@ -44,7 +44,7 @@ from dlirl.data.dataset import Dataset
 from dlirl.errors import DataFormatError
 from dlirl.experiments.config import CultureSpec, load_config
 from dlirl.experiments.metric_registry import REGISTRY, TargetInfo, evaluate_run
-from dlirl.experiments.metrics import Bootstrap
+from dlirl.experiments.metrics import Bootstrap, GroupKey
 from dlirl.experiments.runner import load_culture_data, prepare_culture, prepare_features
 from dlirl.experiments.schemes import trainer_options
 from dlirl.features.schema import SCHEMA_NAMES, FeatureSchema
@@ -74,24 +74,37 @@ def _finite(x: float | None) -> float | None:
     return None if x is None or not np.isfinite(x) else float(x)
 
 
-def with_intervals(runs: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+def _pair(v: tuple[float, float] | None) -> list[float | None] | None:
+    return None if v is None else [_finite(v[0]), _finite(v[1])]
+
+
+def with_intervals(runs: dict[str, dict[str, Any]], share: float,
+                   previous: tuple[float, dict[str, Any]] | None) -> dict[str, dict[str, Any]]:
     """Per model: each figure's 90 % interval; for every model but the archetype, the paired
-    interval and verdict of archetype minus it (the experiments' Bootstrap over the same egos)."""
-    results = [{"run": {"target": "germany", "seed": 0, "fraction": 1.0}, "label": name,
-                "metrics": r["metrics"], "ego_stats": r["ego_stats"]} for name, r in runs.items()]
+    interval and verdict of archetype minus it; for the archetype, the same against the
+    archetype of the ``previous`` (share, run) (the experiments' Bootstrap: the same resampled
+    egos for every run, so the differences are paired)."""
+    def result(label: str, f: float, r: dict[str, Any]) -> dict[str, Any]:
+        return {"run": {"target": "germany", "seed": 0, "fraction": f}, "label": label,
+                "metrics": r["metrics"], "ego_stats": r["ego_stats"]}
+
+    results = [result(name, share, r) for name, r in runs.items()]
+    if previous is not None:
+        results.append(result("archetype", previous[0], previous[1]))
     boot = Bootstrap(results, n=BOOTSTRAP, confidence=CONFIDENCE)
+    arch = ("germany", "archetype", f"f={share:g}")
     out: dict[str, dict[str, Any]] = {}
     for name in runs:
-        key = ("germany", name, "f=1")
-        iv = {m: boot.interval(key, REGISTRY[m]) for m in FIGURES}
-        out[name] = {"interval": {m: None if v is None else [_finite(v[0]), _finite(v[1])]
-                                  for m, v in iv.items()}}
-        if name != "archetype":
-            arch = ("germany", "archetype", "f=1")
-            pair = {m: boot.paired(arch, key, REGISTRY[m]) for m in FIGURES}
-            out[name]["archetype_minus"] = {
-                m: None if v is None else [_finite(v[0]), _finite(v[1])] for m, v in pair.items()}
-            out[name]["verdict"] = {m: boot.verdict(arch, key, REGISTRY[m]) for m in FIGURES}
+        key = ("germany", name, f"f={share:g}")
+        out[name] = {"interval": {m: _pair(boot.interval(key, REGISTRY[m])) for m in FIGURES}}
+        ref: GroupKey | None = key
+        if name == "archetype":
+            ref = None if previous is None else ("germany", "archetype", f"f={previous[0]:g}")
+        if ref is not None:
+            tag = "minus_previous_share" if name == "archetype" else "archetype_minus"
+            out[name][tag] = {m: _pair(boot.paired(arch, ref, REGISTRY[m])) for m in FIGURES}
+            out[name][f"{tag}_verdict"] = {m: boot.verdict(arch, ref, REGISTRY[m])
+                                           for m in FIGURES}
     return out
 
 
@@ -143,6 +156,7 @@ def main() -> int:
         "source": f"SUMO germany, {args.minutes:g} min, seed 0", "schema": args.schema,
         "selection": args.selection, "recovery": recovery, "epochs": args.epochs,
         "test_egos": len(egos), "train_vehicles": len(train_keys), "prep_s": prep_s, "rows": []}
+    previous: tuple[float, dict[str, Any]] | None = None  # the archetype of the last share
     for share in sorted(args.shares):
         keys = select_fraction(train_keys, share, args.seed)
         train, val = data.subset(keys), data.val_share(share, args.seed)
@@ -160,7 +174,8 @@ def main() -> int:
         t2 = time.perf_counter()
         runs = {"archetype": drive(arch.policy()), "idm": drive(idm),
                 "idm_one_step": drive(calibrate_idm(train))}
-        ivs = with_intervals(runs)
+        ivs = with_intervals(runs, share, previous)
+        previous = (share, runs["archetype"])
         models = {name: {**{k: v for k, v in r.items() if k != "ego_stats"}, **ivs[name]}
                   for name, r in runs.items()}
         models["archetype"].update(sensitivity=sensitivities(arch.policy(), data.test),
@@ -210,11 +225,14 @@ def _table(r: dict[str, Any]) -> str:
             lines.append(f"  {name:<13} ADE {_iv(m, 'ade', '.2f'):<22} W vx "
                          f"{_iv(m, 'wasserstein.vx', '.2f'):<20} AF/100km "
                          f"{_iv(m, 'at_fault_collisions_per_100km', '.1f'):<20} AF {m['at_fault']}")
-            for key in FIGURES if name != "archetype" else ():
-                d = m["archetype_minus"][key]
+            tag = "minus_previous_share" if name == "archetype" else "archetype_minus"
+            what = "archetype - the previous share's" if name == "archetype" else (
+                f"archetype - {name}")
+            for key in FIGURES if tag in m else ():
+                d = m[tag][key]
                 if d is not None:
-                    lines.append(f"    archetype - {name} {key}: [{_f(d[0], '+.2f')}, "
-                                 f"{_f(d[1], '+.2f')}] {m['verdict'][key]}")
+                    lines.append(f"    {what} {key}: [{_f(d[0], '+.2f')}, "
+                                 f"{_f(d[1], '+.2f')}] {m[tag + '_verdict'][key]}")
         s = row["archetype"]["sensitivity"]
         lines.append(f"  sensitivity ax_prev last {s['ax_prev_last']:+.3f} all "
                      f"{s['ax_prev_all']:+.3f} vx {s['vx_all']:+.3f} gap/2 {s['gap_half']:+.3f}")
