@@ -42,6 +42,7 @@ import numpy as np
 from bench_car_following import best_epoch
 from dlirl.data.dataset import Dataset
 from dlirl.errors import DataFormatError
+from dlirl.experiments.commands import DEMO_CONFIG
 from dlirl.experiments.config import CultureSpec, load_config
 from dlirl.experiments.metric_registry import REGISTRY, TargetInfo, evaluate_run
 from dlirl.experiments.metrics import Bootstrap, GroupKey
@@ -66,7 +67,7 @@ BOOTSTRAP, CONFIDENCE = 1000, 0.9  # the experiments' [metrics] defaults
 
 def demo_train() -> Any:
     """The demo config's [train] table (validated, with its defaults)."""
-    with resources.as_file(resources.files("dlirl.experiments") / "configs" / "demo.toml") as p:
+    with resources.as_file(resources.files("dlirl.experiments") / "configs" / DEMO_CONFIG) as p:
         return load_config(Path(p), check_paths=False).train
 
 
