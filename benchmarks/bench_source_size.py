@@ -156,7 +156,8 @@ def main() -> int:
     result: dict[str, Any] = {
         "source": f"SUMO germany, {args.minutes:g} min, seed 0", "schema": args.schema,
         "selection": args.selection, "recovery": recovery, "epochs": args.epochs,
-        "seed": args.seed, "test_egos": len(egos), "train_vehicles": len(train_keys), "prep_s": prep_s, "rows": []}
+        "seed": args.seed, "test_egos": len(egos), "train_vehicles": len(train_keys),
+        "prep_s": prep_s, "rows": []}
     previous: tuple[float, dict[str, Any]] | None = None  # the archetype of the last share
     for share in sorted(args.shares):
         keys = select_fraction(train_keys, share, args.seed)
@@ -215,8 +216,8 @@ def _iv(m: dict[str, Any], key: str, spec: str) -> str:
 
 def _table(r: dict[str, Any]) -> str:
     lines = [f"{r['source']}, schema {r['schema']}, selection {r['selection']}, recovery "
-             f"{r['recovery']}, {r['epochs']} epochs, seed {r['seed']}, {r['test_egos']} test egos of germany's "
-             f"test split, of {r['train_vehicles']} training vehicles; 90 % intervals"]
+             f"{r['recovery']}, {r['epochs']} epochs, seed {r['seed']}, {r['test_egos']} test "
+             f"egos of germany's test split, of {r['train_vehicles']} training vehicles; 90 % intervals"]
     for row in r["rows"]:
         lines.append(f"\nshare {row['share']:g}: {row['vehicles']} vehicles, {row['km']:.1f} km, "
                      f"{row['samples']} samples; archetype epoch {row['archetype']['chosen_epoch']}"
