@@ -217,7 +217,8 @@ def _iv(m: dict[str, Any], key: str, spec: str) -> str:
 def _table(r: dict[str, Any]) -> str:
     lines = [f"{r['source']}, schema {r['schema']}, selection {r['selection']}, recovery "
              f"{r['recovery']}, {r['epochs']} epochs, seed {r['seed']}, {r['test_egos']} test "
-             f"egos of germany's test split, of {r['train_vehicles']} training vehicles; 90 % intervals"]
+             f"egos of germany's test split, of {r['train_vehicles']} training vehicles; "
+             f"90 % intervals"]
     for row in r["rows"]:
         lines.append(f"\nshare {row['share']:g}: {row['vehicles']} vehicles, {row['km']:.1f} km, "
                      f"{row['samples']} samples; archetype epoch {row['archetype']['chosen_epoch']}"
