@@ -154,7 +154,7 @@ def main() -> int:
 
     train_keys = data.train_keys()
     result: dict[str, Any] = {
-        "source": f"SUMO germany, {args.minutes:g} min, seed 0", "schema": args.schema,
+        "source": f"SUMO germany, {args.minutes:g} min, synthesis seed 0", "schema": args.schema,
         "selection": args.selection, "recovery": recovery, "epochs": args.epochs,
         "seed": args.seed, "test_egos": len(egos), "train_vehicles": len(train_keys),
         "prep_s": prep_s, "rows": []}
