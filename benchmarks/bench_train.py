@@ -1,28 +1,43 @@
-"""Training throughput, recalibration time and policy inference speed (issue 5).
+"""Training throughput, recalibration time and policy inference speed.
 
-    .venv/bin/python benchmarks/bench_train.py [--encoder paper|small|both] [--steps 60] [--no-training]
+    .venv/bin/python benchmarks/bench_train.py [--encoder paper|small|both] [--steps 60]
+        [--no-training] [--no-unroll] [--json out.json]
 
-Training: samples/s of archetype training steps (batch 128, both axis networks, all losses,
-Adam), learned cumulants. Recalibration: wall time of recalibrate(mode="w") on 2 % of a
-100,000-sample culture (2,000 samples of 40 vehicles), Ψ and the cross-validation of the
-prior included (prior="auto"). Inference: decisions/s of
-DlirlPolicy.act at batch 4096 (both axes, deterministic). torch uses 2 threads.
+Training: samples/s of archetype training steps (batch 128, both axis networks, CE + MSE +
+ITD, Adam), learned cumulants, with the per-step losses; then the same with the unrolled
+loss (``recovery="unroll"``, dlirl.train.unroll: a toy dataset's vehicles, the driving
+schema). Recalibration: time of recalibrate(mode="w") on 2 % of a 100,000-sample culture
+(2,000 samples of 40 vehicles), Ψ and the cross-validation of the prior included
+(prior="auto"), no bootstrap. Inference: decisions/s of DlirlPolicy.act at batch 4096 (both
+axes, deterministic). torch uses 2 threads (recalibration sets 1 itself).
+
+Every figure is given twice: wall-clock (best of 3, what the 2 cores deliver on an idle
+machine) and CPU time per sample on one thread (time.process_time with
+torch.set_num_threads(1)), which a machine shared with other jobs disturbs far less.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch
 
+from dlirl.features.extract import extract_samples
 from dlirl.features.samples import Samples
 from dlirl.features.schema import DIRECTIONS, FeatureSchema
 from dlirl.models.dlirl import DlirlConfig, DlirlModel
 from dlirl.models.policy import Observation
-from dlirl.train.dlirl import dlirl_loss, make_batch, recalibrate
+from dlirl.testing.train import toy_dataset
+from dlirl.train.dlirl import Batch, dlirl_loss, make_batch, recalibrate
+from dlirl.train.unroll import UNROLL_HORIZON, UNROLL_WEIGHT, unroll_hooks
+
+BATCH = 128
 
 
 def synthetic_samples(n: int, seed: int = 0) -> Samples:
@@ -45,64 +60,137 @@ def synthetic_samples(n: int, seed: int = 0) -> Samples:
                    t=np.arange(n, dtype=np.float64) * 0.2)
 
 
-def bench_training(encoder: str, steps: int, data: Samples) -> float:
-    torch.manual_seed(0)
-    model = DlirlModel(data.schema, DlirlConfig(encoder=encoder))
-    b = make_batch(model, data)
+def timed(fn: Callable[[], Any], repeats: int, threads: int) -> tuple[float, float]:
+    """(best wall s, best CPU s) of ``repeats`` calls of ``fn``: wall with ``threads`` torch
+    threads, CPU (process_time) with one."""
+    before = torch.get_num_threads()
+    wall = cpu = float("inf")
+    try:
+        for n, clock in ((threads, time.perf_counter), (1, time.process_time)):
+            torch.set_num_threads(n)
+            for _ in range(repeats):
+                t0 = clock()
+                fn()
+                best = clock() - t0
+                if clock is time.perf_counter:
+                    wall = min(wall, best)
+                else:
+                    cpu = min(cpu, best)
+    finally:
+        torch.set_num_threads(before)
+    return wall, cpu
+
+
+def training_steps(model: DlirlModel, b: Batch, steps: int,
+                   extra: Callable[[], tuple[torch.Tensor, dict[str, float]]] | None = None
+                   ) -> Callable[[], None]:
+    """``steps`` Adam steps of batch 128 (as dlirl.train.loop.fit runs them), as a callable."""
     params = [p for n, p in model.named_parameters() if not n.endswith(".w")]
     opt = torch.optim.Adam(params, lr=1e-3, fused=True)
-    order = torch.from_numpy(np.random.default_rng(0).permutation(len(data)))
-    best = 0.0
-    for rep in range(3):  # best of 3 runs of ``steps`` steps: the machine is shared
-        t0 = time.perf_counter()
-        for i in range(steps):
-            j = (rep * steps + i) * 128 % (len(data) - 128)
-            loss, _ = dlirl_loss(model, b.take(order[j:j + 128]))
+    order = torch.from_numpy(np.random.default_rng(0).permutation(len(b)))
+    start = [0]
+
+    def run() -> None:
+        for _ in range(steps):
+            j = start[0] * BATCH % (len(b) - BATCH)
+            start[0] += 1
+            loss, _ = dlirl_loss(model, b.take(order[j:j + BATCH]))
+            if extra is not None:
+                loss = loss + extra()[0]
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-        best = max(best, steps * 128 / (time.perf_counter() - t0))
-    return best
+    return run
+
+
+def bench_training(encoder: str, steps: int, data: Samples, threads: int) -> dict[str, float]:
+    torch.manual_seed(0)
+    model = DlirlModel(data.schema, DlirlConfig(encoder=encoder))
+    wall, cpu = timed(training_steps(model, make_batch(model, data), steps), 3, threads)
+    return {"samples_per_s": steps * BATCH / wall, "cpu_us_per_sample": cpu / (steps * BATCH) * 1e6}
+
+
+def bench_unroll(encoder: str, steps: int, threads: int) -> dict[str, float]:
+    """Training steps with the unrolled loss added to every batch (recovery="unroll")."""
+    dataset = toy_dataset(30, 60.0, seed=0)
+    train = extract_samples(dataset, FeatureSchema.named("driving"))
+    torch.manual_seed(0)
+    model = DlirlModel(train.schema, DlirlConfig(encoder=encoder))
+    extra, start_epoch = unroll_hooks("unroll", dataset, train,
+                                      lambda s: model.expected_action(s)[:, 0],
+                                      horizon=UNROLL_HORIZON, weight=UNROLL_WEIGHT, seed=0)
+    assert extra is not None and start_epoch is not None
+    start_epoch(0)
+    wall, cpu = timed(training_steps(model, make_batch(model, train), steps, extra), 3, threads)
+    return {"samples_per_s": steps * BATCH / wall, "cpu_us_per_sample": cpu / (steps * BATCH) * 1e6,
+            "n_train_samples": len(train)}
+
+
+def bench_recalibration(model: DlirlModel, threads: int) -> dict[str, Any]:
+    target = synthetic_samples(100_000, seed=1).select(np.arange(2_000))  # 2 % of 100,000
+    out: dict[str, Any] = {}
+    wall, cpu = timed(lambda: out.update(r=recalibrate(model, target, seed=0)), 3, threads)
+    hist = out["r"].meta["history"]
+    return {"wall_s": wall, "cpu_s": cpu, "samples": len(target), "vehicles": 40,
+            "newton_steps": {h["axis"]: h["steps"] for h in hist},
+            "cv_newton_steps": {h["axis"]: h.get("cv_steps") for h in hist},
+            "prior": {h["axis"]: h["prior"] for h in hist},
+            "parameters": out["r"].meta["trainable_parameters"]}
+
+
+def bench_inference(model: DlirlModel, threads: int) -> dict[str, float]:
+    pol = model.policy()
+    s = synthetic_samples(4096, seed=2)
+    obs = Observation(s.states, s.gaps, s.closing_speeds)
+    pol.act(obs)
+    wall, cpu = timed(lambda: [pol.act(obs) for _ in range(5)], 5, threads)
+    return {"decisions_per_s": 5 * 4096 / wall, "cpu_us_per_decision": cpu / (5 * 4096) * 1e6}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--encoder", choices=("paper", "small", "both"), default="both")
     ap.add_argument("--steps", type=int, default=60)
-    ap.add_argument("--no-training", action="store_true", help="skip the training figure")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--no-training", action="store_true", help="skip the training figures")
+    ap.add_argument("--no-unroll", action="store_true", help="skip the unrolled-loss figure")
+    ap.add_argument("--json", help="write the figures to this JSON file")
     args = ap.parse_args()
-    torch.set_num_threads(2)
-    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
-          f"load average {os.getloadavg()[0]:.2f}")
+    torch.set_num_threads(args.threads)
+    result: dict[str, Any] = {"torch": torch.__version__, "threads": args.threads,
+                              "load_average_start": os.getloadavg()[0], "encoders": {}}
+    print(f"torch {torch.__version__}, threads {args.threads}, load average "
+          f"{os.getloadavg()[0]:.2f}; wall (best of 3) | CPU on 1 thread")
     data = synthetic_samples(20_000)
     encoders = ("paper", "small") if args.encoder == "both" else (args.encoder,)
-    for enc in () if args.no_training else encoders:
-        print(f"training  encoder={enc:5s}: {bench_training(enc, args.steps, data):8,.0f} samples/s"
-              " (batch 128, both axes, CE + MSE + ITD, Adam)")
-    torch.manual_seed(0)
     for enc in encoders:
+        fig: dict[str, Any] = {}
+        if not args.no_training:
+            fig["training"] = t = bench_training(enc, args.steps, data, args.threads)
+            print(f"training     encoder={enc:5s}: {t['samples_per_s']:8,.0f} samples/s | "
+                  f"{t['cpu_us_per_sample']:6.1f} us CPU/sample (batch {BATCH}, both axes, "
+                  "per-step losses CE + MSE + ITD, Adam)")
+            if not args.no_unroll:
+                fig["training_unroll"] = u = bench_unroll(enc, max(args.steps // 3, 5),
+                                                          args.threads)
+                print(f"  + unroll   encoder={enc:5s}: {u['samples_per_s']:8,.0f} samples/s | "
+                      f"{u['cpu_us_per_sample']:6.1f} us CPU/sample (recovery='unroll', "
+                      f"horizon {UNROLL_HORIZON}, driving schema)")
+        torch.manual_seed(0)
         model = DlirlModel(data.schema, DlirlConfig(encoder=enc)).eval()
-        target = synthetic_samples(100_000, seed=1).select(np.arange(2_000))  # 2 % of 100,000
-        times = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            r = recalibrate(model, target, seed=0)
-            times.append(time.perf_counter() - t0)
-        steps = "+".join(str(h["steps"]) for h in r.meta["history"])
-        print(f"recalibrate encoder={enc:5s}: {min(times):6.2f} s wall for 2,000 samples "
-              f"(40 vehicles; prior auto: cross-validation + {steps} Adam steps, "
-              f"{r.meta['trainable_parameters']} parameters)")
-        pol = model.policy()
-        s = synthetic_samples(4096, seed=2)
-        obs = Observation(s.states, s.gaps, s.closing_speeds)
-        pol.act(obs)
-        best = 0.0
-        for _ in range(5):
-            t0 = time.perf_counter()
-            for _ in range(5):
-                pol.act(obs)
-            best = max(best, 5 * 4096 / (time.perf_counter() - t0))
-        print(f"inference encoder={enc:5s}: {best:8,.0f} decisions/s (batch 4096, both axes)")
+        fig["recalibration"] = r = bench_recalibration(model, args.threads)
+        print(f"recalibrate  encoder={enc:5s}: {r['wall_s']:6.2f} s wall | {r['cpu_s']:5.2f} s CPU "
+              f"for 2,000 samples (40 vehicles; prior auto, no bootstrap; Newton steps "
+              f"{r['newton_steps']}, cross-validation {r['cv_newton_steps']}, "
+              f"{r['parameters']} parameters)")
+        fig["inference"] = i = bench_inference(model, args.threads)
+        print(f"inference    encoder={enc:5s}: {i['decisions_per_s']:8,.0f} decisions/s | "
+              f"{i['cpu_us_per_decision']:5.2f} us CPU/decision (batch 4096, both axes)")
+        result["encoders"][enc] = fig
+    result["load_average_end"] = os.getloadavg()[0]
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -117,15 +117,18 @@ class Encoder(nn.Module):
         layers = []
         size = in_features
         for kind, hidden in spec:
-            layers.append(kinds[kind](size, hidden, batch_first=True))
+            layers.append(kinds[kind](size, hidden))
             size = hidden
         self.layers = nn.ModuleList(layers)
         self.out_features = size
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Last hidden state [B, H] of batch-first inputs [B, W, D]."""
+        # time-first between the layers: one transpose, not two per layer (batch_first)
+        x = x.transpose(0, 1)
         for layer in self.layers:
             x, _ = layer(x)
-        return x[:, -1]
+        return x[-1]
 
 
 class AxisNetwork(nn.Module):
@@ -278,9 +281,10 @@ def sample_bins(probs: np.ndarray, values: np.ndarray, rng: np.random.Generator)
 _AXIS_POOL: ThreadPoolExecutor | None = None
 
 
-def _axis_pool() -> ThreadPoolExecutor:
+def axis_pool() -> ThreadPoolExecutor:
     """One helper thread per process: the lateral network runs beside the longitudinal one
-    (torch ops release the GIL, so the two axes use both cores: ~1.5x more decisions/s)."""
+    (torch ops release the GIL, so the two axes use both cores: ~1.5x more decisions/s; in
+    training, dlirl.train.dlirl.dlirl_loss)."""
     global _AXIS_POOL
     if _AXIS_POOL is None:
         _AXIS_POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dlirl-axis")
@@ -309,7 +313,7 @@ class DlirlPolicy:
         with torch.inference_mode():
             x = self.model.transform(x)
         g = 0 if self.model.config.n_groups == 1 and self.group is None else self.group
-        lat = _axis_pool().submit(_axis_probs, self.model.lat, x, g)
+        lat = axis_pool().submit(_axis_probs, self.model.lat, x, g)
         lon = _axis_probs(self.model.lon, x, g)
         return lon.cpu(), lat.result().cpu()
 

@@ -21,7 +21,7 @@ from dlirl.models.cumulants import (
     cumulant_statistics,
     state_cumulants,
 )
-from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel
+from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel, axis_pool
 from dlirl.models.policy import Policy
 from dlirl.models.transform import input_statistics
 from dlirl.torchdevice import resolve_device
@@ -120,48 +120,75 @@ def dlirl_loss(model: DlirlModel, b: Batch, *, itd: bool = True
     ITD: ‖Ψ(s,a) − (Φ(s,a) + γ·stopgrad Ψ(s',a'))‖² at the recorded (binned) a and a', masked
     where there is no next step. Φ is the learned head (learned mode, gradient reaches it) or the
     observed cumulants (state mode).
+
+    On the CPU the lateral network's forward pass runs in the axis thread of
+    dlirl.models.dlirl beside the longitudinal one (the two graphs share nothing; torch ops
+    release the GIL), with the same numbers as one after the other.
     """
-    cfg = model.config
     x = model.transform(b.states)
     xn = model.transform(b.next_states) if itd else None
-    group: int | torch.Tensor | None = b.group if b.group is not None else 0
-    total = torch.zeros(())
-    parts: dict[str, float] = {}
-    rows = torch.arange(len(b))
-    mask = b.has_next.to(torch.float32)
-    for axis, net, col in (("lon", model.lon, 0), ("lat", model.lat, 1)):
-        a = b.actions[:, col]
-        hidden = net.hidden(net.encoder(x))  # [B, A, M]
-        logp = torch.log_softmax(net.q_grid(hidden, group), dim=-1)
-        lo, hi, frac = b.labels[col]
-        ce = -((1 - frac) * logp[rows, lo] + frac * logp[rows, hi]).mean()
-        mse = ((logp.exp() @ net.grid - a) ** 2).mean()
-        loss = cfg.ce_weight * ce + cfg.mse_weight * mse
-        parts[f"{axis}_ce"], parts[f"{axis}_mse"] = float(ce.detach()), float(mse.detach())
-        if itd and xn is not None:
-            idx, idx_next = b.bins[col]
-            with torch.no_grad():
-                psi_next = net.psi_head(net.hidden(net.encoder(xn), idx_next))
-            h_sa = hidden[rows, idx]  # [B, M] at the recorded action
-            if net.phi_head is not None:  # learned Φ: the gradient reaches the Φ head
-                err = ((net.psi_head(h_sa) - (net.phi_head(h_sa) + cfg.gamma * psi_next))
-                       ** 2).sum(-1)
-            else:
-                assert b.phi is not None
-                if cfg.itd_actions == "grid":
-                    raw = counterfactual_cumulants(b.phi, b.current, b.nxt, b.actions, net.grid,
-                                                   axis, model.schema)
-                    phi = (raw - model.phi_mean) / model.phi_std  # [B, A, 12]
-                    err = ((net.psi_head(hidden) - (phi + cfg.gamma * psi_next[:, None, :])) ** 2).sum(-1).mean(-1)
-                else:
-                    phi = (b.phi - model.phi_mean) / model.phi_std
-                    err = ((net.psi_head(h_sa) - (phi + cfg.gamma * psi_next)) ** 2).sum(-1)
-            itd_loss = (err * mask).sum() / mask.sum().clamp(min=1.0)
-            loss = loss + cfg.itd_weight * itd_loss
-            parts[f"{axis}_itd"] = float(itd_loss.detach())
-        total = total + loss
-    parts["loss"] = float(total.detach())
+    args = (model, b, x, xn)
+    if x.device.type == "cpu":
+        lat = axis_pool().submit(_in_grad_mode(torch.is_grad_enabled(), _axis_loss), *args, 1)
+        lon_loss, parts = _axis_loss(*args, 0)
+        lat_loss, lat_parts = lat.result()
+    else:
+        lon_loss, parts = _axis_loss(*args, 0)
+        lat_loss, lat_parts = _axis_loss(*args, 1)
+    total = lon_loss + lat_loss
+    parts = {**parts, **lat_parts, "loss": float(total.detach())}
     return total, parts
+
+
+def _in_grad_mode(enabled: bool, fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``fn`` under the caller's grad mode (it is thread-local: a pool thread has its own)."""
+    def run(*args: Any) -> Any:
+        with torch.set_grad_enabled(enabled):
+            return fn(*args)
+    return run
+
+
+def _axis_loss(model: DlirlModel, b: Batch, x: torch.Tensor, xn: torch.Tensor | None, col: int
+               ) -> tuple[torch.Tensor, dict[str, float]]:
+    """One axis' part of dlirl_loss (``col`` 0: lon, 1: lat) from transformed states."""
+    cfg = model.config
+    axis, net = AXES[col], model.axes()[col]
+    group: int | torch.Tensor | None = b.group if b.group is not None else 0
+    rows = torch.arange(len(b))
+    a = b.actions[:, col]
+    hidden = net.hidden(net.encoder(x))  # [B, A, M]
+    logp = torch.log_softmax(net.q_grid(hidden, group), dim=-1)
+    lo, hi, frac = b.labels[col]
+    # gather, not logp[rows, lo]: its backward is a scatter, not a sorting index_put
+    ce = -((1 - frac) * logp.gather(1, lo[:, None])[:, 0]
+           + frac * logp.gather(1, hi[:, None])[:, 0]).mean()
+    mse = ((logp.exp() @ net.grid - a) ** 2).mean()
+    loss = cfg.ce_weight * ce + cfg.mse_weight * mse
+    parts = {f"{axis}_ce": float(ce.detach()), f"{axis}_mse": float(mse.detach())}
+    if xn is not None:
+        mask = b.has_next.to(torch.float32)
+        idx, idx_next = b.bins[col]
+        with torch.no_grad():
+            psi_next = net.psi_head(net.hidden(net.encoder(xn), idx_next))
+        h_sa = hidden[rows, idx]  # [B, M] at the recorded action
+        if net.phi_head is not None:  # learned Φ: the gradient reaches the Φ head
+            err = ((net.psi_head(h_sa) - (net.phi_head(h_sa) + cfg.gamma * psi_next))
+                   ** 2).sum(-1)
+        else:
+            assert b.phi is not None
+            if cfg.itd_actions == "grid":
+                raw = counterfactual_cumulants(b.phi, b.current, b.nxt, b.actions, net.grid,
+                                               axis, model.schema)
+                phi = (raw - model.phi_mean) / model.phi_std  # [B, A, 12]
+                err = ((net.psi_head(hidden) - (phi + cfg.gamma * psi_next[:, None, :])) ** 2
+                       ).sum(-1).mean(-1)
+            else:
+                phi = (b.phi - model.phi_mean) / model.phi_std
+                err = ((net.psi_head(h_sa) - (phi + cfg.gamma * psi_next)) ** 2).sum(-1)
+        itd_loss = (err * mask).sum() / mask.sum().clamp(min=1.0)
+        loss = loss + cfg.itd_weight * itd_loss
+        parts[f"{axis}_itd"] = float(itd_loss.detach())
+    return loss, parts
 
 
 def evaluate(model: DlirlModel, b: Batch, *, itd: bool = True) -> float:
@@ -548,6 +575,7 @@ def _newton(problems: _WProblems, w0: torch.Tensor, *, max_steps: int, tol: floa
         d = -torch.cholesky_solve(grad[..., None], chol)[..., 0]
         decrease = -(grad * d).sum(1)  # twice the decrease the quadratic model predicts
         done = decrease <= 2 * tol * value.abs().clamp(min=1e-12)
+        w[idx[done]] += d[done]  # the last, tiny step: quadratic convergence squares the error
         t = torch.ones(len(idx), dtype=w.dtype)
         pending = ~done
         for _ in range(40):
