@@ -42,8 +42,11 @@ def test_gradient_and_hessian_are_those_of_the_loss() -> None:
     assert torch.allclose(pr.value(w), value)
     for p in range(4):
         assert torch.allclose(value[p], direct_loss(pr, w[p], p))
-        g = torch.autograd.functional.jacobian(lambda v: direct_loss(pr, v, p), w[p])
-        h = torch.autograd.functional.hessian(lambda v: direct_loss(pr, v, p), w[p])
+        def f(v: torch.Tensor, p: int = p) -> torch.Tensor:
+            return direct_loss(pr, v, p)
+
+        g = torch.autograd.functional.jacobian(f, w[p])
+        h = torch.autograd.functional.hessian(f, w[p])
         assert torch.allclose(grad[p], g, atol=1e-10), p
         assert torch.allclose(hess[p], h, atol=1e-10), p
 
