@@ -60,25 +60,26 @@ def synthetic_samples(n: int, seed: int = 0) -> Samples:
                    t=np.arange(n, dtype=np.float64) * 0.2)
 
 
-def timed(fn: Callable[[], Any], repeats: int, threads: int) -> tuple[float, float]:
-    """(best wall s, best CPU s) of ``repeats`` calls of ``fn``: wall with ``threads`` torch
-    threads, CPU (process_time) with one."""
+def timed(fn: Callable[[], Any], repeats: int, threads: int) -> tuple[float, float, float]:
+    """(wall s, CPU s, main-thread CPU s), each the best of ``repeats`` calls of ``fn``: wall
+    with ``threads`` torch threads; CPU (process_time, every thread) and the calling thread's
+    CPU (thread_time: the critical path when the axis thread runs beside it) with one."""
     before = torch.get_num_threads()
-    wall = cpu = float("inf")
+    wall = cpu = main = float("inf")
     try:
-        for n, clock in ((threads, time.perf_counter), (1, time.process_time)):
-            torch.set_num_threads(n)
-            for _ in range(repeats):
-                t0 = clock()
-                fn()
-                best = clock() - t0
-                if clock is time.perf_counter:
-                    wall = min(wall, best)
-                else:
-                    cpu = min(cpu, best)
+        torch.set_num_threads(threads)
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            wall = min(wall, time.perf_counter() - t0)
+        torch.set_num_threads(1)
+        for _ in range(repeats):
+            c0, m0 = time.process_time(), time.thread_time()
+            fn()
+            cpu, main = min(cpu, time.process_time() - c0), min(main, time.thread_time() - m0)
     finally:
         torch.set_num_threads(before)
-    return wall, cpu
+    return wall, cpu, main
 
 
 def training_steps(model: DlirlModel, b: Batch, steps: int,
@@ -106,8 +107,10 @@ def training_steps(model: DlirlModel, b: Batch, steps: int,
 def bench_training(encoder: str, steps: int, data: Samples, threads: int) -> dict[str, float]:
     torch.manual_seed(0)
     model = DlirlModel(data.schema, DlirlConfig(encoder=encoder))
-    wall, cpu = timed(training_steps(model, make_batch(model, data), steps), 3, threads)
-    return {"samples_per_s": steps * BATCH / wall, "cpu_us_per_sample": cpu / (steps * BATCH) * 1e6}
+    wall, cpu, main = timed(training_steps(model, make_batch(model, data), steps), 3, threads)
+    n = steps * BATCH
+    return {"samples_per_s": n / wall, "cpu_us_per_sample": cpu / n * 1e6,
+            "main_thread_cpu_us_per_sample": main / n * 1e6}
 
 
 def bench_unroll(encoder: str, steps: int, threads: int) -> dict[str, float]:
@@ -121,15 +124,17 @@ def bench_unroll(encoder: str, steps: int, threads: int) -> dict[str, float]:
                                       horizon=UNROLL_HORIZON, weight=UNROLL_WEIGHT, seed=0)
     assert extra is not None and start_epoch is not None
     start_epoch(0)
-    wall, cpu = timed(training_steps(model, make_batch(model, train), steps, extra), 3, threads)
-    return {"samples_per_s": steps * BATCH / wall, "cpu_us_per_sample": cpu / (steps * BATCH) * 1e6,
-            "n_train_samples": len(train)}
+    wall, cpu, main = timed(training_steps(model, make_batch(model, train), steps, extra), 3,
+                            threads)
+    n = steps * BATCH
+    return {"samples_per_s": n / wall, "cpu_us_per_sample": cpu / n * 1e6,
+            "main_thread_cpu_us_per_sample": main / n * 1e6, "n_train_samples": len(train)}
 
 
 def bench_recalibration(model: DlirlModel, threads: int) -> dict[str, Any]:
     target = synthetic_samples(100_000, seed=1).select(np.arange(2_000))  # 2 % of 100,000
     out: dict[str, Any] = {}
-    wall, cpu = timed(lambda: out.update(r=recalibrate(model, target, seed=0)), 3, threads)
+    wall, cpu, _ = timed(lambda: out.update(r=recalibrate(model, target, seed=0)), 3, threads)
     hist = out["r"].meta["history"]
     return {"wall_s": wall, "cpu_s": cpu, "samples": len(target), "vehicles": 40,
             "newton_steps": {h["axis"]: h["steps"] for h in hist},
@@ -143,7 +148,7 @@ def bench_inference(model: DlirlModel, threads: int) -> dict[str, float]:
     s = synthetic_samples(4096, seed=2)
     obs = Observation(s.states, s.gaps, s.closing_speeds)
     pol.act(obs)
-    wall, cpu = timed(lambda: [pol.act(obs) for _ in range(5)], 5, threads)
+    wall, cpu, _ = timed(lambda: [pol.act(obs) for _ in range(5)], 5, threads)
     return {"decisions_per_s": 5 * 4096 / wall, "cpu_us_per_decision": cpu / (5 * 4096) * 1e6}
 
 
@@ -154,6 +159,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-training", action="store_true", help="skip the training figures")
     ap.add_argument("--no-unroll", action="store_true", help="skip the unrolled-loss figure")
+    ap.add_argument("--no-recalibration", action="store_true",
+                    help="skip the recalibration and inference figures")
     ap.add_argument("--json", help="write the figures to this JSON file")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -168,14 +175,20 @@ def main() -> None:
         if not args.no_training:
             fig["training"] = t = bench_training(enc, args.steps, data, args.threads)
             print(f"training     encoder={enc:5s}: {t['samples_per_s']:8,.0f} samples/s | "
-                  f"{t['cpu_us_per_sample']:6.1f} us CPU/sample (batch {BATCH}, both axes, "
-                  "per-step losses CE + MSE + ITD, Adam)")
+                  f"{t['cpu_us_per_sample']:6.1f} us CPU/sample, "
+                  f"{t['main_thread_cpu_us_per_sample']:6.1f} on the main thread (batch {BATCH}, "
+                  "both axes, per-step losses CE + MSE + ITD, Adam)")
             if not args.no_unroll:
                 fig["training_unroll"] = u = bench_unroll(enc, max(args.steps // 3, 5),
                                                           args.threads)
                 print(f"  + unroll   encoder={enc:5s}: {u['samples_per_s']:8,.0f} samples/s | "
-                      f"{u['cpu_us_per_sample']:6.1f} us CPU/sample (recovery='unroll', "
+                      f"{u['cpu_us_per_sample']:6.1f} us CPU/sample, "
+                      f"{u['main_thread_cpu_us_per_sample']:6.1f} on the main thread "
+                      f"(recovery='unroll', "
                       f"horizon {UNROLL_HORIZON}, driving schema)")
+        result["encoders"][enc] = fig
+        if args.no_recalibration:
+            continue
         torch.manual_seed(0)
         model = DlirlModel(data.schema, DlirlConfig(encoder=enc)).eval()
         fig["recalibration"] = r = bench_recalibration(model, args.threads)
@@ -186,7 +199,6 @@ def main() -> None:
         fig["inference"] = i = bench_inference(model, args.threads)
         print(f"inference    encoder={enc:5s}: {i['decisions_per_s']:8,.0f} decisions/s | "
               f"{i['cpu_us_per_decision']:5.2f} us CPU/decision (batch 4096, both axes)")
-        result["encoders"][enc] = fig
     result["load_average_end"] = os.getloadavg()[0]
     if args.json:
         with open(args.json, "w") as f:
