@@ -121,23 +121,37 @@ def dlirl_loss(model: DlirlModel, b: Batch, *, itd: bool = True
     where there is no next step. Φ is the learned head (learned mode, gradient reaches it) or the
     observed cumulants (state mode).
 
-    On the CPU the lateral network's forward pass runs in the axis thread of
-    dlirl.models.dlirl beside the longitudinal one (the two graphs share nothing; torch ops
-    release the GIL), with the same numbers as one after the other.
+    On the CPU the axis thread of dlirl.models.dlirl computes, beside the longitudinal
+    network's forward pass, that network's Ψ(s', a') and then the lateral network's whole
+    forward pass (the graphs share nothing; torch ops release the GIL): the same numbers as
+    one after the other, with a third of the work off the calling thread.
     """
     x = model.transform(b.states)
     xn = model.transform(b.next_states) if itd else None
-    args = (model, b, x, xn)
+
+    def next_psi(col: int) -> Callable[[], torch.Tensor | None]:
+        return lambda: None if xn is None else _next_psi(model, b, xn, col)
+
     if x.device.type == "cpu":
-        lat = axis_pool().submit(_in_grad_mode(torch.is_grad_enabled(), _axis_loss), *args, 1)
-        lon_loss, parts = _axis_loss(*args, 0)
+        pool = axis_pool()
+        lon_next = pool.submit(next_psi(0))
+        lat = pool.submit(_in_grad_mode(torch.is_grad_enabled(), _axis_loss), model, b, x, 1,
+                          next_psi(1))
+        lon_loss, parts = _axis_loss(model, b, x, 0, lon_next.result)
         lat_loss, lat_parts = lat.result()
     else:
-        lon_loss, parts = _axis_loss(*args, 0)
-        lat_loss, lat_parts = _axis_loss(*args, 1)
+        lon_loss, parts = _axis_loss(model, b, x, 0, next_psi(0))
+        lat_loss, lat_parts = _axis_loss(model, b, x, 1, next_psi(1))
     total = lon_loss + lat_loss
     parts = {**parts, **lat_parts, "loss": float(total.detach())}
     return total, parts
+
+
+def _next_psi(model: DlirlModel, b: Batch, xn: torch.Tensor, col: int) -> torch.Tensor:
+    """The inverse-TD target's Ψ(s', a') [B, 12] of axis ``col`` at the recorded a' (no grad)."""
+    net = model.axes()[col]
+    with torch.no_grad():
+        return net.psi_head(net.hidden(net.encoder(xn), b.bins[col][1]))
 
 
 def _in_grad_mode(enabled: bool, fn: Callable[..., Any]) -> Callable[..., Any]:
@@ -148,9 +162,11 @@ def _in_grad_mode(enabled: bool, fn: Callable[..., Any]) -> Callable[..., Any]:
     return run
 
 
-def _axis_loss(model: DlirlModel, b: Batch, x: torch.Tensor, xn: torch.Tensor | None, col: int
+def _axis_loss(model: DlirlModel, b: Batch, x: torch.Tensor, col: int,
+               next_psi: Callable[[], torch.Tensor | None]
                ) -> tuple[torch.Tensor, dict[str, float]]:
-    """One axis' part of dlirl_loss (``col`` 0: lon, 1: lat) from transformed states."""
+    """One axis' part of dlirl_loss (``col`` 0: lon, 1: lat) from transformed states;
+    ``next_psi()`` gives its Ψ(s', a') (None: no inverse-TD term)."""
     cfg = model.config
     axis, net = AXES[col], model.axes()[col]
     group: int | torch.Tensor | None = b.group if b.group is not None else 0
@@ -165,11 +181,10 @@ def _axis_loss(model: DlirlModel, b: Batch, x: torch.Tensor, xn: torch.Tensor | 
     mse = ((logp.exp() @ net.grid - a) ** 2).mean()
     loss = cfg.ce_weight * ce + cfg.mse_weight * mse
     parts = {f"{axis}_ce": float(ce.detach()), f"{axis}_mse": float(mse.detach())}
-    if xn is not None:
+    psi_next = next_psi()
+    if psi_next is not None:
         mask = b.has_next.to(torch.float32)
-        idx, idx_next = b.bins[col]
-        with torch.no_grad():
-            psi_next = net.psi_head(net.hidden(net.encoder(xn), idx_next))
+        idx = b.bins[col][0]
         h_sa = hidden[rows, idx]  # [B, M] at the recorded action
         if net.phi_head is not None:  # learned Φ: the gradient reaches the Φ head
             err = ((net.psi_head(h_sa) - (net.phi_head(h_sa) + cfg.gamma * psi_next))
