@@ -183,3 +183,33 @@ def test_folded_q_equals_psi_dot_w() -> None:
         for g in (1, None, groups):
             np.testing.assert_allclose(m.lon.q_grid(hidden, g).numpy(),
                                        m.lon.q_values(psi, g).numpy(), rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("cumulants", ["learned", "state"])
+def test_training_loss_with_the_axis_thread_is_the_serial_one(cumulants: str) -> None:
+    """dlirl_loss runs the lateral network in the axis thread: its value, parts and every
+    gradient are bit for bit those of the two axes computed one after the other."""
+    from dlirl.testing.train import idm_samples
+    from dlirl.train.dlirl import _axis_loss, _next_psi, dlirl_loss, make_batch
+
+    s = idm_samples(25.0, 4, 16, seed=0)
+    torch.manual_seed(0)
+    m = DlirlModel(s.schema, DlirlConfig(cumulants=cumulants)).train()
+    b = make_batch(m, s)
+    loss, parts = dlirl_loss(m, b)
+    loss.backward()
+    threaded = {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}
+    m.zero_grad(set_to_none=True)
+    x, xn = m.transform(b.states), m.transform(b.next_states)
+    serial = [_axis_loss(m, b, x, k, lambda k=k: _next_psi(m, b, xn, k)) for k in (0, 1)]
+    total = serial[0][0] + serial[1][0]
+    total.backward()
+    assert torch.equal(loss, total)
+    assert parts == {**serial[0][1], **serial[1][1], "loss": float(total)}
+    assert set(parts) == {f"{a}_{t}" for a in ("lon", "lat") for t in ("ce", "mse", "itd")} | {"loss"}
+    grads = {n: p.grad for n, p in m.named_parameters() if p.grad is not None}
+    assert grads.keys() == threaded.keys() and len(grads) > 10
+    for n, g in grads.items():
+        assert torch.equal(g, threaded[n]), n
+    with torch.no_grad():  # the caller's grad mode reaches the axis thread
+        assert not dlirl_loss(m, b)[0].requires_grad
