@@ -205,7 +205,7 @@ def test_training_loss_with_the_axis_thread_is_the_serial_one(cumulants: str) ->
     total = serial[0][0] + serial[1][0]
     total.backward()
     assert torch.equal(loss, total)
-    assert parts == {**serial[0][1], **serial[1][1], "loss": float(total)}
+    assert parts == {**serial[0][1], **serial[1][1], "loss": float(total.detach())}
     assert set(parts) == {f"{a}_{t}" for a in ("lon", "lat") for t in ("ce", "mse", "itd")} | {"loss"}
     grads = {n: p.grad for n, p in m.named_parameters() if p.grad is not None}
     assert grads.keys() == threaded.keys() and len(grads) > 10
