@@ -581,15 +581,16 @@ def _newton(problems: _WProblems, w0: torch.Tensor, *, max_steps: int, tol: floa
         # convex everywhere): a descent direction either way
         scale = hess.diagonal(dim1=1, dim2=2).abs().mean(1).clamp(min=1e-12)
         damping = torch.zeros(len(idx), dtype=w.dtype)
-        while True:
+        for _ in range(20):  # up to 1e13 x the diagonal: a gradient step
             chol, info = torch.linalg.cholesky_ex(hess + (damping * scale)[:, None, None] * eye)
             bad = info > 0
             if not bad.any():
                 break
             damping = torch.where(bad, torch.where(damping > 0, damping * 10, 1e-6), damping)
         d = -torch.cholesky_solve(grad[..., None], chol)[..., 0]
+        d[bad] = 0.0  # not finite: no step (the problem stops where it is)
         decrease = -(grad * d).sum(1)  # twice the decrease the quadratic model predicts
-        done = decrease <= 2 * tol * value.abs().clamp(min=1e-12)
+        done = ~(decrease > 2 * tol * value.abs().clamp(min=1e-12))  # NaN included
         w[idx[done]] += d[done]  # the last, tiny step: quadratic convergence squares the error
         t = torch.ones(len(idx), dtype=w.dtype)
         pending = ~done
