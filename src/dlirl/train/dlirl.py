@@ -6,7 +6,7 @@ import copy
 from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
@@ -15,7 +15,6 @@ from dlirl.data.dataset import Dataset
 from dlirl.errors import ConfigError
 from dlirl.features.samples import Samples
 from dlirl.features.schema import DIRECTIONS
-from dlirl.models.checkpoint import samples_sha256
 from dlirl.models.cumulants import (
     counterfactual_cumulants,
     cumulant_statistics,
@@ -23,23 +22,13 @@ from dlirl.models.cumulants import (
 )
 from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel
 from dlirl.models.policy import Policy
-from dlirl.models.transform import input_statistics
 from dlirl.torchdevice import resolve_device
-from dlirl.train.copycat import PrevActionDropout, for_schema, without_prev_action
+from dlirl.train.copycat import for_schema
 from dlirl.train.loop import fit
 from dlirl.train.prior import AUTO_AXES, CV_FOLDS, PRIOR_GRID, RECALIBRATION_PRIOR, check_prior
-from dlirl.train.recovery import Recovery, RecoveryOptions
-from dlirl.train.selection import epoch_selection
-
-if TYPE_CHECKING:
-    from dlirl.data.dataset import Dataset
-from dlirl.train.unroll import (
-    UNROLL_HORIZON,
-    UNROLL_WEIGHT,
-    check_unroll_device,
-    single_thread,
-    unroll_hooks,
-)
+from dlirl.train.recovery import RecoveryOptions
+from dlirl.train.unroll import UNROLL_HORIZON, UNROLL_WEIGHT
+from dlirl.train.wiring import Wiring, len_params, samples_meta
 
 #: The state columns the readable (state-mode) cumulants are computed from.
 STATE_CUMULANT_COLUMNS = ("vx", "vy", "ax_prev", "ay_prev") + tuple(f"ttc_{d}" for d in DIRECTIONS)
@@ -177,16 +166,6 @@ def evaluate(model: DlirlModel, b: Batch, *, itd: bool = True) -> float:
     return tot / len(b)
 
 
-def _meta(train: Samples, val: Samples | None, **extra: Any) -> dict[str, Any]:
-    return {
-        "samples_sha256": samples_sha256(train.states, train.actions, train.next_states,
-                                         train.next_actions, train.has_next),
-        "n_samples": {"train": len(train), "val": 0 if val is None else len(val)},
-        "n_vehicles": {"train": len(np.unique(train.vehicle_keys())) if len(train) else 0},
-        **extra,
-    }
-
-
 def train_archetype(
     train: Samples,
     val: Samples,
@@ -237,8 +216,11 @@ def train_archetype(
     neighbours of ``dataset``, the training culture's Dataset, replaying their logs).
     """
     cfg = replace(config or DlirlConfig(), cumulants=cumulants, n_groups=n_groups)
-    if drop_prev_action:
-        train, val = without_prev_action(train), without_prev_action(val)
+    wiring = Wiring(train, val, seed=seed, device=device, recovery=recovery, dataset=dataset,
+                    recovery_options=recovery_options, ax_prev_dropout=ax_prev_dropout,
+                    drop_prev_action=drop_prev_action, unroll_horizon=unroll_horizon,
+                    unroll_weight=unroll_weight)
+    train, val, rec, dropout = wiring.train, wiring.val, wiring.recovery, wiring.dropout
     missing = [c for c in STATE_CUMULANT_COLUMNS if c not in train.schema.columns]
     if cfg.cumulants == "state" and missing:
         raise ConfigError(f"state cumulants need the state columns {missing}, which this "
@@ -250,10 +232,7 @@ def train_archetype(
             raise ConfigError(f"group_ids must lie in 0..{n_groups - 1}")
     elif group_ids is not None:
         group_ids = None
-    train.schema.check_compatible(val.schema, what="validation samples")
-    rec = Recovery(recovery, train, dataset=dataset, seed=seed, options=recovery_options)
-    torch.manual_seed(seed)
-    mean, std = input_statistics(rec.states_for_statistics(), train.schema)
+    mean, std = wiring.statistics()
     pm = ps = None
     if cfg.cumulants == "state":
         pm, ps = cumulant_statistics(state_cumulants(train.states, train.next_states, train.schema))
@@ -261,33 +240,16 @@ def train_archetype(
     tb = make_batch(model, train, group_ids)
     vb = make_batch(model, val)
     vb.group = None
-    dev = resolve_device(device)  # ``device``: cpu, cuda or auto (dlirl.torchdevice)
-    check_unroll_device(recovery, dev)
-    model.to(dev)
-    tb, vb = tb.to(dev), vb.to(dev)
-    dropout = PrevActionDropout(ax_prev_dropout, train.schema, train.states, seed)
-    n_train = len(tb)
+    model.to(wiring.device)
+    tb, vb = tb.to(wiring.device), vb.to(wiring.device)
 
-    def on_epoch(epoch: int) -> None:
+    def rebuild(extra: Samples) -> None:
         nonlocal tb
-        dropout.start_epoch(epoch)
-        if rec.start_epoch(epoch, model.policy) and rec.samples is not None:
-            model.train()  # the rollouts put it in eval mode
-            groups = None if group_ids is None else np.r_[group_ids, group_ids[rec.source]]
-            tb = make_batch(model, Samples.concat([train, rec.samples]), groups)
-        if unroll_epoch is not None:
-            unroll_epoch(epoch)
-
-    extra_loss, unroll_epoch = unroll_hooks(
-        recovery, dataset, train, lambda s: model.expected_action(s)[:, 0],
-        horizon=unroll_horizon, weight=unroll_weight, seed=seed)
-    unroll = {"horizon": unroll_horizon, "weight": unroll_weight} if extra_loss else None
+        groups = None if group_ids is None else np.r_[group_ids, group_ids[rec.source]]
+        tb = make_batch(model, Samples.concat([train, extra]), groups)
 
     def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-        extra = rec.rows(len(idx))  # recovery rows follow the training rows in tb
-        if extra is not None and extra.size:
-            idx = torch.cat([idx, torch.from_numpy(extra + n_train)])
-        b = tb.take(idx)
+        b = tb.take(wiring.rows(idx))
         if dropout.p:  # the same rows blanked in s and s' (Ψ(s', a') of the ITD target)
             rows = dropout.rows(len(b))
             b = replace(b, states=dropout.apply(b.states, rows),
@@ -301,34 +263,18 @@ def train_archetype(
     params = [p for n, p in model.named_parameters() if learn_w or not n.endswith(".w")]
     for n, p in model.named_parameters():
         p.requires_grad_(learn_w or not n.endswith(".w"))
-    prev_action = {"dropout": dropout.p, "dropped": drop_prev_action}
-    identity = {"kind": "dlirl-archetype", "config": cfg.to_json(), "seed": seed, "lr": lr,
-                "batch_size": batch_size, "patience": patience,
-                "data": _meta(train, val)["samples_sha256"], "prev_action": prev_action,
-                **rec.identity(), **({"unroll": unroll} if unroll else {})}
-    by_driving, fixed = epoch_selection(validate, model)
-    if validate is not None:
-        identity["selection"] = "fixed-epochs" if fixed else "closed-loop"
     vb_eval = vb if len(vb) else tb
-    with single_thread(extra_loss is not None):
-        history = fit(model, params, n_train, batch_loss,
-                      lambda: evaluate(model, vb_eval), epochs=epochs, batch_size=batch_size,
-                      lr=lr, seed=seed, patience=patience, checkpoint_dir=checkpoint_dir,
-                      resume=resume, progress=progress, identity=identity, desc="archetype",
-                      on_epoch=on_epoch, validate=by_driving, fixed_epochs=fixed,
-                      extra_loss=extra_loss)
+    history = wiring.fit(model, params, batch_loss, lambda: evaluate(model, vb_eval),
+                         action=lambda s: model.expected_action(s)[:, 0], rebuild=rebuild,
+                         identity={"kind": "dlirl-archetype", "config": cfg.to_json()},
+                         validate=validate, epochs=epochs, batch_size=batch_size, lr=lr,
+                         patience=patience, checkpoint_dir=checkpoint_dir, resume=resume,
+                         progress=progress, desc="archetype")
     for p in model.parameters():
         p.requires_grad_(True)
     model.to("cpu")
-    model.meta = _meta(train, val, role="archetype", culture=culture, fraction=1.0, seed=seed,
-                       history=history, trainable_parameters=len_params(params),
-                       prev_action=prev_action, recovery=rec.meta(),
-                       **({"unroll": unroll} if unroll else {}))
+    model.meta = wiring.meta(history, params, role="archetype", culture=culture, fraction=1.0)
     return model.eval()
-
-
-def len_params(params: list[torch.nn.Parameter]) -> int:
-    return int(sum(p.numel() for p in params))
 
 
 def recalibrate(
@@ -421,14 +367,14 @@ def recalibrate(
     for p in model.parameters():
         p.requires_grad_(True)
     base = {k: v for k, v in archetype.meta.items() if k not in ("history",)}
-    model.meta = _meta(target_train, None, role="recalibrated", mode=mode, culture=culture,
-                       fraction=fraction, seed=seed, history=history,
-                       prior=({"setting": prior, **{h["axis"]: h["prior"] for h in history}}
-                              if mode == "w" else None),
-                       trainable_parameters=n_trainable,
-                       archetype={"samples_sha256": base.get("samples_sha256"),
-                                  "culture": base.get("culture"),
-                                  "cumulants": cfg.cumulants})
+    model.meta = samples_meta(target_train, None, role="recalibrated", mode=mode,
+                              culture=culture, fraction=fraction, seed=seed, history=history,
+                              prior=({"setting": prior, **{h["axis"]: h["prior"] for h in history}}
+                                     if mode == "w" else None),
+                              trainable_parameters=n_trainable,
+                              archetype={"samples_sha256": base.get("samples_sha256"),
+                                         "culture": base.get("culture"),
+                                         "cumulants": cfg.cumulants})
     return model.eval()
 
 

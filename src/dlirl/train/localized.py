@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -13,23 +12,10 @@ from dlirl.data.dataset import Dataset
 from dlirl.features.samples import Samples
 from dlirl.models.localized import LocalizedConfig, LocalizedModel
 from dlirl.models.policy import Policy
-from dlirl.models.transform import input_statistics
-from dlirl.torchdevice import resolve_device
-from dlirl.train.copycat import PrevActionDropout, without_prev_action
-from dlirl.train.dlirl import EVAL_CHUNK, _meta, len_params
-from dlirl.train.loop import fit
-from dlirl.train.recovery import Recovery, RecoveryOptions
-from dlirl.train.selection import epoch_selection
-
-if TYPE_CHECKING:
-    from dlirl.data.dataset import Dataset
-from dlirl.train.unroll import (
-    UNROLL_HORIZON,
-    UNROLL_WEIGHT,
-    check_unroll_device,
-    single_thread,
-    unroll_hooks,
-)
+from dlirl.train.dlirl import EVAL_CHUNK
+from dlirl.train.recovery import RecoveryOptions
+from dlirl.train.unroll import UNROLL_HORIZON, UNROLL_WEIGHT
+from dlirl.train.wiring import Wiring
 
 
 def _t(a: np.ndarray) -> torch.Tensor:
@@ -75,15 +61,13 @@ def train_localized(
     as in ``train_archetype``; ``device``: cpu, cuda or auto (dlirl.torchdevice), the model is
     returned on the CPU.
     """
-    dev = resolve_device(device)
-    check_unroll_device(recovery, dev)
-    if drop_prev_action:
-        train, val = without_prev_action(train), without_prev_action(val)
-    train.schema.check_compatible(val.schema, what="validation samples")
-    rec = Recovery(recovery, train, dataset=dataset, seed=seed, options=recovery_options)
-    torch.manual_seed(seed)
-    mean, std = input_statistics(rec.states_for_statistics(), train.schema)
-    a = np.asarray(rec.actions_for_statistics(), np.float64)
+    wiring = Wiring(train, val, seed=seed, device=device, recovery=recovery, dataset=dataset,
+                    recovery_options=recovery_options, ax_prev_dropout=ax_prev_dropout,
+                    drop_prev_action=drop_prev_action, unroll_horizon=unroll_horizon,
+                    unroll_weight=unroll_weight)
+    train, val, dev, dropout = wiring.train, wiring.val, wiring.device, wiring.dropout
+    mean, std = wiring.statistics()
+    a = np.asarray(wiring.recovery.actions_for_statistics(), np.float64)
     a_mean = a.mean(axis=0) if len(a) else np.zeros(2)
     a_std = np.maximum(a.std(axis=0), 1e-3) if len(a) else np.ones(2)
     model = LocalizedModel(train.schema, config, input_mean=mean, input_std=std,
@@ -94,30 +78,16 @@ def train_localized(
     vs = val if len(val) else train
     xv = _t(vs.states).to(dev)
     yv = (_t(vs.actions).to(dev) - model.action_mean) / model.action_std
-
-    dropout = PrevActionDropout(ax_prev_dropout, train.schema, train.states, seed)
     n_train = len(train)
 
-    def on_epoch(epoch: int) -> None:
+    def rebuild(extra: Samples) -> None:
         nonlocal xs, ys
-        dropout.start_epoch(epoch)
-        if rec.start_epoch(epoch, model.policy) and rec.samples is not None:
-            model.train()  # the rollouts put it in eval mode
-            xs = torch.cat([xs[:n_train], _t(rec.samples.states).to(dev)])
-            ys = torch.cat([ys[:n_train], (_t(rec.samples.actions).to(dev) - model.action_mean)
-                            / model.action_std])
-        if unroll_epoch is not None:
-            unroll_epoch(epoch)
-
-    extra_loss, unroll_epoch = unroll_hooks(recovery, dataset, train, lambda s: model(s)[:, 0],
-                                            horizon=unroll_horizon, weight=unroll_weight,
-                                            seed=seed)
-    unroll = {"horizon": unroll_horizon, "weight": unroll_weight} if extra_loss else None
+        xs = torch.cat([xs[:n_train], _t(extra.states).to(dev)])
+        ys = torch.cat([ys[:n_train], (_t(extra.actions).to(dev) - model.action_mean)
+                        / model.action_std])
 
     def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-        extra = rec.rows(len(idx))  # recovery rows follow the training rows in xs, ys
-        if extra is not None and extra.size:
-            idx = torch.cat([idx, torch.from_numpy(extra + n_train)])
+        idx = wiring.rows(idx)
         x = dropout.apply(xs[idx], dropout.rows(len(idx))) if dropout.p else xs[idx]
         loss = ((model.forward_std(x) - ys[idx]) ** 2).mean()
         return loss, {"loss": float(loss.detach())}
@@ -127,25 +97,15 @@ def train_localized(
         return float(((pred - yv) ** 2).mean())
 
     params = list(model.parameters())
-    prev_action = {"dropout": dropout.p, "dropped": drop_prev_action}
-    identity = {"kind": "localized", "config": model.config.to_json(), "seed": seed, "lr": lr,
-                "batch_size": batch_size, "patience": patience,
-                "data": _meta(train, val)["samples_sha256"], "prev_action": prev_action,
-                **rec.identity(), **({"unroll": unroll} if unroll else {})}
-    by_driving, fixed = epoch_selection(validate, model)
-    if validate is not None:
-        identity["selection"] = "fixed-epochs" if fixed else "closed-loop"
-    with single_thread(extra_loss is not None):
-        history = fit(model, params, n_train, batch_loss, val_loss, epochs=epochs,
-                      batch_size=batch_size, lr=lr, seed=seed, patience=patience,
-                      checkpoint_dir=checkpoint_dir, resume=resume, progress=progress,
-                      identity=identity, desc="localized", on_epoch=on_epoch,
-                      validate=by_driving, fixed_epochs=fixed, extra_loss=extra_loss)
+    history = wiring.fit(model, params, batch_loss, val_loss, action=lambda s: model(s)[:, 0],
+                         rebuild=rebuild,
+                         identity={"kind": "localized", "config": model.config.to_json()},
+                         validate=validate, epochs=epochs, batch_size=batch_size, lr=lr,
+                         patience=patience, checkpoint_dir=checkpoint_dir, resume=resume,
+                         progress=progress, desc="localized")
     resid = _predict(model, xs[:n_train]).cpu() - _t(train.actions)
     model.to("cpu")
     model.residual_std.copy_(resid.std(dim=0) if len(resid) > 1 else torch.zeros(2))
-    model.meta = _meta(train, val, role="localized", culture=culture, fraction=fraction, seed=seed,
-                       history=history, trainable_parameters=len_params(params),
-                       prev_action=prev_action, recovery=rec.meta(),
-                       **({"unroll": unroll} if unroll else {}))
+    model.meta = wiring.meta(history, params, role="localized", culture=culture,
+                             fraction=fraction)
     return model.eval()
