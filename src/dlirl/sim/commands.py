@@ -11,11 +11,13 @@ from dlirl.cliutil import (
     SEED,
     add_force_flag,
     add_json_flag,
+    config_default,
     emit,
     fmt,
     output,
 )
 from dlirl.errors import ConfigError
+from dlirl.experiments.config import ExperimentConfig, SimSettings, TrainSettings
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -30,24 +32,32 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("dataset", help="a canonical dataset folder")
     p.add_argument("-o", "--out", required=True, metavar="ROLLOUTS", help="output folder")
     add_force_flag(p)
+    # defaults of flags that set what an experiment config key sets come from its models
+    # (dlirl.experiments.config; docs/simulator.md, "From the command line")
+    split_seed = config_default(ExperimentConfig, "split_seed")
     p.add_argument("--split", choices=("all", "train", "val", "test"), default="all",
                    help="drive only the vehicles of this split (by vehicle, seeded; default all)")
-    p.add_argument("--split-seed", type=SEED, default=0,
+    p.add_argument("--split-seed", type=SEED, default=split_seed,
                    help="seed of the split, drawn as the training commands draw it: by vehicle "
-                   "(test 0.2, val 0.1) over the vehicles that have samples (default 0)")
+                   f"(test 0.2, val 0.1) over the vehicles that have samples (default {split_seed})")
     p.add_argument("--split-manifest", default=None, metavar="JSON",
                    help="take the split from this manifest (e.g. a features folder's) instead")
+    # default all, unlike [sim] egos (100): one run here drives the split it is given, an
+    # experiment caps each of its many runs for wall time
     p.add_argument("--egos", type=POSITIVE_INT, default=None, help="how many egos (seeded choice; default all)")
-    p.add_argument("--agents", choices=("log", "idm"), default="log",
-                   help="other vehicles replay their logs, or followers use IDM (default log)")
+    agents = config_default(SimSettings, "agents")[0]  # one setting here, a list in [sim]
+    p.add_argument("--agents", choices=("log", "idm"), default=agents,
+                   help=f"other vehicles replay their logs, or followers use IDM (default {agents})")
+    # a flag, off as [sim] stochastic is by default (the test of the config defaults checks it)
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the expected one")
     p.add_argument("--rollouts", type=POSITIVE_INT, default=1, help="rollouts per ego (default 1)")
     p.add_argument("--seed", type=SEED, default=0, help="seed of the ego choice and sampling")
     p.add_argument("--world-range", type=NON_NEGATIVE, default=None,
                    help="metres ahead/behind an ego within which logged vehicles are simulated "
                    "(0 = all of the recording; default: the features' sensing range, 150)")
-    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu",
-                   help="where the model's inference runs: cpu (default), cuda, or auto")
+    device = config_default(TrainSettings, "device")
+    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default=device,
+                   help=f"where the model's inference runs: cpu, cuda, or auto (default {device})")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     add_json_flag(p)
     p.set_defaults(func=run)

@@ -7,8 +7,9 @@ import dataclasses
 import time
 from typing import Any
 
-from dlirl.cliutil import SEED, add_force_flag, add_json_flag, emit, output
+from dlirl.cliutil import SEED, add_force_flag, add_json_flag, config_default, emit, output
 from dlirl.errors import ConfigError
+from dlirl.experiments.config import CultureSpec
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -19,11 +20,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "highway with SUMO (IDM + SL2015 sublane) and write a canonical dataset or a "
         "highD-layout recording. Same preset and seed, same dataset.")
     p.add_argument("--culture", help="built-in preset name (see --list) or a preset .toml file")
-    p.add_argument("--minutes", type=float, default=10.0,
-                   help="observed minutes after the warm-up (default 10)")
-    p.add_argument("--seed", type=SEED, default=0, help="SUMO random seed (default 0)")
+    # the defaults of a synthetic culture of an experiment config (dlirl.experiments.config)
+    minutes, seed = config_default(CultureSpec, "minutes"), config_default(CultureSpec, "seed")
+    p.add_argument("--minutes", type=float, default=minutes,
+                   help=f"observed minutes after the warm-up (default {minutes:g})")
+    p.add_argument("--seed", type=SEED, default=seed, help=f"SUMO random seed (default {seed})")
     p.add_argument("-o", "--output", help="output folder (replaced atomically)")
     add_force_flag(p)
+    # not a culture's format key (a raw reader): the layout written
     p.add_argument("--format", choices=("canonical", "highd"), default="canonical",
                    help="canonical dataset (default) or a highD-layout recording at 25 Hz")
     p.add_argument("--list", action="store_true", help="list the built-in presets and exit")

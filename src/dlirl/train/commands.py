@@ -14,9 +14,11 @@ from dlirl.cliutil import (
     SEED,
     add_force_flag,
     add_json_flag,
+    config_default,
     emit,
     output,
 )
+from dlirl.experiments.config import ExperimentConfig, TrainSettings
 
 #: Fewest training samples each trainer accepts (a batch of the paper's size for the networks).
 MIN_SAMPLES = {"archetype": 128, "recalibration": 10, "localized": 32}
@@ -212,37 +214,51 @@ def _run_localized(args: argparse.Namespace) -> int:
     return 0
 
 
+# The defaults of the flags that set what a key of the experiment config sets come from its
+# models (dlirl.experiments.config), so that the two cannot disagree; where a flag's default
+# differs on purpose, a comment at the flag says why (docs/models.md, "Training from the
+# command line").
 def _device_flag(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu",
-                   help="where torch trains: cpu (default), cuda, or auto (cuda where torch "
-                   "sees a GPU)")
+    default = config_default(TrainSettings, "device")
+    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default=default,
+                   help=f"where torch trains: cpu, cuda, or auto (cuda where torch sees a GPU; "
+                   f"default {default})")
 
 
-def _common(p: argparse.ArgumentParser) -> None:
+def _common(p: argparse.ArgumentParser, seed_key: str | None = None) -> None:
+    """The flags of every train command; ``seed_key``: the config key ``--seed`` sets."""
     p.add_argument("-o", "--output", type=Path, required=True, metavar="MODEL",
                    help="model folder to write (model.safetensors + model.json)")
     add_force_flag(p)
-    p.add_argument("--seed", type=SEED, default=0, help="seed of initialisation, data order and "
-                   "fraction draw (default 0)")
-    p.add_argument("--split-seed", type=SEED, default=0,
-                   help="seed of the by-vehicle split of a canonical dataset (default 0)")
+    seed = 0 if seed_key is None else config_default(TrainSettings, seed_key)
+    p.add_argument("--seed", type=SEED, default=seed, help="seed of initialisation, data order "
+                   f"and fraction draw (default {seed})")
+    split_seed = config_default(ExperimentConfig, "split_seed")
+    p.add_argument("--split-seed", type=SEED, default=split_seed,
+                   help=f"seed of the by-vehicle split of a canonical dataset (default {split_seed})")
     add_json_flag(p)
 
 
-def _epochs(p: argparse.ArgumentParser, default: int) -> None:
-    p.add_argument("--epochs", type=POSITIVE_INT, default=default, help=f"most epochs (default {default})")
-    p.add_argument("--batch-size", type=POSITIVE_INT, default=128, help="batch size (default 128, the paper)")
+def _epochs(p: argparse.ArgumentParser, epochs_key: str) -> None:
+    """``--epochs`` (the config key ``epochs_key``), ``--batch-size``, ``--lr``, ``--patience``."""
+    default = config_default(TrainSettings, epochs_key)
+    p.add_argument("--epochs", type=POSITIVE_INT, default=default,
+                   help=f"most epochs (default {default}, as [train] {epochs_key})")
+    batch = config_default(TrainSettings, "batch_size")
+    p.add_argument("--batch-size", type=POSITIVE_INT, default=batch,
+                   help=f"batch size (default {batch}, the paper)")
     p.add_argument("--lr", type=POSITIVE, default=1e-3, help="Adam learning rate (default 1e-3)")
     p.add_argument("--patience", type=POSITIVE_INT, default=5,
                    help="early stopping: epochs without a better validation loss (default 5)")
 
 
-def _trainer_flags(p: argparse.ArgumentParser, func: Any) -> None:
+def _trainer_flags(p: argparse.ArgumentParser, func: Any, epochs_key: str,
+                   seed_key: str | None = None) -> None:
     """The flags of the two commands that train networks from scratch."""
     from dlirl.features.commands import add_schema_flag
     from dlirl.train.choices import RECOVERY_METHODS, SELECTIONS
 
-    add_schema_flag(p)
+    add_schema_flag(p)  # default paper, unlike [train] schema: the paper's state, as `features`
     p.add_argument("--no-lane-state", action="store_true",
                    help="the paper-exact 12-value state (no lane position)")
     p.add_argument("--ax-prev-dropout", type=_dropout, default=0.0, metavar="P",
@@ -251,6 +267,9 @@ def _trainer_flags(p: argparse.ArgumentParser, func: Any) -> None:
     p.add_argument("--drop-prev-action", action="store_true",
                    help="leave ax_prev/ay_prev out of the model's state altogether")
     _device_flag(p)
+    # --selection and --recovery default to None, unlike [train] selection and recovery: their
+    # default follows DATASET (a features folder has no world to drive in) and the state
+    # (default_recovery, the config's rule too); see _options
     p.add_argument("--selection", choices=SELECTIONS, default=None,
                    help="choose the epoch (and stop early) by the validation loss, or by driving "
                    "the validation vehicles in closed loop: ADE, or spacing RMSE without lateral "
@@ -262,8 +281,8 @@ def _trainer_flags(p: argparse.ArgumentParser, func: Any) -> None:
                    "the perturb, dagger and unroll methods need the front gap in the state "
                    "(--schema driving or car-following; default perturb there, none with the "
                    "paper state)")
-    _common(p)
-    _epochs(p, 30)
+    _common(p, seed_key)
+    _epochs(p, epochs_key)
     p.set_defaults(func=func)
 
 
@@ -278,15 +297,17 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     a.add_argument("dataset", metavar="DATASET", help="canonical dataset folder or features folder")
     a.add_argument("--cumulants", choices=("learned", "state"), default="learned",
                    help="learned Φ head with w = 1 (the paper) or the 12 readable state cumulants")
-    a.add_argument("--encoder", choices=("paper", "small"), default="small",
+    a.add_argument("--encoder", choices=("paper", "small"),
+                   default=config_default(TrainSettings, "encoder"),
                    help="state encoder: the authors' RNN(32)-LSTM(64)-LSTM(64)-GRU(64) ('paper') "
-                   "or one GRU(64) ('small', default: twice as fast)")
+                   "or one GRU(64) ('small': twice as fast); default "
+                   f"{config_default(TrainSettings, 'encoder')}")
     a.add_argument("--resume", action="store_true",
                    help="continue from the last checkpoint (same seed: ends where a run without "
                    "interruption does)")
     a.add_argument("--checkpoint-dir", type=Path, default=None,
                    help="where the per-epoch checkpoint goes (default MODEL.ckpt)")
-    _trainer_flags(a, _run_archetype)
+    _trainer_flags(a, _run_archetype, "archetype_epochs", "archetype_seed")
 
     r = tsub.add_parser("recalibrate", help="fit the culture vector w of an archetype on a "
                         "fraction of a target culture")
@@ -296,10 +317,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="share of the target's training vehicles to use, in (0, 1]")
     r.add_argument("--mode", choices=("w", "w+head", "full"), default="w",
                    help="w only (24 numbers), w and the Ψ output heads, or a full fine-tune")
-    r.add_argument("--prior", type=_prior, default="auto", metavar="auto|STRENGTH",
+    r.add_argument("--prior", type=_prior, default=config_default(TrainSettings,
+                                                                    "recalibration_prior"),
+                   metavar="auto|STRENGTH",
                    help="mode w: weight of the prior keeping w near the archetype's, per target "
-                   "vehicle; 'auto' (default) picks one per axis by cross-validation over the "
-                   "target's vehicles; 0 = the paper's plain fit")
+                   "vehicle; 'auto' picks one per axis by cross-validation over the target's "
+                   "vehicles; 0 = the paper's plain fit (default "
+                   f"{config_default(TrainSettings, 'recalibration_prior')})")
     _device_flag(r)
     _common(r)
     r.set_defaults(func=_run_recalibrate)
@@ -309,4 +333,4 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     loc.add_argument("dataset", metavar="DATASET", help="canonical dataset folder or features folder")
     loc.add_argument("--fraction", type=FRACTION, required=True,
                      help="share of the training vehicles to use, in (0, 1]")
-    _trainer_flags(loc, _run_localized)
+    _trainer_flags(loc, _run_localized, "localized_epochs")
