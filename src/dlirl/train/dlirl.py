@@ -216,21 +216,24 @@ def train_archetype(
     neighbours of ``dataset``, the training culture's Dataset, replaying their logs).
     """
     cfg = replace(config or DlirlConfig(), cumulants=cumulants, n_groups=n_groups)
+
+    def check(train: Samples) -> None:  # the samples the model sees, before anything is built
+        missing = [c for c in STATE_CUMULANT_COLUMNS if c not in train.schema.columns]
+        if cfg.cumulants == "state" and missing:
+            raise ConfigError(f"state cumulants need the state columns {missing}, which this "
+                              "schema lacks; use the learned cumulants")
+        if n_groups > 1:
+            if group_ids is None or len(group_ids) != len(train):
+                raise ConfigError(f"n_groups={n_groups} needs group_ids, one per training sample")
+            if np.min(group_ids) < 0 or np.max(group_ids) >= n_groups:
+                raise ConfigError(f"group_ids must lie in 0..{n_groups - 1}")
+
     wiring = Wiring(train, val, seed=seed, device=device, recovery=recovery, dataset=dataset,
                     recovery_options=recovery_options, ax_prev_dropout=ax_prev_dropout,
                     drop_prev_action=drop_prev_action, unroll_horizon=unroll_horizon,
-                    unroll_weight=unroll_weight)
+                    unroll_weight=unroll_weight, check=check)
     train, val, rec, dropout = wiring.train, wiring.val, wiring.recovery, wiring.dropout
-    missing = [c for c in STATE_CUMULANT_COLUMNS if c not in train.schema.columns]
-    if cfg.cumulants == "state" and missing:
-        raise ConfigError(f"state cumulants need the state columns {missing}, which this "
-                          "schema lacks; use the learned cumulants")
-    if n_groups > 1:
-        if group_ids is None or len(group_ids) != len(train):
-            raise ConfigError(f"n_groups={n_groups} needs group_ids, one per training sample")
-        if np.min(group_ids) < 0 or np.max(group_ids) >= n_groups:
-            raise ConfigError(f"group_ids must lie in 0..{n_groups - 1}")
-    elif group_ids is not None:
+    if n_groups <= 1:
         group_ids = None
     mean, std = wiring.statistics()
     pm = ps = None

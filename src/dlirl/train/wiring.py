@@ -66,11 +66,14 @@ class Wiring:
                  recovery: str, dataset: Dataset | None,
                  recovery_options: RecoveryOptions | None, ax_prev_dropout: float,
                  drop_prev_action: bool, unroll_horizon: int = UNROLL_HORIZON,
-                 unroll_weight: float = UNROLL_WEIGHT) -> None:
+                 unroll_weight: float = UNROLL_WEIGHT,
+                 check: Callable[[Samples], None] | None = None) -> None:
         self.device = resolve_device(device)  # cpu, cuda or auto (dlirl.torchdevice)
         check_unroll_device(recovery, self.device)
         if drop_prev_action:
             train, val = without_prev_action(train), without_prev_action(val)
+        if check is not None:  # the trainer's own checks of what its model will see
+            check(train)
         train.schema.check_compatible(val.schema, what="validation samples")
         self.train, self.val, self.seed, self.method, self.dataset = (
             train, val, seed, recovery, dataset)
