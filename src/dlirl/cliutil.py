@@ -31,13 +31,6 @@ def output(args: argparse.Namespace, kind: str, *inputs: str | Path | None,
                         force=getattr(args, "force", False), flag=flag)
 
 
-def config_default(model: Any, key: str) -> Any:
-    """The default of the field ``key`` of a config model (``dlirl.experiments.config``): a flag
-    that sets what a config key sets takes its default from there, so that the CLI and the
-    TOML configs cannot disagree (docs/architecture.md, "Configuration")."""
-    return model.model_fields[key].default
-
-
 def fmt(x: Any, spec: str = ".3g") -> str:
     """``format(x, spec)``, "n/a" for a missing value (the human summaries)."""
     return "n/a" if x is None else format(x, spec)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import difflib
 import tomllib
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
@@ -32,7 +31,6 @@ from pydantic import (
     StrictFloat,
     StrictInt,
     StrictStr,
-    create_model,
     model_validator,
 )
 
@@ -43,67 +41,6 @@ from dlirl.validation import Table, key_error, validate
 Bottleneck = Literal["none", "lane_drop", "on_ramp", "slow_zone"]
 BOTTLENECKS: tuple[Bottleneck, ...] = ("none", "lane_drop", "on_ramp", "slow_zone")
 
-#: (key, lower, upper, lower inclusive, upper inclusive, integer) per section.
-_Range = tuple[float, float, bool, bool, bool]
-ROAD_KEYS: dict[str, _Range] = {
-    "lanes": (1, 8, True, True, True),
-    "length": (100.0, 10000.0, True, True, False),
-    "lane_width": (2.5, 5.0, True, True, False),
-    "speed_limit": (5.0, 70.0, True, True, False),
-    "entry_length": (50.0, 5000.0, True, True, False),
-    "bottleneck_length": (50.0, 2000.0, True, True, False),
-    "ramp_vehicles_per_hour": (0.0, 3000.0, True, True, False),
-    "bottleneck_lanes": (1, 7, True, True, True),
-    "truck_lanes": (1, 8, True, True, True),
-    "bottleneck_speed": (1.0, 70.0, True, True, False),
-}
-DEMAND_KEYS: dict[str, _Range] = {
-    "vehicles_per_hour": (1.0, 20000.0, True, True, False),
-    "truck_share": (0.0, 1.0, True, True, False),
-}
-SIM_KEYS: dict[str, _Range] = {
-    "step_length": (0.01, 1.0, True, True, False),
-    "lateral_resolution": (0.1, 2.0, True, True, False),
-    "warmup": (0.0, 3600.0, True, True, False),
-}
-DRIVER_KEYS: dict[str, _Range] = {
-    "share": (0.0, 1.0, True, True, False),
-    "accel": (0.0, 10.0, False, True, False),
-    "decel": (0.0, 10.0, False, True, False),
-    "tau": (0.0, 10.0, False, True, False),
-    "minGap": (0.0, 20.0, True, True, False),
-    "delta": (0.0, 10.0, False, True, False),
-    "speedFactor": (0.0, 3.0, False, True, False),
-    "speedDev": (0.0, 1.0, True, True, False),
-    "lcCooperative": (0.0, 1.0, True, True, False),
-    "lcSpeedGain": (0.0, 100.0, True, True, False),
-    "lcAssertive": (0.0, 100.0, False, True, False),
-    "lcKeepRight": (0.0, 100.0, True, True, False),
-    "lcImpatience": (-1.0, 1.0, True, True, False),
-    "maxSpeedLat": (0.0, 5.0, False, True, False),
-}
-TRUCK_KEYS: dict[str, _Range] = {
-    "length": (3.0, 25.0, True, True, False),
-    "width": (1.5, 3.0, True, True, False),
-    "accel": (0.0, 10.0, False, True, False),
-    "decel": (0.0, 10.0, False, True, False),
-    "maxSpeed": (5.0, 70.0, True, True, False),
-    "speedFactor": (0.0, 3.0, False, True, False),
-    "speedDev": (0.0, 1.0, True, True, False),
-}
-CAR_KEYS: dict[str, _Range] = {
-    "length": (2.0, 10.0, True, True, False),
-    "width": (1.2, 2.6, True, True, False),
-}
-#: Keys that may be left out, with their defaults.
-OPTIONAL_DEFAULTS: dict[str, dict[str, Any]] = {
-    "road": {"bottleneck_length": 300.0, "ramp_vehicles_per_hour": 0.0, "entry_length": 300.0,
-             # None: follows other keys (lanes - 1, lanes, speed_limit)
-             "bottleneck_lanes": None, "truck_lanes": None, "bottleneck_speed": None},
-    "sim": {"step_length": 0.1, "lateral_resolution": 0.8, "warmup": 120.0},
-    "cars": {"length": 4.6, "width": 1.8},
-}
-
 
 @dataclass(frozen=True)
 class DriverType:
@@ -111,7 +48,7 @@ class DriverType:
 
     name: str
     share: float
-    params: dict[str, float]  # SUMO attribute name -> value (DRIVER_KEYS without share)
+    params: dict[str, float]  # SUMO attribute name -> value (Driver's keys without share)
 
 
 @dataclass(frozen=True)
@@ -174,41 +111,51 @@ def _read_preset(name_or_path: str | Path) -> tuple[dict[str, Any], str, str, Pa
         raise ConfigError(f"{source}: not valid TOML ({exc})") from None
 
 
-def _in_range(lo: float, hi: float, lo_inc: bool, hi_inc: bool) -> Callable[[float], float]:
-    interval = f"{'[' if lo_inc else '('}{lo:g}, {hi:g}{']' if hi_inc else ')'}"
+def _in(lo: float, hi: float, *, open_lo: bool = False, open_hi: bool = False) -> Any:
+    """The check of a number in [lo, hi] (``open_lo``/``open_hi``: that end excluded), as
+    ``Annotated`` metadata; its error is ``1.5 is out of range (0, 10]``."""
+    interval = f"{'(' if open_lo else '['}{lo:g}, {hi:g}{')' if open_hi else ']'}"
 
     def check(value: float) -> float:
-        if not ((value >= lo if lo_inc else value > lo) and (value <= hi if hi_inc else value < hi)):
+        if not ((value > lo if open_lo else value >= lo) and (value < hi if open_hi else value <= hi)):
             raise ValueError(f"{value!r} is out of range {interval}")
         return value
 
-    return check
+    return AfterValidator(check)
 
 
-def _section(section: str, keys: dict[str, _Range], base: type[Table] = Table) -> type[Table]:
-    """The model of one section: a strict number per key of ``keys``, within its range."""
-    defaults = OPTIONAL_DEFAULTS.get(section, {})
-    fields: dict[str, Any] = {}
-    for key, (lo, hi, lo_inc, hi_inc, integer) in keys.items():
-        kind: Any = Annotated[StrictInt if integer else StrictFloat,
-                              AfterValidator(_in_range(lo, hi, lo_inc, hi_inc))]
-        fields[key] = (kind, defaults[key] if key in defaults else ...)
-    return create_model(f"Preset_{section}", __base__=base, **fields)
+# One model per section, its keys SUMO's attribute names where SUMO has them; the field order
+# is the order of the attributes written. Lane counts are integers, every other key a number
+# (an integer stands for one: dlirl.validation).
+_Num = StrictFloat
+_Accel = Annotated[_Num, _in(0.0, 10.0, open_lo=True)]  # m/s², also tau (s) and delta
+_SpeedFactor = Annotated[_Num, _in(0.0, 3.0, open_lo=True)]
+_Share = Annotated[_Num, _in(0.0, 1.0)]  # also speedDev, lcCooperative
 
 
-class _RoadChecks(Table):
-    """The checks of [road] that tie keys together, and the defaults that follow other keys."""
+class Road(Table):
+    """[road]: the straight highway, its bottleneck and the keys that follow other keys."""
 
     bottleneck: Bottleneck = "none"
+    lanes: Annotated[StrictInt, _in(1, 8)]
+    length: Annotated[_Num, _in(100.0, 10000.0)]
+    lane_width: Annotated[_Num, _in(2.5, 5.0)]
+    speed_limit: Annotated[_Num, _in(5.0, 70.0)]
+    entry_length: Annotated[_Num, _in(50.0, 5000.0)] = 300.0
+    bottleneck_length: Annotated[_Num, _in(50.0, 2000.0)] = 300.0
+    ramp_vehicles_per_hour: Annotated[_Num, _in(0.0, 3000.0)] = 0.0
+    # None: follow other keys (lanes - 1, lanes, speed_limit; _follow)
+    bottleneck_lanes: Annotated[StrictInt, _in(1, 7)] | None = None
+    truck_lanes: Annotated[StrictInt, _in(1, 8)] | None = None
+    bottleneck_speed: Annotated[_Num, _in(1.0, 70.0)] | None = None
 
     @model_validator(mode="after")
-    def _lanes(self) -> _RoadChecks:
-        r = self.model_dump()
-        lanes = r["lanes"]
+    def _follow(self) -> Road:
+        lanes = self.lanes
         fill = {k: v for k, v in {"bottleneck_lanes": max(lanes - 1, 1), "truck_lanes": lanes,
-                                  "bottleneck_speed": r["speed_limit"]}.items()
+                                  "bottleneck_speed": self.speed_limit}.items()
                 if k not in self.model_fields_set}
-        r.update(fill)
+        r = {**self.model_dump(), **fill}
         if r["bottleneck"] == "lane_drop" and lanes < 2:
             raise key_error("lanes", f"{lanes} is too few for a lane_drop bottleneck (at least 2)")
         if r["bottleneck"] == "lane_drop" and r["bottleneck_lanes"] >= lanes:
@@ -219,38 +166,86 @@ class _RoadChecks(Table):
         return self.model_copy(update=fill)
 
 
+class Demand(Table):
+    """[demand]: the traffic entering the road."""
+
+    vehicles_per_hour: Annotated[_Num, _in(1.0, 20000.0)]
+    truck_share: _Share
+
+
+class Sim(Table):
+    """[sim]: SUMO's step, lateral resolution and the warm-up left out of the data (s)."""
+
+    step_length: Annotated[_Num, _in(0.01, 1.0)] = 0.1
+    lateral_resolution: Annotated[_Num, _in(0.1, 2.0)] = 0.8
+    warmup: Annotated[_Num, _in(0.0, 3600.0)] = 120.0
+
+
+class Cars(Table):
+    """[cars]: the size of every car (m)."""
+
+    length: Annotated[_Num, _in(2.0, 10.0)] = 4.6
+    width: Annotated[_Num, _in(1.2, 2.6)] = 1.8
+
+
+class Trucks(Table):
+    """[trucks]: the trucks' size and the vType attributes they override."""
+
+    length: Annotated[_Num, _in(3.0, 25.0)]
+    width: Annotated[_Num, _in(1.5, 3.0)]
+    accel: _Accel
+    decel: _Accel
+    maxSpeed: Annotated[_Num, _in(5.0, 70.0)]
+    speedFactor: _SpeedFactor
+    speedDev: _Share
+
+
+class Driver(Table):
+    """[drivers.NAME]: a driver type's share of the traffic and its SUMO vType attributes."""
+
+    share: _Share
+    accel: _Accel
+    decel: _Accel
+    tau: _Accel
+    minGap: Annotated[_Num, _in(0.0, 20.0)]
+    delta: _Accel
+    speedFactor: _SpeedFactor
+    speedDev: _Share
+    lcCooperative: _Share
+    lcSpeedGain: Annotated[_Num, _in(0.0, 100.0)]
+    lcAssertive: Annotated[_Num, _in(0.0, 100.0, open_lo=True)]
+    lcKeepRight: Annotated[_Num, _in(0.0, 100.0)]
+    lcImpatience: Annotated[_Num, _in(-1.0, 1.0)]
+    maxSpeedLat: Annotated[_Num, _in(0.0, 5.0, open_lo=True)]
+
+
 def _driver_name(name: str) -> str:
     return check_name(name, "driver type", ValueError)  # becomes a SUMO vType id
 
 
-class _SharesSumToOne(Table):
+_SeedOffset = Annotated[StrictInt, Field(ge=0, lt=2**31)]
+
+
+class PresetFile(Table):
+    """A preset file (the module docstring has its sections)."""
+
+    name: StrictStr | None = None
+    description: StrictStr = ""
+    seed_offset: _SeedOffset = 0
+    road: Road = Field(description="a [road] table")
+    demand: Demand = Field(description="a [demand] table")
+    sim: Sim = Sim()
+    cars: Cars = Cars()
+    trucks: Trucks = Field(description="a [trucks] table")
+    drivers: dict[Annotated[StrictStr, AfterValidator(_driver_name)], Driver] = Field(
+        min_length=1, description="[drivers.NAME] tables, at least one driver type")
+
     @model_validator(mode="after")
-    def _shares(self) -> _SharesSumToOne:
-        total = sum(d.share for d in getattr(self, "drivers").values())  # noqa: B009
+    def _shares(self) -> PresetFile:
+        total = sum(d.share for d in self.drivers.values())
         if abs(total - 1.0) > 1e-6:
             raise key_error("drivers.*.share", f"must sum to 1, got {total:g}")
         return self
-
-
-_Sim = _section("sim", SIM_KEYS)
-_Cars = _section("cars", CAR_KEYS)
-_Driver = _section("drivers", DRIVER_KEYS)
-_DriverName = Annotated[StrictStr, AfterValidator(_driver_name)]
-#: A preset file: the sections and their keys come from the range tables above.
-_SeedOffset = Annotated[StrictInt, Field(ge=0, lt=2**31)]
-_PresetFile = create_model(
-    "PresetFile", __base__=_SharesSumToOne,
-    name=(StrictStr | None, None),
-    description=(StrictStr, ""),
-    seed_offset=(_SeedOffset, 0),
-    road=(_section("road", ROAD_KEYS, _RoadChecks), Field(description="a [road] table")),
-    demand=(_section("demand", DEMAND_KEYS), Field(description="a [demand] table")),
-    sim=(_Sim, _Sim.model_validate({})),
-    cars=(_Cars, _Cars.model_validate({})),
-    trucks=(_section("trucks", TRUCK_KEYS), Field(description="a [trucks] table")),
-    drivers=(dict[_DriverName, _Driver],  # type: ignore[valid-type]  # a model made at run time
-             Field(min_length=1, description="[drivers.NAME] tables, at least one driver type")),
-)
 
 
 def parse_preset(data: dict[str, Any], *, source: str = "preset",
@@ -258,7 +253,7 @@ def parse_preset(data: dict[str, Any], *, source: str = "preset",
     """Validate a parsed preset TOML (a dict) into a CulturePreset; ConfigError names the file
     and the key. The name (the ``name`` key, else ``default_name``: the file's) becomes the
     culture label and the recording id, so it must be a safe name (``dlirl.names``)."""
-    d = validate(_PresetFile, data, where=source).model_dump()
+    d = validate(PresetFile, data, where=source).model_dump()
     name = check_name(d["name"] if d["name"] is not None else default_name,
                       f"{source}: name: preset name" if d["name"] is not None
                       else f"{source}: name: the preset name taken from the file name")
@@ -293,7 +288,7 @@ def shift_preferences(preset: CulturePreset, factors: dict[str, float], name: st
     return parse_preset(data, source=f"{preset.source} ({name})", default_name=name)
 
 
-_Factor = Annotated[StrictFloat, AfterValidator(_in_range(0.0, 10.0, False, True))]
+_Factor = Annotated[StrictFloat, _in(0.0, 10.0, open_lo=True)]
 
 
 class _ShiftFile(Table):
