@@ -8,12 +8,15 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+import pytest
+
 from dlirl.cli import build_parser
 from dlirl.experiments.config import (
     CultureSpec,
     ExperimentConfig,
     SimSettings,
     TrainSettings,
+    default,
 )
 from dlirl.validation import Table
 
@@ -105,3 +108,14 @@ def test_the_epochs_of_the_cli_are_the_configs() -> None:
     assert args.epochs == 10
     assert "default 10, as [train] localized_epochs" in " ".join(
         _subparser(parser, ["train", "localized"]).format_help().split())
+
+
+def test_default_reads_a_key_by_its_path_in_the_file() -> None:
+    assert default("train.schema") == "driving"  # the file's key, not the field's name
+    assert default("sim.agents") == ("log",)
+    assert default("split_seed") == 0
+    assert default("targets.minutes") == 10.0
+    with pytest.raises(KeyError, match=r"'train\.epochs'"):
+        default("train.epochs")
+    with pytest.raises(KeyError, match="'targets'"):  # required: no default
+        default("targets")

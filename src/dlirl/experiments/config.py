@@ -11,6 +11,7 @@ key path (``schemes.cross_cultural[1]: fraction 1.5 is outside (0, 1]``).
 from __future__ import annotations
 
 import difflib
+import importlib
 import math
 import tomllib
 from collections.abc import Iterable
@@ -110,6 +111,13 @@ def _one_of(value: str, known: Iterable[str], what: str) -> str:
     return value
 
 
+def _named(module: str, names: str, what: str) -> AfterValidator:
+    """The check of a name that ``module.names`` lists, imported when a value is checked (the
+    lists live beside numpy, pandas or torch, which the config does not import)."""
+    return AfterValidator(
+        lambda value: _one_of(value, getattr(importlib.import_module(module), names), what))
+
+
 class CultureSpec(Table):
     """Where a culture's data comes from: exactly one of preset, builtin, dataset, raw."""
 
@@ -121,7 +129,8 @@ class CultureSpec(Table):
     series: StrictStr | None = None  # series of a built-in dataset that has several
     dataset: StrictStr | None = None  # a canonical dataset folder
     raw: StrictStr | None = None  # a raw file/folder, ingested with ``format``
-    format: StrictStr | None = None  # a reader of dlirl.data.readers
+    # a reader of dlirl.data.readers
+    format: Annotated[StrictStr, _named("dlirl.data.readers", "READERS", "format")] | None = None
     longitudinal_only: StrictBool = False  # the data has no lateral motion (e.g. NGSIM I-80 lane 1)
 
     @field_validator("preset")
@@ -151,13 +160,6 @@ class CultureSpec(Table):
     @classmethod
     def _path(cls, value: str, info: ValidationInfo) -> str:
         return _resolve(value, info)
-
-    @field_validator("format")
-    @classmethod
-    def _format(cls, value: str) -> str:
-        from dlirl.data.readers import READERS
-
-        return _one_of(value, READERS, "format")
 
     @model_validator(mode="after")
     def _one_source(self) -> CultureSpec:
@@ -224,18 +226,21 @@ class TrainSettings(Table):
     recalibration_prior: float | str = "auto"  # dlirl.train.dlirl.recalibrate(prior=...)
     # the state every model sees: a FeatureSchema.named name (TOML key `schema`)
     # (default driving: it drives best, BENCHMARKS.md "The driving state in closed loop")
-    feature_schema: StrictStr = Field("driving", alias="schema")
+    feature_schema: Annotated[StrictStr, _named(
+        "dlirl.features.schema", "SCHEMA_NAMES", "state schema")] = Field("driving", alias="schema")
     # the archetype's state encoder: dlirl.models.dlirl.ENCODERS (the CLI's --encoder)
-    encoder: StrictStr = "small"
+    encoder: Annotated[StrictStr, _named("dlirl.models.dlirl", "ENCODERS", "encoder")] = "small"
     # where torch trains and infers (dlirl.torchdevice.resolve_device); not in the cache keys
     device: Literal["cpu", "cuda", "auto"] = "cpu"
     # training that recovers from its own errors (dlirl.train.recovery.RECOVERY_METHODS), for
     # the archetype's Ψ and the localized LSTM; recalibration of w never uses it. Default:
     # perturbed histories where the state sees the front gap, else none (_default_recovery)
-    recovery: StrictStr = "perturb"
+    recovery: Annotated[StrictStr, _named(
+        "dlirl.train.choices", "RECOVERY_METHODS", "recovery method")] = "perturb"
     # how the archetype and the localized LSTM choose their epoch (dlirl.train.selection):
     # the validation loss, or driving the validation vehicles in closed loop
-    selection: StrictStr = "closed-loop"
+    selection: Annotated[StrictStr, _named(
+        "dlirl.train.choices", "SELECTIONS", "selection")] = "closed-loop"
 
     @model_validator(mode="before")
     @classmethod
@@ -250,20 +255,6 @@ class TrainSettings(Table):
             data = {**data, "recovery": default_recovery(cols)}
         return data
 
-    @field_validator("recovery")
-    @classmethod
-    def _recovery(cls, value: str) -> str:
-        from dlirl.train.choices import RECOVERY_METHODS
-
-        return _one_of(value, RECOVERY_METHODS, "recovery method")
-
-    @field_validator("selection")
-    @classmethod
-    def _selection(cls, value: str) -> str:
-        from dlirl.train.choices import SELECTIONS
-
-        return _one_of(value, SELECTIONS, "selection")
-
     @model_validator(mode="after")
     def _recovery_state(self) -> TrainSettings:
         from dlirl.features.schema import FeatureSchema
@@ -276,20 +267,6 @@ class TrainSettings(Table):
                                         f"(schema driving or car-following, not "
                                         f"{self.feature_schema!r})")
         return self
-
-    @field_validator("feature_schema")
-    @classmethod
-    def _schema(cls, value: str) -> str:
-        from dlirl.features.schema import SCHEMA_NAMES
-
-        return _one_of(value, SCHEMA_NAMES, "state schema")
-
-    @field_validator("encoder")
-    @classmethod
-    def _encoder(cls, value: str) -> str:
-        from dlirl.models.dlirl import ENCODERS
-
-        return _one_of(value, ENCODERS, "encoder")
 
     @field_validator("recalibration_prior", mode="before")
     @classmethod
@@ -355,6 +332,26 @@ class ExperimentConfig(Table):
             **self.model_dump(mode="json", include={"seeds", "schemes", "train", "sim", "metrics",
                                                     "split_seed", "test_share"}),
         }
+
+
+# --------------------------------------------------------------------------------- defaults
+#: The tables of a config file by name ([source] and [[targets]] are cultures alike).
+_TABLES: dict[str, type[Table]] = {"": ExperimentConfig, "train": TrainSettings,
+                                   "sim": SimSettings, "metrics": MetricsSettings,
+                                   "schemes": Schemes, "source": CultureSpec,
+                                   "targets": CultureSpec}
+
+
+def default(key: str) -> Any:
+    """The default of a config key, by its path in the file (``train.archetype_epochs``,
+    ``sim.agents``, ``split_seed``, ``targets.minutes``). The CLI's flags that set what a key
+    sets take their defaults from here, so that the two cannot disagree
+    (docs/architecture.md, "Configuration")."""
+    table, _, name = key.rpartition(".")
+    for field_name, f in _TABLES[table].model_fields.items():
+        if (f.alias or field_name) == name and not f.is_required():
+            return f.default
+    raise KeyError(f"no config key {key!r} with a default")
 
 
 # ----------------------------------------------------------------------------------- entry

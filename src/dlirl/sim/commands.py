@@ -11,13 +11,12 @@ from dlirl.cliutil import (
     SEED,
     add_force_flag,
     add_json_flag,
-    config_default,
     emit,
     fmt,
     output,
 )
 from dlirl.errors import ConfigError
-from dlirl.experiments.config import ExperimentConfig, SimSettings, TrainSettings
+from dlirl.experiments.config import default
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -33,8 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("-o", "--out", required=True, metavar="ROLLOUTS", help="output folder")
     add_force_flag(p)
     # defaults of flags that set what an experiment config key sets come from its models
-    # (dlirl.experiments.config; docs/simulator.md, "From the command line")
-    split_seed = config_default(ExperimentConfig, "split_seed")
+    # (dlirl.experiments.config; docs/simulator.md, "Use")
+    split_seed = default("split_seed")
     p.add_argument("--split", choices=("all", "train", "val", "test"), default="all",
                    help="drive only the vehicles of this split (by vehicle, seeded; default all)")
     p.add_argument("--split-seed", type=SEED, default=split_seed,
@@ -45,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     # default all, unlike [sim] egos (100): one run here drives the split it is given, an
     # experiment caps each of its many runs for wall time
     p.add_argument("--egos", type=POSITIVE_INT, default=None, help="how many egos (seeded choice; default all)")
-    agents = config_default(SimSettings, "agents")[0]  # one setting here, a list in [sim]
+    agents = default("sim.agents")[0]  # one setting here, a list in [sim]
     p.add_argument("--agents", choices=("log", "idm"), default=agents,
                    help=f"other vehicles replay their logs, or followers use IDM (default {agents})")
     # a flag, off as [sim] stochastic is by default (the test of the config defaults checks it)
@@ -55,7 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--world-range", type=NON_NEGATIVE, default=None,
                    help="metres ahead/behind an ego within which logged vehicles are simulated "
                    "(0 = all of the recording; default: the features' sensing range, 150)")
-    device = config_default(TrainSettings, "device")
+    device = default("train.device")
     p.add_argument("--device", choices=("cpu", "cuda", "auto"), default=device,
                    help=f"where the model's inference runs: cpu, cuda, or auto (default {device})")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")

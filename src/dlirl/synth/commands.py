@@ -7,9 +7,9 @@ import dataclasses
 import time
 from typing import Any
 
-from dlirl.cliutil import SEED, add_force_flag, add_json_flag, config_default, emit, output
+from dlirl.cliutil import SEED, add_force_flag, add_json_flag, emit, output
 from dlirl.errors import ConfigError
-from dlirl.experiments.config import CultureSpec
+from dlirl.experiments.config import default
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -21,7 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "highD-layout recording. Same preset and seed, same dataset.")
     p.add_argument("--culture", help="built-in preset name (see --list) or a preset .toml file")
     # the defaults of a synthetic culture of an experiment config (dlirl.experiments.config)
-    minutes, seed = config_default(CultureSpec, "minutes"), config_default(CultureSpec, "seed")
+    minutes, seed = default("targets.minutes"), default("targets.seed")
     p.add_argument("--minutes", type=float, default=minutes,
                    help=f"observed minutes after the warm-up (default {minutes:g})")
     p.add_argument("--seed", type=SEED, default=seed, help=f"SUMO random seed (default {seed})")

@@ -14,11 +14,10 @@ from dlirl.cliutil import (
     SEED,
     add_force_flag,
     add_json_flag,
-    config_default,
     emit,
     output,
 )
-from dlirl.experiments.config import ExperimentConfig, TrainSettings
+from dlirl.experiments.config import default
 
 #: Fewest training samples each trainer accepts (a batch of the paper's size for the networks).
 MIN_SAMPLES = {"archetype": 128, "recalibration": 10, "localized": 32}
@@ -216,13 +215,12 @@ def _run_localized(args: argparse.Namespace) -> int:
 
 # The defaults of the flags that set what a key of the experiment config sets come from its
 # models (dlirl.experiments.config), so that the two cannot disagree; where a flag's default
-# differs on purpose, a comment at the flag says why (docs/models.md, "Training from the
-# command line").
+# differs on purpose, a comment at the flag says why (docs/models.md, "Command line").
 def _device_flag(p: argparse.ArgumentParser) -> None:
-    default = config_default(TrainSettings, "device")
-    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default=default,
+    device = default("train.device")
+    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default=device,
                    help=f"where torch trains: cpu, cuda, or auto (cuda where torch sees a GPU; "
-                   f"default {default})")
+                   f"default {device})")
 
 
 def _common(p: argparse.ArgumentParser, seed_key: str | None = None) -> None:
@@ -230,10 +228,10 @@ def _common(p: argparse.ArgumentParser, seed_key: str | None = None) -> None:
     p.add_argument("-o", "--output", type=Path, required=True, metavar="MODEL",
                    help="model folder to write (model.safetensors + model.json)")
     add_force_flag(p)
-    seed = 0 if seed_key is None else config_default(TrainSettings, seed_key)
+    seed = 0 if seed_key is None else default(f"train.{seed_key}")
     p.add_argument("--seed", type=SEED, default=seed, help="seed of initialisation, data order "
                    f"and fraction draw (default {seed})")
-    split_seed = config_default(ExperimentConfig, "split_seed")
+    split_seed = default("split_seed")
     p.add_argument("--split-seed", type=SEED, default=split_seed,
                    help=f"seed of the by-vehicle split of a canonical dataset (default {split_seed})")
     add_json_flag(p)
@@ -241,10 +239,10 @@ def _common(p: argparse.ArgumentParser, seed_key: str | None = None) -> None:
 
 def _epochs(p: argparse.ArgumentParser, epochs_key: str) -> None:
     """``--epochs`` (the config key ``epochs_key``), ``--batch-size``, ``--lr``, ``--patience``."""
-    default = config_default(TrainSettings, epochs_key)
-    p.add_argument("--epochs", type=POSITIVE_INT, default=default,
-                   help=f"most epochs (default {default}, as [train] {epochs_key})")
-    batch = config_default(TrainSettings, "batch_size")
+    epochs = default(f"train.{epochs_key}")
+    p.add_argument("--epochs", type=POSITIVE_INT, default=epochs,
+                   help=f"most epochs (default {epochs}, as [train] {epochs_key})")
+    batch = default("train.batch_size")
     p.add_argument("--batch-size", type=POSITIVE_INT, default=batch,
                    help=f"batch size (default {batch}, the paper)")
     p.add_argument("--lr", type=POSITIVE, default=1e-3, help="Adam learning rate (default 1e-3)")
@@ -297,11 +295,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     a.add_argument("dataset", metavar="DATASET", help="canonical dataset folder or features folder")
     a.add_argument("--cumulants", choices=("learned", "state"), default="learned",
                    help="learned Φ head with w = 1 (the paper) or the 12 readable state cumulants")
-    a.add_argument("--encoder", choices=("paper", "small"),
-                   default=config_default(TrainSettings, "encoder"),
+    a.add_argument("--encoder", choices=("paper", "small"), default=default("train.encoder"),
                    help="state encoder: the authors' RNN(32)-LSTM(64)-LSTM(64)-GRU(64) ('paper') "
                    "or one GRU(64) ('small': twice as fast); default "
-                   f"{config_default(TrainSettings, 'encoder')}")
+                   f"{default('train.encoder')}")
     a.add_argument("--resume", action="store_true",
                    help="continue from the last checkpoint (same seed: ends where a run without "
                    "interruption does)")
@@ -317,13 +314,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="share of the target's training vehicles to use, in (0, 1]")
     r.add_argument("--mode", choices=("w", "w+head", "full"), default="w",
                    help="w only (24 numbers), w and the Ψ output heads, or a full fine-tune")
-    r.add_argument("--prior", type=_prior, default=config_default(TrainSettings,
-                                                                    "recalibration_prior"),
+    r.add_argument("--prior", type=_prior, default=default("train.recalibration_prior"),
                    metavar="auto|STRENGTH",
                    help="mode w: weight of the prior keeping w near the archetype's, per target "
                    "vehicle; 'auto' picks one per axis by cross-validation over the target's "
                    "vehicles; 0 = the paper's plain fit (default "
-                   f"{config_default(TrainSettings, 'recalibration_prior')})")
+                   f"{default('train.recalibration_prior')})")
     _device_flag(r)
     _common(r)
     r.set_defaults(func=_run_recalibrate)
