@@ -6,12 +6,11 @@ import copy
 from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Unpack
 
 import numpy as np
 import torch
 
-from dlirl.data.dataset import Dataset
 from dlirl.errors import ConfigError
 from dlirl.features.samples import Samples
 from dlirl.features.schema import DIRECTIONS
@@ -21,14 +20,11 @@ from dlirl.models.cumulants import (
     state_cumulants,
 )
 from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel
-from dlirl.models.policy import Policy
 from dlirl.torchdevice import resolve_device
 from dlirl.train.copycat import for_schema
 from dlirl.train.loop import fit
 from dlirl.train.prior import AUTO_AXES, CV_FOLDS, PRIOR_GRID, RECALIBRATION_PRIOR, check_prior
-from dlirl.train.recovery import RecoveryOptions
-from dlirl.train.unroll import UNROLL_HORIZON, UNROLL_WEIGHT
-from dlirl.train.wiring import Wiring, len_params, samples_meta
+from dlirl.train.wiring import TrainerOptions, Wiring, len_params, samples_meta
 
 #: The state columns the readable (state-mode) cumulants are computed from.
 STATE_CUMULANT_COLUMNS = ("vx", "vy", "ax_prev", "ay_prev") + tuple(f"ttc_{d}" for d in DIRECTIONS)
@@ -183,15 +179,7 @@ def train_archetype(
     config: DlirlConfig | None = None,
     culture: str | None = None,
     progress: bool = True,
-    ax_prev_dropout: float = 0.0,
-    drop_prev_action: bool = False,
-    device: str = "cpu",
-    validate: Callable[[Policy], float] | None = None,
-    recovery: str = "none",
-    dataset: Dataset | None = None,
-    recovery_options: RecoveryOptions | None = None,
-    unroll_horizon: int = UNROLL_HORIZON,
-    unroll_weight: float = UNROLL_WEIGHT,
+    **options: Unpack[TrainerOptions],
 ) -> DlirlModel:
     """Learn the archetype Ψ (and Φ or w) on the source culture; returns the best-validation model.
 
@@ -199,11 +187,12 @@ def train_archetype(
     cumulants, Ψ and w learned. With ``n_groups`` > 1, ``group_ids`` [N] (0..K-1) picks the w of
     each training sample (one w per driver group over a shared Ψ); validation then uses GPI.
 
-    Against copying the previous action (dlirl.train.copycat): ``drop_prev_action`` trains
-    on the samples' schema without ax_prev/ay_prev (the model's schema then lacks them);
+    ``options`` (dlirl.train.wiring.TrainerOptions), shared with ``train_localized``: against
+    copying the previous action (dlirl.train.copycat), ``drop_prev_action`` trains on the
+    samples' schema without ax_prev/ay_prev (the model's schema then lacks them);
     ``ax_prev_dropout`` blanks them in that share of the training samples, drawn anew each
-    epoch (validation sees them all).
-
+    epoch (validation sees them all). ``device``: cpu, cuda or auto (dlirl.torchdevice), the
+    model is returned on the CPU.
     ``validate(policy)`` (e.g. a dlirl.train.selection.ClosedLoopValidator on the source's
     validation vehicles): the epoch and early stopping are chosen by it, lower is better,
     instead of the validation loss (docs/models.md, "Model selection").
@@ -228,10 +217,7 @@ def train_archetype(
             if np.min(group_ids) < 0 or np.max(group_ids) >= n_groups:
                 raise ConfigError(f"group_ids must lie in 0..{n_groups - 1}")
 
-    wiring = Wiring(train, val, seed=seed, device=device, recovery=recovery, dataset=dataset,
-                    recovery_options=recovery_options, ax_prev_dropout=ax_prev_dropout,
-                    drop_prev_action=drop_prev_action, unroll_horizon=unroll_horizon,
-                    unroll_weight=unroll_weight, check=check)
+    wiring = Wiring(train, val, seed=seed, check=check, **options)
     train, val, rec, dropout = wiring.train, wiring.val, wiring.recovery, wiring.dropout
     if n_groups <= 1:
         group_ids = None
@@ -270,7 +256,7 @@ def train_archetype(
     history = wiring.fit(model, params, batch_loss, lambda: evaluate(model, vb_eval),
                          action=lambda s: model.expected_action(s)[:, 0], rebuild=rebuild,
                          identity={"kind": "dlirl-archetype", "config": cfg.to_json()},
-                         validate=validate, epochs=epochs, batch_size=batch_size, lr=lr,
+                         epochs=epochs, batch_size=batch_size, lr=lr,
                          patience=patience, checkpoint_dir=checkpoint_dir, resume=resume,
                          progress=progress, desc="archetype")
     for p in model.parameters():

@@ -2,20 +2,16 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from pathlib import Path
+from typing import Unpack
 
 import numpy as np
 import torch
 
-from dlirl.data.dataset import Dataset
 from dlirl.features.samples import Samples
 from dlirl.models.localized import LocalizedConfig, LocalizedModel
-from dlirl.models.policy import Policy
 from dlirl.train.dlirl import EVAL_CHUNK
-from dlirl.train.recovery import RecoveryOptions
-from dlirl.train.unroll import UNROLL_HORIZON, UNROLL_WEIGHT
-from dlirl.train.wiring import Wiring
+from dlirl.train.wiring import TrainerOptions, Wiring
 
 
 def _t(a: np.ndarray) -> torch.Tensor:
@@ -43,28 +39,15 @@ def train_localized(
     culture: str | None = None,
     fraction: float | None = None,
     progress: bool = True,
-    ax_prev_dropout: float = 0.0,
-    drop_prev_action: bool = False,
-    device: str = "cpu",
-    validate: Callable[[Policy], float] | None = None,
-    recovery: str = "none",
-    dataset: Dataset | None = None,
-    recovery_options: RecoveryOptions | None = None,
-    unroll_horizon: int = UNROLL_HORIZON,
-    unroll_weight: float = UNROLL_WEIGHT,
+    **options: Unpack[TrainerOptions],
 ) -> LocalizedModel:
     """Train the LSTM baseline by MSE on standardised (ax, ay); returns the best-validation model.
 
-    Its ``residual_std`` (m/s², per axis) is the std of the training residuals.
-    ``drop_prev_action``, ``ax_prev_dropout``, ``validate`` (closed-loop selection),
-    ``recovery`` (with ``dataset``, ``recovery_options``, ``unroll_horizon``, ``unroll_weight``)
-    as in ``train_archetype``; ``device``: cpu, cuda or auto (dlirl.torchdevice), the model is
-    returned on the CPU.
+    Its ``residual_std`` (m/s², per axis) is the std of the training residuals. ``options``
+    (dlirl.train.wiring.TrainerOptions: past-motion dropout, device, closed-loop selection,
+    recovery training) as in ``train_archetype``; the model is returned on the CPU.
     """
-    wiring = Wiring(train, val, seed=seed, device=device, recovery=recovery, dataset=dataset,
-                    recovery_options=recovery_options, ax_prev_dropout=ax_prev_dropout,
-                    drop_prev_action=drop_prev_action, unroll_horizon=unroll_horizon,
-                    unroll_weight=unroll_weight)
+    wiring = Wiring(train, val, seed=seed, **options)
     train, val, dev, dropout = wiring.train, wiring.val, wiring.device, wiring.dropout
     mean, std = wiring.statistics()
     a = np.asarray(wiring.recovery.actions_for_statistics(), np.float64)
@@ -100,7 +83,7 @@ def train_localized(
     history = wiring.fit(model, params, batch_loss, val_loss, action=lambda s: model(s)[:, 0],
                          rebuild=rebuild,
                          identity={"kind": "localized", "config": model.config.to_json()},
-                         validate=validate, epochs=epochs, batch_size=batch_size, lr=lr,
+                         epochs=epochs, batch_size=batch_size, lr=lr,
                          patience=patience, checkpoint_dir=checkpoint_dir, resume=resume,
                          progress=progress, desc="localized")
     resid = _predict(model, xs[:n_train]).cpu() - _t(train.actions)

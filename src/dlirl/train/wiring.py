@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 import torch
@@ -33,6 +33,26 @@ from dlirl.train.unroll import (
 )
 
 Loss = tuple[torch.Tensor, dict[str, float]]
+
+
+class TrainerOptions(TypedDict, total=False):
+    """The keywords ``train_archetype`` and ``train_localized`` share, each optional (the
+    defaults are those of ``Wiring``): past-motion dropout or its removal
+    (dlirl.train.copycat), the torch device (cpu, cuda, auto), ``validate(policy)`` (e.g. a
+    dlirl.train.selection.ClosedLoopValidator: the epoch and early stopping are chosen by it,
+    lower is better, instead of the validation loss), and recovery training: the method of
+    dlirl.train.recovery.RECOVERY_METHODS, the training culture's Dataset it drives in, its
+    settings, and the horizon and weight of the unrolled loss (dlirl.train.unroll)."""
+
+    ax_prev_dropout: float
+    drop_prev_action: bool
+    device: str
+    validate: Callable[[Policy], float] | None
+    recovery: str
+    dataset: Dataset | None
+    recovery_options: RecoveryOptions | None
+    unroll_horizon: int
+    unroll_weight: float
 
 
 def samples_meta(train: Samples, val: Samples | None, **extra: Any) -> dict[str, Any]:
@@ -62,12 +82,15 @@ class Wiring:
     rows in the trainer's tensors.
     """
 
-    def __init__(self, train: Samples, val: Samples, *, seed: int, device: str,
-                 recovery: str, dataset: Dataset | None,
-                 recovery_options: RecoveryOptions | None, ax_prev_dropout: float,
-                 drop_prev_action: bool, unroll_horizon: int = UNROLL_HORIZON,
-                 unroll_weight: float = UNROLL_WEIGHT,
-                 check: Callable[[Samples], None] | None = None) -> None:
+    def __init__(self, train: Samples, val: Samples, *, seed: int,
+                 check: Callable[[Samples], None] | None = None, ax_prev_dropout: float = 0.0,
+                 drop_prev_action: bool = False, device: str = "cpu",
+                 validate: Callable[[Policy], float] | None = None, recovery: str = "none",
+                 dataset: Dataset | None = None, recovery_options: RecoveryOptions | None = None,
+                 unroll_horizon: int = UNROLL_HORIZON, unroll_weight: float = UNROLL_WEIGHT
+                 ) -> None:
+        """``check(train)``: the trainer's own checks of the samples its model will see; the
+        other keywords: ``TrainerOptions``."""
         self.device = resolve_device(device)  # cpu, cuda or auto (dlirl.torchdevice)
         check_unroll_device(recovery, self.device)
         if drop_prev_action:
@@ -75,8 +98,8 @@ class Wiring:
         if check is not None:  # the trainer's own checks of what its model will see
             check(train)
         train.schema.check_compatible(val.schema, what="validation samples")
-        self.train, self.val, self.seed, self.method, self.dataset = (
-            train, val, seed, recovery, dataset)
+        self.train, self.val, self.seed, self.validate = train, val, seed, validate
+        self.method, self.dataset = recovery, dataset
         self.recovery = Recovery(recovery, train, dataset=dataset, seed=seed,
                                  options=recovery_options)
         self.dropout = PrevActionDropout(ax_prev_dropout, train.schema, train.states, seed)
@@ -104,8 +127,8 @@ class Wiring:
     def fit(self, model: Any, params: list[nn.Parameter],
             batch_loss: Callable[[torch.Tensor], Loss], val_loss: Callable[[], float], *,
             action: Callable[[torch.Tensor], torch.Tensor],
-            rebuild: Callable[[Samples], None], identity: dict[str, Any],
-            validate: Callable[[Policy], float] | None, epochs: int, batch_size: int,
+            rebuild: Callable[[Samples], None], identity: dict[str, Any], epochs: int,
+            batch_size: int,
             lr: float, patience: int, checkpoint_dir: str | Path | None, resume: bool,
             progress: bool, desc: str) -> list[dict[str, float]]:
         """``dlirl.train.loop.fit`` with recovery, the unrolled loss and closed-loop selection.
@@ -133,8 +156,8 @@ class Wiring:
                     "patience": patience,
                     "data": samples_meta(self.train, self.val)["samples_sha256"],
                     "prev_action": self.prev_action, **rec.identity(), **self._unroll()}
-        by_driving, fixed = epoch_selection(validate, model)
-        if validate is not None:
+        by_driving, fixed = epoch_selection(self.validate, model)
+        if self.validate is not None:
             identity["selection"] = "fixed-epochs" if fixed else "closed-loop"
         with single_thread(extra_loss is not None):
             return fit(model, params, self.n_train, batch_loss, val_loss, epochs=epochs,
