@@ -128,9 +128,8 @@ class Wiring:
             batch_loss: Callable[[torch.Tensor], Loss], val_loss: Callable[[], float], *,
             action: Callable[[torch.Tensor], torch.Tensor],
             rebuild: Callable[[Samples], None], identity: dict[str, Any], epochs: int,
-            batch_size: int,
-            lr: float, patience: int, checkpoint_dir: str | Path | None, resume: bool,
-            progress: bool, desc: str) -> list[dict[str, float]]:
+            batch_size: int, lr: float, patience: int, checkpoint_dir: str | Path | None,
+            resume: bool, progress: bool, desc: str) -> list[dict[str, float]]:
         """``dlirl.train.loop.fit`` with recovery, the unrolled loss and closed-loop selection.
 
         ``action(states)``: the model's ax for a batch of states (the unrolled loss of
