@@ -7,6 +7,8 @@ and hands the model back on the CPU, a policy moves its states there and its act
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import torch
@@ -39,3 +41,21 @@ def policy_to(policy: Any, device: torch.device) -> Any:
         model.to(device)
         policy.device = device
     return policy
+
+
+@contextmanager
+def single_thread(on: bool = True) -> Iterator[None]:
+    """torch on one thread inside (where ``on``), the thread count restored after: a chain of
+    small operations (an unroll, the recalibration of w) pays more for thread barriers than
+    it gains, and an experiment run keeps one thread per worker. On the 2-core development
+    machine under load, one unrolled batch of the localized LSTM took 1.7 s of CPU with 2
+    threads and 0.05 s with 1."""
+    if not on:
+        yield
+        return
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)

@@ -20,6 +20,7 @@ from dlirl.models.dlirl import DlirlConfig, DlirlModel
 from dlirl.synth import synthesize
 from dlirl.synth.preset import load_preset, shift_preferences
 from dlirl.testing.train import idm_samples, split_by_vehicle
+from dlirl.torchdevice import single_thread
 from dlirl.train import one_step_error, recalibrate, train_archetype, train_localized
 from dlirl.train.dlirl import dlirl_loss, make_batch
 
@@ -95,8 +96,11 @@ def test_recalibrated_w_beats_direct_deployment_on_a_sumo_preference_shift() -> 
                              name="germany-calm")
     target = extract_samples(synthesize(calm, 16, 1, progress=False))
     ss = make_split(source, test=0.2, val=0.1, seed=0)
-    archetype = train_archetype(ss.samples(source, "train"), ss.samples(source, "val"),
-                                epochs=8, seed=0, progress=False)
+    # on one thread, as an experiment's worker trains: the thread count changes the float
+    # rounding of training, and so which archetype (and which w) comes out
+    with single_thread():
+        archetype = train_archetype(ss.samples(source, "train"), ss.samples(source, "val"),
+                                    epochs=8, seed=0, progress=False)
     ts = make_split(target, test=0.3, val=0.1, seed=0)
     train, test = ts.samples(target, "train"), ts.samples(target, "test")
     keys = np.unique(train.vehicle_keys())

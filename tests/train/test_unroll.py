@@ -26,6 +26,7 @@ from dlirl.models.dlirl import DlirlModel
 from dlirl.models.idm import IDMParams
 from dlirl.models.localized import LocalizedModel
 from dlirl.sim import simulate
+from dlirl.torchdevice import single_thread
 from dlirl.train.localized import train_localized
 from dlirl.train.recovery import RecoveryOptions
 from dlirl.train.unroll import (
@@ -33,7 +34,6 @@ from dlirl.train.unroll import (
     UnrolledLoss,
     check_unroll_device,
     frame_state,
-    single_thread,
 )
 
 CF = FeatureSchema.named("car-following")

@@ -299,9 +299,15 @@ def execute_run(spec: RunSpec, ctx: Context) -> RunResult:
 
     Returns the run's result; cached in OUT/runs/<key>/result.json (timing.json beside it).
     """
+    from dlirl.torchdevice import single_thread
+
+    with single_thread():  # one thread per worker: deterministic and no oversubscription
+        return _execute_run(spec, ctx)
+
+
+def _execute_run(spec: RunSpec, ctx: Context) -> RunResult:
     import torch
 
-    torch.set_num_threads(1)  # one thread per worker: deterministic and no oversubscription
     from dlirl.culture.compare import compare
     from dlirl.culture.profile import CultureProfile, profile
     from dlirl.experiments.metric_registry import TargetInfo, evaluate_run, realism_score

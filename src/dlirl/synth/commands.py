@@ -9,6 +9,7 @@ from typing import Any
 
 from dlirl.cliutil import SEED, add_json_flag, add_output_flags, emit, output
 from dlirl.errors import ConfigError
+from dlirl.experiments.config import default
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -19,10 +20,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "highway with SUMO (IDM + SL2015 sublane) and write a canonical dataset or a "
         "highD-layout recording. Same preset and seed, same dataset.")
     p.add_argument("--culture", help="built-in preset name (see --list) or a preset .toml file")
-    p.add_argument("--minutes", type=float, default=10.0,
-                   help="observed minutes after the warm-up (default 10)")
-    p.add_argument("--seed", type=SEED, default=0, help="SUMO random seed (default 0)")
+    # the defaults of a synthetic culture of an experiment config (dlirl.experiments.config)
+    minutes, seed = default("targets.minutes"), default("targets.seed")
+    p.add_argument("--minutes", type=float, default=minutes,
+                   help=f"observed minutes after the warm-up (default {minutes:g})")
+    p.add_argument("--seed", type=SEED, default=seed, help=f"SUMO random seed (default {seed})")
     add_output_flags(p, "output folder (replaced atomically)", required=False)
+    # not a culture's format key (a raw reader): the layout written
     p.add_argument("--format", choices=("canonical", "highd"), default="canonical",
                    help="canonical dataset (default) or a highD-layout recording at 25 Hz")
     p.add_argument("--list", action="store_true", help="list the built-in presets and exit")

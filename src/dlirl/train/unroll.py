@@ -21,8 +21,7 @@ defined twice.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -331,23 +330,6 @@ class UnrolledLoss:
         spd = (((v - ep.vx[rows]) / SPEED_SCALE) ** 2).mean()
         loss = (pos + spd).to(torch.float32)
         return loss, {"unroll_position": float(pos.detach()), "unroll_speed": float(spd.detach())}
-
-
-@contextmanager
-def single_thread(on: bool = True) -> Iterator[None]:
-    """torch on one thread inside (where ``on``): an unroll is a chain of small operations,
-    whose thread barriers cost more than they give. On the 2-core development machine under
-    load, one unrolled batch of the localized LSTM took 1.7 s of CPU with 2 threads and 0.05 s
-    with 1."""
-    if not on:
-        yield
-        return
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
 
 
 def unroll_hooks(recovery: str, dataset: Dataset | None, train: Samples, action_fn: ActionFn,
