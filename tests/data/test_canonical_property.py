@@ -151,7 +151,9 @@ def _check_pipeline(work: Path) -> None:
         assert not out.exists()
     else:
         event("features written")
-        for shard in out.glob("*.npz"):
+        shards = [m.parent for m in out.glob("*/samples.json")]
+        assert shards  # train at least
+        for shard in shards:
             s = Samples.load(shard)  # validated: finite, consistent lengths
             assert np.isfinite(s.states).all() and np.isfinite(s.actions).all()
     assert _snapshot(data) == before

@@ -31,7 +31,9 @@ def test_features_writes_shards_manifest_and_summary(tmp_path, capsys) -> None:
     train = Samples.load(out / manifest["shards"]["train"][0])
     assert train.states.shape[1:] == (4, 12)
     assert set(np.unique(train.vehicle_keys())) == set(split.train)
-    total = sum(len(Samples.load(out / f"{s}.npz")) for s in ("train", "val", "test"))
+    assert manifest["shards"] == {"train": ["train"], "val": ["val"], "test": ["test"]}
+    assert (out / "train" / "samples.json").is_file() and (out / "train" / "states.npy").is_file()
+    total = sum(len(Samples.load(out / s)) for s in ("train", "val", "test"))
     assert total == res["samples"] == 10 * 8
     assert json.loads((out / "summary.json").read_text())["samples"] == total
 

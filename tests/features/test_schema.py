@@ -70,7 +70,7 @@ def test_features_cli_writes_the_chosen_schema(tmp_path, capsys) -> None:  # typ
                  "--val", "0", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["schema"]["name"] == "car-following"
-    s = Samples.load(out / "train.npz")
+    s = Samples.load(out / "train")
     cf = FeatureSchema.named("car-following")
     assert s.schema == cf
     follower = s.states[s.track_id == 2][:, -1]

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from dlirl.cliutil import add_force_flag, add_json_flag, emit, output
 from dlirl.data.builtin import is_builtin, list_builtin, load_builtin
-from dlirl.data.dataset import Dataset
-from dlirl.data.readers import READERS, read_raw
+from dlirl.data.dataset import Dataset, merge_summaries, write_parts
+from dlirl.data.readers import READERS, read_raw_parts
 from dlirl.errors import DataFormatError
 
 
@@ -41,9 +42,17 @@ def _human_summary(s: dict[str, Any]) -> str:
 
 def cmd_ingest(args: argparse.Namespace) -> int:
     out = output(args, "dataset", args.src)
-    ds = read_raw(args.format, args.src, culture=args.culture)
-    ds.write(out)  # atomic: nothing is left at OUT if anything above or in here fails
-    emit({"output": str(out), **ds.summary()}, args, _human_summary)
+    parts, extra = read_raw_parts(args.format, args.src, culture=args.culture)
+    summaries = []
+
+    def counted() -> Iterator[Dataset]:  # one recording file in memory at a time
+        for ds in parts:
+            summaries.append(ds.summary())
+            yield ds
+
+    # atomic: nothing is left at OUT if anything above or in here fails
+    write_parts(out, counted(), validate=False, extra=extra)
+    emit({"output": str(out), **merge_summaries(summaries)}, args, _human_summary)
     return 0
 
 

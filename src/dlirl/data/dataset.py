@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from dlirl.errors import DataFormatError, short_repr
@@ -252,18 +253,21 @@ class Dataset:
 
     # ------------------------------------------------------------------ I/O
     @classmethod
-    def open(cls, path: str | Path, *, validate: bool = True) -> Dataset:
-        """Read a canonical dataset folder. Raises DataFormatError naming the bad file."""
+    def open(cls, path: str | Path, *, validate: bool = True,
+             recordings: Sequence[str] | None = None) -> Dataset:
+        """Read a canonical dataset folder (only the rows and meta entries of ``recordings``,
+        where given: see ``recording_groups``). Raises DataFormatError naming the bad file."""
         path = Path(path)
         meta_path, tracks_path = path / META_FILE, path / TRACKS_FILE
-        if not path.is_dir():
-            raise DataFormatError("not a canonical dataset folder (no such folder)", file=path)
-        for p in (meta_path, tracks_path):
-            if not p.is_file():
-                raise DataFormatError("missing file", file=p)
-        meta = DatasetMeta.from_json(read_json(meta_path, what="meta.json"), file=meta_path)
+        meta = cls.open_meta(path)
         try:
-            tracks = pq.read_table(tracks_path).to_pandas()
+            if recordings is None:
+                tracks = pq.read_table(tracks_path).to_pandas()
+            else:
+                tracks = pq.read_table(tracks_path, filters=[
+                    ("recording_id", "in", list(recordings))]).to_pandas()
+                meta = replace(meta, recordings={r: meta.recordings[r] for r in recordings
+                                                 if r in meta.recordings})
         except (pa.ArrowException, OSError) as exc:
             raise DataFormatError(f"not a readable Parquet file ({exc})", file=tracks_path) from None
         ds = cls(tracks=tracks, meta=meta)
@@ -271,15 +275,53 @@ class Dataset:
             ds.validate(file=tracks_path, meta_file=meta_path)
         return ds
 
+    @staticmethod
+    def open_meta(path: str | Path) -> DatasetMeta:
+        """The checked meta.json of a canonical dataset folder (its tracks file must exist)."""
+        path = Path(path)
+        meta_path, tracks_path = path / META_FILE, path / TRACKS_FILE
+        if not path.is_dir():
+            raise DataFormatError("not a canonical dataset folder (no such folder)", file=path)
+        for p in (meta_path, tracks_path):
+            if not p.is_file():
+                raise DataFormatError("missing file", file=p)
+        return DatasetMeta.from_json(read_json(meta_path, what="meta.json"), file=meta_path)
+
     def write(self, path: str | Path) -> Path:
         """Validate and write the dataset folder atomically (temporary folder, then rename)."""
-        self.validate()
-        path = Path(path)
-        with atomic_dir(path) as tmp:
-            table = pa.Table.from_pandas(self.tracks, preserve_index=False)
-            pq.write_table(table, tmp / TRACKS_FILE, compression="zstd")
-            (tmp / META_FILE).write_text(json.dumps(self.meta.to_json(), indent=2) + "\n")
-        return path
+        return write_parts(path, [self])
+
+    @staticmethod
+    def recording_groups(path: str | Path, max_rows: int) -> list[list[str]]:
+        """The recordings of the dataset folder ``path`` in runs of consecutive recordings of
+        at most ``max_rows`` rows together (a larger recording is a run of its own): what
+        ``Dataset.open(path, recordings=run)`` reads one at a time with bounded memory. One
+        run holding everything where the whole dataset has at most ``max_rows`` rows. Reads
+        only the recording_id column."""
+        tracks_path = Path(path) / TRACKS_FILE
+        try:
+            rid = pq.read_table(tracks_path, columns=["recording_id"]).column("recording_id")
+        except (pa.ArrowException, OSError, KeyError) as exc:
+            raise DataFormatError(f"not a readable Parquet file ({exc})", file=tracks_path) from None
+        if len(rid) <= max_rows:
+            return [[str(r) for r in pc.unique(rid).to_pylist()]]
+        codes = rid.combine_chunks().dictionary_encode() if len(rid) else None
+        assert codes is not None
+        idx = codes.indices.to_numpy(zero_copy_only=False)
+        names = codes.dictionary.to_pylist()
+        counts = np.bincount(idx, minlength=len(names))
+        first = np.full(len(names), len(idx))
+        np.minimum.at(first, idx, np.arange(len(idx)))
+        groups: list[list[str]] = []
+        rows = 0
+        for k in np.argsort(first, kind="stable"):  # in file order
+            if groups and rows + counts[k] <= max_rows:
+                groups[-1].append(str(names[k]))
+                rows += int(counts[k])
+            else:
+                groups.append([str(names[k])])
+                rows = int(counts[k])
+        return groups
 
     # ------------------------------------------------------------ validation
     def validate(self, *, file: object = None, meta_file: object = None) -> None:
@@ -468,6 +510,62 @@ def _check_column(df: pd.DataFrame, col: str, dtype: str, file: object) -> None:
                                   f"(must be {span}, SI units)", file=file, column=col, row=row)
     if values.dtype != np.dtype(dtype):
         df[col] = values.astype(dtype)
+
+
+def write_parts(path: str | Path, parts: Iterable[Dataset], *, validate: bool = True,
+                extra: dict[str, Any] | None = None) -> Path:
+    """Write the dataset folder ``path`` from ``parts`` (datasets of different recordings,
+    in turn: one part in memory at a time; each validated unless its reader did) atomically,
+    their meta merged: the first part's labels, every part's recordings, and ``extra`` (read
+    once the parts are exhausted; default the first part's)."""
+    path = Path(path)
+    with atomic_dir(path) as tmp:
+        writer: pq.ParquetWriter | None = None
+        meta: DatasetMeta | None = None
+        try:
+            for part in parts:
+                if validate:
+                    part.validate()
+                if meta is not None and set(part.meta.recordings) & set(meta.recordings):
+                    rec = sorted(set(part.meta.recordings) & set(meta.recordings))[0]
+                    raise DataFormatError(f"recording {rec!r} appears twice", file=path)
+                meta = part.meta if meta is None else replace(
+                    meta, recordings={**meta.recordings, **part.meta.recordings})
+                table = pa.Table.from_pandas(part.tracks, preserve_index=False)
+                if writer is None:
+                    writer = pq.ParquetWriter(tmp / TRACKS_FILE, table.schema, compression="zstd")
+                try:
+                    writer.write_table(table.cast(writer.schema))
+                except (pa.ArrowInvalid, ValueError):
+                    raise DataFormatError(
+                        f"recording {next(iter(part.meta.recordings), '?')!r} has other columns "
+                        f"or dtypes than the first ({', '.join(writer.schema.names)})",
+                        file=path) from None
+                del table
+        finally:
+            if writer is not None:
+                writer.close()
+        if meta is None:
+            raise DataFormatError("dataset has no rows", file=path)
+        if extra is not None:
+            meta = replace(meta, extra=dict(extra))
+        (tmp / META_FILE).write_text(json.dumps(meta.to_json(), indent=2) + "\n")
+    return path
+
+
+def merge_summaries(parts: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The ``Dataset.summary`` of datasets of different recordings taken together."""
+    out = dict(parts[0])
+    for p in parts[1:]:
+        for k in ("recordings", "vehicles", "rows", "frames", "duration_s", "km_driven"):
+            out[k] = out[k] + p[k]
+        out["lanes"] = {**out["lanes"], **p["lanes"]}
+        out["frame_rates_hz"] = sorted({*out["frame_rates_hz"], *p["frame_rates_hz"]})
+        classes = dict(out["vehicle_classes"])
+        for c, n in p["vehicle_classes"].items():
+            classes[c] = classes.get(c, 0) + n
+        out["vehicle_classes"] = dict(sorted(classes.items(), key=lambda kv: -kv[1]))
+    return out
 
 
 def sort_tracks(df: pd.DataFrame) -> pd.DataFrame:

@@ -4,9 +4,10 @@ into the canonical dataset."""
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from dlirl.data.dataset import Dataset
 from dlirl.errors import ConfigError
@@ -49,3 +50,25 @@ def read_raw(format: str, src: str | Path, *, culture: str | None = None) -> Dat
     if label != ds.meta.culture:
         ds = Dataset(tracks=ds.tracks, meta=replace(ds.meta, culture=label))
     return ds
+
+
+def read_raw_parts(format: str, src: str | Path, *, culture: str | None = None
+                   ) -> tuple[Iterator[Dataset], dict[str, Any]]:
+    """``read_raw`` one recording file at a time where the format's reader can
+    (``iter_<reader>``: highD, AD4CHE), so that ``dlirl ingest`` holds one in memory; else the
+    whole dataset as one part. Also the meta ``extra`` of all, complete once exhausted."""
+    module, func = READERS.get(format, ("", ""))
+    get_reader(format)  # the error for an unknown format
+    label = culture if culture is not None else DEFAULT_CULTURE.get(format)
+    by_file = getattr(importlib.import_module(module), func.replace("read_", "iter_"), None)
+    if by_file is None:
+        ds = read_raw(format, src, culture=culture)
+        return iter([ds]), ds.meta.extra
+    parts, extra = by_file(Path(src))
+
+    def relabelled() -> Iterator[Dataset]:
+        for ds in parts:
+            yield ds if label is None or label == ds.meta.culture else Dataset(
+                tracks=ds.tracks, meta=replace(ds.meta, culture=label))
+
+    return relabelled(), extra

@@ -15,7 +15,6 @@ from __future__ import annotations
 from math import factorial
 
 import numpy as np
-from scipy.signal import savgol_coeffs
 
 
 def segment_starts(keys: np.ndarray, frames: np.ndarray) -> np.ndarray:
@@ -55,6 +54,8 @@ def savgol_tracks(values: np.ndarray, starts: np.ndarray, *, window: int = 21,
         pos_in_seg = np.arange(n) - starts[seg_of_row]
         interior = full[seg_of_row] & (pos_in_seg >= h) & (pos_in_seg < lengths[seg_of_row] - h)
         rows = np.flatnonzero(interior)
+        from scipy.signal import savgol_coeffs  # here: scipy.signal costs ~1 s to import
+
         for d in range(3):
             coef = savgol_coeffs(window, polyorder, deriv=d, delta=dt, use="dot")
             for j in range(c):  # valid[k] = sum_w coef[w] * v[k + w], centred on row k + h

@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import shutil
+import sys
 from pathlib import Path
 from typing import Any
+
+import numpy as np
+from tqdm import tqdm
 
 from dlirl.cliutil import (
     POSITIVE,
@@ -18,13 +23,18 @@ from dlirl.cliutil import (
 )
 from dlirl.data.dataset import Dataset
 from dlirl.errors import ConfigError
-from dlirl.features.extract import MIN_STEPS, extract
+from dlirl.features.extract import MIN_STEPS, ExtractReport, extract_parts, no_samples
+from dlirl.features.samples import Samples, write_shard
 from dlirl.features.schema import LANE_STATE, SCHEMA_NAMES, FeatureSchema
 from dlirl.features.splits import METHODS, SPLITS, make_split
 from dlirl.io import atomic_dir, write_json
 
 MANIFEST = "manifest.json"
 SUMMARY = "summary.json"
+#: Rows of the canonical dataset read and extracted at a time (whole recordings): about
+#: 1.5 GB of memory at the peak.
+PART_ROWS = 2_000_000
+_PARTS = ".parts"
 
 
 def schema_from_flags(name: str = "paper", *, lane_state: bool = True,
@@ -41,35 +51,68 @@ def write_features(dataset_path: str | Path, out: str | Path, *, lane_state: boo
                    schema_name: str = "paper",
                    rate_hz: float = 5.0, method: str = "vehicle", seed: int = 0,
                    test: float = 0.2, val: float = 0.1, min_steps: int = MIN_STEPS,
-                   progress: bool = True) -> dict[str, Any]:
+                   progress: bool = True, part_rows: int = PART_ROWS) -> dict[str, Any]:
     """Extract samples of a canonical dataset, split them by vehicle or recording and write
-    ``out/{train,val,test}.npz``, ``manifest.json`` and ``summary.json`` atomically."""
+    the shard folders ``out/{train,val,test}`` (docs/features.md), ``manifest.json`` and
+    ``summary.json`` atomically.
+
+    A dataset of more than ``part_rows`` rows is read and extracted in runs of whole
+    recordings of about that many rows (``Dataset.recording_groups``), each run's samples
+    parked in a temporary shard, so that memory stays bounded by a run, not the dataset;
+    the samples are the same either way."""
     if method not in METHODS:
         raise ConfigError(f"unknown split method {method!r} (choose from {', '.join(METHODS)})")
-    ds = Dataset.open(dataset_path)
     schema = schema_from_flags(schema_name, lane_state=lane_state, rate_hz=rate_hz)
-    samples, report = extract(ds, schema, min_steps=min_steps, progress=progress)
-    split = make_split(samples, method, test=test, val=val, seed=seed)  # vehicles with samples
-    counts = {s: int(split.mask(samples, s).sum()) for s in SPLITS}
-    summary = {
-        "dataset": str(dataset_path), "culture": ds.meta.culture,
-        "source_format": ds.meta.source_format,
-        "schema": {"name": schema.name, **schema.to_json()},
-        **report.to_json(),
-        "split": {"method": method, "seed": seed, "test": test, "val": val},
-        "samples_per_split": counts,
-        "vehicles_per_split": {s: len(split.keys(s)) for s in SPLITS},
-    }
+    meta = Dataset.open_meta(dataset_path)
+    groups = Dataset.recording_groups(dataset_path, part_rows)
+    id_width = max((len(r) for r in meta.recordings), default=1)
     with atomic_dir(out) as tmp:
-        shards = {}
+        parts: list[Samples] = []
+        report: ExtractReport | None = None
+        for k, names in enumerate(tqdm(groups, desc="features", unit="part", file=sys.stderr,
+                                       disable=not progress or len(groups) < 2)):
+            ds = Dataset.open(dataset_path, recordings=None if len(groups) == 1 else names)
+            got, rep = extract_parts(ds, schema, min_steps=min_steps,
+                                     progress=progress and len(groups) == 1)
+            del ds
+            report = rep if report is None else report + rep
+            if not got:
+                continue
+            if len(groups) == 1:
+                parts.append(Samples.concat(got))
+            else:  # parked on disk, read back memory-mapped
+                write_shard(tmp / _PARTS / str(k), schema, sum(len(g) for g in got), got,
+                            id_width=id_width)
+                del got
+                parts.append(Samples.load(tmp / _PARTS / str(k)))
+        assert report is not None
+        if not parts:
+            raise no_samples(report, schema)
+        keys = [p.vehicle_keys() for p in parts]
+        split = make_split(np.concatenate(keys), method, test=test, val=val, seed=seed)
+        masks = {s: [np.isin(k, np.asarray(split.keys(s), dtype=str)) for k in keys]
+                 for s in SPLITS}
+        counts = {s: int(sum(m.sum() for m in masks[s])) for s in SPLITS}
+        shards: dict[str, list[str]] = {}
         for s in SPLITS:
+            shards[s] = [s] if counts[s] else []
             if counts[s]:
-                split.samples(samples, s).save(tmp / f"{s}.npz")
-                shards[s] = [f"{s}.npz"]
-            else:
-                shards[s] = []
+                write_shard(tmp / s, schema, counts[s],
+                            (p.select(m) for p, m in zip(parts, masks[s], strict=True)),
+                            id_width=id_width)
+        del parts
+        shutil.rmtree(tmp / _PARTS, ignore_errors=True)
+        summary = {
+            "dataset": str(dataset_path), "culture": meta.culture,
+            "source_format": meta.source_format,
+            "schema": {"name": schema.name, **schema.to_json()},
+            **report.to_json(),
+            "split": {"method": method, "seed": seed, "test": test, "val": val},
+            "samples_per_split": counts,
+            "vehicles_per_split": {s: len(split.keys(s)) for s in SPLITS},
+        }
         write_json(tmp / MANIFEST, {"split": split.to_json(), "shards": shards,
-                                    "schema": schema.to_json(), "culture": ds.meta.culture,
+                                    "schema": schema.to_json(), "culture": meta.culture,
                                     "dataset": str(dataset_path)})
         write_json(tmp / SUMMARY, summary)
     return summary

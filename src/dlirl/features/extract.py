@@ -44,6 +44,11 @@ class ExtractReport:
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
 
+    def __add__(self, other: ExtractReport) -> ExtractReport:
+        """The report of two datasets of different recordings (min_steps alike)."""
+        return ExtractReport(**{k: v + getattr(other, k) if k != "min_steps" else v
+                                for k, v in asdict(self).items()})
+
 
 def _run_positions(rs: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Position of each row within its gap-free run, the run's length and the run id."""
@@ -103,6 +108,24 @@ def extract(dataset: Dataset, schema: FeatureSchema | None = None, *,
     Raises DataFormatError when no track yields a sample (never an empty result).
     """
     schema = schema or FeatureSchema()
+    parts, report = extract_parts(dataset, schema, min_steps=min_steps, progress=progress)
+    if not parts:
+        raise no_samples(report, schema)
+    return Samples.concat(parts), report
+
+
+def no_samples(report: ExtractReport, schema: FeatureSchema) -> DataFormatError:
+    """The error of a dataset without a single sample."""
+    return DataFormatError(
+        f"no samples: all {report.tracks} tracks are shorter than "
+        f"{max(report.min_steps, schema.window + 1)} decision steps at "
+        f"{schema.decision_rate_hz:g} Hz")
+
+
+def extract_parts(dataset: Dataset, schema: FeatureSchema, *, min_steps: int = MIN_STEPS,
+                  progress: bool = True) -> tuple[list[Samples], ExtractReport]:
+    """The samples of each recording of ``dataset`` that has any (possibly none), and the
+    report; what ``extract`` concatenates, and ``dlirl features`` writes part by part."""
     no_lanes = [r for r, m in dataset.meta.recordings.items() if m.n_lanes < 1]
     if schema.lane_state and no_lanes:  # the lane values would be made up (as the simulator)
         raise SchemaError(f"the lane-state values need lane boundaries, but recording "
@@ -127,11 +150,7 @@ def extract(dataset: Dataset, schema: FeatureSchema | None = None, *,
     report = ExtractReport(tracks=n_tracks, tracks_skipped=n_tracks - kept,
                            segments_skipped=skipped_runs, decision_frames=len(rs),
                            samples=sum(len(p) for p in parts), min_steps=min_steps)
-    if not parts:
-        raise DataFormatError(
-            f"no samples: all {n_tracks} tracks are shorter than {max(min_steps, schema.window + 1)}"
-            f" decision steps at {schema.decision_rate_hz:g} Hz")
-    return Samples.concat(parts), report
+    return parts, report
 
 
 def extract_samples(dataset: Dataset, schema: FeatureSchema | None = None, *,

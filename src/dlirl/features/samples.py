@@ -6,23 +6,37 @@ are the same vehicle one decision step later (for inverse TD); ``has_next`` is F
 of a track, where the next entries are copies and must be masked. ``gaps``/``closing_speeds``
 hold, per direction of DIRECTIONS, the bumper-to-bumper gap (m) and closing speed (m/s,
 positive = approaching) behind each TTC at frame t; NaN where there is no neighbour.
+
+On disk (docs/features.md): a shard folder of one ``.npy`` per array and ``samples.json``
+(length, dtypes, shapes, schema, content hash), opened memory-mapped so that data larger than
+memory streams; ``write_shard`` fills one from parts in turn. The older single ``.npz`` file
+is still read and written where the path ends in ``.npz``.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import zipfile
 import zlib
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from dlirl.errors import DataFormatError
 from dlirl.features.schema import FeatureSchema
-from dlirl.io import atomic_file
+from dlirl.io import atomic_dir, atomic_file, read_json, write_json
+
+#: The manifest of a shard folder, and its format tag.
+SHARD_MANIFEST = "samples.json"
+SHARD_FORMAT = "dlirl-samples"
+#: Rows per pass of the checks and copies of a shard (bounded memory whatever its length).
+CHUNK_ROWS = 262_144
 
 
 @dataclass
@@ -58,6 +72,8 @@ class Samples:
     def concat(cls, parts: Sequence[Samples]) -> Samples:
         if not parts:
             raise ValueError("no samples to concatenate")
+        if len(parts) == 1:  # no copy (a memory-mapped shard stays on disk)
+            return parts[0]
         schema = parts[0].schema
         for p in parts[1:]:
             schema.check_compatible(p.schema, what="other shard")
@@ -65,8 +81,12 @@ class Samples:
                    **{k: np.concatenate([getattr(p, k) for p in parts]) for k in cls._ARRAYS})
 
     def save(self, path: str | Path) -> None:
-        """One .npz shard (no pickle), written atomically; checked first (``check``), so no
-        shard with non-finite or mis-shaped arrays is ever written."""
+        """Write a shard folder (or, where ``path`` ends in ``.npz``, one .npz file, no pickle),
+        atomically; checked first (``check``), so no shard with non-finite or mis-shaped arrays
+        is ever written."""
+        if Path(path).suffix != ".npz":
+            write_shard(path, self.schema, len(self), [self])
+            return
         self.check(file=path)
         arrays = {k: getattr(self, k) for k in self._ARRAYS}
         arrays["recording_id"] = arrays["recording_id"].astype("U")
@@ -76,8 +96,12 @@ class Samples:
 
     @classmethod
     def load(cls, path: str | Path) -> Samples:
-        """Read a shard written by ``save``; DataFormatError naming the file (and the array) for
-        an unreadable or truncated file, a missing array or one that fails ``check``."""
+        """Read a shard folder (memory-mapped: rows are read when indexed) or an .npz file
+        written by ``save``; DataFormatError naming the file (and the array) for an unreadable
+        or truncated file, a missing array, a content hash that does not match or one that
+        fails ``check``. Checked here, once, in chunks of CHUNK_ROWS rows."""
+        if Path(path).is_dir():
+            return _open_shard(Path(path))
         try:
             with np.load(path, allow_pickle=False) as z:
                 missing = [k for k in ("schema_json", *cls._ARRAYS) if k not in z.files]
@@ -126,14 +150,121 @@ class Samples:
                                       f"{shapes[name]} (N = {n} samples, schema window {w}, "
                                       f"{f} features)", file=file)
             if kind == "f":
-                bad = np.isinf(a) if name in ("gaps", "closing_speeds") else ~np.isfinite(a)
-                if bad.any():
-                    row = int(np.flatnonzero(bad.reshape(n, -1).any(axis=1))[0])
-                    raise DataFormatError(f"array {name!r}: non-finite value in sample {row}",
-                                          file=file)
+                _check_finite(name, a, file)
+
+
+def _check_finite(name: str, a: np.ndarray, file: object, offset: int = 0) -> None:
+    """Finite values in ``a`` (rows ``offset`` ..), CHUNK_ROWS rows at a time; gaps and closing
+    speeds may be NaN (no neighbour), never infinite."""
+    nan_ok = name in ("gaps", "closing_speeds")
+    for lo in range(0, a.shape[0], CHUNK_ROWS):
+        c = a[lo:lo + CHUNK_ROWS]
+        bad = np.isinf(c) if nan_ok else ~np.isfinite(c)
+        if bad.any():
+            row = offset + lo + int(np.flatnonzero(bad.reshape(len(c), -1).any(axis=1))[0])
+            raise DataFormatError(f"array {name!r}: non-finite value in sample {row}", file=file)
 
 
 _KIND_NAMES = {"f": "a float array", "b": "bool", "U": "strings", "iu": "integers"}
+
+
+def write_shard(path: str | Path, schema: FeatureSchema, n: int, parts: Iterable[Samples], *,
+                id_width: int | None = None) -> None:
+    """Write the shard folder ``path`` of ``n`` samples from ``parts`` in turn (their lengths
+    add up to ``n``), atomically: each part is checked, copied into memory-mapped ``.npy``
+    files and hashed, so that only one part is in memory at a time. ``samples.json`` records
+    the length, dtypes, shapes, schema and a sha256 of the contents. ``id_width``: characters
+    of the longest recording id of all parts (default: the first part's)."""
+    with atomic_dir(path) as tmp, contextlib.ExitStack() as stack:
+        files: dict[str, Any] = {}  # array -> (open file, dtype)
+        hashes: dict[str, Any] = {k: hashlib.sha256() for k in Samples._ARRAYS}
+        at = 0
+        for part in parts:
+            part.check(file=path)
+            m = len(part)
+            if at + m > n:
+                raise ValueError(f"parts hold more than the {n} samples announced")
+            for k in Samples._ARRAYS:
+                a = getattr(part, k)
+                if k not in files:  # dtypes from the first part
+                    dtype = (np.dtype(f"U{max(id_width or a.astype('U').dtype.itemsize // 4, 1)}")
+                             if k == "recording_id" else a.dtype)
+                    fh = stack.enter_context(open(tmp / f"{k}.npy", "wb"))
+                    np.lib.format.write_array_header_1_0(fh, {
+                        "descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False,
+                        "shape": (n, *a.shape[1:])})
+                    files[k] = (fh, dtype)
+                fh, dtype = files[k]
+                if k == "recording_id" and a.astype("U").dtype.itemsize > dtype.itemsize:
+                    raise ValueError("a recording id longer than id_width")
+                data = np.ascontiguousarray(a, dtype=dtype).data
+                fh.write(data)  # sequential writes: no page faults of a memory map
+                hashes[k].update(data)
+            at += m
+        if at != n:
+            raise ValueError(f"parts hold {at} samples, not the {n} announced")
+        if not files:
+            raise ValueError("no samples to write")
+        arrays = {k: {"dtype": d.str, "shape": [n, *getattr(part, k).shape[1:]]}
+                  for k, (_, d) in files.items()}
+        stack.close()
+        write_json(tmp / SHARD_MANIFEST, {
+            "format": SHARD_FORMAT, "version": 1, "samples": n, "schema": schema.to_json(),
+            "arrays": arrays, "sha256": _digest(hashes)})
+
+
+def _digest(hashes: dict[str, Any]) -> str:
+    """One sha256 over the per-array sha256s, in the order of Samples._ARRAYS."""
+    h = hashlib.sha256()
+    for k in Samples._ARRAYS:
+        h.update(k.encode() + hashes[k].digest())
+    return h.hexdigest()
+
+
+def _open_shard(path: Path) -> Samples:
+    mpath = path / SHARD_MANIFEST
+    if not mpath.is_file():
+        raise DataFormatError(f"not a dlirl samples shard (no {SHARD_MANIFEST})", file=path)
+    man = read_json(mpath, what=SHARD_MANIFEST)
+    try:
+        if man.get("format") != SHARD_FORMAT or man.get("version") != 1:
+            raise DataFormatError(f"not a dlirl samples shard (format {man.get('format')!r}, "
+                                  f"version {man.get('version')!r})", file=mpath)
+        schema = FeatureSchema.from_json(man["schema"])
+        n, want, digest = int(man["samples"]), man["arrays"], str(man["sha256"])
+    except (AttributeError, KeyError, TypeError, ValueError) as exc:
+        raise DataFormatError(f"not a dlirl samples manifest ({type(exc).__name__}: {exc})",
+                              file=mpath) from None
+    arrays: dict[str, np.ndarray] = {}
+    for k in Samples._ARRAYS:
+        f = path / f"{k}.npy"
+        try:
+            # copy-on-write: torch may wrap the arrays writable; the file is never changed
+            a = np.load(f, mmap_mode="c", allow_pickle=False)
+        except FileNotFoundError:
+            raise DataFormatError(f"missing array file of {k!r}", file=f) from None
+        except (OSError, ValueError) as exc:
+            raise DataFormatError(f"not a readable .npy array ({str(exc)[:120]})",
+                                  file=f) from None
+        spec = want.get(k) if isinstance(want, dict) else None
+        if not isinstance(spec, dict) or spec.get("dtype") != a.dtype.str or \
+                spec.get("shape") != list(a.shape):
+            raise DataFormatError(f"array {k!r} has dtype {a.dtype.str} and shape "
+                                  f"{list(a.shape)}, {SHARD_MANIFEST} says {spec}", file=f)
+        arrays[k] = a.view(np.ndarray)  # backed by the file; no memmap subclass downstream
+    out = Samples(schema=schema, **arrays)
+    if len(out) != n:
+        raise DataFormatError(f"{len(out)} samples, {SHARD_MANIFEST} says {n}", file=path)
+    out.check(file=path)  # lengths, dtypes, shapes of the schema, finite values (in chunks)
+    hashes = {k: hashlib.sha256() for k in Samples._ARRAYS}
+    for k in Samples._ARRAYS:
+        a = arrays[k]
+        for lo in range(0, n, CHUNK_ROWS):
+            hashes[k].update(np.ascontiguousarray(a[lo:lo + CHUNK_ROWS]).data)
+    if _digest(hashes) != digest:
+        raise DataFormatError(f"contents do not match the sha256 in {SHARD_MANIFEST} (a changed "
+                              "or partly written array file)", file=path)
+    return out
 
 
 assert {f.name for f in fields(Samples)} == {"schema", *Samples._ARRAYS}

@@ -24,8 +24,11 @@ METHODS = ("vehicle", "recording")
 MANIFEST_VERSION = 1
 
 
-def vehicle_keys(data: Dataset | Samples) -> np.ndarray:
-    """Sorted unique "recording/track" keys of a dataset's or samples' vehicles."""
+def vehicle_keys(data: Dataset | Samples | np.ndarray) -> np.ndarray:
+    """Sorted unique "recording/track" keys of a dataset's or samples' vehicles (or of an
+    array of such keys)."""
+    if isinstance(data, np.ndarray):
+        return np.unique(data)
     if isinstance(data, Samples):
         return np.unique(data.vehicle_keys())
     v = data.tracks[["recording_id", "track_id"]].drop_duplicates()
@@ -121,7 +124,7 @@ class Split:
         return cls.from_json(d.get("split", d), file=path)
 
 
-def make_split(data: Dataset | Samples, method: str = "vehicle", test: float = 0.2,
+def make_split(data: Dataset | Samples | np.ndarray, method: str = "vehicle", test: float = 0.2,
                val: float = 0.1, seed: int = 0) -> Split:
     """Split the vehicles of ``data`` by vehicle or by whole recording, seeded."""
     keys = vehicle_keys(data)

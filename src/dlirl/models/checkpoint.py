@@ -156,5 +156,5 @@ def samples_sha256(*arrays: np.ndarray) -> str:
     for a in arrays:
         arr = np.ascontiguousarray(a)
         h.update(str(arr.dtype).encode() + str(arr.shape).encode())
-        h.update(arr.tobytes())
+        h.update(arr.data if arr.size else b"")  # the buffer itself: no copy of a large array
     return h.hexdigest()

@@ -17,6 +17,9 @@ from torch import nn
 from dlirl.errors import SchemaError
 from dlirl.features.schema import GAP_SCALE, FeatureSchema
 
+#: Samples per pass of ``input_statistics`` over a large (memory-mapped) training set.
+STATS_CHUNK = 262_144
+
 
 def ttc_columns(schema: FeatureSchema) -> list[int]:
     """Indices of the TTC columns of ``schema``."""
@@ -41,13 +44,25 @@ def _bounded_gaps(plain: np.ndarray, schema: FeatureSchema) -> np.ndarray:
 def input_statistics(states: np.ndarray, schema: FeatureSchema) -> tuple[np.ndarray, np.ndarray]:
     """Mean and std (floored at 1e-3) of the plain columns over every frame of ``states`` [N, W, F]."""
     cols = plain_columns(schema)
-    flat = np.asarray(states, dtype=np.float64)[..., cols].reshape(-1, len(cols))
-    flat = _bounded_gaps(np.nan_to_num(flat), schema)
-    if flat.shape[0] == 0:
+
+    def flat(part: np.ndarray) -> np.ndarray:
+        f = np.asarray(part, dtype=np.float64)[..., cols].reshape(-1, len(cols))
+        return _bounded_gaps(np.nan_to_num(f), schema)
+
+    n = len(states)
+    if n == 0 or states[0].size == 0:
         return np.zeros(len(cols), np.float32), np.ones(len(cols), np.float32)
-    mean = flat.mean(axis=0)
-    std = np.maximum(flat.std(axis=0), 1e-3)
-    return mean.astype(np.float32), std.astype(np.float32)
+    if n <= STATS_CHUNK:
+        f = flat(states)
+        mean, std = f.mean(axis=0), f.std(axis=0)
+    else:  # two passes over chunks: a memory-mapped shard is never copied whole in float64
+        starts = range(0, n, STATS_CHUNK)
+        rows = n * (states[0].size // states.shape[-1])
+        mean = sum(flat(states[i:i + STATS_CHUNK]).sum(axis=0) for i in starts) / rows
+        var = sum(((flat(states[i:i + STATS_CHUNK]) - mean) ** 2).sum(axis=0)
+                  for i in starts) / rows
+        std = np.sqrt(var)
+    return mean.astype(np.float32), np.maximum(std, 1e-3).astype(np.float32)
 
 
 class InputTransform(nn.Module):

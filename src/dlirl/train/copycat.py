@@ -77,7 +77,7 @@ class PrevActionDropout:
             raise ConfigError("ax_prev_dropout needs ax_prev/ay_prev in the state; the schema "
                               f"has {list(schema.columns)}")
         neutral = np.zeros(schema.n_features, np.float32)
-        flat = np.nan_to_num(np.asarray(train_states, np.float64)[..., cols])
+        flat = np.nan_to_num(np.asarray(train_states[..., cols], np.float64))  # no full copy
         if cols and flat.size:
             neutral[cols] = flat.reshape(-1, len(cols)).mean(axis=0)
         self.neutral = torch.from_numpy(neutral)

@@ -4,10 +4,12 @@ lane markings optional, lanes from positions, laneId >= 100 off the main line.""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 from dlirl.data.dataset import Dataset
-from dlirl.data.formats.levelx import Layout, read_levelx
+from dlirl.data.formats.levelx import Layout, iter_levelx, read_levelx
 
 #: AD4CHE: laneId >= 100 marks ramps and other areas off the main line.
 MAIN_LINE_MAX_LANE = 100
@@ -25,3 +27,9 @@ def read_ad4che(path: str | Path, *, culture: str = "china") -> Dataset:
     classes case-insensitive; ``laneId >= 100`` -> ``on_main_line`` False and lane 0; missing
     lane markings tolerated). Searches folders recursively (``DJI_00NN/NN_tracks.csv``)."""
     return read_levelx(path, AD4CHE, culture)
+
+
+def iter_ad4che(path: str | Path, *, culture: str = "china"
+                ) -> tuple[Iterator[Dataset], dict[str, Any]]:
+    """``read_ad4che`` one recording file at a time (dlirl.data.formats.levelx.iter_levelx)."""
+    return iter_levelx(path, AD4CHE, culture)

@@ -4,6 +4,7 @@ and its conversions are dlirl.data.formats.levelx; highD renumbers its laneIds."
 from __future__ import annotations
 
 import re
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -20,13 +21,14 @@ from dlirl.data.formats.levelx import (
     TRACKS_META_HEADER,
     Layout,
     find_recordings,
+    iter_levelx,
     read_levelx,
 )
 from dlirl.errors import DataFormatError
 from dlirl.io import atomic_dir
 
 __all__ = ["HIGHD", "NEIGHBOUR_MAP", "RECORDING_META_HEADER", "TRACKS_HEADER",
-           "TRACKS_META_HEADER", "find_recordings", "read_highd", "write_highd"]
+           "TRACKS_META_HEADER", "find_recordings", "iter_highd", "read_highd", "write_highd"]
 
 HIGHD = Layout("highd", markings_required=True, strip_classes=False, lanes_from_position=False)
 
@@ -38,6 +40,12 @@ def read_highd(path: str | Path, *, culture: str = "germany") -> Dataset:
     DataFormatError naming file, column and 1-based data row on bad input.
     """
     return read_levelx(path, HIGHD, culture)
+
+
+def iter_highd(path: str | Path, *, culture: str = "germany"
+               ) -> tuple[Iterator[Dataset], dict[str, Any]]:
+    """``read_highd`` one recording file at a time (dlirl.data.formats.levelx.iter_levelx)."""
+    return iter_levelx(path, HIGHD, culture)
 
 
 # ----------------------------------------------------------------------------- writing

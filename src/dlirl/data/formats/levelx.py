@@ -26,6 +26,7 @@ Conversions (see docs/data.md, "highD"):
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -347,7 +348,23 @@ def _read_levelx(prefix: str, tracks_p: Path, meta_p: Path, rec_p: Path, layout:
 def read_levelx(path: str | Path, layout: Layout, culture: str) -> Dataset:
     """Every recording under ``path`` in the highD layout, read as ``layout`` says, as one
     validated canonical dataset."""
-    parts, recs = [], {}
+    parts, extra = iter_levelx(path, layout, culture, validate=False)
+    got = list(parts)
+    tracks = got[0].tracks if len(got) == 1 else pd.concat([d.tracks for d in got],
+                                                           ignore_index=True)
+    recs = {k: v for d in got for k, v in d.meta.recordings.items()}
+    ds = Dataset(tracks=tracks, meta=DatasetMeta(source_format=layout.name, culture=culture,
+                                                 recordings=recs, extra=extra))
+    ds.validate(file=Path(path))
+    return ds
+
+
+def iter_levelx(path: str | Path, layout: Layout, culture: str, *, validate: bool = True
+                ) -> tuple[Iterator[Dataset], dict[str, Any]]:
+    """The recordings under ``path`` one file at a time (each validated, naming its
+    ``XX_tracks.csv``, unless not ``validate``), for a writer that keeps one in memory at a
+    time; and the meta ``extra`` of them all, complete once the iterator is exhausted."""
+    found = find_recordings(path)
     extra: dict[str, Any] = {
         "reader": layout.name,
         "files": [],
@@ -356,20 +373,22 @@ def read_levelx(path: str | Path, layout: Layout, culture: str) -> Dataset:
         "neighbours": "highD left/right are relative to each vehicle's direction of travel; kept "
                       "as is",
     }
-    for prefix, tracks_p, meta_p, rec_p in find_recordings(path):
-        df, r, e = _read_levelx(prefix, tracks_p, meta_p, rec_p, layout)
-        parts.append(df)
-        recs.update(r)
-        extra["files"].append(str(tracks_p))
-        for k, v in e.items():
-            if k == "t_origin_frame":
-                extra.setdefault(k, v)
-            else:
-                extra[k] = v
     if layout.lanes_note is not None:
         extra["lanes"] = layout.lanes_note
-    tracks = parts[0] if len(parts) == 1 else pd.concat(parts, ignore_index=True)
-    ds = Dataset(tracks=tracks, meta=DatasetMeta(source_format=layout.name, culture=culture,
-                                                 recordings=recs, extra=extra))
-    ds.validate(file=Path(path))
-    return ds
+
+    def parts() -> Iterator[Dataset]:
+        for prefix, tracks_p, meta_p, rec_p in found:
+            df, r, e = _read_levelx(prefix, tracks_p, meta_p, rec_p, layout)
+            extra["files"].append(str(tracks_p))
+            for k, v in e.items():
+                if k == "t_origin_frame":
+                    extra.setdefault(k, v)
+                else:
+                    extra[k] = v
+            ds = Dataset(tracks=df, meta=DatasetMeta(source_format=layout.name, culture=culture,
+                                                     recordings=r, extra=extra))
+            if validate:
+                ds.validate(file=tracks_p)
+            yield ds
+
+    return parts(), extra
