@@ -8,9 +8,11 @@ Generates ``--rows`` rows in the highD layout (``write_highd``, 2 decimals as re
 recordings of ``--rows-per-recording`` rows, two carriageways each, 500-frame vehicles at
 20-40 m/s), then runs, each as its own process (so that each peak RSS is that stage's alone,
 from ``os.wait4``): ``dlirl ingest --format highd``, ``dlirl features`` (the paper state,
-samples in shard folders), ``dlirl train archetype FEATURES --epochs 1`` (every other setting
-the default: the paper state trains without recovery, the default for a state without gaps)
-and ``dlirl simulate MODEL DATASET --egos K`` with K seeded egos of about ``--km`` km of logs
+samples in shard folders), one epoch of ``train_archetype`` as ``dlirl train archetype
+FEATURES --epochs 1`` runs it (every other setting the default: the paper state trains without
+recovery, the default for a state without gaps) on the memory-mapped training shard, or on its
+first ``--train-samples`` samples (a view of the file) where a whole epoch would take hours, and
+``dlirl simulate MODEL DATASET --egos K`` with K seeded egos of about ``--km`` km of logs
 in all (the trained archetype drives them in their logged traffic). Each stage's result is
 printed and written to ``--json`` as soon as it finishes. Target (docs/features.md): every
 stage under 8 GiB at >= 20 M rows.
@@ -58,6 +60,22 @@ def generate(raw: Path, rows: int, per_recording: int) -> None:
               flush=True)
 
 
+def train(work: Path, n: int) -> None:
+    """One epoch of ``train_archetype`` with its defaults on the first ``n`` samples of the
+    memory-mapped training shard (a view of the file, no copy), as ``dlirl train archetype``
+    on a features folder (no recovery, selection by the validation loss)."""
+    from dlirl.features.samples import Samples
+    from dlirl.train.data import load_split_samples
+    from dlirl.train.dlirl import train_archetype
+
+    data = load_split_samples(work / "feats")
+    tr = data.train
+    if n < len(tr):
+        tr = Samples(schema=tr.schema, **{k: getattr(tr, k)[:n] for k in Samples._ARRAYS})
+    model = train_archetype(tr, data.val, epochs=1, culture=data.culture, progress=True)
+    model.save(work / "model")
+
+
 def run_stage(name: str, cmd: list[str]) -> tuple[dict[str, Any], Any]:
     """Run one stage as a child process; its wall time, CPU time, peak RSS and JSON output."""
     load = os.getloadavg()[0]
@@ -89,11 +107,18 @@ def main() -> int:
     ap.add_argument("--work", type=Path, default=None, help="folder for the data (default: temp)")
     ap.add_argument("--keep", action="store_true", help="keep the work folder")
     ap.add_argument("--json", type=Path, default=None, help="write the results here as they come")
+    ap.add_argument("--train-samples", type=int, default=0,
+                    help="train on the first N training samples (default all)")
     ap.add_argument("--generate-only", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--train-only", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.generate_only:
         assert a.work is not None
         generate(a.work / "raw", a.rows, a.rows_per_recording)
+        return 0
+    if a.train_only:
+        assert a.work is not None
+        train(a.work, a.train_samples)
         return 0
     work = a.work or Path(tempfile.mkdtemp(prefix="dlirl-full-size-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -131,11 +156,11 @@ def main() -> int:
         record(row)
 
         n_train = int(feat["samples_per_split"]["train"])
-        shutil.rmtree(work / "model", ignore_errors=True)
-        shutil.rmtree(work / "model.ckpt", ignore_errors=True)
+        if a.train_samples:
+            n_train = min(n_train, a.train_samples)
         row, _ = run_stage("train archetype (1 epoch)", [
-            *dlirl, "train", "archetype", str(work / "feats"), "-o", str(work / "model"),
-            "--epochs", "1", "--json"])
+            sys.executable, __file__, "--train-only", "--work", str(work), "--train-samples",
+            str(n_train)])
         rec = json.loads((work / "model" / "model.json").read_text()).get("recovery")
         row.update(train_samples=n_train, samples_per_s=round(n_train / row["wall_s"]),
                    recovery=rec.get("method", rec) if isinstance(rec, dict) else rec)
