@@ -11,7 +11,8 @@ from ``os.wait4``): ``dlirl ingest --format highd``, ``dlirl features`` (the pap
 samples in shard folders), one epoch of ``train_archetype`` as ``dlirl train archetype
 FEATURES --epochs 1`` runs it (every other setting the default: the paper state trains without
 recovery, the default for a state without gaps) on the memory-mapped training shard, or on its
-first ``--train-samples`` samples (a view of the file) where a whole epoch would take hours, and
+first ``--train-samples`` samples (a view of the file; the validation shard likewise cut to a
+seventh of that) where a whole epoch would take hours, and
 ``dlirl simulate MODEL DATASET --egos K`` with K seeded egos of about ``--km`` km of logs
 in all (the trained archetype drives them in their logged traffic). Each stage's result is
 printed and written to ``--json`` as soon as it finishes. Target (docs/features.md): every
@@ -69,10 +70,12 @@ def train(work: Path, n: int) -> None:
     from dlirl.train.dlirl import train_archetype
 
     data = load_split_samples(work / "feats")
-    tr = data.train
-    if n < len(tr):
+    tr, va = data.train, data.val
+    if n < len(tr):  # and a validation set of the same proportion (a tenth against 0.7)
         tr = Samples(schema=tr.schema, **{k: getattr(tr, k)[:n] for k in Samples._ARRAYS})
-    model = train_archetype(tr, data.val, epochs=1, culture=data.culture, progress=True)
+        m = max(1, n // 7)
+        va = Samples(schema=va.schema, **{k: getattr(va, k)[:m] for k in Samples._ARRAYS})
+    model = train_archetype(tr, va, epochs=1, culture=data.culture, progress=True)
     model.save(work / "model")
 
 

@@ -79,7 +79,7 @@ def write_features(dataset_path: str | Path, out: str | Path, *, lane_state: boo
             if not got:
                 continue
             if len(groups) == 1:
-                parts.append(Samples.concat(got))
+                parts.extend(got)  # one per recording, in memory: written in turn, never joined
             else:  # parked on disk, read back memory-mapped
                 write_shard(tmp / _PARTS / str(k), schema, sum(len(g) for g in got), got,
                             id_width=id_width)
