@@ -235,13 +235,13 @@ def test_a_closed_stdout_pipe_exits_quietly(ds: Path) -> None:
 TERM_CHILD = """
 import sys, time
 from dlirl.cli import main
-from dlirl.features.samples import Samples
+from dlirl.features import commands
 
-def save(self, path):
+def write_shard(*args, **kwargs):
     print("writing", flush=True)
     time.sleep(60)
 
-Samples.save = save
+commands.write_shard = write_shard
 sys.exit(main(["features", sys.argv[1], "-o", sys.argv[2], "--json"]))
 """
 
