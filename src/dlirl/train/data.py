@@ -56,7 +56,11 @@ class SplitSamples:
 def load_split_samples(path: str | Path, *, schema: FeatureSchema | None = None,
                        split_seed: int = 0, progress: bool = False) -> SplitSamples:
     """Samples of ``path`` per split: a features folder (manifest.json + shards) as written, or a
-    canonical dataset, extracted with ``schema`` and split by vehicle with ``split_seed``."""
+    canonical dataset, extracted with ``schema`` and split by vehicle with ``split_seed``.
+
+    A split of one shard folder stays memory-mapped (docs/features.md): the trainers draw
+    their minibatches from it by index, and ``SplitSamples.fraction`` gathers only the rows of
+    the vehicles it draws."""
     path = Path(path)
     if (path / MANIFEST).is_file():
         return _from_features(path, schema)
