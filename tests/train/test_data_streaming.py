@@ -71,10 +71,10 @@ def test_training_on_the_map_gives_the_numbers_of_memory(folder: tuple[Path, Sam
 def test_input_statistics_in_chunks_equal_one_pass(monkeypatch) -> None:
     s = idm_samples(30.0, 12, 40, seed=2)
     whole = transform.input_statistics(s.states, s.schema)
-    monkeypatch.setattr(transform, "STATS_CHUNK", 37)  # 10 chunks, the last one short
+    monkeypatch.setattr(transform, "STATS_CHUNK", 37)  # 14 chunks, the last one short
     chunked = transform.input_statistics(s.states, s.schema)
     for x, y in zip(whole, chunked, strict=True):
-        np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
+        np.testing.assert_array_equal(x, y)  # bit for bit: the same order of additions
     # by hand: the mean of vx over every frame of every window
     vx = s.states[..., s.schema.index("vx")].astype(np.float64)
     cols = transform.plain_columns(s.schema)

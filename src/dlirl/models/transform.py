@@ -10,6 +10,8 @@ resolves short gaps finely and is bounded, then are standardised like the others
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 from torch import nn
@@ -52,16 +54,21 @@ def input_statistics(states: np.ndarray, schema: FeatureSchema) -> tuple[np.ndar
     n = len(states)
     if n == 0 or states[0].size == 0:
         return np.zeros(len(cols), np.float32), np.ones(len(cols), np.float32)
-    if n <= STATS_CHUNK:
-        f = flat(states)
-        mean, std = f.mean(axis=0), f.std(axis=0)
-    else:  # two passes over chunks: a memory-mapped shard is never copied whole in float64
-        starts = range(0, n, STATS_CHUNK)
-        rows = n * (states[0].size // states.shape[-1])
-        mean = sum(flat(states[i:i + STATS_CHUNK]).sum(axis=0) for i in starts) / rows
-        var = sum(((flat(states[i:i + STATS_CHUNK]) - mean) ** 2).sum(axis=0)
-                  for i in starts) / rows
-        std = np.sqrt(var)
+
+    def total(rows: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+        # numpy sums axis 0 row after row; carrying the sum into the next chunk keeps that
+        # order, so the result is bit for bit np.mean/np.std of the whole array
+        acc: np.ndarray | None = None
+        for i in range(0, n, STATS_CHUNK):
+            r = rows(flat(states[i:i + STATS_CHUNK]))
+            acc = r.sum(axis=0) if acc is None else np.concatenate([acc[None], r]).sum(axis=0)
+        assert acc is not None
+        return acc
+
+    # two passes over chunks: a memory-mapped shard is never copied whole in float64
+    count = n * (states[0].size // states.shape[-1])
+    mean = total(lambda r: r) / count
+    std = np.sqrt(total(lambda r: (r - mean) ** 2) / count)
     return mean.astype(np.float32), np.maximum(std, 1e-3).astype(np.float32)
 
 
