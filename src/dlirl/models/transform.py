@@ -10,12 +10,17 @@ resolves short gaps finely and is bounded, then are standardised like the others
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 from torch import nn
 
 from dlirl.errors import SchemaError
 from dlirl.features.schema import GAP_SCALE, FeatureSchema
+
+#: Samples per pass of ``input_statistics`` over a large (memory-mapped) training set.
+STATS_CHUNK = 262_144
 
 
 def ttc_columns(schema: FeatureSchema) -> list[int]:
@@ -41,13 +46,30 @@ def _bounded_gaps(plain: np.ndarray, schema: FeatureSchema) -> np.ndarray:
 def input_statistics(states: np.ndarray, schema: FeatureSchema) -> tuple[np.ndarray, np.ndarray]:
     """Mean and std (floored at 1e-3) of the plain columns over every frame of ``states`` [N, W, F]."""
     cols = plain_columns(schema)
-    flat = np.asarray(states, dtype=np.float64)[..., cols].reshape(-1, len(cols))
-    flat = _bounded_gaps(np.nan_to_num(flat), schema)
-    if flat.shape[0] == 0:
+
+    def flat(part: np.ndarray) -> np.ndarray:
+        f = np.asarray(part, dtype=np.float64)[..., cols].reshape(-1, len(cols))
+        return _bounded_gaps(np.nan_to_num(f), schema)
+
+    n = len(states)
+    if n == 0 or states[0].size == 0:
         return np.zeros(len(cols), np.float32), np.ones(len(cols), np.float32)
-    mean = flat.mean(axis=0)
-    std = np.maximum(flat.std(axis=0), 1e-3)
-    return mean.astype(np.float32), std.astype(np.float32)
+
+    def total(rows: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+        # numpy sums axis 0 row after row; carrying the sum into the next chunk keeps that
+        # order, so the result is bit for bit np.mean/np.std of the whole array
+        acc: np.ndarray | None = None
+        for i in range(0, n, STATS_CHUNK):
+            r = rows(flat(states[i:i + STATS_CHUNK]))
+            acc = r.sum(axis=0) if acc is None else np.concatenate([acc[None], r]).sum(axis=0)
+        assert acc is not None
+        return acc
+
+    # two passes over chunks: a memory-mapped shard is never copied whole in float64
+    count = n * (states[0].size // states.shape[-1])
+    mean = total(lambda r: r) / count
+    std = np.sqrt(total(lambda r: (r - mean) ** 2) / count)
+    return mean.astype(np.float32), np.maximum(std, 1e-3).astype(np.float32)
 
 
 class InputTransform(nn.Module):
