@@ -188,7 +188,7 @@ class RunSpec:
         return cls(**doc)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class RunResult:
     """What a run gives (``execute_run``), as OUT/runs/<key>/result.json holds it: its spec and
     label, the amount of target data it used (fraction, vehicles, km, samples), the registry's
@@ -199,13 +199,13 @@ class RunResult:
     spec: RunSpec
     label: str
     key: str
-    amount: dict[str, Any]
+    amount: dict[str, Any]  # the target data it used
+    one_step: dict[str, Any] | None = None  # None where the scheme has no one-step error
     metrics: dict[str, Any]
     ego_stats: dict[str, Any]
     comparison: dict[str, Any]
     sim_totals: dict[str, Any]
-    one_step: dict[str, Any] | None
-    w: dict[str, list[float]] | None = None
+    w: dict[str, list[float]] | None = None  # the DLIRL schemes' culture vector per axis
 
     def to_json(self) -> dict[str, Any]:
         """The result.json document (keys in the order written since the first release)."""

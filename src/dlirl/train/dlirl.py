@@ -313,8 +313,7 @@ def recalibrate(
     target_train: Samples,
     *,
     seed: int = 0,
-    max_steps: int = 50,
-    tol: float = 1e-12,
+    max_steps: int = 50, tol: float = 1e-12,  # Newton's method: steps and tolerance
     prior: float | str = "auto",
     mode: str = "w",
     epochs: int = 10,

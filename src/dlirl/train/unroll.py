@@ -29,18 +29,11 @@ import torch
 
 from dlirl.data.dataset import Dataset
 from dlirl.errors import ConfigError
+from dlirl.features import schema as fs
 from dlirl.features.extract import _run_positions
 from dlirl.features.resample import resample
 from dlirl.features.samples import Samples
-from dlirl.features.schema import (
-    DIRECTIONS,
-    GAP_MAX,
-    HEADWAY_MAX,
-    SENSING_RANGE,
-    TTC_ABSENT,
-    TTC_CAP,
-    FeatureSchema,
-)
+from dlirl.features.schema import FeatureSchema
 from dlirl.features.state import compute_state, gaps_and_closing, neighbour_rows, world_from_rows
 from dlirl.sim.engine import MotionLimits
 from dlirl.train.choices import recovery_parts
@@ -68,8 +61,8 @@ SPEED_SCALE = 1.0
 START_SHIFT_M = 2.0
 START_SPEED_MPS = 0.5
 
-_D = {d: k for k, d in enumerate(DIRECTIONS)}
-_ALONGSIDE = tuple(d for d in DIRECTIONS if "alongside" in d)
+_D = {d: k for k, d in enumerate(fs.DIRECTIONS)}
+_ALONGSIDE = tuple(d for d in fs.DIRECTIONS if "alongside" in d)
 
 ActionFn = Callable[[torch.Tensor], torch.Tensor]
 
@@ -181,7 +174,7 @@ def frame_state(ep: Episodes, rows: torch.Tensor, x: torch.Tensor, vx: torch.Ten
         if d not in per_dir:
             k = _D[d]
             nx = ep.nb_x[rows, k]
-            present = ep.nb_known[rows, k] & ((nx - x).abs() <= SENSING_RANGE)
+            present = ep.nb_known[rows, k] & ((nx - x).abs() <= fs.SENSING_RANGE)
             if d in _ALONGSIDE:  # lateral: the log's
                 gap, closing = ep.lat_gap[rows, k], ep.lat_closing[rows, k]
             elif d.endswith("front"):
@@ -201,14 +194,14 @@ def frame_state(ep: Episodes, rows: torch.Tensor, x: torch.Tensor, vx: torch.Ten
             out.append(ax_prev)
         elif c.startswith("ttc_"):
             present, gap, closing = direction(c[4:])
-            ttc = torch.clamp(_safe_div(gap, closing, closing > 0) + TTC_CAP * (closing <= 0),
-                              max=TTC_CAP)
+            ttc = torch.clamp(_safe_div(gap, closing, closing > 0) + fs.TTC_CAP * (closing <= 0),
+                              max=fs.TTC_CAP)
             ttc = torch.where(gap <= 0, torch.zeros_like(ttc), ttc)
-            out.append(torch.where(present, ttc, torch.full_like(ttc, TTC_ABSENT)))
+            out.append(torch.where(present, ttc, torch.full_like(ttc, fs.TTC_ABSENT)))
         elif (d := _neighbour_direction(c)) is not None:
             present, gap, closing = direction(d)
             k = _D[d]
-            g = torch.where(present, gap.clamp(0.0, GAP_MAX), torch.full_like(gap, GAP_MAX))
+            g = torch.where(present, gap.clamp(0.0, fs.GAP_MAX), torch.full_like(gap, fs.GAP_MAX))
             q = c[: -len(d) - 1] if not c.endswith("_valid") else "valid"
             if q == "gap":
                 v = g
@@ -219,8 +212,8 @@ def frame_state(ep: Episodes, rows: torch.Tensor, x: torch.Tensor, vx: torch.Ten
             elif q == "ax":
                 v = torch.where(present, ep.nb_ax[rows, k], torch.zeros_like(vx))
             elif q == "headway":
-                short = vx * HEADWAY_MAX > g
-                v = _safe_div(g, vx, short) + HEADWAY_MAX * (~short)
+                short = vx * fs.HEADWAY_MAX > g
+                v = _safe_div(g, vx, short) + fs.HEADWAY_MAX * (~short)
             else:
                 v = present.to(vx.dtype)
             out.append(v)
@@ -231,7 +224,7 @@ def frame_state(ep: Episodes, rows: torch.Tensor, x: torch.Tensor, vx: torch.Ten
 
 def _neighbour_direction(column: str) -> str | None:
     """The direction of a neighbour column (``gap_front`` -> front), else None."""
-    for d in sorted(DIRECTIONS, key=len, reverse=True):  # left_front before front
+    for d in sorted(fs.DIRECTIONS, key=len, reverse=True):  # left_front before front
         if column.endswith(f"_{d}") or column == f"{d}_valid":
             return d
     return None
