@@ -54,12 +54,17 @@ class TrainerOptions(TypedDict, total=False):
     unroll_weight: float
 
 
+def data_sha256(train: Samples) -> str:
+    """The hash of the training arrays that identifies the data a model saw."""
+    return samples_sha256(train.states, train.actions, train.next_states, train.next_actions,
+                          train.has_next)
+
+
 def samples_meta(train: Samples, val: Samples | None, **extra: Any) -> dict[str, Any]:
     """The model meta of every trainer: the training samples' hash, the sample and vehicle
     counts, then ``extra``."""
     return {
-        "samples_sha256": samples_sha256(train.states, train.actions, train.next_states,
-                                         train.next_actions, train.has_next),
+        "samples_sha256": data_sha256(train),
         "n_samples": {"train": len(train), "val": 0 if val is None else len(val)},
         "n_vehicles": {"train": len(np.unique(train.vehicle_keys())) if len(train) else 0},
         **extra,
@@ -152,7 +157,8 @@ class Wiring:
 
         identity = {**identity, "seed": self.seed, "lr": lr, "batch_size": batch_size,
                     "patience": patience,
-                    "data": samples_meta(self.train, self.val)["samples_sha256"],
+                    # the hash alone: samples_meta would also key every sample's vehicle
+                    "data": data_sha256(self.train),
                     "prev_action": self.prev_action, **rec.identity(), **self._unroll()}
         by_driving, fixed = epoch_selection(self.validate, model)
         if self.validate is not None:
