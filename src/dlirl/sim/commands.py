@@ -85,12 +85,12 @@ def _human(r: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     from dlirl.data.dataset import Dataset
     from dlirl.sim import DEFAULT_WORLD_RANGE, REFERENCE_NAMES, reference_policy, simulate
+    from dlirl.sim.rollout import choose_egos
     from dlirl.torchdevice import policy_to, resolve_device
 
     device = resolve_device(args.device)  # a missing GPU fails before anything is read
     model_path = None if args.model in REFERENCE_NAMES else args.model
     output(args, "rollouts", model_path, args.dataset, args.split_manifest, attr="out")
-    dataset = Dataset.open(args.dataset)
     if args.model in REFERENCE_NAMES:
         policy: Any = reference_policy(args.model)
     else:
@@ -98,6 +98,10 @@ def run(args: argparse.Namespace) -> int:
 
         policy = load_policy(args.model)
     policy = policy_to(policy, device)
+    # a number of egos with the split known without the samples: choose them a run of
+    # recordings at a time, then read only their recordings (the same rollouts)
+    egos: Any = args.egos
+    dataset = None
     vehicles = None
     if args.split != "all":
         from dlirl.features.splits import Split, make_split
@@ -107,10 +111,18 @@ def run(args: argparse.Namespace) -> int:
         else:  # the training commands' split: by vehicle over the vehicles that have samples
             from dlirl.features.extract import extract_samples
 
+            dataset = Dataset.open(args.dataset)
             split = make_split(extract_samples(dataset, policy.schema), method="vehicle",
                                seed=args.split_seed)
         vehicles = split.keys(args.split)
-    result = simulate(policy, dataset, egos=args.egos, agents=args.agents,
+    if dataset is None and egos is not None:
+        keys = choose_egos(args.dataset, policy.schema, egos, seed=args.seed, vehicles=vehicles)
+        if keys:  # none: simulate on the whole dataset says why
+            egos = keys
+            dataset = Dataset.open(args.dataset, recordings=sorted({r for r, _ in keys}))
+    if dataset is None:
+        dataset = Dataset.open(args.dataset)
+    result = simulate(policy, dataset, egos=egos, agents=args.agents,
                       stochastic=args.stochastic, rollouts=args.rollouts, seed=args.seed,
                       vehicles=vehicles, progress=not args.no_progress,
                       world_range=(DEFAULT_WORLD_RANGE if args.world_range is None

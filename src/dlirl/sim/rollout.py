@@ -133,6 +133,33 @@ def _isin(cands: pd.DataFrame, keys: set[tuple[str, int]]) -> np.ndarray:
     return np.asarray(idx.isin(list(keys)), dtype=bool)
 
 
+def choose_egos(path: str | Path, schema: FeatureSchema, egos: int, *, seed: int = 0,
+                vehicles: Iterable[Any] | None = None, max_rows: int | None = None
+                ) -> list[tuple[str, int]]:
+    """The (recording, track) keys of the egos that ``simulate`` chooses for ``egos`` (a
+    number), ``seed`` and ``vehicles`` in the whole dataset folder ``path``, found reading a
+    run of whole recordings of at most ``max_rows`` rows at a time
+    (``Dataset.recording_groups``; default dlirl.features.commands.PART_ROWS). ``simulate``
+    on only their recordings (``Dataset.open(path, recordings=...)``) with these keys as
+    ``egos`` drives the same rollouts, without the other recordings in memory. Empty where
+    no vehicle can start."""
+    from dlirl.features.commands import PART_ROWS
+
+    rate = schema.decision_rate_hz
+    parts = []
+    for group in Dataset.recording_groups(path, PART_ROWS if max_rows is None else max_rows):
+        ds = Dataset.open(path, recordings=group)
+        check_schema(schema, ds)
+        log = LogIndex.build(resample(ds, rate), ds.meta, rate)
+        parts.append(log.vehicle_segments(schema.window + 1)[["recording_id", "track_id"]])
+    # simulate's candidates: one per vehicle, sorted by recording name, then track
+    cands = pd.concat(parts).sort_values(["recording_id", "track_id"], kind="stable")
+    if vehicles is not None:
+        cands = cands[_isin(cands, _vehicle_key_set(vehicles))]
+    chosen, _ = _choose_egos(cands.reset_index(drop=True), egos, seed, cands)
+    return [(str(r), int(t)) for r, t in zip(chosen["recording_id"], chosen["track_id"])]
+
+
 def clip_exempt(policy: Any) -> bool:
     """Whether the motion limits count ``policy``'s actions without changing them: its
     ``clip_exempt`` attribute, by default True for a policy fed the log (the replay reference
