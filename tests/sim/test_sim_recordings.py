@@ -17,7 +17,7 @@ from dlirl.features.schema import FeatureSchema
 from dlirl.models.checkpoint import load_policy
 from dlirl.models.dlirl import DlirlModel
 from dlirl.sim import DEFAULT_WORLD_RANGE, simulate
-from dlirl.sim.rollout import choose_egos
+from dlirl.sim.rollout import choose_egos, read_log
 from dlirl.testing.sim import LANE_Y, Track, grid, make_dataset
 
 # file order differs from the name order that simulate sorts its candidates by
@@ -58,6 +58,18 @@ def test_the_egos_chosen_a_recording_at_a_time_are_simulate_s(folder: Path) -> N
         assert all(track != 9 for _, track in got)  # too short to start
     got = choose_egos(folder, policy.schema, 12, vehicles=["a/1", "b/2", "b/9"], max_rows=1)
     assert got == [("a", 1), ("b", 2)]
+
+
+def test_the_log_read_a_recording_at_a_time_drives_the_same_rollouts(folder: Path) -> None:
+    policy = load_policy(folder.parent / "model")
+    runs = [simulate(policy, data, egos=5, seed=3, stochastic=True, progress=False)
+            for data in (Dataset.open(folder), read_log(folder, policy.schema, max_rows=1))]
+    assert runs[0].totals == runs[1].totals and runs[0].totals["egos"] == 5
+    pd.testing.assert_frame_equal(runs[0].per_ego, runs[1].per_ego)
+    pd.testing.assert_frame_equal(runs[0].rollouts.tracks, runs[1].rollouts.tracks)
+    assert runs[0].rollouts.meta == runs[1].rollouts.meta
+    log = read_log(folder, policy.schema, recordings=["d", "a"], max_rows=1)
+    assert log.rec_names == ["a", "d"] and set(log.meta.recordings) == {"a", "d"}
 
 
 def test_simulate_reads_only_the_egos_recordings_with_the_same_rollouts(

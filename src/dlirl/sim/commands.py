@@ -85,7 +85,7 @@ def _human(r: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     from dlirl.data.dataset import Dataset
     from dlirl.sim import DEFAULT_WORLD_RANGE, REFERENCE_NAMES, reference_policy, simulate
-    from dlirl.sim.rollout import choose_egos
+    from dlirl.sim.rollout import choose_egos, read_log
     from dlirl.torchdevice import policy_to, resolve_device
 
     device = resolve_device(args.device)  # a missing GPU fails before anything is read
@@ -98,10 +98,11 @@ def run(args: argparse.Namespace) -> int:
 
         policy = load_policy(args.model)
     policy = policy_to(policy, device)
-    # a number of egos with the split known without the samples: choose them a run of
-    # recordings at a time, then read only their recordings (the same rollouts)
+    # without a split drawn from the samples, read a run of recordings at a time at the
+    # decision rate, for a number of egos only the recordings they are in: the same rollouts
+    # as from the whole dataset in memory (dlirl.sim.rollout.read_log)
     egos: Any = args.egos
-    dataset = None
+    dataset: Any = None
     vehicles = None
     if args.split != "all":
         from dlirl.features.splits import Split, make_split
@@ -115,13 +116,14 @@ def run(args: argparse.Namespace) -> int:
             split = make_split(extract_samples(dataset, policy.schema), method="vehicle",
                                seed=args.split_seed)
         vehicles = split.keys(args.split)
-    if dataset is None and egos is not None:
-        keys = choose_egos(args.dataset, policy.schema, egos, seed=args.seed, vehicles=vehicles)
-        if keys:  # none: simulate on the whole dataset says why
-            egos = keys
-            dataset = Dataset.open(args.dataset, recordings=sorted({r for r, _ in keys}))
     if dataset is None:
-        dataset = Dataset.open(args.dataset)
+        recordings = None
+        if egos is not None:
+            keys = choose_egos(args.dataset, policy.schema, egos, seed=args.seed,
+                               vehicles=vehicles)
+            if keys:  # none: simulate on every recording says why
+                egos, recordings = keys, sorted({r for r, _ in keys})
+        dataset = read_log(args.dataset, policy.schema, recordings=recordings)
     result = simulate(policy, dataset, egos=egos, agents=args.agents,
                       stochastic=args.stochastic, rollouts=args.rollouts, seed=args.seed,
                       vehicles=vehicles, progress=not args.no_progress,

@@ -6,7 +6,7 @@ the totals into a ``SimResult`` (docs/simulator.md "Output").
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -133,23 +133,50 @@ def _isin(cands: pd.DataFrame, keys: set[tuple[str, int]]) -> np.ndarray:
     return np.asarray(idx.isin(list(keys)), dtype=bool)
 
 
+def _runs(path: str | Path, schema: FeatureSchema, recordings: Iterable[str] | None,
+          max_rows: int | None) -> Iterator[Dataset]:
+    """The dataset folder ``path`` (its ``recordings`` only, where given) as runs of whole
+    recordings of at most ``max_rows`` rows (``Dataset.recording_groups``; default
+    dlirl.features.commands.PART_ROWS), in file order, each checked against ``schema``."""
+    from dlirl.features.commands import PART_ROWS
+
+    wanted = None if recordings is None else set(recordings)
+    for group in Dataset.recording_groups(path, PART_ROWS if max_rows is None else max_rows):
+        group = [r for r in group if wanted is None or r in wanted]
+        if group:
+            ds = Dataset.open(path, recordings=group)
+            check_schema(schema, ds)
+            yield ds
+
+
+def read_log(path: str | Path, schema: FeatureSchema, *, recordings: Iterable[str] | None = None,
+             max_rows: int | None = None) -> LogIndex:
+    """The decision-rate log of the dataset folder ``path`` (its ``recordings`` only, where
+    given) that ``simulate`` drives in, read and resampled a run of recordings at a time
+    (see ``_runs``): the same log as from the whole Dataset, without every native-rate row in
+    memory at once (resampling works recording by recording)."""
+    rate = schema.decision_rate_hz
+    rows = [resample(ds, rate) for ds in _runs(path, schema, recordings, max_rows)]
+    if not rows:
+        raise DataFormatError("none of the recordings to simulate is in the dataset", file=path)
+    meta = Dataset.open_meta(path)
+    if recordings is not None:
+        meta = replace(meta, recordings={r: m for r, m in meta.recordings.items()
+                                         if r in set(recordings)})
+    return LogIndex.build(pd.concat(rows, ignore_index=True), meta, rate)
+
+
 def choose_egos(path: str | Path, schema: FeatureSchema, egos: int, *, seed: int = 0,
                 vehicles: Iterable[Any] | None = None, max_rows: int | None = None
                 ) -> list[tuple[str, int]]:
     """The (recording, track) keys of the egos that ``simulate`` chooses for ``egos`` (a
     number), ``seed`` and ``vehicles`` in the whole dataset folder ``path``, found reading a
-    run of whole recordings of at most ``max_rows`` rows at a time
-    (``Dataset.recording_groups``; default dlirl.features.commands.PART_ROWS). ``simulate``
-    on only their recordings (``Dataset.open(path, recordings=...)``) with these keys as
-    ``egos`` drives the same rollouts, without the other recordings in memory. Empty where
-    no vehicle can start."""
-    from dlirl.features.commands import PART_ROWS
-
+    run of recordings at a time (see ``_runs``). ``simulate`` in the log of only their
+    recordings (``read_log(path, schema, recordings=...)``) with these keys as ``egos``
+    drives the same rollouts. Empty where no vehicle can start."""
     rate = schema.decision_rate_hz
     parts = []
-    for group in Dataset.recording_groups(path, PART_ROWS if max_rows is None else max_rows):
-        ds = Dataset.open(path, recordings=group)
-        check_schema(schema, ds)
+    for ds in _runs(path, schema, None, max_rows):
         log = LogIndex.build(resample(ds, rate), ds.meta, rate)
         parts.append(log.vehicle_segments(schema.window + 1)[["recording_id", "track_id"]])
     # simulate's candidates: one per vehicle, sorted by recording name, then track
@@ -169,7 +196,7 @@ def clip_exempt(policy: Any) -> bool:
 
 def simulate(
     policy: Policy,
-    dataset: Dataset,
+    dataset: Dataset | LogIndex,
     *,
     egos: int | Sequence[Any] | None = None,
     agents: Agents = "log",
@@ -184,7 +211,9 @@ def simulate(
     pipeline: bool = False,
     record_states: bool = False,
 ) -> SimResult:
-    """Drive egos with ``policy`` in the logged traffic of ``dataset`` (closed loop).
+    """Drive egos with ``policy`` in the logged traffic of ``dataset`` (closed loop): a
+    Dataset, or its decision-rate log from ``read_log`` (a large dataset folder read a run of
+    recordings at a time; the same rollouts).
 
     ``egos``: None = every vehicle long enough (W + 1 decision frames), an int = that many,
     a seeded choice, or a list of (recording, track) / "recording/track" keys. ``vehicles``
@@ -207,10 +236,16 @@ def simulate(
     if rollouts < 1:
         raise ConfigError(f"rollouts: expected a positive number, got {rollouts}")
     schema = policy.schema
-    check_schema(schema, dataset)
-    t_start = time.perf_counter()
     rate = schema.decision_rate_hz
-    log = LogIndex.build(resample(dataset, rate), dataset.meta, rate)
+    if isinstance(dataset, LogIndex):  # read_log's, checked against the schema there
+        if dataset.rate_hz != rate:
+            raise ConfigError(f"the log is at {dataset.rate_hz:g} Hz, the policy decides at "
+                              f"{rate:g} Hz")
+    else:
+        check_schema(schema, dataset)
+    t_start = time.perf_counter()
+    log = (dataset if isinstance(dataset, LogIndex)
+           else LogIndex.build(resample(dataset, rate), dataset.meta, rate))
     w = schema.window
     cands = log.vehicle_segments(w + 1)
     if vehicles is not None:
@@ -249,7 +284,7 @@ def simulate(
         parts.extend(zip(halves, sims))
     bar.close()
     wall = time.perf_counter() - t_start
-    return _assemble(parts, log, dataset.meta, schema, rollout, segs, rollouts, wall,
+    return _assemble(parts, log, log.meta, schema, rollout, segs, rollouts, wall,
                      agents=agents, stochastic=stochastic, seed=seed, world_range=world_range,
                      idm=idm if idm is not None else IDMParams(), policy=policy,
                      egos_skipped=too_short)
