@@ -10,11 +10,12 @@ recordings of ``--rows-per-recording`` rows, two carriageways each, 500-frame ve
 from ``os.wait4``): ``dlirl ingest --format highd``, ``dlirl features`` (the paper state,
 samples in shard folders), one epoch of ``train_archetype`` as ``dlirl train archetype
 FEATURES --epochs 1`` runs it (every other setting the default: the paper state trains without
-recovery, the default for a state without gaps) on the memory-mapped training shard, or on its
-first ``--train-samples`` samples (a view of the file; the validation shard likewise cut to a
-seventh of that) where a whole epoch would take hours, and
+recovery, the default for a state without gaps) on the whole memory-mapped training shard
+(validation loss over the whole validation shard), or on its first ``--train-samples``
+samples (a view of the file; the validation shard likewise cut to a seventh of that), and
 ``dlirl simulate MODEL DATASET --egos K`` with K seeded egos of about ``--km`` km of logs
-in all (the trained archetype drives them in their logged traffic). Each stage's result is
+in all (the trained archetype drives them in their logged traffic; the command chooses the
+egos and reads their recordings a run at a time, at the decision rate). Each stage's result is
 printed and written to ``--json`` as soon as it finishes. Target (docs/features.md): every
 stage under 8 GiB at >= 20 M rows.
 """
@@ -159,13 +160,16 @@ def main() -> int:
         record(row)
 
         n_train = int(feat["samples_per_split"]["train"])
-        if a.train_samples:
-            n_train = min(n_train, a.train_samples)
+        n_val = int(feat["samples_per_split"]["val"])
+        if a.train_samples and a.train_samples < n_train:
+            n_train, n_val = a.train_samples, min(n_val, max(1, a.train_samples // 7))
         row, _ = run_stage("train archetype (1 epoch)", [
             sys.executable, __file__, "--train-only", "--work", str(work), "--train-samples",
             str(n_train)])
         rec = json.loads((work / "model" / "model.json").read_text()).get("recovery")
-        row.update(train_samples=n_train, samples_per_s=round(n_train / row["wall_s"]),
+        row.update(train_samples=n_train, val_samples=n_val,
+                   samples_per_s=round(n_train / row["wall_s"]),
+                   samples_per_cpu_s=round(n_train / row["cpu_s"]),
                    recovery=rec.get("method", rec) if isinstance(rec, dict) else rec)
         record(row)
 
