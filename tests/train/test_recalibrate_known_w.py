@@ -59,10 +59,9 @@ def test_recalibration_recovers_a_known_w() -> None:
     rng = np.random.default_rng(0)
     w_star = [torch.from_numpy(rng.normal(0.0, 1.0, 12).astype(np.float32)) for _ in range(2)]
     target = softmax_target(archetype, states, w_star, seed=1)
-    # the plain likelihood fit with the defaults: Newton's method ends at the optimum (Adam,
-    # before it, stopped with the norm of w, the softmax temperature, still 10-22 % short)
-    model = recalibrate(archetype, target, prior=0.0)
-    assert all(h["steps"] < 20 for h in model.meta["history"]), model.meta["history"]
+    # the plain likelihood fit, run to convergence: with the default tol (1e-5) Adam stops
+    # while the norm of w (the softmax temperature, a flat direction) is still 10-22 % short
+    model = recalibrate(archetype, target, prior=0.0, tol=1e-9, max_steps=20000)
     for net, arch, ws in zip(model.axes(), archetype.axes(), w_star, strict=True):
         w, w0 = net.w.detach()[0], arch.w.detach()[0]
         print(f"|w|/|w*| {float(w.norm() / ws.norm()):.3f}, cosine "

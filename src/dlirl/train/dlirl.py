@@ -313,7 +313,9 @@ def recalibrate(
     target_train: Samples,
     *,
     seed: int = 0,
-    max_steps: int = 50, tol: float = 1e-12,  # Newton's method: steps and tolerance
+    lr: float = 0.01,
+    max_steps: int = 2000,
+    tol: float = 1e-5,
     prior: float | str = "auto",
     mode: str = "w",
     epochs: int = 10,
@@ -326,9 +328,8 @@ def recalibrate(
     """Fit the culture vector w of ``archetype`` on target samples; returns a NEW model.
 
     mode "w": every other parameter frozen (24 numbers for both axes); Ψ(s, a_grid) of the target
-    computed once (float64), then w fitted full-batch by Newton's method to the optimum (until
-    a step predicts a relative decrease below ``tol``, or ``max_steps`` steps) on
-    cross-entropy + expected-action MSE, plus a
+    computed once, then w fitted full-batch with Adam to convergence (relative loss change below
+    ``tol`` for 20 steps, or ``max_steps``) on cross-entropy + expected-action MSE, plus a
     Gaussian prior around the archetype's w, ``prior / n_vehicles · ‖w − w_archetype‖²``. The
     prior counts the target's evidence by vehicle, not by sample (a vehicle's samples are
     strongly correlated): with a handful of vehicles, which may hold no lane change at all, it
@@ -368,7 +369,7 @@ def recalibrate(
         for p in params:
             p.requires_grad_(True)
         with single_thread():  # a tiny problem: thread barriers cost more than they give
-            history = _fit_w(model, tb, target_train.vehicle_keys(), prior, seed=seed,
+            history = _fit_w(model, tb, target_train.vehicle_keys(), prior, seed=seed, lr=lr,
                              max_steps=max_steps, tol=tol)
     else:
         if mode == "w+head":
@@ -405,154 +406,83 @@ def recalibrate(
 
 
 def _psi_grids(model: DlirlModel, states: torch.Tensor) -> list[torch.Tensor]:
-    """Ψ over both grids of every sample, in chunks (no grad), in float64 for the w fit:
-    [[N, A_lon, 12], [N, A_lat, 12]]."""
+    """Ψ over both grids of every sample, in chunks (no grad): [[N, A_lon, 12], [N, A_lat, 12]]."""
     with torch.no_grad():
         parts = [model.psi_grids(states[i:i + EVAL_CHUNK]) for i in range(0, len(states), EVAL_CHUNK)]
-    return [torch.cat([p[k] for p in parts]).double() for k in range(2)]
+    return [torch.cat([p[k] for p in parts]) for k in range(2)]
 
 
 def _log_policy(psi: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """log π(a|s) [P, N, A] of P w's [P, 12] over Ψ [N, A, 12]."""
-    n, a, k = psi.shape
-    logits = (psi.reshape(n * a, k) @ w.t()).t().reshape(-1, n, a)  # a 2-D matmul, not einsum
-    return torch.log_softmax(logits, dim=-1)
+    return torch.log_softmax(torch.einsum("nak,pk->pna", psi, w), dim=-1)
 
 
-class _WProblems:
-    """P independent recalibration losses of one axis, each in its own w [12]: cross-entropy
-    against the two-hot ``labels`` [N, A] + expected-action MSE against ``actions`` [N], averaged
-    over the rows ``rows[p]`` [P, N] (bool), plus ``prior[p] · ‖w[p] − w0‖²``. Value, gradient
-    and Hessian are analytic and batched over P (float64), for Newton's method (_newton)."""
-
-    def __init__(self, psi: torch.Tensor, labels: torch.Tensor, actions: torch.Tensor,
-                 grid: torch.Tensor, rows: torch.Tensor, prior: torch.Tensor, w0: torch.Tensor,
-                 ce_weight: float, mse_weight: float) -> None:
-        f64 = torch.float64
-        self.psi, self.grid = psi.to(f64), grid.to(f64)
-        self.labels, self.y = labels.to(f64), actions.to(f64)
-        m = rows.to(f64)
-        self.r = m / m.sum(1, keepdim=True).clamp(min=1.0)  # [P, N], each row's share of the mean
-        self.prior, self.w0 = prior.to(f64), w0.to(f64)
-        self.ce, self.mse = ce_weight, mse_weight
-        # Σ_a label·Ψ [N, 12]: the cross-entropy is logsumexp(Ψ·w) − (label·Ψ)·w (labels sum to 1)
-        self.label_psi = torch.einsum("na,nak->nk", self.labels, self.psi)
-
-    def take(self, idx: torch.Tensor) -> _WProblems:
-        """The problems ``idx`` only (sharing Ψ)."""
-        sub = copy.copy(self)
-        sub.r, sub.prior = self.r[idx], self.prior[idx]
-        return sub
-
-    def _policy(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """π [P, N, A], per-row loss [P, N] and the expected-action error [P, N]."""
-        logp = _log_policy(self.psi, w)
-        pi = logp.exp()
-        e = pi @ self.grid - self.y
-        per_row = self.ce * -(self.labels * logp).sum(-1) + self.mse * e**2
-        return pi, per_row, e
-
-    def _prior(self, w: torch.Tensor) -> torch.Tensor:
-        return self.prior * ((w - self.w0) ** 2).sum(1)
-
-    def value(self, w: torch.Tensor) -> torch.Tensor:
-        """The P losses [P] at w [P, 12]."""
-        _, per_row, _ = self._policy(w)
-        return (self.r * per_row).sum(1) + self._prior(w)
-
-    def derivatives(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Loss [P], gradient [P, 12] and Hessian [P, 12, 12] at w [P, 12].
-
-        With ψ̄ = E_π[Ψ], m = E_π[a] and ∇m = Σ_a π (a − m) Ψ per row: the cross-entropy has
-        gradient ψ̄ − label·Ψ and Hessian E_π[ΨΨᵀ] − ψ̄ψ̄ᵀ; the squared error e² = (m − y)²
-        has gradient 2e∇m and Hessian 2(∇m∇mᵀ + e(Σ_a π (a − m) ΨΨᵀ − ∇mψ̄ᵀ − ψ̄∇mᵀ)).
-        """
-        n, a, k = self.psi.shape
-        pi, per_row, e = self._policy(w)
-        value = (self.r * per_row).sum(1) + self._prior(w)
-        centred = pi * (self.grid - (e + self.y)[..., None])  # π (a − m) [P, N, A]
-        psi_bar = torch.einsum("pna,nak->pnk", pi, self.psi)
-        dm = torch.einsum("pna,nak->pnk", centred, self.psi)
-        row_grad = self.ce * (psi_bar - self.label_psi) + 2 * self.mse * e[..., None] * dm
-        grad = torch.einsum("pn,pnk->pk", self.r, row_grad) + 2 * self.prior[:, None] * (w - self.w0)
-        # Σ_{n,a} c ΨΨᵀ with c the weight of every (row, action) in the two second-moment terms
-        c = self.r[..., None] * (self.ce * pi + 2 * self.mse * e[..., None] * centred)
-        flat = self.psi.reshape(n * a, k)
-        # one [12, N·A] @ [N·A, 12] product per problem (2x faster than a batched einsum)
-        second = torch.stack([(flat * cp.reshape(-1, 1)).t() @ flat for cp in c])
-        rank = (-self.ce * torch.einsum("pn,pnk,pnl->pkl", self.r, psi_bar, psi_bar)
-                + 2 * self.mse * (torch.einsum("pn,pnk,pnl->pkl", self.r, dm, dm)
-                                  - torch.einsum("pn,pnk,pnl->pkl", self.r * e, dm, psi_bar)
-                                  - torch.einsum("pn,pnk,pnl->pkl", self.r * e, psi_bar, dm)))
-        hess = second + rank + 2 * self.prior[:, None, None] * torch.eye(k, dtype=w.dtype)
-        return value, grad, hess
+def _problem_losses(psi: torch.Tensor, labels: torch.Tensor, actions: torch.Tensor,
+                    grid: torch.Tensor, w: torch.Tensor, w0: torch.Tensor, fit_rows: torch.Tensor,
+                    prior_weights: torch.Tensor, ce_weight: float, mse_weight: float
+                    ) -> torch.Tensor:
+    """Recalibration loss [P] of P independent w's [P, 12] of one axis: cross-entropy +
+    expected-action MSE over the rows ``fit_rows[p]`` [P, N] (bool), plus the prior
+    ``prior_weights[p] · ‖w[p] − w0‖²``."""
+    m = fit_rows.to(psi.dtype)
+    logp = _log_policy(psi, w)
+    per_row = (ce_weight * -(labels * logp).sum(-1)
+               + mse_weight * (logp.exp() @ grid - actions) ** 2)  # [P, N]
+    return (per_row * m).sum(1) / m.sum(1).clamp(min=1.0) + prior_weights * ((w - w0) ** 2).sum(1)
 
 
-def _newton(problems: _WProblems, w0: torch.Tensor, *, max_steps: int, tol: float
-            ) -> tuple[torch.Tensor, int]:
-    """Every problem's w [P, 12] from the start ``w0`` [P, 12] by damped Newton steps with a
-    backtracking (Armijo) line search, all P at once; a problem stops when the decrease its
-    Newton step predicts is below ``tol`` times its loss (or after ``max_steps`` steps).
-    Returns w and the steps taken by the slowest problem.
-
-    The losses are smooth and near-convex in 12 numbers: Newton converges in a handful of
-    steps to the optimum (Adam stopped 10-22 % short of it in |w|, docs/models.md)."""
-    w = w0.to(torch.float64).clone()
-    k = w.shape[1]
-    eye = torch.eye(k, dtype=w.dtype)
-    active = torch.ones(len(w), dtype=torch.bool)
-    steps = 0
-    while active.any() and steps < max_steps:
+def _fit_w_adam(loss: Callable[[torch.Tensor], torch.Tensor], w0: torch.Tensor, *, lr: float,
+                max_steps: int, tol: float) -> tuple[torch.Tensor, int]:
+    """Full-batch Adam on one w [12] until the relative loss change stays below ``tol`` for 20
+    steps, or ``max_steps``; returns w and the steps taken."""
+    w = w0.clone()[None].requires_grad_(True)
+    opt = torch.optim.Adam([w], lr=lr)
+    prev, calm, steps = float("inf"), 0, 0
+    while steps < max_steps and calm < 20:
         steps += 1
-        idx = torch.nonzero(active)[:, 0]
-        sub = problems.take(idx)
-        value, grad, hess = sub.derivatives(w[idx])
-        # Levenberg damping where the Hessian is not positive definite (the MSE term is not
-        # convex everywhere): a descent direction either way
-        scale = hess.diagonal(dim1=1, dim2=2).abs().mean(1).clamp(min=1e-12)
-        damping = torch.zeros(len(idx), dtype=w.dtype)
-        for _ in range(20):  # up to 1e13 x the diagonal: a gradient step
-            chol, info = torch.linalg.cholesky_ex(hess + (damping * scale)[:, None, None] * eye)
-            bad = info > 0
-            if not bad.any():
-                break
-            damping = torch.where(bad, torch.where(damping > 0, damping * 10, 1e-6), damping)
-        d = -torch.cholesky_solve(grad[..., None], chol)[..., 0]
-        d[bad] = 0.0  # not finite: no step (the problem stops where it is)
-        decrease = -(grad * d).sum(1)  # twice the decrease the quadratic model predicts
-        done = ~(decrease > 2 * tol * value.abs().clamp(min=1e-12))  # NaN included
-        w[idx[done]] += d[done]  # the last, tiny step: quadratic convergence squares the error
-        t = torch.ones(len(idx), dtype=w.dtype)
-        pending = ~done
-        for _ in range(40):
-            if not pending.any():
-                break
-            trial = w[idx] + t[:, None] * d
-            ok = sub.value(trial) <= value - 1e-4 * t * decrease
-            accept = pending & ok
-            w[idx[accept]] = trial[accept]
-            pending &= ~ok
-            t = torch.where(pending, t / 2, t)
-        done |= pending  # no step lowers the loss any more: at the optimum in float64
-        active[idx[done]] = False
-    return w, steps
+        value = loss(w)[0]
+        opt.zero_grad(set_to_none=True)
+        value.backward()
+        opt.step()
+        cur = float(value.detach())
+        calm = calm + 1 if abs(prev - cur) <= tol * max(abs(cur), 1e-12) else 0
+        prev = cur
+    return w.detach()[0], steps
+
+
+def _fit_w_lbfgs(loss: Callable[[torch.Tensor], torch.Tensor], w0: torch.Tensor, n: int
+                 ) -> torch.Tensor:
+    """n independent w's [n, 12] to their optimum by L-BFGS on the summed loss (the problems
+    do not interact, so the joint optimum is every problem's own)."""
+    w = w0.expand(n, -1).clone().requires_grad_(True)
+    opt = torch.optim.LBFGS([w], lr=1.0, max_iter=200, history_size=20,
+                            line_search_fn="strong_wolfe", tolerance_grad=1e-7,
+                            tolerance_change=1e-9)
+
+    def closure() -> torch.Tensor:
+        opt.zero_grad(set_to_none=True)
+        value = loss(w).sum()
+        value.backward()
+        return value
+
+    opt.step(closure)  # type: ignore[no-untyped-call]
+    return w.detach()
 
 
 def _held_out_mse(psi: torch.Tensor, actions: torch.Tensor, grid: torch.Tensor, w: torch.Tensor,
                   rows: torch.Tensor) -> torch.Tensor:
     """Sum over ``rows[p]`` of the squared error of the expected action under w[p]: [P]."""
     with torch.no_grad():
-        e = _log_policy(psi, w).exp() @ grid.to(psi.dtype) - actions.to(psi.dtype)
-        return (e**2 * rows.to(psi.dtype)).sum(1)
+        return (((_log_policy(psi, w).exp() @ grid - actions) ** 2) * rows.to(psi.dtype)).sum(1)
 
 
 def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float | str, *,
-           seed: int, max_steps: int, tol: float) -> list[dict[str, Any]]:
-    """Fit both axes' w (in place) on Ψ computed once, by Newton's method (_newton) to the
-    optimum; returns the history, one entry per axis with the prior it used. ``prior="auto"``:
-    on the axes of AUTO_AXES the entry of PRIOR_GRID chosen by cross-validation over the
-    vehicles (CV_FOLDS folds, every fold and prior fitted at once), on the others
-    RECALIBRATION_PRIOR."""
+           seed: int, lr: float, max_steps: int, tol: float
+           ) -> list[dict[str, Any]]:
+    """Fit both axes' w (in place) on Ψ computed once with Adam; returns the history, one entry
+    per axis with the prior it used. ``prior="auto"``: on the axes of AUTO_AXES the entry of PRIOR_GRID
+    chosen by cross-validation over the vehicles (CV_FOLDS folds; every fold and prior fitted
+    at once, by L-BFGS to the optimum, for speed), on the others RECALIBRATION_PRIOR."""
     psi = _psi_grids(model, b.states)
     keys, vehicle = np.unique(vehicle_keys, return_inverse=True)
     n_veh = len(keys)
@@ -564,7 +494,7 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
     cv_rows = torch.from_numpy(np.stack([fold_of != k for k in range(folds) for _ in priors])
                                if folds else np.zeros((0, len(b)), bool))
     cv_weights = torch.tensor([g / len(np.unique(vehicle[fold_of != k]))
-                               for k in range(folds) for g in priors], dtype=torch.float64)
+                               for k in range(folds) for g in priors])
     all_rows = torch.ones(1, len(b), dtype=torch.bool)
     cfg = model.config
     history: list[dict[str, Any]] = []
@@ -572,17 +502,14 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
         a, w0 = b.actions[:, k], net.w.detach()[0]
         labels = net.two_hot(a)
 
-        def problems(rows: torch.Tensor, weights: torch.Tensor) -> _WProblems:
-            return _WProblems(psi[k], labels, a, net.grid, rows, weights, w0,  # noqa: B023
-                              cfg.ce_weight, cfg.mse_weight)
+        def loss(w: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+            return _problem_losses(psi[k], labels, a, net.grid, w, w0, rows, weights,  # noqa: B023
+                                   cfg.ce_weight, cfg.mse_weight)
 
         cv: list[float] = []
         best = fixed
-        start = w0[None]
-        cv_steps = 0
         if folds and AXES[k] in AUTO_AXES:  # folds >= 2 here
-            w_cv, cv_steps = _newton(problems(cv_rows, cv_weights), w0.expand(len(cv_rows), -1),
-                                     max_steps=max_steps, tol=tol)
+            w_cv = _fit_w_lbfgs(lambda w: loss(w, cv_rows, cv_weights), w0, len(cv_rows))
             held = _held_out_mse(psi[k], a, net.grid, w_cv, ~cv_rows).view(folds, len(priors))
             per_fold = (held / (~cv_rows).sum(1).view(folds, len(priors))).numpy()
             cv = (held.sum(0) / len(a)).tolist()
@@ -592,16 +519,14 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
             lowest = int(np.argmin(cv))
             excess = per_fold - per_fold[:, lowest:lowest + 1]  # [folds, priors]
             se = excess.std(axis=0, ddof=1) / np.sqrt(folds)
-            chosen = max(i for i, (m, e) in enumerate(zip(excess.mean(axis=0), se, strict=True))
-                         if m <= e)
-            best = priors[chosen]
-            # warm start: the folds' mean fit at the chosen prior lies near the optimum
-            start = w_cv.view(folds, len(priors), -1)[:, chosen].mean(0, keepdim=True)
-        weight = torch.tensor([best / n_veh], dtype=torch.float64)
-        w, steps = _newton(problems(all_rows, weight), start, max_steps=max_steps, tol=tol)
+            best = max(g for g, m, e in zip(priors, excess.mean(axis=0), se, strict=True)
+                       if m <= e)
+        weight = torch.tensor([best / n_veh])
+        w, steps = _fit_w_adam(lambda w: loss(w, all_rows, weight), w0, lr=lr,  # noqa: B023
+                               max_steps=max_steps, tol=tol)
         with torch.no_grad():
-            net.w[0] = w[0].to(net.w.dtype)
-        history.append({"axis": AXES[k], "steps": steps, "cv_steps": cv_steps, "prior": best,
+            net.w[0] = w
+        history.append({"axis": AXES[k], "steps": steps, "prior": best,
                         "cv_mse": dict(zip([f"{g:g}" for g in priors], cv, strict=True))
                         if cv else None})
     return history
