@@ -88,6 +88,9 @@ BOUNDS: dict[str, tuple[float, float]] = {
 }
 MAX_FRAME_RATE = 1000.0  # Hz
 MAX_SPEED_LIMIT = 150.0  # m/s
+#: Rows of a canonical dataset read at a time, in whole recordings (Dataset.recording_groups), by
+#: dlirl features and dlirl simulate: about 1.5 GB of memory at the peak.
+PART_ROWS = 2_000_000
 MAX_INT = 2**53  # ids and frames beyond it are not exact in float64 (parquet, JSON, numpy)
 
 

@@ -21,7 +21,7 @@ from dlirl.cliutil import (
     emit,
     output,
 )
-from dlirl.data.dataset import Dataset
+from dlirl.data.dataset import PART_ROWS, Dataset
 from dlirl.errors import ConfigError
 from dlirl.features.extract import MIN_STEPS, ExtractReport, extract_parts, no_samples
 from dlirl.features.samples import Samples, write_shard
@@ -31,9 +31,6 @@ from dlirl.io import atomic_dir, write_json
 
 MANIFEST = "manifest.json"
 SUMMARY = "summary.json"
-#: Rows of the canonical dataset read and extracted at a time (whole recordings): about
-#: 1.5 GB of memory at the peak.
-PART_ROWS = 2_000_000
 _PARTS = ".parts"
 
 

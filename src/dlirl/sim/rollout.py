@@ -18,7 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
-from dlirl.data.dataset import Dataset, DatasetMeta, RecordingMeta
+from dlirl.data.dataset import PART_ROWS, Dataset, DatasetMeta, RecordingMeta
 from dlirl.errors import ConfigError, DataFormatError
 from dlirl.features.resample import resample
 from dlirl.features.schema import DIRECTIONS, FeatureSchema
@@ -137,9 +137,7 @@ def _runs(path: str | Path, schema: FeatureSchema, recordings: Iterable[str] | N
           max_rows: int | None) -> Iterator[Dataset]:
     """The dataset folder ``path`` (its ``recordings`` only, where given) as runs of whole
     recordings of at most ``max_rows`` rows (``Dataset.recording_groups``; default
-    dlirl.features.commands.PART_ROWS), in file order, each checked against ``schema``."""
-    from dlirl.features.commands import PART_ROWS
-
+    dlirl.data.dataset.PART_ROWS), in file order, each checked against ``schema``."""
     wanted = None if recordings is None else set(recordings)
     for group in Dataset.recording_groups(path, PART_ROWS if max_rows is None else max_rows):
         group = [r for r in group if wanted is None or r in wanted]
