@@ -137,8 +137,7 @@ def bench_recalibration(model: DlirlModel, threads: int) -> dict[str, Any]:
     wall, cpu, _ = timed(lambda: out.update(r=recalibrate(model, target, seed=0)), 3, threads)
     hist = out["r"].meta["history"]
     return {"wall_s": wall, "cpu_s": cpu, "samples": len(target), "vehicles": 40,
-            "newton_steps": {h["axis"]: h["steps"] for h in hist},
-            "cv_newton_steps": {h["axis"]: h.get("cv_steps") for h in hist},
+            "steps": {h["axis"]: h["steps"] for h in hist},
             "prior": {h["axis"]: h["prior"] for h in hist},
             "parameters": out["r"].meta["trainable_parameters"]}
 
@@ -193,8 +192,8 @@ def main() -> None:
         model = DlirlModel(data.schema, DlirlConfig(encoder=enc)).eval()
         fig["recalibration"] = r = bench_recalibration(model, args.threads)
         print(f"recalibrate  encoder={enc:5s}: {r['wall_s']:6.2f} s wall | {r['cpu_s']:5.2f} s CPU "
-              f"for 2,000 samples (40 vehicles; prior auto, no bootstrap; Newton steps "
-              f"{r['newton_steps']}, cross-validation {r['cv_newton_steps']}, "
+              f"for 2,000 samples (40 vehicles; prior auto, no bootstrap; Adam steps "
+              f"{r['steps']}, "
               f"{r['parameters']} parameters)")
         fig["inference"] = i = bench_inference(model, args.threads)
         print(f"inference    encoder={enc:5s}: {i['decisions_per_s']:8,.0f} decisions/s | "
