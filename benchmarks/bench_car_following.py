@@ -3,7 +3,7 @@ on SUMO `usa` car following (transfer), and what the learned models' actions res
 
     .venv/bin/python benchmarks/bench_car_following.py [--epochs 3] [--localized-epochs N]
         [--archetype-epochs N] [--schema car-following] [--recovery none [perturb ...]]
-        [--selection loss|closed-loop] [--models localized archetype] [--speed-std 2]
+        [--selection loss|closed-loop] [--models localized archetype localized+idm] [--speed-std 2]
         [--gap-std 3] [--unroll-horizon 15] [--unroll-weight 1] [--usa-minutes 3]
         [--usa-egos 40] [--no-transfer] [--cache out/bench-cache] [--test-share 0.3]
         [--val-share 0.1] [--seed 0] [--json]
@@ -22,7 +22,8 @@ collisions, clipped share, ADE, and the ratios of the two RMSEs to the better ca
 method the localized LSTM at 100 % and the DLIRL archetype (learned cumulants) trained on
 I-80, each choosing its epoch by ``--selection`` (closed-loop: dlirl.train.selection on the
 validation block's vehicles, driven before the test block). ``--models`` trains only some of
-the two. ``--speed-std``, ``--gap-std`` (perturbed histories,
+the two; ``localized+idm`` adds the LSTM as the residual on an IDM prior (``prior="idm"``,
+dlirl.models.idm_residual), trained like the localized LSTM. ``--speed-std``, ``--gap-std`` (perturbed histories,
 dlirl.train.recovery.RecoveryOptions), ``--unroll-horizon`` and ``--unroll-weight`` (the
 unrolled loss) are the recovery settings compared in BENCHMARKS.md: choose them by
 ``validation`` (the kept epoch's closed-loop score on the validation egos), never by the test
@@ -68,7 +69,7 @@ from dlirl.train.recovery import RecoveryOptions
 from dlirl.train.selection import CRITERION, ClosedLoopValidator
 from dlirl.train.unroll import UNROLL_HORIZON, UNROLL_WEIGHT
 
-LEARNED = ("localized LSTM 100 %", "DLIRL archetype")
+LEARNED = ("localized LSTM 100 %", "DLIRL archetype", "localized LSTM + IDM prior")
 ORACLE = "true SUMO IDM (oracle)"
 
 
@@ -187,7 +188,7 @@ def main() -> int:
     ap.add_argument("--recovery", nargs="+", choices=RECOVERY_METHODS, default=["none"],
                     help="recovery methods to compare (each trains both learned models)")
     ap.add_argument("--selection", choices=SELECTIONS, default="loss")
-    ap.add_argument("--models", nargs="+", choices=("localized", "archetype"),
+    ap.add_argument("--models", nargs="+", choices=("localized", "archetype", "localized+idm"),
                     default=["localized", "archetype"], help="which learned models to train")
     defaults = RecoveryOptions()
     ap.add_argument("--speed-std", type=float, default=defaults.speed_std,
@@ -257,6 +258,10 @@ def main() -> int:
         if "archetype" in args.models:
             learned[LEARNED[1] + tag] = timed(LEARNED[1] + tag, lambda kw=kw: train_archetype(
                 part["train"], part["val"], epochs=ae, seed=args.seed, progress=False, **kw))
+        if "localized+idm" in args.models:  # the residual on the better IDM of training
+            learned[LEARNED[2] + tag] = timed(LEARNED[2] + tag, lambda kw=kw: train_localized(
+                part["train"], part["val"], epochs=le, seed=args.seed, progress=False,
+                prior="idm", **kw))
     models.update({name: m.policy() for name, m in learned.items()})
     rows: dict[str, dict[str, Any]] = {}
     for name, pol in models.items():

@@ -1,4 +1,5 @@
-"""The paper's localized baseline: a single-layer LSTM regressing (ax, ay) from the 4-frame state."""
+"""The paper's localized baseline: a single-layer LSTM regressing (ax, ay) from the 4-frame state;
+optionally the residual on an IDM prior (dlirl.models.idm_residual)."""
 
 from __future__ import annotations
 
@@ -9,19 +10,31 @@ import numpy as np
 import torch
 from torch import nn
 
+from dlirl.errors import ConfigError
 from dlirl.features.schema import FeatureSchema
 from dlirl.models import limits
 from dlirl.models.format import TorchModelFile
+from dlirl.models.idm_residual import PRIORS, IDMPrior, check_params
 from dlirl.models.policy import Observation
 from dlirl.models.transform import check_states
 
 
 @dataclass(frozen=True)
 class LocalizedConfig:
+    """``prior``: "none" (the paper's LSTM) or "idm": ax = IDM(gap, v, dv; ``idm``) + the
+    LSTM's output, the IDM parameters fixed (dlirl.models.idm_residual)."""
+
     hidden: int = 64
+    prior: str = "none"
+    idm: dict[str, float] | None = None
 
     def __post_init__(self) -> None:
         limits.integer(self.hidden, "hidden", 1, limits.MAX_LAYER)
+        limits.choice(self.prior, "prior", PRIORS)
+        if self.prior == "idm":
+            object.__setattr__(self, "idm", check_params(self.idm))
+        elif self.idm is not None:
+            raise ConfigError(f"idm must be null without the IDM prior (prior {self.prior!r})")
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -32,7 +45,8 @@ class LocalizedConfig:
 
 
 class LocalizedModel(TorchModelFile, nn.Module):
-    """Input transform -> LSTM(hidden) -> Linear(2), predicting standardised actions.
+    """Input transform -> LSTM(hidden) -> Linear(2), predicting standardised actions, or with
+    the IDM prior standardised residuals on it (``prior_action``).
 
     ``residual_std`` [2] (m/s²) is the training residual std per axis: the stochastic policy adds
     Gaussian noise of that size.
@@ -52,15 +66,24 @@ class LocalizedModel(TorchModelFile, nn.Module):
         self.action_mean, self.action_std = self.register_statistics("action", action_mean,
                                                                      action_std, 2)
         self.register_buffer("residual_std", torch.zeros(2))
+        # no tensors: the IDM parameters live in the config (model.json)
+        self.prior = IDMPrior(schema, self.config.idm) if self.config.prior == "idm" else None
 
     def forward_std(self, states: torch.Tensor) -> torch.Tensor:
         """Standardised action prediction [B, 2] from raw states [B, W, F]."""
         out, _ = self.lstm(self.transform(states))
         return self.head(out[:, -1])
 
+    def prior_action(self, states: torch.Tensor) -> torch.Tensor:
+        """The prior's (ax, ay) [B, 2] in m/s² (ay 0; all 0 without a prior)."""
+        zero = states.new_zeros(len(states))
+        ax = self.prior(states) if self.prior is not None else zero
+        return torch.stack([ax, zero], dim=1)
+
     def forward(self, states: torch.Tensor) -> torch.Tensor:
         """Predicted (ax, ay) [B, 2] in m/s²."""
-        return self.forward_std(states) * self.action_std + self.action_mean
+        out = self.forward_std(states) * self.action_std + self.action_mean
+        return out + self.prior_action(states) if self.prior is not None else out
 
     def trainable_parameters(self) -> int:
         return int(sum(p.numel() for p in self.parameters() if p.requires_grad))

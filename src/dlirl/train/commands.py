@@ -205,7 +205,7 @@ def _run_localized(args: argparse.Namespace) -> int:
                             fraction=args.fraction, progress=not args.json,
                             ax_prev_dropout=args.ax_prev_dropout,
                             drop_prev_action=args.drop_prev_action, device=args.device,
-                            **_options(args, val, train.schema, args.seed))
+                            prior=args.prior, **_options(args, val, train.schema, args.seed))
     model.save(args.output)
     emit(_summary(model, args.output, started,
                   test_error=one_step_error(model, data.test) if len(data.test) else None),
@@ -328,4 +328,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     loc.add_argument("dataset", metavar="DATASET", help="canonical dataset folder or features folder")
     loc.add_argument("--fraction", type=FRACTION, required=True,
                      help="share of the training vehicles to use, in (0, 1]")
+    loc.add_argument("--prior", choices=("none", "idm"), default="none",
+                     help="idm: the LSTM learns the residual on an IDM calibrated on the training "
+                     "data (needs the front gap: --schema driving or car-following; default none)")
     _trainer_flags(loc, _run_localized, "localized_epochs")
