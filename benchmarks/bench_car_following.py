@@ -4,7 +4,8 @@ on SUMO `usa` car following (transfer), and what the learned models' actions res
     .venv/bin/python benchmarks/bench_car_following.py [--epochs 3] [--localized-epochs N]
         [--archetype-epochs N] [--schema car-following] [--recovery none [perturb ...]]
         [--selection loss|closed-loop] [--models localized archetype localized+idm] [--speed-std 2]
-        [--gap-std 3] [--unroll-horizon 15] [--unroll-weight 1] [--usa-minutes 3]
+        [--gap-std 3] [--unroll-horizon 15] [--unroll-weight 1] [--drop-prev-action]
+        [--usa-minutes 3]
         [--usa-egos 40] [--no-transfer] [--cache out/bench-cache] [--test-share 0.3]
         [--val-share 0.1] [--seed 0] [--json]
 
@@ -199,6 +200,8 @@ def main() -> int:
                     help="decision steps of the unrolled loss")
     ap.add_argument("--unroll-weight", type=float, default=UNROLL_WEIGHT,
                     help="weight of the unrolled loss")
+    ap.add_argument("--drop-prev-action", action="store_true",
+                    help="the learned models without ax_prev/ay_prev in their state")
     ap.add_argument("--usa-minutes", type=float, default=3.0)
     ap.add_argument("--usa-egos", type=int, default=40)
     ap.add_argument("--no-transfer", action="store_true", help="skip the SUMO usa transfer")
@@ -233,7 +236,7 @@ def main() -> int:
     # training sees only the log before the test block: recovery rollouts and the closed-loop
     # validation of the validation block's vehicles too
     past = ds.filter(t_max=t_test)
-    options: dict[str, Any] = {}
+    options: dict[str, Any] = {"drop_prev_action": True} if args.drop_prev_action else {}
     rec_kw = {"recovery_options": RecoveryOptions(speed_std=args.speed_std, gap_std=args.gap_std),
               "unroll_horizon": args.unroll_horizon, "unroll_weight": args.unroll_weight}
     if args.selection == "closed-loop":
