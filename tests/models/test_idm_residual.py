@@ -14,7 +14,7 @@ import torch
 
 from dlirl.cli import main
 from dlirl.data.dataset import RecordingMeta
-from dlirl.errors import ConfigError
+from dlirl.errors import ConfigError, ModelFileError
 from dlirl.features.extract import extract_samples
 from dlirl.features.samples import Samples
 from dlirl.features.schema import DIRECTIONS, GAP_MAX, FeatureSchema
@@ -112,6 +112,17 @@ def test_save_and_load_keep_the_idm(tmp_path: Path) -> None:
     assert isinstance(back, LocalizedModel) and back.config == model.config
     x = torch.from_numpy(cf_states([20.0, 12.0], [25.0, np.nan], [1.0, 0.0]))
     torch.testing.assert_close(back(x), model(x), rtol=0, atol=0)
+    # a bad IDM parameter, or the prior on a state without the front gap: one line naming
+    # model.json
+    doc["config"]["idm"]["T"] = 99.0
+    (tmp_path / "m" / "model.json").write_text(json.dumps(doc))
+    with pytest.raises(ModelFileError, match=r"model\.json: bad config \(idm\.T must be"):
+        load_model(tmp_path / "m")
+    doc["config"]["idm"]["T"] = 1.2
+    doc["schema"] = FeatureSchema.named("paper").to_json()
+    (tmp_path / "m" / "model.json").write_text(json.dumps(doc))
+    with pytest.raises(ModelFileError, match=r"model\.json: prior 'idm' needs the front gap"):
+        load_model(tmp_path / "m")
     # an old plain model.json (no prior keys) still loads as the plain LSTM
     plain = LocalizedModel(CF, LocalizedConfig(hidden=4))
     plain.save(tmp_path / "p")

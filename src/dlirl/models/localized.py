@@ -4,17 +4,18 @@ optionally the residual on an IDM prior (dlirl.models.idm_residual)."""
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any
+from pathlib import Path
+from typing import Any, Self
 
 import numpy as np
 import torch
 from torch import nn
 
-from dlirl.errors import ConfigError
+from dlirl.errors import ConfigError, ModelFileError
 from dlirl.features.schema import FeatureSchema
 from dlirl.models import limits
-from dlirl.models.format import TorchModelFile
-from dlirl.models.idm_residual import PRIORS, IDMPrior, check_params
+from dlirl.models.format import META, TorchModelFile, model_schema
+from dlirl.models.idm_residual import PRIORS, IDMPrior, check_params, check_prior_schema
 from dlirl.models.policy import Observation
 from dlirl.models.transform import check_states
 
@@ -84,6 +85,19 @@ class LocalizedModel(TorchModelFile, nn.Module):
         """Predicted (ax, ay) [B, 2] in m/s²."""
         out = self.forward_std(states) * self.action_std + self.action_mean
         return out + self.prior_action(states) if self.prior is not None else out
+
+    @classmethod
+    def load(cls, path: Path, meta: dict[str, Any]) -> Self:
+        """The localized model in the folder ``path`` (TorchModelFile.load); an IDM prior on a
+        schema without the front gap is a ModelFileError naming model.json."""
+        config = meta.get("config")
+        if isinstance(config, dict) and config.get("prior") == "idm":
+            try:
+                check_prior_schema("idm", model_schema(meta, path))
+            except ConfigError as exc:
+                raise ModelFileError(f"{path / META}: {exc}") from None
+        model: Self = super().load(path, meta)
+        return model
 
     def trainable_parameters(self) -> int:
         return int(sum(p.numel() for p in self.parameters() if p.requires_grad))
