@@ -24,7 +24,8 @@ method the localized LSTM at 100 % and the DLIRL archetype (learned cumulants) t
 I-80, each choosing its epoch by ``--selection`` (closed-loop: dlirl.train.selection on the
 validation block's vehicles, driven before the test block). ``--models`` trains only some of
 the two; ``localized+idm`` adds the LSTM as the residual on an IDM prior (``prior="idm"``,
-dlirl.models.idm_residual), trained like the localized LSTM. ``--speed-std``, ``--gap-std`` (perturbed histories,
+dlirl.models.idm_residual), trained like the localized LSTM; ``--drop-prev-action`` leaves
+ax_prev out of the learned models' state. ``--speed-std``, ``--gap-std`` (perturbed histories,
 dlirl.train.recovery.RecoveryOptions), ``--unroll-horizon`` and ``--unroll-weight`` (the
 unrolled loss) are the recovery settings compared in BENCHMARKS.md: choose them by
 ``validation`` (the kept epoch's closed-loop score on the validation egos), never by the test
