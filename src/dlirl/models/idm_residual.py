@@ -74,7 +74,8 @@ class IDMPrior(nn.Module):
             torch.ones_like(v, dtype=torch.bool)
         s = torch.where(has, last[:, self._igap].clamp(min=1e-3), torch.ones_like(v))
         dv = torch.where(has, last[:, self._iclose], torch.zeros_like(v))
-        s_star = p["s0"] + (v * p["T"] + v * dv / (2.0 * np.sqrt(p["a_max"] * p["b"]))).clamp(min=0.0)
+        brake = 2.0 * float(np.sqrt(p["a_max"] * p["b"]))
+        s_star = p["s0"] + (v * p["T"] + v * dv / brake).clamp(min=0.0)
         interaction = torch.where(has, (s_star / s) ** 2, torch.zeros_like(v))
         free = 1.0 - (v / p["v0"]) ** p["delta"]
         return (p["a_max"] * (free - interaction)).clamp(-p["max_decel"], p["a_max"])
