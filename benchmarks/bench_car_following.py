@@ -4,7 +4,8 @@ on SUMO `usa` car following (transfer), and what the learned models' actions res
     .venv/bin/python benchmarks/bench_car_following.py [--epochs 3] [--localized-epochs N]
         [--archetype-epochs N] [--schema car-following] [--recovery none [perturb ...]]
         [--selection loss|closed-loop] [--models localized archetype] [--speed-std 2]
-        [--gap-std 3] [--unroll-horizon 15] [--unroll-weight 1] [--usa-minutes 3]
+        [--gap-std 3] [--unroll-horizon 15] [--unroll-weight 1] [--unroll-every 1]
+        [--usa-minutes 3]
         [--usa-egos 40] [--no-transfer] [--cache out/bench-cache] [--test-share 0.3]
         [--val-share 0.1] [--seed 0] [--json]
 
@@ -23,8 +24,8 @@ method the localized LSTM at 100 % and the DLIRL archetype (learned cumulants) t
 I-80, each choosing its epoch by ``--selection`` (closed-loop: dlirl.train.selection on the
 validation block's vehicles, driven before the test block). ``--models`` trains only some of
 the two. ``--speed-std``, ``--gap-std`` (perturbed histories,
-dlirl.train.recovery.RecoveryOptions), ``--unroll-horizon`` and ``--unroll-weight`` (the
-unrolled loss) are the recovery settings compared in BENCHMARKS.md: choose them by
+dlirl.train.recovery.RecoveryOptions), ``--unroll-horizon``, ``--unroll-weight`` and
+``--unroll-every`` (the unrolled loss) are the recovery settings compared in BENCHMARKS.md: choose them by
 ``validation`` (the kept epoch's closed-loop score on the validation egos), never by the test
 figures.
 
@@ -66,7 +67,7 @@ from dlirl.train.choices import RECOVERY_METHODS
 from dlirl.train.copycat import sensitivities
 from dlirl.train.recovery import RecoveryOptions
 from dlirl.train.selection import CRITERION, ClosedLoopValidator
-from dlirl.train.unroll import UNROLL_HORIZON, UNROLL_WEIGHT
+from dlirl.train.unroll import UNROLL_EVERY, UNROLL_HORIZON, UNROLL_WEIGHT
 
 LEARNED = ("localized LSTM 100 %", "DLIRL archetype")
 ORACLE = "true SUMO IDM (oracle)"
@@ -198,6 +199,8 @@ def main() -> int:
                     help="decision steps of the unrolled loss")
     ap.add_argument("--unroll-weight", type=float, default=UNROLL_WEIGHT,
                     help="weight of the unrolled loss")
+    ap.add_argument("--unroll-every", type=int, default=UNROLL_EVERY,
+                    help="the unrolled loss on every k-th minibatch, at k times its weight")
     ap.add_argument("--usa-minutes", type=float, default=3.0)
     ap.add_argument("--usa-egos", type=int, default=40)
     ap.add_argument("--no-transfer", action="store_true", help="skip the SUMO usa transfer")
@@ -222,11 +225,12 @@ def main() -> int:
     le = args.localized_epochs or args.epochs
     ae = args.archetype_epochs or args.epochs
     timings: dict[str, float] = {}
+    cpu: dict[str, float] = {}  # this process's CPU s: comparable on a loaded machine
 
     def timed(name: str, fn: Any) -> Any:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
-        timings[name] = time.perf_counter() - t0
+        timings[name], cpu[name] = time.perf_counter() - t0, time.process_time() - c0
         return out
 
     # training sees only the log before the test block: recovery rollouts and the closed-loop
@@ -234,7 +238,8 @@ def main() -> int:
     past = ds.filter(t_max=t_test)
     options: dict[str, Any] = {}
     rec_kw = {"recovery_options": RecoveryOptions(speed_std=args.speed_std, gap_std=args.gap_std),
-              "unroll_horizon": args.unroll_horizon, "unroll_weight": args.unroll_weight}
+              "unroll_horizon": args.unroll_horizon, "unroll_weight": args.unroll_weight,
+              "unroll_every": args.unroll_every}
     if args.selection == "closed-loop":
         options["validate"] = ClosedLoopValidator(past, blocks["val"], seed=args.seed,
                                                   longitudinal_only=True, schema=schema)
@@ -276,14 +281,15 @@ def main() -> int:
         "validation": {name: chosen_validation(m.meta) for name, m in learned.items()},
         "recovery_settings": {"speed_std": args.speed_std, "gap_std": args.gap_std,
                               "unroll_horizon": args.unroll_horizon,
-                              "unroll_weight": args.unroll_weight},
+                              "unroll_weight": args.unroll_weight,
+                              "unroll_every": args.unroll_every},
         "idm": {"one-step": asdict(idm1.params), "spacing": asdict(idms.params), "better": better},
         "models": rows,
     }
     if not args.no_transfer:
         result["transfer"] = timed("transfer", lambda: transfer(
             {n: models[n] for n in (better, *learned)}, better, args, schema))
-    result |= {"train_s": timings, "wall_s": time.perf_counter() - started,
+    result |= {"train_s": timings, "train_cpu_s": cpu, "wall_s": time.perf_counter() - started,
                "load_avg": os.getloadavg(), "cpus": os.cpu_count()}
     if args.json:
         json.dump(result, sys.stdout, indent=2)

@@ -120,7 +120,7 @@ def bench_unroll(encoder: str, steps: int, threads: int) -> dict[str, float]:
     torch.manual_seed(0)
     model = DlirlModel(train.schema, DlirlConfig(encoder=encoder))
     extra, start_epoch = unroll_hooks("unroll", dataset, train,
-                                      lambda s: model.expected_action(s)[:, 0],
+                                      model.expected_ax,
                                       horizon=UNROLL_HORIZON, weight=UNROLL_WEIGHT, seed=0)
     assert extra is not None and start_epoch is not None
     start_epoch(0)

@@ -30,10 +30,12 @@ from dlirl.torchdevice import single_thread
 from dlirl.train.localized import train_localized
 from dlirl.train.recovery import RecoveryOptions
 from dlirl.train.unroll import (
+    UNROLL_EVERY,
     Episodes,
     UnrolledLoss,
     check_unroll_device,
     frame_state,
+    unroll_hooks,
 )
 
 CF = FeatureSchema.named("car-following")
@@ -231,8 +233,11 @@ def test_gradients_reach_every_parameter_of_both_models() -> None:
     keys = np.array([f"r1/{k}" for k in range(1, 11)])
     loss = UnrolledLoss(ds, keys, CF, horizon=8, seed=0)
     torch.manual_seed(0)
-    for model, act in ((m := DlirlModel(CF), lambda s: m.expected_action(s)[:, 0]),
-                       (n := LocalizedModel(CF), lambda s: n(s)[:, 0])):
+    m = DlirlModel(CF)
+    states = torch.randn(16, CF.window, len(CF.columns))
+    # the archetype drives with its longitudinal axis alone: the same ax as expected_action
+    assert torch.equal(m.expected_ax(states), m.expected_action(states)[:, 0])
+    for model, act in ((m, m.expected_ax), (n := LocalizedModel(CF), lambda s: n(s)[:, 0])):
         value, parts = loss(act)
         assert set(parts) == {"unroll_position", "unroll_speed"}
         assert value.item() == pytest.approx(parts["unroll_position"] + parts["unroll_speed"],
@@ -244,6 +249,54 @@ def test_gradients_reach_every_parameter_of_both_models() -> None:
                 if name == "w" or name.startswith("phi_head"):  # not in π (w fixed here)
                     continue
                 assert p.grad is not None and p.grad.abs().sum() > 0, name
+        if isinstance(model, DlirlModel):  # and autograd did no work in the lateral one
+            assert all(p.grad is None for p in model.lat.parameters())
+
+
+def test_every_kth_minibatch_unrolls_at_k_times_the_weight() -> None:
+    """every=3: minibatches 0, 3, 6 of an epoch draw the episodes that minibatches 0, 1, 2
+    draw with every=1, at 3 times the loss (parts reported times 3); the others add 0, call no
+    model and report nothing; each epoch restarts the count and the draws."""
+    ds = traffic()
+    s = extract_samples(ds, CF)
+    torch.manual_seed(0)
+    model = LocalizedModel(CF)
+    calls = []
+
+    def act(x: torch.Tensor) -> torch.Tensor:
+        calls.append(len(x))
+        return model(x)[:, 0]
+
+    hooks = {k: unroll_hooks("unroll", ds, s, act, horizon=5, weight=0.5, seed=0, every=k)
+             for k in (1, 3)}
+    with torch.no_grad(), single_thread():
+        ref = {}
+        for epoch in (0, 1):
+            extra, start = hooks[1]
+            assert start is not None and extra is not None
+            start(epoch)
+            ref[epoch] = [extra() for _ in range(3)]
+        extra, start = hooks[3]
+        assert start is not None and extra is not None
+        start(0)
+        calls.clear()
+        got = [extra() for _ in range(7)]
+        assert calls == [32] * 15  # 3 unrolls of 5 steps, 32 episodes each
+        for b, (loss, parts) in enumerate(got):
+            if b % 3:
+                assert loss.item() == 0.0 and parts == {}
+                continue
+            want, want_parts = ref[0][b // 3]
+            assert loss.item() == pytest.approx(3 * want.item(), rel=1e-6)
+            assert parts == pytest.approx({k: 3 * v for k, v in want_parts.items()}, rel=1e-9)
+            assert loss.item() > 0
+        start(1)  # a new epoch: its first minibatch unrolls, with that epoch's draws
+        assert extra()[0].item() == pytest.approx(3 * ref[1][0][0].item(), rel=1e-6)
+        start(0)  # a resumed epoch repeats itself
+        assert extra()[0].item() == got[0][0].item()
+    for bad in (0, -2, 2.5, True):
+        with pytest.raises(ConfigError, match="unroll every must be a positive integer"):
+            unroll_hooks("unroll", ds, s, act, horizon=5, weight=1.0, seed=0, every=bad)
 
 
 #: The pairs of ``pairs``: the leader's speed at t = 0 (m/s) and its constant acceleration (m/s²).
@@ -300,7 +353,10 @@ def follower_models() -> dict[str, LocalizedModel]:
                                           **common),
                 "perturb+unroll": train_localized(train, train, recovery="perturb+unroll",
                                                   dataset=ds, recovery_options=PAIRS_LABELLER,
-                                                  **common)}
+                                                  **common),
+                "every 4": train_localized(train, train, recovery="perturb+unroll", dataset=ds,
+                                           recovery_options=PAIRS_LABELLER, unroll_every=4,
+                                           **common)}
 
 
 def test_unrolled_training_returns_to_the_logged_gap_where_cloning_does_not(
@@ -315,7 +371,7 @@ def test_unrolled_training_returns_to_the_logged_gap_where_cloning_does_not(
         assert unroll.max() < 0.25 * abs(shift), unroll
     history = follower_models["unroll"].meta["history"]
     assert "unroll_position" in history[0] and "unroll_speed" in history[0]
-    assert follower_models["unroll"].meta["unroll"] == {"horizon": 15, "weight": 1.0}
+    assert follower_models["unroll"].meta["unroll"] == {"horizon": 15, "weight": 1.0, "every": UNROLL_EVERY}
 
 
 def test_perturbed_histories_with_the_unrolled_loss_return_to_the_logged_gap(
@@ -333,8 +389,22 @@ def test_perturbed_histories_with_the_unrolled_loss_return_to_the_logged_gap(
     assert meta["recovery"]["options"] == {"share": 0.5, "speed_std": 2.0, "gap_std": 3.0,
                                            "ramp_s": 2.0}
     assert meta["recovery"]["idm"]["calibration"] == "given"
-    assert meta["unroll"] == {"horizon": 15, "weight": 1.0}
+    assert meta["unroll"] == {"horizon": 15, "weight": 1.0, "every": UNROLL_EVERY}
     assert "unroll_position" in meta["history"][0]
+
+
+def test_the_unrolled_loss_on_every_fourth_minibatch_still_returns_to_the_logged_gap(
+        follower_models: dict[str, LocalizedModel]) -> None:
+    model = follower_models["every 4"]
+    for shift in (4.0, -4.0):
+        err = np.abs(final_gap_error(model, shift))
+        assert err.max() < 0.25 * abs(shift), err
+    assert model.meta["unroll"] == {"horizon": 15, "weight": 1.0, "every": 4}
+    # the parts are reported times 4 on a quarter of the minibatches: the epoch means are
+    # those of the unrolled minibatches, of the size every minibatch gives with every=1
+    ratio = (model.meta["history"][0]["unroll_speed"]
+             / follower_models["perturb+unroll"].meta["history"][0]["unroll_speed"])
+    assert 0.5 < ratio < 2.0, ratio
 
 
 def test_the_combination_with_a_zero_unroll_weight_is_perturb() -> None:
@@ -364,7 +434,7 @@ def test_the_train_cli_takes_recovery_unroll_on_a_canonical_dataset_only(
                  "car-following", "--recovery", "unroll", "--epochs", "1", "-o", str(out),
                  "--json"]) == 0
     meta = json.loads((out / "model.json").read_text())
-    assert meta["unroll"] == {"horizon": 15, "weight": 1.0}
+    assert meta["unroll"] == {"horizon": 15, "weight": 1.0, "every": UNROLL_EVERY}
     assert "unroll_speed" in meta["history"][0]
     write_features(data, tmp_path / "feats", schema_name="car-following", progress=False)
     capsys.readouterr()

@@ -245,14 +245,22 @@ class DlirlModel(TorchModelFile, nn.Module):
                      ) -> tuple[torch.Tensor, torch.Tensor]:
         """π(a|s) per axis ([B, A_lon], [B, A_lat]); ``group`` None with several w = GPI."""
         x = self.transform(states)
+        return self._probs(self.lon, x, group), self._probs(self.lat, x, group)
+
+    def _probs(self, net: AxisNetwork, x: torch.Tensor, group: int | None) -> torch.Tensor:
         g = 0 if self.config.n_groups == 1 and group is None else group
-        return tuple(torch.softmax(net.q_grid(net.hidden(net.encoder(x)), g), dim=-1)  # type: ignore[return-value]
-                     for net in (self.lon, self.lat))
+        return torch.softmax(net.q_grid(net.hidden(net.encoder(x)), g), dim=-1)
 
     def expected_action(self, states: torch.Tensor, group: int | None = None) -> torch.Tensor:
         """E_π[a] [B, 2] = Σ_a π(a|s) a per axis."""
         p_lon, p_lat = self.policy_probs(states, group)
         return torch.stack([p_lon @ self.lon.grid, p_lat @ self.lat.grid], dim=-1)
+
+    def expected_ax(self, states: torch.Tensor, group: int | None = None) -> torch.Tensor:
+        """E_π[ax] [B] of the longitudinal axis alone (the unrolled loss drives with it: the
+        lateral network's forward pass, and the zero gradient autograd sends back through it,
+        would double that loss's cost)."""
+        return self._probs(self.lon, self.transform(states), group) @ self.lon.grid
 
     def trainable_parameters(self) -> int:
         return int(sum(p.numel() for p in self.parameters() if p.requires_grad))

@@ -296,7 +296,7 @@ def train_archetype(
         p.requires_grad_(learn_w or not n.endswith(".w"))
     vb_eval = vb if len(vb) else tb
     history = wiring.fit(model, params, batch_loss, lambda: evaluate(model, vb_eval),
-                         action=lambda s: model.expected_action(s)[:, 0], rebuild=rebuild,
+                         action=model.expected_ax, rebuild=rebuild,
                          identity={"kind": "dlirl-archetype", "config": cfg.to_json()},
                          epochs=epochs, batch_size=batch_size, lr=lr,
                          patience=patience, checkpoint_dir=checkpoint_dir, resume=resume,

@@ -48,6 +48,12 @@ UNROLL_HORIZON = 15
 UNROLL_WEIGHT = 1.0
 #: Episodes per minibatch.
 UNROLL_BATCH = 32
+#: The unrolled loss joins every k-th minibatch (counted within each epoch, from its first),
+#: at k times its weight, so its gradient per epoch is the same in expectation. Its cost is
+#: per step, not per episode (H chained calls of small ops: 8 episodes cost 0.7x what 32 do),
+#: so fewer minibatches, not fewer episodes, make it cheaper (BENCHMARKS.md, "The closed-loop
+#: driver", the cheaper unroll).
+UNROLL_EVERY = 1
 #: Error scales of the loss: (position error / 4 m)² + (speed error / 1 m/s)². With the
 #: neighbours' logs fixed, the position error is the spacing error to the logged leader. At
 #: 10 m the position term was too weak to pull a follower back to its gap (on the pairs of
@@ -240,7 +246,7 @@ class UnrolledLoss:
     """The multi-step loss of B seeded episodes per call (module doc).
 
     ``__call__(action_fn)``: ``action_fn(states [B, W, F] float32) -> ax [B]`` (m/s²,
-    differentiable, e.g. ``DlirlModel.expected_action(s)[:, 0]``). Each episode starts at its
+    differentiable, e.g. ``DlirlModel.expected_ax``). Each episode starts at its
     logged window, shifted by a seeded start perturbation (``start_shift`` m, ``start_speed``
     m/s std; 0 = the log), and is driven H steps with the simulator's integration
     (v += a·dt, then x += v·dt, which reproduces the resampled log on its own actions) and
@@ -326,27 +332,43 @@ class UnrolledLoss:
 
 
 def unroll_hooks(recovery: str, dataset: Dataset | None, train: Samples, action_fn: ActionFn,
-                 *, horizon: int, weight: float, seed: int
+                 *, horizon: int, weight: float, seed: int, every: int = UNROLL_EVERY
                  ) -> tuple[Callable[[], tuple[torch.Tensor, dict[str, float]]] | None,
                             Callable[[int], None] | None]:
     """For a trainer: ``(extra_loss, start_epoch)`` of ``dlirl.train.loop.fit`` when
     ``recovery`` is "unroll" or "perturb+unroll" (the weighted unrolled loss over the training
     samples' vehicles of ``dataset``), ``(None, None)`` for the other methods
-    (dlirl.train.recovery checks them and adds the perturbed histories)."""
+    (dlirl.train.recovery checks them and adds the perturbed histories).
+
+    ``every`` = k: the loss is computed on minibatches 0, k, 2k, ... of each epoch at weight
+    k·``weight`` (the others get 0 and no parts); its parts are reported times k, so that
+    their epoch mean over all minibatches estimates the mean over the unrolled ones."""
     if "unroll" not in recovery_parts(recovery):
         return None, None
     if not weight >= 0:
         raise ConfigError(f"unroll weight must be >= 0, not {weight!r}")
+    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+        raise ConfigError(f"unroll every must be a positive integer (minibatches), not {every!r}")
     check_unroll(train.schema, dataset)
     assert dataset is not None
     unrolled = UnrolledLoss(dataset, np.unique(train.vehicle_keys()), train.schema,
                             horizon=horizon, seed=seed)
+    batch = 0  # minibatches of this epoch so far
 
     def extra_loss() -> tuple[torch.Tensor, dict[str, float]]:
+        nonlocal batch
+        batch += 1
+        if (batch - 1) % every:
+            return torch.zeros(()), {}
         loss, parts = unrolled(action_fn)
-        return weight * loss, parts
+        return every * weight * loss, {k: every * v for k, v in parts.items()}
 
-    return extra_loss, unrolled.start_epoch
+    def start_epoch(epoch: int) -> None:
+        nonlocal batch
+        batch = 0
+        unrolled.start_epoch(epoch)
+
+    return extra_loss, start_epoch
 
 
 def check_unroll_device(recovery: str, device: torch.device) -> None:

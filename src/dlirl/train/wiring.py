@@ -25,6 +25,7 @@ from dlirl.train.loop import fit
 from dlirl.train.recovery import Recovery, RecoveryOptions
 from dlirl.train.selection import epoch_selection
 from dlirl.train.unroll import (
+    UNROLL_EVERY,
     UNROLL_HORIZON,
     UNROLL_WEIGHT,
     check_unroll_device,
@@ -41,7 +42,8 @@ class TrainerOptions(TypedDict, total=False):
     dlirl.train.selection.ClosedLoopValidator: the epoch and early stopping are chosen by it,
     lower is better, instead of the validation loss), and recovery training: the method of
     dlirl.train.recovery.RECOVERY_METHODS, the training culture's Dataset it drives in, its
-    settings, and the horizon and weight of the unrolled loss (dlirl.train.unroll)."""
+    settings, and the horizon, weight and minibatch interval (every k-th) of the unrolled loss
+    (dlirl.train.unroll)."""
 
     ax_prev_dropout: float
     drop_prev_action: bool
@@ -52,6 +54,7 @@ class TrainerOptions(TypedDict, total=False):
     recovery_options: RecoveryOptions | None
     unroll_horizon: int
     unroll_weight: float
+    unroll_every: int
 
 
 def data_sha256(train: Samples) -> str:
@@ -91,8 +94,8 @@ class Wiring:
                  drop_prev_action: bool = False, device: str = "cpu",
                  validate: Callable[[Policy], float] | None = None, recovery: str = "none",
                  dataset: Dataset | None = None, recovery_options: RecoveryOptions | None = None,
-                 unroll_horizon: int = UNROLL_HORIZON, unroll_weight: float = UNROLL_WEIGHT
-                 ) -> None:
+                 unroll_horizon: int = UNROLL_HORIZON, unroll_weight: float = UNROLL_WEIGHT,
+                 unroll_every: int = UNROLL_EVERY) -> None:
         """``check(train)``: the trainer's own checks of the samples its model will see; the
         other keywords: ``TrainerOptions``."""
         self.device = resolve_device(device)  # cpu, cuda or auto (dlirl.torchdevice)
@@ -108,7 +111,7 @@ class Wiring:
                                  options=recovery_options)
         self.dropout = PrevActionDropout(ax_prev_dropout, train.schema, train.states, seed)
         self.prev_action = {"dropout": self.dropout.p, "dropped": drop_prev_action}
-        self.horizon, self.weight = unroll_horizon, unroll_weight
+        self.horizon, self.weight, self.every = unroll_horizon, unroll_weight, unroll_every
         self.unroll: dict[str, Any] | None = None
         torch.manual_seed(seed)  # the model's initialisation, which follows
 
@@ -144,8 +147,9 @@ class Wiring:
         rec, dropout = self.recovery, self.dropout
         extra_loss, unroll_epoch = unroll_hooks(
             self.method, self.dataset, self.train, action, horizon=self.horizon,
-            weight=self.weight, seed=self.seed)
-        self.unroll = {"horizon": self.horizon, "weight": self.weight} if extra_loss else None
+            weight=self.weight, seed=self.seed, every=self.every)
+        self.unroll = ({"horizon": self.horizon, "weight": self.weight, "every": self.every}
+                       if extra_loss else None)
 
         def on_epoch(epoch: int) -> None:
             dropout.start_epoch(epoch)
