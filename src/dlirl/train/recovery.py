@@ -14,7 +14,7 @@ states with recovery targets (``recovery=`` of ``train_archetype`` and ``train_l
   training set.
 
 ``perturb+unroll`` trains on the perturbed histories and adds the multi-step loss of
-dlirl.train.unroll (``unroll``) to every minibatch.
+dlirl.train.unroll (``unroll``) to every minibatch (or every k-th, ``unroll_every``).
 
 Both label with one rule (``recovery_targets``), spacing- and speed-based, not "return to the
 logged position" (which teaches catch-up surges): the logged action plus the change that a

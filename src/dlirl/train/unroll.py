@@ -51,8 +51,9 @@ UNROLL_BATCH = 32
 #: The unrolled loss joins every k-th minibatch (counted within each epoch, from its first),
 #: at k times its weight, so its gradient per epoch is the same in expectation. Its cost is
 #: per step, not per episode (H chained calls of small ops: 8 episodes cost 0.7x what 32 do),
-#: so fewer minibatches, not fewer episodes, make it cheaper (BENCHMARKS.md, "The closed-loop
-#: driver", the cheaper unroll).
+#: so fewer minibatches, not fewer episodes, make it cheaper. 1: every 2nd minibatch kept the
+#: I-80 speed gain at about twice perturb's training time, every 4th only just, every 8th lost
+#: it (BENCHMARKS.md, "A cheaper unrolled loss").
 UNROLL_EVERY = 1
 #: Error scales of the loss: (position error / 4 m)² + (speed error / 1 m/s)². With the
 #: neighbours' logs fixed, the position error is the spacing error to the logged leader. At
