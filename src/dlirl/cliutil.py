@@ -7,9 +7,9 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from dlirl.io import check_output
 
@@ -37,6 +37,19 @@ def output(args: argparse.Namespace, kind: str, *inputs: str | Path | None,
     """``args.<attr>`` checked by ``dlirl.io.check_output`` against the command's inputs."""
     return check_output(getattr(args, attr), kind, inputs=inputs,
                         force=getattr(args, "force", False), flag=flag)
+
+
+T = TypeVar("T")
+
+
+def progress_bar(items: Iterable[T], enabled: bool, *, desc: str, unit: str) -> Iterable[T]:
+    """``items`` behind a tqdm bar on stderr where ``enabled``, else ``items`` as they are;
+    tqdm is imported only then (its import costs more than a small command's work)."""
+    if not enabled:
+        return items
+    from tqdm import tqdm
+
+    return tqdm(items, desc=desc, unit=unit, file=sys.stderr)
 
 
 def fmt(x: Any, spec: str = ".3g") -> str:

@@ -91,6 +91,7 @@ def read_columns(
     optional_numeric: Sequence[str] = (),
     optional_strings: Sequence[str] = (),
     allow_missing: Sequence[str] = (),
+    integers: Sequence[str] = (),
     delimiter: str = ",",
 ) -> dict[str, np.ndarray]:
     """Read the named columns of a delimited file with a header line.
@@ -98,6 +99,9 @@ def read_columns(
     Numeric columns come back as float64 and must be finite (except those in
     ``allow_missing``, where a missing value is NaN); string columns as object arrays.
     Optional columns are returned only when present. Raises DataFormatError.
+    The numeric columns in ``integers`` (ids, frames) come back as int64 where every value
+    of the file's is a plain integer (parsed as such: no float round trip), else as float64
+    like the others, for ``check_integer`` to name the first value that is not one.
     """
     names = header_of(path, delimiter)
     present = set(names)
@@ -108,23 +112,35 @@ def read_columns(
     txt = [c for c in (*strings, *optional_strings) if c in present]
     types: dict[str, pa.DataType] = {c: pa.float64() for c in num}
     types.update({c: pa.string() for c in txt})
-    try:
-        table = pacsv.read_csv(
+
+    def read(int_cols: Sequence[str]) -> pa.Table:
+        return pacsv.read_csv(
             path,
             parse_options=pacsv.ParseOptions(delimiter=delimiter),
             convert_options=pacsv.ConvertOptions(
-                include_columns=num + txt, column_types=types, null_values=NULLS,
-                strings_can_be_null=True),
+                include_columns=num + txt, column_types={**types, **dict.fromkeys(
+                    int_cols, pa.int64())}, null_values=NULLS, strings_can_be_null=True),
         )
+
+    ints = [c for c in integers if c in num]
+    try:
+        try:
+            table = read(ints)
+        except pa.ArrowInvalid:  # e.g. 1.0 or 1e3 in an integer column: read it as floats
+            if not ints:
+                raise
+            table = read([])
     except (pa.ArrowException, UnicodeDecodeError, ValueError):
         raise _scan_for_error(path, names, set(num), delimiter, header=True) from None
     if table.num_rows == 0:
         raise DataFormatError("no data rows (header only)", file=path)
     out: dict[str, np.ndarray] = {}
     for col in num:
-        arr = table.column(col).to_numpy(zero_copy_only=False).astype(np.float64, copy=False)
-        if col not in allow_missing:
-            _check_finite(path, col, arr)
+        arr = table.column(col).to_numpy(zero_copy_only=False)  # float64 NaN where missing
+        if arr.dtype.kind != "i":
+            arr = arr.astype(np.float64, copy=False)
+            if col not in allow_missing:
+                _check_finite(path, col, arr)
         out[col] = arr
     for col in txt:
         arr = table.column(col).to_numpy(zero_copy_only=False)
@@ -162,6 +178,11 @@ def read_whitespace(path: Path, names: Sequence[str]) -> dict[str, np.ndarray]:
 
 def check_integer(path: Path, name: str, values: np.ndarray) -> np.ndarray:
     """Values that must be whole numbers (ids, frames) as int64; errors name the first bad row."""
+    if values.dtype.kind in "iu":  # parsed as integers (read_columns' ``integers``)
+        if values.size and max(int(values.max()), -int(values.min())) > 2**62:
+            row = int(np.argmax(np.abs(values.astype(np.float64)))) + 1
+            raise DataFormatError("value out of range", file=path, column=name, row=row)
+        return values.astype(np.int64, copy=False)
     bad = values != np.round(values)
     if bad.any():
         row = int(np.flatnonzero(bad)[0]) + 1

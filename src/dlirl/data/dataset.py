@@ -265,12 +265,16 @@ class Dataset:
         meta = cls.open_meta(path)
         try:
             if recordings is None:
-                tracks = pq.read_table(tracks_path).to_pandas()
+                table = pq.read_table(tracks_path)
             else:
-                tracks = pq.read_table(tracks_path, filters=[
-                    ("recording_id", "in", list(recordings))]).to_pandas()
+                table = pq.read_table(tracks_path, filters=[
+                    ("recording_id", "in", list(recordings))])
                 meta = replace(meta, recordings={r: meta.recordings[r] for r in recordings
                                                  if r in meta.recordings})
+            # a block per column on the Arrow buffers: no copy of every row into pandas'
+            # consolidated 2-D blocks (its page faults were most of dlirl features' sys time)
+            tracks = table.to_pandas(split_blocks=True, self_destruct=True)
+            del table
         except (pa.ArrowException, OSError) as exc:
             raise DataFormatError(f"not a readable Parquet file ({exc})", file=tracks_path) from None
         ds = cls(tracks=tracks, meta=meta)
@@ -431,24 +435,58 @@ class Dataset:
 
     def vehicles(self) -> pd.DataFrame:
         """One row per vehicle: recording_id, track_id, n_frames, duration (s), distance (m)."""
-        g = self.tracks.groupby(["recording_id", "track_id"], sort=True)
-        out = g.agg(n_frames=("frame", "size"), t0=("t", "min"), t1=("t", "max"),
-                    x0=("x", "first"), x1=("x", "last"), vehicle_class=("vehicle_class", "first"))
-        out["duration"] = out.pop("t1") - out.pop("t0")
-        out["distance"] = (out.pop("x1") - out.pop("x0")).abs()
-        return out.reset_index()
+        v = self._vehicle_spans()
+        return v[["recording_id", "track_id", "n_frames", "vehicle_class"]].assign(
+            duration=v["t1"] - v["t0"], distance=v["distance"])
+
+    def _vehicle_spans(self) -> pd.DataFrame:
+        """``vehicles()`` with each vehicle's first and last t (t0, t1) for its duration,
+        sorted by recording_id, track_id. From the blocks of rows where each vehicle's rows
+        are contiguous (the canonical order: no hashing of a million keys), else grouped."""
+        df = self.tracks
+        rec_codes, rec_names = pd.factorize(df["recording_id"])
+        tid = df["track_id"].to_numpy()
+        new = np.ones(len(df), dtype=bool)
+        new[1:] = (rec_codes[1:] != rec_codes[:-1]) | (tid[1:] != tid[:-1])
+        starts = np.flatnonzero(new)
+        name_rank = np.argsort(np.argsort(np.asarray(rec_names, dtype=str), kind="stable"))
+        order = np.lexsort((tid[starts], name_rank[rec_codes[starts]]))
+        first = starts[order]
+        if np.any((rec_codes[first[1:]] == rec_codes[first[:-1]])
+                  & (tid[first[1:]] == tid[first[:-1]])):  # a vehicle in several blocks
+            g = df.groupby(["recording_id", "track_id"], sort=True)
+            out = g.agg(n_frames=("frame", "size"), t0=("t", "min"), t1=("t", "max"),
+                        x0=("x", "first"), x1=("x", "last"),
+                        vehicle_class=("vehicle_class", "first"))
+            out["distance"] = (out.pop("x1") - out.pop("x0")).abs()
+            return out.reset_index()
+        last = np.append(starts[1:], len(df))[order] - 1
+        t, x = df["t"].to_numpy(), df["x"].to_numpy()
+        return pd.DataFrame({
+            "recording_id": df["recording_id"].iloc[first].reset_index(drop=True),
+            "track_id": tid[first], "n_frames": last - first + 1,
+            "t0": np.minimum.reduceat(t, starts)[order],
+            "t1": np.maximum.reduceat(t, starts)[order],
+            "vehicle_class": df["vehicle_class"].iloc[first].reset_index(drop=True),
+            "distance": np.abs(x[last] - x[first]),
+        })
 
     def summary(self) -> dict[str, Any]:
         """What ``dlirl data info`` prints: counts, duration, kilometres, lanes, culture."""
-        v = self.vehicles()
-        dur = self.tracks.groupby("recording_id")["t"].agg(lambda s: float(s.max() - s.min()))
+        v = self._vehicle_spans()
+        by_rec = v.groupby("recording_id", sort=True)
+        dur = by_rec["t1"].max() - by_rec["t0"].min()
+        rec_codes = pd.factorize(self.tracks["recording_id"])[0]
+        frame = self.tracks["frame"].to_numpy()
+        span = int(frame.max()) - int(frame.min()) + 1 if len(frame) else 1
         return {
             "culture": self.meta.culture,
             "source_format": self.meta.source_format,
             "recordings": len(self.meta.recordings),
             "vehicles": len(v),
             "rows": len(self.tracks),
-            "frames": int(self.tracks.groupby("recording_id")["frame"].nunique().sum()),
+            "frames": int(np.unique(rec_codes * span + (frame - frame.min())).size)
+            if len(frame) else 0,
             "duration_s": float(dur.sum()),
             "km_driven": float(v["distance"].sum() / 1000.0),
             "lanes": {k: r.n_lanes for k, r in self.meta.recordings.items()},

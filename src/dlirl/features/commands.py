@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from dlirl.cliutil import (
     POSITIVE,
@@ -20,6 +18,7 @@ from dlirl.cliutil import (
     add_output_flags,
     emit,
     output,
+    progress_bar,
 )
 from dlirl.data.dataset import PART_ROWS, Dataset
 from dlirl.errors import ConfigError
@@ -66,8 +65,8 @@ def write_features(dataset_path: str | Path, out: str | Path, *, lane_state: boo
     with atomic_dir(out) as tmp:
         parts: list[Samples] = []
         report: ExtractReport | None = None
-        for k, names in enumerate(tqdm(groups, desc="features", unit="part", file=sys.stderr,
-                                       disable=not progress or len(groups) < 2)):
+        for k, names in enumerate(progress_bar(groups, progress and len(groups) >= 2,
+                                               desc="features", unit="part")):
             ds = Dataset.open(dataset_path, recordings=None if len(groups) == 1 else names)
             got, rep = extract_parts(ds, schema, min_steps=min_steps,
                                      progress=progress and len(groups) == 1)
@@ -85,9 +84,10 @@ def write_features(dataset_path: str | Path, out: str | Path, *, lane_state: boo
         assert report is not None
         if not parts:
             raise no_samples(report, schema)
-        keys = [p.vehicle_keys() for p in parts]
-        split = make_split(np.concatenate(keys), method, test=test, val=val, seed=seed)
-        masks = {s: [np.isin(k, np.asarray(split.keys(s), dtype=str)) for k in keys]
+        runs = [p.vehicle_runs() for p in parts]  # a key per track, not per sample
+        split = make_split(np.concatenate([k for k, _ in runs]), method, test=test, val=val,
+                           seed=seed)
+        masks = {s: [np.isin(k, np.asarray(split.keys(s), dtype=str))[r] for k, r in runs]
                  for s in SPLITS}
         counts = {s: int(sum(m.sum() for m in masks[s])) for s in SPLITS}
         shards: dict[str, list[str]] = {}

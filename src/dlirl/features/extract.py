@@ -11,14 +11,13 @@ snapshot per (recording, frame).
 from __future__ import annotations
 
 import itertools
-import sys
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 import pandas as pd
-from tqdm import tqdm
 
+from dlirl.cliutil import progress_bar
 from dlirl.data.dataset import Dataset
 from dlirl.errors import DataFormatError, SchemaError
 from dlirl.features.resample import resample
@@ -136,8 +135,8 @@ def extract_parts(dataset: Dataset, schema: FeatureSchema, *, min_steps: int = M
     rec = np.asarray(pd.factorize(rs["recording_id"])[0])
     bounds = np.flatnonzero(np.r_[True, rec[1:] != rec[:-1], True])
     chunks = list(itertools.pairwise(bounds.tolist()))
-    for a, b in tqdm(chunks, desc="features", unit="recording", file=sys.stderr,
-                     disable=not progress or len(chunks) < 2):
+    for a, b in progress_bar(chunks, progress and len(chunks) >= 2, desc="features",
+                             unit="recording"):
         part, sk = _extract_rows(rs.iloc[a:b].reset_index(drop=True), dataset, schema, min_steps)
         skipped_runs += sk
         if part is not None:

@@ -66,7 +66,17 @@ class Samples:
 
     def vehicle_keys(self) -> np.ndarray:
         """'recording/track' string per sample, for splits and fractions by vehicle."""
-        return np.char.add(np.char.add(self.recording_id.astype(str), "/"), self.track_id.astype(str))
+        return _keys(self.recording_id, self.track_id)
+
+    def vehicle_runs(self) -> tuple[np.ndarray, np.ndarray]:
+        """The 'recording/track' key of each run of consecutive samples of one vehicle, and
+        the run of each sample: ``keys[run]`` equals ``vehicle_keys()``, without a string per
+        sample (samples come in runs of thousands, one per track)."""
+        rec, tid = self.recording_id, self.track_id
+        new = np.ones(len(tid), dtype=bool)
+        new[1:] = (rec[1:] != rec[:-1]) | (tid[1:] != tid[:-1])
+        starts = np.flatnonzero(new)
+        return _keys(rec[starts], tid[starts]), np.cumsum(new) - 1
 
     @classmethod
     def concat(cls, parts: Sequence[Samples]) -> Samples:
@@ -151,6 +161,10 @@ class Samples:
                                       f"{f} features)", file=file)
             if kind == "f":
                 _check_finite(name, a, file)
+
+
+def _keys(recording_id: np.ndarray, track_id: np.ndarray) -> np.ndarray:
+    return np.char.add(np.char.add(recording_id.astype(str), "/"), track_id.astype(str))
 
 
 def _check_finite(name: str, a: np.ndarray, file: object, offset: int = 0) -> None:

@@ -221,7 +221,8 @@ def _tracks(tracks_p: Path) -> tuple[dict[str, np.ndarray], bool]:
         raise DataFormatError("missing column (the file has some of the eight neighbour-id "
                               "columns but not this one)", file=tracks_p, column=missing)
     tr = read_columns(tracks_p, numeric=_TRACK_NUMERIC,
-                      optional_numeric=list(NEIGHBOUR_MAP) if have_nb else [])
+                      optional_numeric=list(NEIGHBOUR_MAP) if have_nb else [],
+                      integers=("frame", "id", "laneId", *NEIGHBOUR_MAP))
     tr["id"] = check_integer(tracks_p, "id", tr["id"])
     tr["frame"] = check_integer(tracks_p, "frame", tr["frame"])
     tr["laneId"] = check_integer(tracks_p, "laneId", tr["laneId"])
