@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
 import pytest
 
 from dlirl.cli import main
@@ -72,6 +75,46 @@ def test_nan_in_required_column(raw: Path, tmp_path: Path,
     p.write_text("\n".join(lines) + "\n")
     err = _ingest(capsys, "highd", raw, tmp_path / "out")
     assert "'y'" in err and "row 4" in err
+
+
+def _set_field(path: Path, row: int, column: str, value: str) -> None:
+    """Data row ``row`` (1-based) of ``column`` in a highD XX_tracks.csv set to ``value``."""
+    lines = path.read_text().splitlines()
+    fields = lines[row].split(",")
+    fields[TRACKS_HEADER.index(column)] = value
+    lines[row] = ",".join(fields)
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize(("column", "value", "match"), [
+    ("id", "1.5", "'id'.*row 3.*not a whole number: 1.5"),
+    ("laneId", "", "'laneId'.*row 3.*missing"),
+    ("leftFollowingId", "x7", "'leftFollowingId'.*row 3.*not a number: 'x7'"),
+    ("frame", "99999999999999999999", "'frame'.*row 3.*out of range"),
+])
+def test_bad_value_in_an_integer_column(raw: Path, tmp_path: Path,
+                                        capsys: pytest.CaptureFixture[str], column: str,
+                                        value: str, match: str) -> None:
+    """ids, frames, lanes and neighbour ids are parsed as integers; a value that is not one
+    still gets the message naming the column, the row and the value."""
+    _set_field(raw / "01_tracks.csv", 3, column, value)
+    err = _ingest(capsys, "highd", raw, tmp_path / "out")
+    assert re.search(match, err), err
+
+
+def test_whole_numbers_written_as_floats_read_as_integers(raw: Path, tmp_path: Path) -> None:
+    """``3.0`` in an integer column (a file written by a float-only tool) reads as 3, the same
+    dataset as ``3``."""
+    p = raw / "01_tracks.csv"
+    plain = read_raw("highd", raw)
+    lines = p.read_text().splitlines()
+    for row, col, form in ((3, "id", "{}.0"), (3, "frame", "{}.0"), (4, "laneId", "{}e0"),
+                           (5, "leftFollowingId", "{}.00")):
+        _set_field(p, row, col, form.format(lines[row].split(",")[TRACKS_HEADER.index(col)]))
+    assert p.read_text().splitlines()[3].startswith("3.0,1.0,")  # frame 3 of vehicle 1
+    floats = read_raw("highd", raw)
+    pd.testing.assert_frame_equal(floats.tracks, plain.tracks)
+    assert floats.tracks["track_id"].dtype == np.int64
 
 
 def test_duplicate_vehicle_frame(raw: Path, tmp_path: Path,

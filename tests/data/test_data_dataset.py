@@ -108,3 +108,32 @@ def test_sort_tracks_is_canonical_order() -> None:
     ds = _ds()
     shuffled = ds.tracks.sample(frac=1.0, random_state=0)
     pd.testing.assert_frame_equal(sort_tracks(shuffled), ds.tracks)
+
+
+def test_vehicles_of_contiguous_and_scattered_rows() -> None:
+    """One row per vehicle sorted by recording and track, whether each vehicle's rows are one
+    block (the canonical order) or scattered (then grouped): by hand, vehicle a/1 has 5 rows
+    at x = 0..40 m, t = 0..0.4 s."""
+    ds = _ds()
+    v = ds.vehicles()
+    assert list(v.columns) == ["recording_id", "track_id", "n_frames", "vehicle_class",
+                               "duration", "distance"]
+    assert v[["recording_id", "track_id", "n_frames"]].values.tolist() == [
+        ["a", 1, 5], ["a", 2, 3], ["b", 1, 4]]
+    assert v["duration"].tolist() == pytest.approx([0.4, 0.2, 0.3])
+    assert v["distance"].tolist() == pytest.approx([40.0, 20.0, 30.0])
+    # b's rows first, then a/2 between two halves of a/1: a/1 is still one vehicle
+    scattered = ds.tracks.iloc[[8, 9, 10, 11, 0, 1, 5, 6, 7, 2, 3, 4]].reset_index(drop=True)
+    other = Dataset(scattered, ds.meta)
+    pd.testing.assert_frame_equal(other.vehicles(), v)
+    assert other.summary() == ds.summary()
+    assert ds.summary()["frames"] == 5 + 4 and ds.summary()["duration_s"] == pytest.approx(0.7)
+
+
+def test_recording_groups_in_file_order(tmp_path: Path) -> None:
+    """Runs of whole recordings of at most max_rows rows: 'a' has 8 rows, 'b' 4."""
+    _ds().write(tmp_path / "d")
+    groups = Dataset.recording_groups
+    assert groups(tmp_path / "d", 12) == groups(tmp_path / "d", 100) == [["a", "b"]]
+    assert groups(tmp_path / "d", 11) == groups(tmp_path / "d", 8) == [["a"], ["b"]]
+    assert groups(tmp_path / "d", 3) == [["a"], ["b"]]  # a larger recording: a run of its own

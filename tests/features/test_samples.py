@@ -92,3 +92,16 @@ def test_nothing_non_finite_is_saved(tmp_path: Path) -> None:
     with pytest.raises(DataFormatError, match=r"out\.npz: array 'next_states': non-finite"):
         s.save(tmp_path / "out.npz")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_vehicle_runs_give_each_sample_its_vehicle_key() -> None:
+    """One key per run of consecutive samples of a vehicle: track 1 of recording 'a' twice
+    (its samples interrupted by track 2), track 1 of 'b' its own vehicle."""
+    s = _samples(7)
+    s.recording_id = np.array(["a", "a", "a", "a", "a", "b", "b"])
+    s.track_id = np.array([1, 1, 2, 2, 1, 1, 1], dtype=np.int64)
+    keys, run = s.vehicle_runs()
+    assert keys.tolist() == ["a/1", "a/2", "a/1", "b/1"]
+    assert run.tolist() == [0, 0, 1, 1, 2, 3, 3]
+    assert keys[run].tolist() == s.vehicle_keys().tolist()
+    assert s.select(np.zeros(7, dtype=bool)).vehicle_runs()[0].size == 0

@@ -306,14 +306,14 @@ class Dataset:
         run holding everything where the whole dataset has at most ``max_rows`` rows. Reads
         only the recording_id column."""
         tracks_path = Path(path) / TRACKS_FILE
-        try:
-            rid = pq.read_table(tracks_path, columns=["recording_id"]).column("recording_id")
+        try:  # as indices into one dictionary of the ids: no string per row
+            rid = pq.read_table(tracks_path, columns=["recording_id"],
+                                read_dictionary=["recording_id"]).column("recording_id")
+            codes = rid.unify_dictionaries().combine_chunks()
         except (pa.ArrowException, OSError, KeyError) as exc:
             raise DataFormatError(f"not a readable Parquet file ({exc})", file=tracks_path) from None
-        if len(rid) <= max_rows:
-            return [[str(r) for r in pc.unique(rid).to_pylist()]]
-        codes = rid.combine_chunks().dictionary_encode() if len(rid) else None
-        assert codes is not None
+        if len(codes) <= max_rows:
+            return [[str(r) for r in pc.unique(codes).to_pylist()]]
         idx = codes.indices.to_numpy(zero_copy_only=False)
         names = codes.dictionary.to_pylist()
         counts = np.bincount(idx, minlength=len(names))
@@ -321,7 +321,7 @@ class Dataset:
         np.minimum.at(first, idx, np.arange(len(idx)))
         groups: list[list[str]] = []
         rows = 0
-        for k in np.argsort(first, kind="stable"):  # in file order
+        for k in np.argsort(first, kind="stable")[:int((counts > 0).sum())]:  # in file order
             if groups and rows + counts[k] <= max_rows:
                 groups[-1].append(str(names[k]))
                 rows += int(counts[k])

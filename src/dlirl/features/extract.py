@@ -143,9 +143,7 @@ def extract_parts(dataset: Dataset, schema: FeatureSchema, *, min_steps: int = M
             parts.append(part)
     vehicles = rs[["recording_id", "track_id"]].drop_duplicates()
     n_tracks = len(vehicles)
-    kept = (pd.DataFrame({"recording_id": np.concatenate([p.recording_id for p in parts]),
-                          "track_id": np.concatenate([p.track_id for p in parts])})
-            .drop_duplicates().shape[0]) if parts else 0
+    kept = np.unique(np.concatenate([p.vehicle_runs()[0] for p in parts])).size if parts else 0
     report = ExtractReport(tracks=n_tracks, tracks_skipped=n_tracks - kept,
                            segments_skipped=skipped_runs, decision_frames=len(rs),
                            samples=sum(len(p) for p in parts), min_steps=min_steps)
