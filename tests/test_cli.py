@@ -356,3 +356,16 @@ def test_a_command_still_gets_its_full_parser(capsys: pytest.CaptureFixture[str]
     assert main(["--version"]) == 0
     assert main(["nonsense"]) == 2
     assert "invalid choice: 'nonsense'" in capsys.readouterr().err
+
+
+def test_features_without_a_bar_imports_no_tqdm(tmp_path: Path) -> None:
+    """``dlirl features --json`` shows no progress bar, so it never imports tqdm (whose
+    import costs more than a small dataset's features); a bar imports it when shown."""
+    code = ("import sys\nfrom dlirl.cliutil import progress_bar\nimport dlirl.features.commands\n"
+            "items = [1, 2]\nshown = progress_bar(items, False, desc='d', unit='u') is items\n"
+            "before = 'tqdm' in sys.modules\n"
+            "assert list(progress_bar(items, True, desc='d', unit='u')) == items\n"
+            "print(shown, before, 'tqdm' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    assert out.stdout.split() == ["True", "False", "True"]
