@@ -145,3 +145,23 @@ def test_features_in_runs_without_samples_writes_nothing(tmp_path: Path) -> None
     with pytest.raises(DataFormatError, match="no samples: all 2 tracks are shorter"):
         write_features(ds, tmp_path / "out", lane_state=False, progress=False, part_rows=5)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+
+
+def test_split_shards_copied_a_few_rows_at_a_time_are_the_same(tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch,
+                                                                ) -> None:
+    """The split's samples are copied SELECT_ROWS rows of a part at a time: 7 rows (8
+    samples a track, so chunks end inside tracks and some hold no sample of a split) give
+    the same shard files, byte for byte, as one copy of everything."""
+    from dlirl.features import commands
+
+    ds = _three_recordings(tmp_path)
+    write_features(ds, tmp_path / "whole", lane_state=False, seed=3, progress=False)
+    monkeypatch.setattr(commands, "SELECT_ROWS", 7)
+    write_features(ds, tmp_path / "chunks", lane_state=False, seed=3, progress=False)
+    for s in ("train", "val", "test"):
+        files = sorted(p.name for p in (tmp_path / "whole" / s).iterdir())
+        assert len(files) == 12
+        for name in files:
+            assert ((tmp_path / "chunks" / s / name).read_bytes()
+                    == (tmp_path / "whole" / s / name).read_bytes()), (s, name)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +32,8 @@ from dlirl.io import atomic_dir, write_json
 MANIFEST = "manifest.json"
 SUMMARY = "summary.json"
 _PARTS = ".parts"
+#: Rows of a part copied at a time into a split's shard (about 10 MB of the paper schema).
+SELECT_ROWS = 16_384
 
 
 def schema_from_flags(name: str = "paper", *, lane_state: bool = True,
@@ -94,8 +97,7 @@ def write_features(dataset_path: str | Path, out: str | Path, *, lane_state: boo
         for s in SPLITS:
             shards[s] = [s] if counts[s] else []
             if counts[s]:
-                write_shard(tmp / s, schema, counts[s],
-                            (p.select(m) for p, m in zip(parts, masks[s], strict=True)),
+                write_shard(tmp / s, schema, counts[s], _selected(parts, masks[s]),
                             id_width=id_width)
         del parts
         shutil.rmtree(tmp / _PARTS, ignore_errors=True)
@@ -113,6 +115,17 @@ def write_features(dataset_path: str | Path, out: str | Path, *, lane_state: boo
                                     "dataset": str(dataset_path)})
         write_json(tmp / SUMMARY, summary)
     return summary
+
+
+def _selected(parts: list[Samples], masks: list[np.ndarray]) -> Iterator[Samples]:
+    """The samples of ``masks`` in ``parts``, SELECT_ROWS rows of a part at a time: the
+    copies are small and reuse the memory of the last (a split's whole selection at once
+    was a fresh 100 MB per 1 M rows, paid in page faults)."""
+    for part, mask in zip(parts, masks, strict=True):
+        for lo in range(0, len(part), SELECT_ROWS):
+            index = np.flatnonzero(mask[lo:lo + SELECT_ROWS]) + lo
+            if index.size:
+                yield part.select(index)
 
 
 def _human(r: dict[str, Any]) -> str:
