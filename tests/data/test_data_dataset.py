@@ -137,3 +137,15 @@ def test_recording_groups_in_file_order(tmp_path: Path) -> None:
     assert groups(tmp_path / "d", 12) == groups(tmp_path / "d", 100) == [["a", "b"]]
     assert groups(tmp_path / "d", 11) == groups(tmp_path / "d", 8) == [["a"], ["b"]]
     assert groups(tmp_path / "d", 3) == [["a"], ["b"]]  # a larger recording: a run of its own
+
+
+def test_opened_tracks_are_views_a_copy_takes_edits(tmp_path: Path) -> None:
+    """Dataset.open hands out the Arrow buffers without a copy (read-only); a copy of the
+    frame takes values in place and leaves the opened one as read."""
+    _ds().write(tmp_path / "d")
+    tracks = Dataset.open(tmp_path / "d").tracks
+    with pytest.raises(ValueError, match="read-only"):
+        tracks.loc[0, "x"] = 5.0
+    edited = tracks.copy()
+    edited.loc[0, "x"] = 5.0
+    assert edited["x"].iloc[0] == 5.0 and tracks["x"].iloc[0] == 0.0

@@ -259,7 +259,11 @@ class Dataset:
     def open(cls, path: str | Path, *, validate: bool = True,
              recordings: Sequence[str] | None = None) -> Dataset:
         """Read a canonical dataset folder (only the rows and meta entries of ``recordings``,
-        where given: see ``recording_groups``). Raises DataFormatError naming the bad file."""
+        where given: see ``recording_groups``). Raises DataFormatError naming the bad file.
+
+        The numeric columns of ``tracks`` are read-only views of the file's Arrow buffers (no
+        copy of every row): set values on a copy (``tracks.copy()``, or any derived frame),
+        not on the opened frame in place."""
         path = Path(path)
         meta_path, tracks_path = path / META_FILE, path / TRACKS_FILE
         meta = cls.open_meta(path)
