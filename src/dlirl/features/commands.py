@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from dlirl.cliutil import (
     POSITIVE,
@@ -20,6 +19,7 @@ from dlirl.cliutil import (
     add_output_flags,
     emit,
     output,
+    progress_bar,
 )
 from dlirl.data.dataset import PART_ROWS, Dataset
 from dlirl.errors import ConfigError
@@ -32,6 +32,8 @@ from dlirl.io import atomic_dir, write_json
 MANIFEST = "manifest.json"
 SUMMARY = "summary.json"
 _PARTS = ".parts"
+#: Rows of a part copied at a time into a split's shard (about 10 MB of the paper schema).
+SELECT_ROWS = 16_384
 
 
 def schema_from_flags(name: str = "paper", *, lane_state: bool = True,
@@ -66,8 +68,8 @@ def write_features(dataset_path: str | Path, out: str | Path, *, lane_state: boo
     with atomic_dir(out) as tmp:
         parts: list[Samples] = []
         report: ExtractReport | None = None
-        for k, names in enumerate(tqdm(groups, desc="features", unit="part", file=sys.stderr,
-                                       disable=not progress or len(groups) < 2)):
+        for k, names in enumerate(progress_bar(groups, progress and len(groups) >= 2,
+                                               desc="features", unit="part")):
             ds = Dataset.open(dataset_path, recordings=None if len(groups) == 1 else names)
             got, rep = extract_parts(ds, schema, min_steps=min_steps,
                                      progress=progress and len(groups) == 1)
@@ -85,17 +87,17 @@ def write_features(dataset_path: str | Path, out: str | Path, *, lane_state: boo
         assert report is not None
         if not parts:
             raise no_samples(report, schema)
-        keys = [p.vehicle_keys() for p in parts]
-        split = make_split(np.concatenate(keys), method, test=test, val=val, seed=seed)
-        masks = {s: [np.isin(k, np.asarray(split.keys(s), dtype=str)) for k in keys]
+        runs = [p.vehicle_runs() for p in parts]  # a key per track, not per sample
+        split = make_split(np.concatenate([k for k, _ in runs]), method, test=test, val=val,
+                           seed=seed)
+        masks = {s: [np.isin(k, np.asarray(split.keys(s), dtype=str))[r] for k, r in runs]
                  for s in SPLITS}
         counts = {s: int(sum(m.sum() for m in masks[s])) for s in SPLITS}
         shards: dict[str, list[str]] = {}
         for s in SPLITS:
             shards[s] = [s] if counts[s] else []
             if counts[s]:
-                write_shard(tmp / s, schema, counts[s],
-                            (p.select(m) for p, m in zip(parts, masks[s], strict=True)),
+                write_shard(tmp / s, schema, counts[s], _selected(parts, masks[s]),
                             id_width=id_width)
         del parts
         shutil.rmtree(tmp / _PARTS, ignore_errors=True)
@@ -113,6 +115,17 @@ def write_features(dataset_path: str | Path, out: str | Path, *, lane_state: boo
                                     "dataset": str(dataset_path)})
         write_json(tmp / SUMMARY, summary)
     return summary
+
+
+def _selected(parts: list[Samples], masks: list[np.ndarray]) -> Iterator[Samples]:
+    """The samples of ``masks`` in ``parts``, SELECT_ROWS rows of a part at a time: the
+    copies are small and reuse the memory of the last (a split's whole selection at once
+    was a fresh 100 MB per 1 M rows, paid in page faults)."""
+    for part, mask in zip(parts, masks, strict=True):
+        for lo in range(0, len(part), SELECT_ROWS):
+            index = np.flatnonzero(mask[lo:lo + SELECT_ROWS]) + lo
+            if index.size:
+                yield part.select(index)
 
 
 def _human(r: dict[str, Any]) -> str:

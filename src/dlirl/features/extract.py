@@ -11,14 +11,13 @@ snapshot per (recording, frame).
 from __future__ import annotations
 
 import itertools
-import sys
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 import pandas as pd
-from tqdm import tqdm
 
+from dlirl.cliutil import progress_bar
 from dlirl.data.dataset import Dataset
 from dlirl.errors import DataFormatError, SchemaError
 from dlirl.features.resample import resample
@@ -136,17 +135,15 @@ def extract_parts(dataset: Dataset, schema: FeatureSchema, *, min_steps: int = M
     rec = np.asarray(pd.factorize(rs["recording_id"])[0])
     bounds = np.flatnonzero(np.r_[True, rec[1:] != rec[:-1], True])
     chunks = list(itertools.pairwise(bounds.tolist()))
-    for a, b in tqdm(chunks, desc="features", unit="recording", file=sys.stderr,
-                     disable=not progress or len(chunks) < 2):
+    for a, b in progress_bar(chunks, progress and len(chunks) >= 2, desc="features",
+                             unit="recording"):
         part, sk = _extract_rows(rs.iloc[a:b].reset_index(drop=True), dataset, schema, min_steps)
         skipped_runs += sk
         if part is not None:
             parts.append(part)
     vehicles = rs[["recording_id", "track_id"]].drop_duplicates()
     n_tracks = len(vehicles)
-    kept = (pd.DataFrame({"recording_id": np.concatenate([p.recording_id for p in parts]),
-                          "track_id": np.concatenate([p.track_id for p in parts])})
-            .drop_duplicates().shape[0]) if parts else 0
+    kept = np.unique(np.concatenate([p.vehicle_runs()[0] for p in parts])).size if parts else 0
     report = ExtractReport(tracks=n_tracks, tracks_skipped=n_tracks - kept,
                            segments_skipped=skipped_runs, decision_frames=len(rs),
                            samples=sum(len(p) for p in parts), min_steps=min_steps)
