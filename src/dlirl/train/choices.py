@@ -10,6 +10,11 @@ RECOVERY_METHODS: tuple[str, ...] = ("none", "perturb", "dagger", "unroll", "per
 #: How the archetype and the localized LSTM choose their epoch: the validation loss, or the
 #: closed-loop score on validation egos (dlirl.train.selection; docs/models.md).
 SELECTIONS: tuple[str, ...] = ("loss", "closed-loop")
+#: How w is recalibrated: the likelihood of the target's actions (dlirl.train.dlirl), or
+#: feature matching in closed loop (dlirl.train.feature_matching; docs/models.md); and the
+#: most simulations the second runs by default.
+RECALIBRATION_FITS: tuple[str, ...] = ("likelihood", "feature-matching")
+FEATURE_MATCHING_BUDGET = 48
 
 
 def recovery_parts(method: str) -> tuple[str, ...]:

@@ -18,6 +18,7 @@ from dlirl.cliutil import (
     output,
 )
 from dlirl.experiments.config import default
+from dlirl.train.choices import FEATURE_MATCHING_BUDGET, RECALIBRATION_FITS
 
 #: Fewest training samples each trainer accepts (a batch of the paper's size for the networks).
 MIN_SAMPLES = {"archetype": 128, "recalibration": 10, "localized": 32}
@@ -130,6 +131,8 @@ def _run_archetype(args: argparse.Namespace) -> int:
 
 
 def _run_recalibrate(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from dlirl.models.checkpoint import load_model
     from dlirl.torchdevice import resolve_device
     from dlirl.train.data import load_split_samples
@@ -137,6 +140,7 @@ def _run_recalibrate(args: argparse.Namespace) -> int:
 
     resolve_device(args.device)  # a missing GPU fails before any data is read
     output(args, "model", args.archetype, args.dataset)
+    _check_fit(args)
     started = time.perf_counter()
     archetype = load_model(args.archetype, kind="dlirl")
     data = load_split_samples(args.dataset, schema=archetype.schema, split_seed=args.split_seed,
@@ -146,13 +150,36 @@ def _run_recalibrate(args: argparse.Namespace) -> int:
     model = recalibrate(archetype, train, seed=args.seed, mode=args.mode, prior=args.prior,
                         culture=data.culture, fraction=args.fraction, progress=not args.json,
                         device=args.device)
+    if args.fit == "feature-matching":  # the likelihood fit is its start
+        from dlirl.train.feature_matching import recalibrate_closed_loop
+
+        vehicles = np.unique(train.vehicle_keys()).tolist()
+        model = recalibrate_closed_loop(archetype, args.dataset, vehicles,
+                                        samples=train, start=model, seed=args.seed,
+                                        budget=args.budget, progress=not args.json)
     model.save(args.output)
-    emit(_summary(model, args.output, started, mode=args.mode,
+    emit(_summary(model, args.output, started, mode=args.mode, fit=args.fit,
+                  feature_matching=model.meta.get("feature_matching"),
                   test_error=one_step_error(model, data.test) if len(data.test) else None,
                   changed_parameters=changed_parameters(archetype, model),
                   probes=_probes(archetype, model)),
          args, _human_recalibrate)
     return 0
+
+
+def _check_fit(args: argparse.Namespace) -> None:
+    """``--fit feature-matching`` drives the target's vehicles: it needs w alone and a
+    canonical DATASET (a features folder has no world to drive in)."""
+    from dlirl.errors import ConfigError
+    from dlirl.train.data import MANIFEST
+
+    if args.fit != "feature-matching":
+        return
+    if args.mode != "w":
+        raise ConfigError(f"--fit feature-matching fits w alone: use --mode w, not {args.mode}")
+    if (Path(args.dataset) / MANIFEST).is_file():
+        raise ConfigError(f"{args.dataset}: --fit feature-matching drives the target's vehicles "
+                          "and needs the canonical dataset, not a features folder")
 
 
 def changed_parameters(before: Any, after: Any) -> dict[str, Any]:
@@ -319,6 +346,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    "vehicle; 'auto' picks one per axis by cross-validation over the target's "
                    "vehicles; 0 = the paper's plain fit (default "
                    f"{default('train.recalibration_prior')})")
+    r.add_argument("--fit", choices=RECALIBRATION_FITS, default="likelihood",
+                   help="mode w: the likelihood of the target's actions (the paper), or feature "
+                   "matching in closed loop: w whose drives of the target's training vehicles "
+                   "match their logged ones, started from the likelihood fit (needs a canonical "
+                   "DATASET; docs/models.md, \"Recalibration\"; default likelihood)")
+    r.add_argument("--budget", type=POSITIVE_INT, default=FEATURE_MATCHING_BUDGET,
+                   help="--fit feature-matching: most simulations (default "
+                   f"{FEATURE_MATCHING_BUDGET})")
     _device_flag(r)
     _common(r)
     r.set_defaults(func=_run_recalibrate)

@@ -41,9 +41,7 @@ from dlirl.sim.drives import drives_table, reference_drives
 from dlirl.sim.log import LogIndex
 from dlirl.sim.rollout import simulate
 from dlirl.torchdevice import single_thread
-
-#: The ways to fit w (``dlirl train recalibrate --fit``).
-FIT_METHODS = ("likelihood", "feature-matching")
+from dlirl.train.choices import FEATURE_MATCHING_BUDGET
 
 #: The per-ego statistics matched, and the smallest spread each is divided by (SI units:
 #: m/s, m²/s⁴, m²/s⁴, m/s, s, 1, 1/km), so that a statistic the log barely varies cannot
@@ -57,7 +55,7 @@ STATISTICS: dict[str, float] = {
 #: logged action's standard deviation (RMS over the target samples, to first order).
 ACTION_STEP = 0.1
 
-DEFAULT_BUDGET = 48
+DEFAULT_BUDGET = FEATURE_MATCHING_BUDGET
 DEFAULT_POPSIZE = 8
 DEFAULT_DIRECTIONS = 4
 DEFAULT_PRIOR = 0.02
