@@ -27,7 +27,7 @@ from dlirl.train.feature_matching import _with_w, recalibrate_closed_loop, searc
 #: does not depend on where the others are (the target is then exactly w*'s drives).
 TRACKS = (1, 4, 7, 10)
 KEYS = [f"r1/{t}" for t in TRACKS]
-TARGET_STEP = 5.0
+TARGET_STEP = 10.0
 
 
 def _w(model: DlirlModel) -> np.ndarray:
@@ -63,10 +63,11 @@ def test_fit_drives_like_the_target_and_finds_the_known_w(world) -> None:  # typ
     at_star = recalibrate_closed_loop(arch, target, KEYS, samples=samples,
                                       start=_with_w(arch, w_star), budget=1)
     assert at_star.meta["feature_matching"]["mismatch_start"] < 0.01
-    fit = recalibrate_closed_loop(arch, target, KEYS, samples=samples, start=arch, budget=24)
+    fit = recalibrate_closed_loop(arch, target, KEYS, samples=samples, start=arch, budget=24,
+                                  sigma=4.0)
     fm = fit.meta["feature_matching"]
     print(f"mismatch {fm['mismatch_start']:.4f} -> {fm['mismatch']:.4f}, step {fm['step']}")
-    assert fm["mismatch_start"] > 0.3
+    assert fm["mismatch_start"] > 0.3  # the start drives unlike the target
     assert fm["mismatch"] < 0.5 * fm["mismatch_start"]
     assert fm["simulations"] == 24
     # the strong direction's coordinate of w - w*: -TARGET_STEP at the start, halved at least

@@ -10,11 +10,11 @@ feature-matching criterion of maximum-entropy IRL (docs/models.md, "Recalibratio
 The simulator is not differentiable, so the search is derivative-free (CMA-ES, the ``cma``
 package) with common random numbers: every candidate drives the same egos from the same
 logged start states with deterministic actions, so two candidates differ only by their w.
-The search runs in the ``directions`` strongest directions of the change of the expected
-action along w (an SVD of its Jacobian on the target samples), each scaled so that a unit
-step moves the expected action by ``ACTION_STEP`` of the logged action's spread: the change
-has one strong direction and many weak ones, which a search over the raw 24 numbers would
-waste evaluations on. A penalty ``prior / n_vehicles · ‖z‖²`` on the step z keeps w near its
+The search runs in the ``directions`` strongest directions of the change of each axis'
+expected action along its w (an SVD of the Jacobian on the target samples; see
+``search_directions``), each scaled so that a unit step moves the expected action by
+``ACTION_STEP`` m/s²: the change has one strong direction and many weak ones, which a search
+over the raw 24 numbers would waste evaluations on. A penalty ``prior / n_vehicles · ‖z‖²`` on the step z keeps w near its
 start with few vehicles.
 """
 
@@ -47,13 +47,13 @@ from dlirl.train.choices import FEATURE_MATCHING_BUDGET
 #: m/s, m²/s⁴, m²/s⁴, m/s, s, 1, 1/km), so that a statistic the log barely varies cannot
 #: dominate.
 STATISTICS: dict[str, float] = {
-    "vx": 0.5, "ax2": 0.05, "ay2": 0.005, "abs_vy": 0.02, "thw": 0.1, "risk_front": 0.01,
+    "vx": 0.5, "ax2": 0.05, "ay2": 0.005, "abs_vy": 0.02, "thw": 0.2, "risk_front": 0.05,
     "lane_changes_per_km": 0.2,
 }
 
-#: A unit step along a search direction moves the expected action by this share of the
-#: logged action's standard deviation (RMS over the target samples, to first order).
-ACTION_STEP = 0.1
+#: A unit step along a search direction moves the expected action of its axis by this much
+#: (m/s², lon and lat; RMS over the target samples, to first order).
+ACTION_STEP = (0.02, 0.005)
 
 DEFAULT_BUDGET = FEATURE_MATCHING_BUDGET
 DEFAULT_POPSIZE = 8
@@ -144,28 +144,36 @@ def mismatch(candidate: DrivingStatistics, logged: DrivingStatistics,
 
 
 def search_directions(model: DlirlModel, samples: Samples, k: int) -> np.ndarray:
-    """The ``k`` strongest directions [k, 24] of the change of the expected action along
-    (lon.w, lat.w) on ``samples``, each scaled so that a unit step moves the standardised
-    expected action by ACTION_STEP (RMS over the samples, to first order).
+    """The ``k`` search directions [k, 24] in (lon.w, lat.w): the strongest directions of the
+    change of each axis' expected action along its w on ``samples``, ``k - k // 4`` (at most
+    12) longitudinal and the rest lateral, each scaled so that a unit step moves that axis'
+    expected action by ``ACTION_STEP`` (RMS over the samples, to first order).
 
-    d E[a]/dw = Cov_π(a, Ψ(s, a)) per sample and axis (the softmax's derivative); each axis'
-    rows are divided by its logged action's standard deviation."""
+    d E[a]/dw = Cov_π(a, Ψ(s, a)) per sample and axis (the softmax's derivative). The axes
+    are apart (each action depends on its own w alone), and taken in fixed shares: the
+    statistics matched are mostly longitudinal, and a target's few vehicles often hold no
+    lane change, so a ranking over both axes would hinge on a lateral spread near zero."""
     with torch.no_grad():
         psi = model.psi_grids(torch.from_numpy(np.ascontiguousarray(samples.states,
                                                                   dtype=np.float32)))
-    n = len(samples)
-    jac = np.zeros((2 * n, 24))
-    for k_ax, (net, grid_psi) in enumerate(zip(model.axes(), psi, strict=True)):
+    n_lon = min(12, k - k // 4)
+    out = []
+    for k_ax, (net, grid_psi, n_dir) in enumerate(zip(model.axes(), psi, (n_lon, k - n_lon),
+                                                      strict=True)):
+        if n_dir == 0:
+            continue
         w = net.w.detach()[0]
         p = torch.softmax(grid_psi @ w, dim=-1).double()  # [N, A]
         g = net.grid.double()
         a_c = g[None, :] - (p @ g)[:, None]  # [N, A]
-        cov = torch.einsum("na,na,nak->nk", p, a_c, grid_psi.double())  # [N, 12]
-        std = max(float(np.std(samples.actions[:, k_ax])), 1e-3)
-        jac[k_ax * n:(k_ax + 1) * n, k_ax * 12:(k_ax + 1) * 12] = cov.numpy() / std
-    _, sv, vt = np.linalg.svd(jac, full_matrices=False)
-    rms = sv[:k] / np.sqrt(2 * n)  # RMS change of the standardised action per unit of w
-    return np.asarray(vt[:k] * (ACTION_STEP / np.maximum(rms, 1e-9))[:, None])
+        jac = torch.einsum("na,na,nak->nk", p, a_c, grid_psi.double()).numpy()  # [N, 12]
+        _, sv, vt = np.linalg.svd(jac, full_matrices=False)
+        rms = sv[:n_dir] / np.sqrt(jac.shape[0])  # RMS change of the action per unit of w
+        d = np.zeros((n_dir, 24))
+        d[:, k_ax * 12:(k_ax + 1) * 12] = vt[:n_dir] * (ACTION_STEP[k_ax]
+                                                        / np.maximum(rms, 1e-9))[:, None]
+        out.append(d)
+    return np.concatenate(out)
 
 
 def _vehicle_keys(vehicles: Sequence[Any]) -> list[tuple[str, int]]:
@@ -202,7 +210,7 @@ def recalibrate_closed_loop(
     popsize: int = DEFAULT_POPSIZE,
     directions: int = DEFAULT_DIRECTIONS,
     prior: float = DEFAULT_PRIOR,
-    sigma: float = 1.0,
+    sigma: float = 0.5,
     progress: bool = False,
 ) -> DlirlModel:
     """Fit w of ``archetype`` so that its closed-loop drives of the target's training
