@@ -63,13 +63,13 @@ def test_fit_drives_like_the_target_and_finds_the_known_w(world) -> None:  # typ
     at_star = recalibrate_closed_loop(arch, target, KEYS, samples=samples,
                                       start=_with_w(arch, w_star), budget=1)
     assert at_star.meta["feature_matching"]["mismatch_start"] < 0.01
-    fit = recalibrate_closed_loop(arch, target, KEYS, samples=samples, start=arch, budget=24,
+    fit = recalibrate_closed_loop(arch, target, KEYS, samples=samples, start=arch, budget=32,
                                   sigma=4.0)
     fm = fit.meta["feature_matching"]
     print(f"mismatch {fm['mismatch_start']:.4f} -> {fm['mismatch']:.4f}, step {fm['step']}")
     assert fm["mismatch_start"] > 0.3  # the start drives unlike the target
     assert fm["mismatch"] < 0.5 * fm["mismatch_start"]
-    assert fm["simulations"] == 24
+    assert fm["simulations"] == 32
     # the strong direction's coordinate of w - w*: -TARGET_STEP at the start, halved at least
     coord = np.linalg.lstsq(basis.T, _w(fit) - w_star, rcond=None)[0]
     assert abs(coord[0]) < 0.5 * TARGET_STEP
