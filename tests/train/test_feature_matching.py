@@ -116,3 +116,21 @@ def test_cli_fit_feature_matching_changes_only_w(world, tmp_path: Path,  # type:
     assert set(r["changed_parameters"]["tensors"]) == {"lon.w", "lat.w"}
     assert r["feature_matching"]["simulations"] == 3
     assert r["feature_matching"]["vehicles"] >= 1
+
+
+def test_cli_feature_matching_needs_the_canonical_dataset(world, tmp_path: Path,  # type: ignore[no-untyped-def]
+                                                          capsys: pytest.CaptureFixture[str]
+                                                          ) -> None:
+    arch, _, _, _, target = world
+    arch.save(tmp_path / "arch")
+    target.write(tmp_path / "tgt")
+    assert main(["features", str(tmp_path / "tgt"), "-o", str(tmp_path / "feats"), "--json"]) == 0
+    capsys.readouterr()
+    args = ["train", "recalibrate", str(tmp_path / "arch"), str(tmp_path / "feats"),
+            "--fraction", "1", "--fit", "feature-matching", "-o", str(tmp_path / "fm")]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "needs the canonical dataset, not a features folder" in err and "\n" not in err
+    assert main([*args[:3], str(tmp_path / "tgt"), *args[4:], "--mode", "full"]) == 2
+    assert "fits w alone: use --mode w" in capsys.readouterr().err
+    assert not (tmp_path / "fm").exists()
