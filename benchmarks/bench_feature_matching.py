@@ -1,8 +1,8 @@
 """Likelihood fit vs feature matching in closed loop, per amount of target data (issue 13).
 
     .venv/bin/python benchmarks/bench_feature_matching.py [--vehicles 2 5 10] [--draws 2]
-        [--targets germany-speedfactor germany-tau usa] [--budget 32] [--json OUT.json]
-        [--cache DIR]
+        [--targets germany-speedfactor germany-tau usa] [--budget 32] [--directions 4]
+        [--prior 0.02] [--json OUT.json] [--cache DIR]
 
 A germany archetype (learned cumulants, ``--source-minutes`` simulated minutes of SUMO's
 germany preset, seed 0, ``--epochs`` epochs, the small encoder) is moved to SUMO targets
@@ -44,7 +44,7 @@ from dlirl.sim.drives import drives_table, reference_drives
 from dlirl.synth import synthesize
 from dlirl.synth.preset import load_preset
 from dlirl.train import recalibrate, train_archetype
-from dlirl.train.feature_matching import recalibrate_closed_loop
+from dlirl.train.feature_matching import DEFAULT_PRIOR, recalibrate_closed_loop
 
 #: The statistic each target's preference shift moves (metric_registry names).
 SHIFT_STATISTIC = {"germany-speedfactor": "speed.mean_diff",
@@ -87,6 +87,10 @@ def main() -> None:
     ap.add_argument("--vehicles", nargs="+", type=int, default=[2, 5, 10])
     ap.add_argument("--draws", type=int, default=2)
     ap.add_argument("--budget", type=int, default=32, help="feature matching: simulations")
+    ap.add_argument("--directions", type=int, default=4,
+                    help="feature matching: search directions (24: every number of w)")
+    ap.add_argument("--prior", type=float, default=DEFAULT_PRIOR,
+                    help=f"feature matching: prior strength (default {DEFAULT_PRIOR})")
     ap.add_argument("--test-egos", type=int, default=30)
     ap.add_argument("--source-minutes", type=float, default=6.0)
     ap.add_argument("--target-minutes", type=float, default=6.0)
@@ -132,7 +136,8 @@ def main() -> None:
                 lik_wall, lik_cpu = time.perf_counter() - t, time.process_time() - c
                 t, c = time.perf_counter(), time.process_time()
                 fm = recalibrate_closed_loop(archetype, ds, few_keys, samples=few, start=lik,
-                                             seed=draw, budget=args.budget)
+                                             seed=draw, budget=args.budget,
+                                             directions=args.directions, prior=args.prior)
                 fm_wall, fm_cpu = time.perf_counter() - t, time.process_time() - c
                 idm = calibrate_idm(few)
                 row = {"target": name, "vehicles": n, "draw": draw, "samples": len(few),
