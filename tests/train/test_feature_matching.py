@@ -19,7 +19,7 @@ from dlirl.features.samples import Samples
 from dlirl.models.dlirl import DlirlConfig, DlirlModel
 from dlirl.sim import simulate
 from dlirl.testing.train import split_by_vehicle, toy_dataset
-from dlirl.train import train_archetype
+from dlirl.train import recalibrate, train_archetype
 from dlirl.train.commands import changed_parameters
 from dlirl.train.feature_matching import _with_w, recalibrate_closed_loop, search_directions
 
@@ -134,3 +134,13 @@ def test_cli_feature_matching_needs_the_canonical_dataset(world, tmp_path: Path,
     assert main([*args[:3], str(tmp_path / "tgt"), *args[4:], "--mode", "full"]) == 2
     assert "fits w alone: use --mode w" in capsys.readouterr().err
     assert not (tmp_path / "fm").exists()
+
+
+def test_default_start_is_the_likelihood_fit_on_the_vehicles_samples(world) -> None:  # type: ignore[no-untyped-def]
+    arch, _, _, _, target = world
+    fit = recalibrate_closed_loop(arch, target, KEYS[:2], budget=1)  # the start alone
+    every = extract_samples(target, arch.schema)
+    mine = every.select(np.isin(every.vehicle_keys(), KEYS[:2]))
+    assert 0 < len(mine) < len(every)
+    assert np.array_equal(_w(fit), _w(recalibrate(arch, mine, seed=0)))
+    assert set(changed_parameters(arch, fit)["tensors"]) == {"lon.w", "lat.w"}

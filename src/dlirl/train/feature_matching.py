@@ -248,8 +248,11 @@ def recalibrate_closed_loop(
         raise ConfigError(f"feature matching: vehicle {missing[0][0]}/{missing[0][1]} is not in "
                           f"the target dataset ({len(missing)} of {len(keys)} unknown)")
     ds = ds.filter(recordings=sorted({r for r, _ in keys}))
-    if samples is None:
-        samples = extract_samples(ds.filter(tracks=keys), archetype.schema)
+    if samples is None:  # from the whole recordings: the neighbours are in the states
+        every = extract_samples(ds, archetype.schema)
+        samples = every.select(np.isin(every.vehicle_keys(), [f"{r}/{t}" for r, t in keys]))
+        if len(samples) == 0:
+            raise ConfigError("feature matching: the target vehicles have no samples")
     model0 = start if start is not None else recalibrate(archetype, samples, seed=seed)
     if model0.config.n_groups != 1:
         raise ConfigError("feature matching: the start model must have a single w "
