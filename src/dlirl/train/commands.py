@@ -350,7 +350,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="mode w: the likelihood of the target's actions (the paper), or feature "
                    "matching in closed loop: w whose drives of the target's training vehicles "
                    "match their logged ones, started from the likelihood fit (needs a canonical "
-                   "DATASET; docs/models.md, \"Recalibration\"; default likelihood)")
+                   "DATASET; docs/models.md, \"Recalibration that targets driving\"; default "
+                   "likelihood)")
     r.add_argument("--budget", type=POSITIVE_INT, default=FEATURE_MATCHING_BUDGET,
                    help="--fit feature-matching: most simulations (default "
                    f"{FEATURE_MATCHING_BUDGET})")

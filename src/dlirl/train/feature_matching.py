@@ -5,7 +5,8 @@ actions likely; this fit makes its DRIVING look like the target's: w is chosen s
 statistics of the driver's closed-loop drives on the target's training vehicles (per-ego
 feature expectations: mean speed, squared accelerations, lateral speed, time headway, risk
 ahead, lane changes per km) match the same statistics of those vehicles' logged drives, the
-feature-matching criterion of maximum-entropy IRL (docs/models.md, "Recalibration").
+feature-matching criterion of maximum-entropy IRL (docs/models.md, "Recalibration that
+targets driving").
 
 The simulator is not differentiable, so the search is derivative-free (CMA-ES, the ``cma``
 package) with common random numbers: every candidate drives the same egos from the same
