@@ -1,7 +1,8 @@
 """Training throughput, recalibration time and policy inference speed.
 
     .venv/bin/python benchmarks/bench_train.py [--encoder paper|small|both] [--steps 60]
-        [--no-training] [--no-unroll] [--json out.json]
+        [--threads 2] [--serial] [--no-training] [--no-unroll] [--no-recalibration]
+        [--json out.json]
 
 Training: samples/s of archetype training steps (batch 128, both axis networks, CE + MSE +
 ITD, Adam), learned cumulants, with the per-step losses; then the same with the unrolled
@@ -9,16 +10,20 @@ loss (``recovery="unroll"``, dlirl.train.unroll: a toy dataset's vehicles, the d
 schema). Recalibration: time of recalibrate(mode="w") on 2 % of a 100,000-sample culture
 (2,000 samples of 40 vehicles), Ψ and the cross-validation of the prior included
 (prior="auto"), no bootstrap. Inference: decisions/s of DlirlPolicy.act at batch 4096 (both
-axes, deterministic). torch uses 2 threads (recalibration sets 1 itself).
+axes, deterministic). torch uses ``--threads`` threads, 2 by default (recalibration sets 1
+itself); with two or more the two axis networks run side by side on half of them each
+(dlirl.models.dlirl.run_axes), ``--serial`` runs them one after the other instead.
 
-Every figure is given twice: wall-clock (best of 3, what the 2 cores deliver on an idle
-machine) and CPU time per sample on one thread (time.process_time with
-torch.set_num_threads(1)), which a machine shared with other jobs disturbs far less.
+Every figure is given as wall-clock (best of 3, what the cores deliver on an idle machine),
+the CPU time of that run (every thread), and the CPU time per sample on one thread
+(time.process_time with torch.set_num_threads(1)), which a machine shared with other jobs
+disturbs far less.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import time
@@ -28,13 +33,14 @@ from typing import Any
 import numpy as np
 import torch
 
+import dlirl.models.dlirl as dlirl_model
 from dlirl.features.extract import extract_samples
 from dlirl.features.samples import Samples
 from dlirl.features.schema import DIRECTIONS, FeatureSchema
 from dlirl.models.dlirl import DlirlConfig, DlirlModel
 from dlirl.models.policy import Observation
 from dlirl.testing.train import toy_dataset
-from dlirl.train.dlirl import Batch, dlirl_loss, make_batch, recalibrate
+from dlirl.train.dlirl import Batch, dlirl_backward, dlirl_loss, make_batch, recalibrate
 from dlirl.train.unroll import UNROLL_HORIZON, UNROLL_WEIGHT, unroll_hooks
 
 BATCH = 128
@@ -61,56 +67,63 @@ def synthetic_samples(n: int, seed: int = 0) -> Samples:
 
 
 def timed(fn: Callable[[], Any], repeats: int, threads: int) -> tuple[float, float, float]:
-    """(wall s, CPU s, main-thread CPU s), each the best of ``repeats`` calls of ``fn``: wall
-    with ``threads`` torch threads; CPU (process_time, every thread) and the calling thread's
-    CPU (thread_time: the critical path when the axis thread runs beside it) with one."""
+    """(wall s, CPU s on ``threads`` threads, CPU s on one), each the best of ``repeats`` calls
+    of ``fn``: wall and its CPU (process_time, every thread: spinning and oversubscription
+    show here) with ``threads`` torch threads, then the CPU with one."""
     before = torch.get_num_threads()
-    wall = cpu = main = float("inf")
+    wall = cpu_n = cpu = float("inf")
     try:
         torch.set_num_threads(threads)
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fn()
-            wall = min(wall, time.perf_counter() - t0)
+            wall, cpu_n = min(wall, time.perf_counter() - t0), min(cpu_n, time.process_time() - c0)
         torch.set_num_threads(1)
         for _ in range(repeats):
-            c0, m0 = time.process_time(), time.thread_time()
+            c0 = time.process_time()
             fn()
-            cpu, main = min(cpu, time.process_time() - c0), min(main, time.thread_time() - m0)
+            cpu = min(cpu, time.process_time() - c0)
     finally:
         torch.set_num_threads(before)
-    return wall, cpu, main
+    return wall, cpu_n, cpu
 
 
 def training_steps(model: DlirlModel, b: Batch, steps: int,
                    extra: Callable[[], tuple[torch.Tensor, dict[str, float]]] | None = None
                    ) -> Callable[[], None]:
-    """``steps`` Adam steps of batch 128 (as dlirl.train.loop.fit runs them), as a callable."""
+    """``steps`` Adam steps of batch 128 as dlirl.train.loop.fit runs them (dlirl_backward;
+    dlirl_loss + backward with an extra loss), as a callable."""
     params = [p for n, p in model.named_parameters() if not n.endswith(".w")]
     opt = torch.optim.Adam(params, lr=1e-3, fused=True)
     order = torch.from_numpy(np.random.default_rng(0).permutation(len(b)))
     start = [0]
 
     def run() -> None:
-        for _ in range(steps):
-            j = start[0] * BATCH % (len(b) - BATCH)
-            start[0] += 1
-            loss, _ = dlirl_loss(model, b.take(order[j:j + BATCH]))
-            if extra is not None:
-                loss = loss + extra()[0]
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+        with dlirl_model.axes_side_by_side():  # as train_archetype trains on the CPU
+            for _ in range(steps):
+                j = start[0] * BATCH % (len(b) - BATCH)
+                start[0] += 1
+                rows = b.take(order[j:j + BATCH])
+                opt.zero_grad(set_to_none=True)
+                if extra is None:
+                    dlirl_backward(model, rows)
+                else:
+                    loss, _ = dlirl_loss(model, rows)
+                    (loss + extra()[0]).backward()
+                opt.step()
     return run
+
+
+def rates(wall: float, cpu_n: float, cpu: float, n: int) -> dict[str, float]:
+    return {"samples_per_s": n / wall, "cpu_us_per_sample_at_threads": cpu_n / n * 1e6,
+            "cpu_us_per_sample": cpu / n * 1e6}
 
 
 def bench_training(encoder: str, steps: int, data: Samples, threads: int) -> dict[str, float]:
     torch.manual_seed(0)
     model = DlirlModel(data.schema, DlirlConfig(encoder=encoder))
-    wall, cpu, main = timed(training_steps(model, make_batch(model, data), steps), 3, threads)
-    n = steps * BATCH
-    return {"samples_per_s": n / wall, "cpu_us_per_sample": cpu / n * 1e6,
-            "main_thread_cpu_us_per_sample": main / n * 1e6}
+    return rates(*timed(training_steps(model, make_batch(model, data), steps), 3, threads),
+                 steps * BATCH)
 
 
 def bench_unroll(encoder: str, steps: int, threads: int) -> dict[str, float]:
@@ -124,17 +137,14 @@ def bench_unroll(encoder: str, steps: int, threads: int) -> dict[str, float]:
                                       horizon=UNROLL_HORIZON, weight=UNROLL_WEIGHT, seed=0)
     assert extra is not None and start_epoch is not None
     start_epoch(0)
-    wall, cpu, main = timed(training_steps(model, make_batch(model, train), steps, extra), 3,
-                            threads)
-    n = steps * BATCH
-    return {"samples_per_s": n / wall, "cpu_us_per_sample": cpu / n * 1e6,
-            "main_thread_cpu_us_per_sample": main / n * 1e6, "n_train_samples": len(train)}
+    return {**rates(*timed(training_steps(model, make_batch(model, train), steps, extra), 3,
+                           threads), steps * BATCH), "n_train_samples": len(train)}
 
 
 def bench_recalibration(model: DlirlModel, threads: int) -> dict[str, Any]:
     target = synthetic_samples(100_000, seed=1).select(np.arange(2_000))  # 2 % of 100,000
     out: dict[str, Any] = {}
-    wall, cpu, _ = timed(lambda: out.update(r=recalibrate(model, target, seed=0)), 3, threads)
+    wall, _, cpu = timed(lambda: out.update(r=recalibrate(model, target, seed=0)), 3, threads)
     hist = out["r"].meta["history"]
     return {"wall_s": wall, "cpu_s": cpu, "samples": len(target), "vehicles": 40,
             "steps": {h["axis"]: h["steps"] for h in hist},
@@ -147,7 +157,7 @@ def bench_inference(model: DlirlModel, threads: int) -> dict[str, float]:
     s = synthetic_samples(4096, seed=2)
     obs = Observation(s.states, s.gaps, s.closing_speeds)
     pol.act(obs)
-    wall, cpu, _ = timed(lambda: [pol.act(obs) for _ in range(5)], 5, threads)
+    wall, _, cpu = timed(lambda: [pol.act(obs) for _ in range(5)], 5, threads)
     return {"decisions_per_s": 5 * 4096 / wall, "cpu_us_per_decision": cpu / (5 * 4096) * 1e6}
 
 
@@ -160,12 +170,19 @@ def main() -> None:
     ap.add_argument("--no-unroll", action="store_true", help="skip the unrolled-loss figure")
     ap.add_argument("--no-recalibration", action="store_true",
                     help="skip the recalibration and inference figures")
+    ap.add_argument("--serial", action="store_true",
+                    help="the two axis networks one after the other on all the threads, "
+                         "not side by side (dlirl.models.dlirl.run_axes), for comparison")
     ap.add_argument("--json", help="write the figures to this JSON file")
     args = ap.parse_args()
+    if args.serial:  # training and DlirlPolicy enter no side-by-side block
+        dlirl_model.axes_side_by_side = lambda on=True: contextlib.nullcontext()  # type: ignore
     torch.set_num_threads(args.threads)
     result: dict[str, Any] = {"torch": torch.__version__, "threads": args.threads,
+                              "serial": args.serial,
                               "load_average_start": os.getloadavg()[0], "encoders": {}}
-    print(f"torch {torch.__version__}, threads {args.threads}, load average "
+    print(f"torch {torch.__version__}, threads {args.threads}"
+          f"{', axes serial' if args.serial else ''}, load average "
           f"{os.getloadavg()[0]:.2f}; wall (best of 3) | CPU on 1 thread")
     data = synthetic_samples(20_000)
     encoders = ("paper", "small") if args.encoder == "both" else (args.encoder,)
@@ -174,16 +191,16 @@ def main() -> None:
         if not args.no_training:
             fig["training"] = t = bench_training(enc, args.steps, data, args.threads)
             print(f"training     encoder={enc:5s}: {t['samples_per_s']:8,.0f} samples/s | "
-                  f"{t['cpu_us_per_sample']:6.1f} us CPU/sample, "
-                  f"{t['main_thread_cpu_us_per_sample']:6.1f} on the main thread (batch {BATCH}, "
+                  f"{t['cpu_us_per_sample']:6.1f} us CPU/sample "
+                  f"({t['cpu_us_per_sample_at_threads']:6.1f} on {args.threads}; batch {BATCH}, "
                   "both axes, per-step losses CE + MSE + ITD, Adam)")
             if not args.no_unroll:
                 fig["training_unroll"] = u = bench_unroll(enc, max(args.steps // 3, 5),
                                                           args.threads)
                 print(f"  + unroll   encoder={enc:5s}: {u['samples_per_s']:8,.0f} samples/s | "
-                      f"{u['cpu_us_per_sample']:6.1f} us CPU/sample, "
-                      f"{u['main_thread_cpu_us_per_sample']:6.1f} on the main thread "
-                      f"(recovery='unroll', "
+                      f"{u['cpu_us_per_sample']:6.1f} us CPU/sample "
+                      f"({u['cpu_us_per_sample_at_threads']:6.1f} on {args.threads}; "
+                      f"recovery='unroll', "
                       f"horizon {UNROLL_HORIZON}, driving schema)")
         result["encoders"][enc] = fig
         if args.no_recalibration:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 import torch
@@ -185,31 +187,80 @@ def test_folded_q_equals_psi_dot_w() -> None:
                                        m.lon.q_values(psi, g).numpy(), rtol=1e-4, atol=1e-5)
 
 
+def _grads(m: DlirlModel) -> dict[str, torch.Tensor]:
+    out = {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}
+    m.zero_grad(set_to_none=True)
+    return out
+
+
 @pytest.mark.parametrize("cumulants", ["learned", "state"])
-def test_training_loss_with_the_axis_thread_is_the_serial_one(cumulants: str) -> None:
-    """dlirl_loss runs the lateral network in the axis thread: its value, parts and every
-    gradient are bit for bit those of the two axes computed one after the other."""
+def test_axes_side_by_side_give_the_serial_numbers_on_the_threads_given(cumulants: str) -> None:
+    """On 2 torch threads the two axis networks run side by side, one thread each: the loss,
+    its parts and every gradient of dlirl_backward (and of dlirl_loss) are bit for bit those
+    of the plain loss backpropagated on one thread; the lateral network ran in the axis
+    thread on 1 intra-op thread, and the caller's thread count is back after the block."""
+    from dlirl.models.dlirl import axes_side_by_side, run_axes
     from dlirl.testing.train import idm_samples
-    from dlirl.train.dlirl import _axis_loss, _next_psi, dlirl_loss, make_batch
+    from dlirl.torchdevice import single_thread
+    from dlirl.train.dlirl import dlirl_backward, dlirl_loss, make_batch
 
     s = idm_samples(25.0, 4, 16, seed=0)
     torch.manual_seed(0)
     m = DlirlModel(s.schema, DlirlConfig(cumulants=cumulants)).train()
     b = make_batch(m, s)
-    loss, parts = dlirl_loss(m, b)
-    loss.backward()
-    threaded = {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}
-    m.zero_grad(set_to_none=True)
-    x, xn = m.transform(b.states), m.transform(b.next_states)
-    serial = [_axis_loss(m, b, x, k, lambda k=k: _next_psi(m, b, xn, k)) for k in (0, 1)]
-    total = serial[0][0] + serial[1][0]
-    total.backward()
-    assert torch.equal(loss, total)
-    assert parts == {**serial[0][1], **serial[1][1], "loss": float(total.detach())}
+    with single_thread():
+        loss, parts = dlirl_loss(m, b)
+        loss.backward()
+    serial = _grads(m)
     assert set(parts) == {f"{a}_{t}" for a in ("lon", "lat") for t in ("ce", "mse", "itd")} | {"loss"}
-    grads = {n: p.grad for n, p in m.named_parameters() if p.grad is not None}
-    assert grads.keys() == threaded.keys() and len(grads) > 10
-    for n, g in grads.items():
-        assert torch.equal(g, threaded[n]), n
-    with torch.no_grad():  # the caller's grad mode reaches the axis thread
-        assert not dlirl_loss(m, b)[0].requires_grad
+    assert len(serial) > 10
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with axes_side_by_side():
+            where = run_axes(lambda col: (threading.current_thread().name,
+                                          torch.get_num_threads()))
+            side_parts = dlirl_backward(m, b)
+            side = _grads(m)
+            loss2, parts2 = dlirl_loss(m, b)
+            loss2.backward()
+            forward_side = _grads(m)
+            with torch.no_grad():  # the caller's grad mode reaches the axis thread
+                assert not dlirl_loss(m, b)[0].requires_grad
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    assert where[0] == (threading.current_thread().name, 1)
+    assert where[1][0].startswith("dlirl-axis") and where[1][1] == 1
+    assert side_parts == parts and parts2 == parts and torch.equal(loss2, loss)
+    for grads in (side, forward_side):
+        assert grads.keys() == serial.keys()
+        for n, g in grads.items():
+            assert torch.equal(g, serial[n]), n
+
+
+def test_axes_side_by_side_change_nothing_on_one_thread() -> None:
+    """An experiment worker's single torch thread: the axes run one after the other on it."""
+    from dlirl.models.dlirl import axes_side_by_side, run_axes
+    from dlirl.torchdevice import single_thread
+
+    with single_thread(), axes_side_by_side():
+        where = run_axes(lambda col: (threading.current_thread().name, torch.get_num_threads()))
+    assert where == ((threading.current_thread().name, 1),) * 2
+
+
+def test_policy_acts_the_same_on_two_threads_and_restores_the_count(model: DlirlModel) -> None:
+    from dlirl.torchdevice import single_thread
+
+    o = obs(random_states(64, seed=3))
+    with single_thread():
+        one = model.policy().probs(o)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        two = model.policy().probs(o)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    for a, c in zip(one, two, strict=True):
+        np.testing.assert_array_equal(a, c)

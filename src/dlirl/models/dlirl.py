@@ -9,9 +9,12 @@ in the ``learned`` cumulant mode, Φ(s, a) ∈ R^12. Q = Ψ·w with w ∈ R^12 (
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
+import threading
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -272,16 +275,65 @@ def sample_bins(probs: np.ndarray, values: np.ndarray, rng: np.random.Generator)
 
 
 _AXIS_POOL: ThreadPoolExecutor | None = None
+_SPLIT = threading.local()  # .on: inside axes_side_by_side on this thread
+T = TypeVar("T")
 
 
 def axis_pool() -> ThreadPoolExecutor:
-    """One helper thread per process: the lateral network runs beside the longitudinal one
-    (torch ops release the GIL, so the two axes use both cores: ~1.5x more decisions/s; in
-    training, dlirl.train.dlirl.dlirl_loss)."""
+    """The axis thread of run_axes, one per process."""
     global _AXIS_POOL
     if _AXIS_POOL is None:
         _AXIS_POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dlirl-axis")
     return _AXIS_POOL
+
+
+@contextmanager
+def axes_side_by_side(on: bool = True) -> Iterator[None]:
+    """Inside (where ``on``: CPU tensors), run_axes runs the two axis networks side by side,
+    each on half of torch's n threads, where n >= 2 (with one thread, an experiment worker's,
+    nothing changes).
+
+    The calling thread keeps n // 2 threads for the whole block, not only during run_axes:
+    between the calls (the input transform, the optimizer step) a pool of n threads would be
+    woken and left spinning, which cost twice the CPU per training sample under load. Beside
+    torch's own n threads, an axis thread oversubscribes the cores: training on 2 cores ran
+    at 2,297 samples/s with it, 5,592 with the axes one after the other (BENCHMARKS.md,
+    "Training throughput").
+    """
+    n = torch.get_num_threads()
+    if not on or n < 2 or getattr(_SPLIT, "on", False):
+        yield
+        return
+    torch.set_num_threads(n // 2)
+    _SPLIT.on = True
+    try:
+        yield
+    finally:
+        _SPLIT.on = False
+        torch.set_num_threads(n)
+
+
+def run_axes(fn: Callable[[int], T]) -> tuple[T, T]:
+    """``(fn(0), fn(1))``, the longitudinal and the lateral network's work (CPU tensors):
+    inside axes_side_by_side fn(1) runs in the axis thread beside fn(0), on as many intra-op
+    threads as the caller, under the caller's grad mode; elsewhere one after the other. The
+    numbers are the same either way."""
+    if not getattr(_SPLIT, "on", False):
+        return fn(0), fn(1)
+    threads, grad = torch.get_num_threads(), torch.is_grad_enabled()
+
+    def lateral() -> T:
+        if torch.get_num_threads() != threads:  # the count is per thread (OpenMP)
+            torch.set_num_threads(threads)
+        with torch.set_grad_enabled(grad):
+            return fn(1)
+
+    lat = axis_pool().submit(lateral)
+    try:
+        lon = fn(0)
+    finally:
+        wait([lat])  # never leave the axis thread running past the caller's block
+    return lon, lat.result()
 
 
 def _axis_probs(net: AxisNetwork, x: torch.Tensor, group: int | None) -> torch.Tensor:
@@ -306,9 +358,10 @@ class DlirlPolicy:
         with torch.inference_mode():
             x = self.model.transform(x)
         g = 0 if self.model.config.n_groups == 1 and self.group is None else self.group
-        lat = axis_pool().submit(_axis_probs, self.model.lat, x, g)
-        lon = _axis_probs(self.model.lon, x, g)
-        return lon.cpu(), lat.result().cpu()
+        nets = self.model.axes()
+        with axes_side_by_side(x.device.type == "cpu"):
+            lon, lat = run_axes(lambda col: _axis_probs(nets[col], x, g))
+        return lon.cpu(), lat.cpu()
 
     def probs(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
         """π per axis ([B, A_lon], [B, A_lat]) as numpy."""

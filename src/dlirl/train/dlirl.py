@@ -19,7 +19,7 @@ from dlirl.models.cumulants import (
     cumulant_statistics,
     state_cumulants,
 )
-from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel, axis_pool
+from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel, axes_side_by_side, run_axes
 from dlirl.torchdevice import resolve_device, single_thread
 from dlirl.train.copycat import for_schema
 from dlirl.train.loop import fit
@@ -106,30 +106,37 @@ def dlirl_loss(model: DlirlModel, b: Batch, *, itd: bool = True
     where there is no next step. Φ is the learned head (learned mode, gradient reaches it) or the
     observed cumulants (state mode).
 
-    On the CPU the axis thread of dlirl.models.dlirl computes, beside the longitudinal
-    network's forward pass, that network's Ψ(s', a') and then the lateral network's whole
-    forward pass (the graphs share nothing; torch ops release the GIL): the same numbers as
-    one after the other, with a third of the work off the calling thread.
+    The two axes' forward passes run through dlirl.models.dlirl.run_axes (side by side inside
+    ``axes_side_by_side``, as training on the CPU runs); ``dlirl_backward`` runs their
+    backward passes side by side too.
     """
     x = model.transform(b.states)
     xn = model.transform(b.next_states) if itd else None
-
-    def next_psi(col: int) -> Callable[[], torch.Tensor | None]:
-        return lambda: None if xn is None else _next_psi(model, b, xn, col)
-
-    if x.device.type == "cpu":
-        pool = axis_pool()
-        lon_next = pool.submit(next_psi(0))
-        lat = pool.submit(_in_grad_mode(torch.is_grad_enabled(), _axis_loss), model, b, x, 1,
-                          next_psi(1))
-        lon_loss, parts = _axis_loss(model, b, x, 0, lon_next.result)
-        lat_loss, lat_parts = lat.result()
-    else:
-        lon_loss, parts = _axis_loss(model, b, x, 0, next_psi(0))
-        lat_loss, lat_parts = _axis_loss(model, b, x, 1, next_psi(1))
+    (lon_loss, parts), (lat_loss, lat_parts) = run_axes(
+        lambda col: _axis_loss(model, b, x, xn, col))
     total = lon_loss + lat_loss
     parts = {**parts, **lat_parts, "loss": float(total.detach())}
     return total, parts
+
+
+def dlirl_backward(model: DlirlModel, b: Batch) -> dict[str, float]:
+    """The gradients of ``dlirl_loss`` (accumulated into ``.grad``); returns its parts.
+
+    The two axis networks share no parameter, so each axis' loss is backpropagated on its own
+    inside its run_axes call: inside dlirl.models.dlirl.axes_side_by_side, forward and
+    backward pass of the lateral network run in the axis thread beside the longitudinal ones.
+    The numbers are those of ``dlirl_loss(model, b)[0].backward()`` on the caller's threads.
+    """
+    x = model.transform(b.states)
+    xn = model.transform(b.next_states)
+
+    def axis(col: int) -> tuple[torch.Tensor, dict[str, float]]:
+        loss, parts = _axis_loss(model, b, x, xn, col)
+        loss.backward()
+        return loss.detach(), parts
+
+    (lon_loss, parts), (lat_loss, lat_parts) = run_axes(axis)
+    return {**parts, **lat_parts, "loss": float(lon_loss + lat_loss)}
 
 
 def _next_psi(model: DlirlModel, b: Batch, xn: torch.Tensor, col: int) -> torch.Tensor:
@@ -139,19 +146,10 @@ def _next_psi(model: DlirlModel, b: Batch, xn: torch.Tensor, col: int) -> torch.
         return net.psi_head(net.hidden(net.encoder(xn), b.bins[col][1]))
 
 
-def _in_grad_mode(enabled: bool, fn: Callable[..., Any]) -> Callable[..., Any]:
-    """``fn`` under the caller's grad mode (it is thread-local: a pool thread has its own)."""
-    def run(*args: Any) -> Any:
-        with torch.set_grad_enabled(enabled):
-            return fn(*args)
-    return run
-
-
-def _axis_loss(model: DlirlModel, b: Batch, x: torch.Tensor, col: int,
-               next_psi: Callable[[], torch.Tensor | None]
+def _axis_loss(model: DlirlModel, b: Batch, x: torch.Tensor, xn: torch.Tensor | None, col: int
                ) -> tuple[torch.Tensor, dict[str, float]]:
-    """One axis' part of dlirl_loss (``col`` 0: lon, 1: lat) from transformed states;
-    ``next_psi()`` gives its Ψ(s', a') (None: no inverse-TD term)."""
+    """One axis' part of dlirl_loss (``col`` 0: lon, 1: lat) from transformed states ``x`` and
+    next states ``xn`` (None: no inverse-TD term)."""
     cfg = model.config
     axis, net = AXES[col], model.axes()[col]
     group: int | torch.Tensor | None = b.group if b.group is not None else 0
@@ -166,8 +164,8 @@ def _axis_loss(model: DlirlModel, b: Batch, x: torch.Tensor, col: int,
     mse = ((logp.exp() @ net.grid - a) ** 2).mean()
     loss = cfg.ce_weight * ce + cfg.mse_weight * mse
     parts = {f"{axis}_ce": float(ce.detach()), f"{axis}_mse": float(mse.detach())}
-    psi_next = next_psi()
-    if psi_next is not None:
+    if xn is not None:
+        psi_next = _next_psi(model, b, xn, col)
         mask = b.has_next.to(torch.float32)
         idx = b.bins[col][0]
         h_sa = hidden[rows, idx]  # [B, M] at the recorded action
@@ -279,13 +277,13 @@ def train_archetype(
         groups = None if group_ids is None else np.r_[group_ids, group_ids[rec.source]]
         tb = make_batch(model, Samples.concat([train, extra]), groups)
 
-    def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+    def batch(idx: torch.Tensor) -> Batch:
         b = tb.take(wiring.rows(idx))
         if dropout.p:  # the same rows blanked in s and s' (Ψ(s', a') of the ITD target)
             rows = dropout.rows(len(b))
             b = replace(b, states=dropout.apply(b.states, rows),
                         next_states=dropout.apply(b.next_states, rows))
-        return dlirl_loss(model, b)
+        return b
 
     # learned mode: w stays all-ones on the source (the paper); state mode learns it, and so
     # does every mode with several driver groups (PsiPhi's w per demonstrator: equal w's could
@@ -295,12 +293,15 @@ def train_archetype(
     for n, p in model.named_parameters():
         p.requires_grad_(learn_w or not n.endswith(".w"))
     vb_eval = vb if len(vb) else tb
-    history = wiring.fit(model, params, batch_loss, lambda: evaluate(model, vb_eval),
-                         action=lambda s: model.expected_action(s)[:, 0], rebuild=rebuild,
-                         identity={"kind": "dlirl-archetype", "config": cfg.to_json()},
-                         epochs=epochs, batch_size=batch_size, lr=lr,
-                         patience=patience, checkpoint_dir=checkpoint_dir, resume=resume,
-                         progress=progress, desc="archetype")
+    with axes_side_by_side(wiring.device.type == "cpu"):
+        history = wiring.fit(model, params, lambda idx: dlirl_loss(model, batch(idx)),
+                             lambda: evaluate(model, vb_eval),
+                             action=lambda s: model.expected_action(s)[:, 0], rebuild=rebuild,
+                             identity={"kind": "dlirl-archetype", "config": cfg.to_json()},
+                             epochs=epochs, batch_size=batch_size, lr=lr,
+                             patience=patience, checkpoint_dir=checkpoint_dir, resume=resume,
+                             progress=progress, desc="archetype",
+                             batch_grad=lambda idx: dlirl_backward(model, batch(idx)))
     for p in model.parameters():
         p.requires_grad_(True)
     model.to("cpu")

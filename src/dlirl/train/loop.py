@@ -59,6 +59,7 @@ def fit(
     validate: Callable[[], dict[str, float]] | None = None,
     fixed_epochs: bool = False,
     extra_loss: Callable[[], tuple[torch.Tensor, dict[str, float]]] | None = None,
+    batch_grad: Callable[[torch.Tensor], dict[str, float]] | None = None,
 ) -> list[dict[str, float]]:
     """Train ``params`` of ``model`` with Adam; leave the best-validation parameters in ``model``.
 
@@ -71,7 +72,10 @@ def fit(
     early stopping. ``fixed_epochs``: no early stopping, the last epoch is kept (the rule for
     amounts without validation vehicles, docs/models.md). ``extra_loss()``, where given, is
     called once per batch and added to that batch's loss (e.g. the unrolled loss of
-    dlirl.train.unroll); its parts join the history. Returns the per-epoch history.
+    dlirl.train.unroll); its parts join the history. ``batch_grad(index)``, where given,
+    trains instead of ``batch_loss`` where there is no ``extra_loss``: it accumulates the
+    rows' gradients into ``.grad`` itself (dlirl.train.dlirl.dlirl_backward: the two axis
+    networks side by side) and returns the parts. Returns the per-epoch history.
     """
     if epochs < 1:
         raise ConfigError(f"epochs must be >= 1, not {epochs}")
@@ -106,12 +110,15 @@ def fit(
         order = torch.from_numpy(np.random.default_rng([seed, epoch]).permutation(n_train))
         sums: dict[str, float] = {}
         for b in range(0, n_train, batch_size):
-            loss, parts = batch_loss(order[b:b + batch_size])
-            if extra_loss is not None:
-                extra, extra_parts = extra_loss()
-                loss, parts = loss + extra, {**parts, **extra_parts}
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            if batch_grad is not None and extra_loss is None:
+                parts = batch_grad(order[b:b + batch_size])
+            else:
+                loss, parts = batch_loss(order[b:b + batch_size])
+                if extra_loss is not None:
+                    extra, extra_parts = extra_loss()
+                    loss, parts = loss + extra, {**parts, **extra_parts}
+                loss.backward()
             opt.step()
             for k, v in parts.items():
                 sums[k] = sums.get(k, 0.0) + v

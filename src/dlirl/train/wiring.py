@@ -133,14 +133,17 @@ class Wiring:
             action: Callable[[torch.Tensor], torch.Tensor],
             rebuild: Callable[[Samples], None], identity: dict[str, Any], epochs: int,
             batch_size: int, lr: float, patience: int, checkpoint_dir: str | Path | None,
-            resume: bool, progress: bool, desc: str) -> list[dict[str, float]]:
+            resume: bool, progress: bool, desc: str,
+            batch_grad: Callable[[torch.Tensor], dict[str, float]] | None = None
+            ) -> list[dict[str, float]]:
         """``dlirl.train.loop.fit`` with recovery, the unrolled loss and closed-loop selection.
 
         ``action(states)``: the model's ax for a batch of states (the unrolled loss of
         dlirl.train.unroll drives with it); ``rebuild(samples)``: the trainer's
         training tensors made anew from the training samples followed by ``samples`` (the
         recovery samples of the epoch); ``identity``: the trainer's part of the checkpoint
-        identity (its kind and config). Returns the history."""
+        identity (its kind and config); ``batch_grad``: as in dlirl.train.loop.fit.
+        Returns the history."""
         rec, dropout = self.recovery, self.dropout
         extra_loss, unroll_epoch = unroll_hooks(
             self.method, self.dataset, self.train, action, horizon=self.horizon,
@@ -168,7 +171,7 @@ class Wiring:
                        batch_size=batch_size, lr=lr, seed=self.seed, patience=patience,
                        checkpoint_dir=checkpoint_dir, resume=resume, progress=progress,
                        identity=identity, desc=desc, on_epoch=on_epoch, validate=by_driving,
-                       fixed_epochs=fixed, extra_loss=extra_loss)
+                       fixed_epochs=fixed, extra_loss=extra_loss, batch_grad=batch_grad)
 
     def _unroll(self) -> dict[str, Any]:
         return {"unroll": self.unroll} if self.unroll else {}
