@@ -17,7 +17,9 @@ itself); with two or more the two axis networks run side by side on half of them
 Every figure is given as wall-clock (best of 3, what the cores deliver on an idle machine),
 the CPU time of that run (every thread), and the CPU time per sample on one thread
 (time.process_time with torch.set_num_threads(1)), which a machine shared with other jobs
-disturbs far less.
+disturbs far less. Training also gives its critical path on ``--threads`` threads: the calling
+thread's CPU time with, for each step, the slower axis network counted (the step's length on
+idle cores where the axes run side by side; not given with ``--serial``).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ import numpy as np
 import torch
 
 import dlirl.models.dlirl as dlirl_model
+import dlirl.train.dlirl as dlirl_train
 from dlirl.features.extract import extract_samples
 from dlirl.features.samples import Samples
 from dlirl.features.schema import DIRECTIONS, FeatureSchema
@@ -88,6 +91,40 @@ def timed(fn: Callable[[], Any], repeats: int, threads: int) -> tuple[float, flo
     return wall, cpu_n, cpu
 
 
+def critical_path(fn: Callable[[], Any], repeats: int, threads: int) -> float:
+    """CPU s of the calling thread in ``fn`` on ``threads`` threads with, for each
+    run_axes call of dlirl.train.dlirl, the slower of the two axes counted instead of the
+    longitudinal one: the step's length on idle cores, which a loaded machine's wall-clock
+    does not show (best of ``repeats``)."""
+    inner, slack = dlirl_train.run_axes, [0.0]
+
+    def timed_axes(f: Callable[[int], Any]) -> tuple[Any, Any]:
+        cpu: dict[int, float] = {}
+
+        def one(col: int) -> Any:
+            t0 = time.thread_time()
+            out = f(col)
+            cpu[col] = time.thread_time() - t0
+            return out
+
+        out = inner(one)
+        slack[0] += max(cpu[1] - cpu[0], 0.0)
+        return out
+
+    before, best = torch.get_num_threads(), float("inf")
+    dlirl_train.run_axes = timed_axes  # type: ignore[assignment]
+    try:
+        torch.set_num_threads(threads)
+        for _ in range(repeats):
+            slack[0], t0 = 0.0, time.thread_time()
+            fn()
+            best = min(best, time.thread_time() - t0 + slack[0])
+    finally:
+        dlirl_train.run_axes = inner  # type: ignore[assignment]
+        torch.set_num_threads(before)
+    return best
+
+
 def training_steps(model: DlirlModel, b: Batch, steps: int,
                    extra: Callable[[], tuple[torch.Tensor, dict[str, float]]] | None = None
                    ) -> Callable[[], None]:
@@ -119,11 +156,16 @@ def rates(wall: float, cpu_n: float, cpu: float, n: int) -> dict[str, float]:
             "cpu_us_per_sample": cpu / n * 1e6}
 
 
-def bench_training(encoder: str, steps: int, data: Samples, threads: int) -> dict[str, float]:
+def bench_training(encoder: str, steps: int, data: Samples, threads: int, serial: bool
+                   ) -> dict[str, float]:
     torch.manual_seed(0)
     model = DlirlModel(data.schema, DlirlConfig(encoder=encoder))
-    return rates(*timed(training_steps(model, make_batch(model, data), steps), 3, threads),
-                 steps * BATCH)
+    run = training_steps(model, make_batch(model, data), steps)
+    out = rates(*timed(run, 3, threads), steps * BATCH)
+    if serial:  # one thread's CPU says nothing of intra-op threads' wall time
+        return out
+    return {**out,
+            "critical_path_us_per_sample": critical_path(run, 3, threads) / (steps * BATCH) * 1e6}
 
 
 def bench_unroll(encoder: str, steps: int, threads: int) -> dict[str, float]:
@@ -189,11 +231,16 @@ def main() -> None:
     for enc in encoders:
         fig: dict[str, Any] = {}
         if not args.no_training:
-            fig["training"] = t = bench_training(enc, args.steps, data, args.threads)
+            fig["training"] = t = bench_training(enc, args.steps, data, args.threads,
+                                                   args.serial)
             print(f"training     encoder={enc:5s}: {t['samples_per_s']:8,.0f} samples/s | "
                   f"{t['cpu_us_per_sample']:6.1f} us CPU/sample "
                   f"({t['cpu_us_per_sample_at_threads']:6.1f} on {args.threads}; batch {BATCH}, "
                   "both axes, per-step losses CE + MSE + ITD, Adam)")
+            if "critical_path_us_per_sample" in t:
+                print(f"  critical path {t['critical_path_us_per_sample']:6.1f} us/sample on "
+                      f"{args.threads} threads (idle: about "
+                      f"{1e6 / t['critical_path_us_per_sample']:,.0f} samples/s)")
             if not args.no_unroll:
                 fig["training_unroll"] = u = bench_unroll(enc, max(args.steps // 3, 5),
                                                           args.threads)
