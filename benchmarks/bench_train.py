@@ -199,8 +199,10 @@ def bench_inference(model: DlirlModel, threads: int) -> dict[str, float]:
     s = synthetic_samples(4096, seed=2)
     obs = Observation(s.states, s.gaps, s.closing_speeds)
     pol.act(obs)
-    wall, _, cpu = timed(lambda: [pol.act(obs) for _ in range(5)], 5, threads)
-    return {"decisions_per_s": 5 * 4096 / wall, "cpu_us_per_decision": cpu / (5 * 4096) * 1e6}
+    wall, cpu_n, cpu = timed(lambda: [pol.act(obs) for _ in range(5)], 5, threads)
+    n = 5 * 4096
+    return {"decisions_per_s": n / wall, "cpu_us_per_decision_at_threads": cpu_n / n * 1e6,
+            "cpu_us_per_decision": cpu / n * 1e6}
 
 
 def main() -> None:
@@ -261,7 +263,9 @@ def main() -> None:
               f"{r['parameters']} parameters)")
         fig["inference"] = i = bench_inference(model, args.threads)
         print(f"inference    encoder={enc:5s}: {i['decisions_per_s']:8,.0f} decisions/s | "
-              f"{i['cpu_us_per_decision']:5.2f} us CPU/decision (batch 4096, both axes)")
+              f"{i['cpu_us_per_decision']:5.2f} us CPU/decision "
+              f"({i['cpu_us_per_decision_at_threads']:5.2f} on {args.threads}; batch 4096, "
+              "both axes)")
     result["load_average_end"] = os.getloadavg()[0]
     if args.json:
         with open(args.json, "w") as f:
