@@ -414,56 +414,118 @@ def _psi_grids(model: DlirlModel, states: torch.Tensor) -> list[torch.Tensor]:
 
 def _log_policy(psi: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """log π(a|s) [P, N, A] of P w's [P, 12] over Ψ [N, A, 12]."""
-    return torch.log_softmax(torch.einsum("nak,pk->pna", psi, w), dim=-1)
+    n, a, k = psi.shape
+    return torch.log_softmax((w @ psi.reshape(n * a, k).t()).view(-1, n, a), dim=-1)
 
 
-def _problem_losses(psi: torch.Tensor, labels: torch.Tensor, actions: torch.Tensor,
-                    grid: torch.Tensor, w: torch.Tensor, w0: torch.Tensor, fit_rows: torch.Tensor,
-                    prior_weights: torch.Tensor, ce_weight: float, mse_weight: float
-                    ) -> torch.Tensor:
-    """Recalibration loss [P] of P independent w's [P, 12] of one axis: cross-entropy +
-    expected-action MSE over the rows ``fit_rows[p]`` [P, N] (bool), plus the prior
-    ``prior_weights[p] · ‖w[p] − w0‖²``."""
-    m = fit_rows.to(psi.dtype)
-    logp = _log_policy(psi, w)
-    per_row = (ce_weight * -(labels * logp).sum(-1)
-               + mse_weight * (logp.exp() @ grid - actions) ** 2)  # [P, N]
-    return (per_row * m).sum(1) / m.sum(1).clamp(min=1.0) + prior_weights * ((w - w0) ** 2).sum(1)
+class _WProblems:
+    """P recalibration losses of one axis on the same rows, each in its own w [12]: the mean
+    over the rows of cross-entropy against the two-hot ``labels`` [N, A] + expected-action MSE
+    against ``actions`` [N], plus ``prior[p] · ‖w[p] − w0‖²``. Value and gradient (and, for
+    the Laplace interval, the Hessian) are closed-form on the precomputed Ψ [N, A, 12]: no
+    autograd graph per step, two passes over Ψ per evaluation."""
+
+    def __init__(self, psi: torch.Tensor, labels: torch.Tensor, actions: torch.Tensor,
+                 grid: torch.Tensor, prior: torch.Tensor, w0: torch.Tensor,
+                 ce_weight: float, mse_weight: float) -> None:
+        n, a, k = psi.shape
+        self.shape = (n, a)
+        # [12, N·A]: both products with Ψ stream it along its rows (2x faster than [N·A, 12])
+        self.flat_t = psi.reshape(n * a, k).t().contiguous()
+        self.grid, self.y = grid.to(psi.dtype), actions.to(psi.dtype)
+        self.prior, self.w0 = prior.to(psi.dtype), w0.to(psi.dtype)
+        self.ce, self.mse = ce_weight, mse_weight
+        self.inv_n = 1.0 / max(n, 1)
+        # the labels sum to 1 per row: cross-entropy = logsumexp(Ψ·w) − (label·Ψ)·w
+        self.label_psi = torch.einsum("na,nak->nk", labels.to(psi.dtype), psi)  # [N, 12]
+        self.label_psi_mean = self.label_psi.sum(0) * self.inv_n
+
+    def _policy(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """π [P, N, A], the log-partition [P, N] and the expected action [P, N] at w [P, 12]."""
+        z = (w @ self.flat_t).view(len(w), *self.shape)
+        top = z.amax(-1, keepdim=True)
+        pi = (z - top).exp_()
+        total = pi.sum(-1, keepdim=True)
+        pi /= total
+        return pi, (total.log_() + top)[..., 0], pi @ self.grid
+
+    def value_grad(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The P losses [P] and their gradients [P, 12] at w [P, 12].
+
+        With m = E_π[a] and e = m − y per row: ∂/∂z_a of logsumexp is π_a, of m is
+        π_a (a − m), so the loss's gradient in the logits is π_a (ce + 2·mse·e·(a − m))."""
+        pi, log_z, m = self._policy(w)
+        e = m - self.y
+        ce_rows = log_z - w @ self.label_psi.t()  # [P, N]
+        d = w - self.w0
+        value = ((self.ce * ce_rows + self.mse * e * e).sum(1) * self.inv_n
+                 + self.prior * (d * d).sum(1))
+        c = (2 * self.mse) * e  # [P, N]
+        # π (ce + c (a − m)) = π (c a + (ce − c m)), scaled by 1/N
+        g_z = pi * (c[..., None] * self.grid + (self.ce - c * m)[..., None]) * self.inv_n
+        grad = (g_z.view(len(w), -1) @ self.flat_t.t() - self.ce * self.label_psi_mean
+                + 2 * self.prior[:, None] * d)
+        return value, grad
+
+    def hessian(self, w: torch.Tensor) -> torch.Tensor:
+        """The Hessians [P, 12, 12] at w [P, 12].
+
+        With ψ̄ = E_π[Ψ] and ∇m = Σ_a π (a − m) Ψ per row: the cross-entropy's Hessian is
+        E_π[ΨΨᵀ] − ψ̄ψ̄ᵀ; the squared error's, 2(∇m∇mᵀ + e(Σ_a π (a − m) ΨΨᵀ − ∇mψ̄ᵀ − ψ̄∇mᵀ))."""
+        n, a = self.shape
+        pi, _, m = self._policy(w)
+        e = m - self.y
+        centred = pi * (self.grid - m[..., None])  # π (a − m) [P, N, A]
+        psi = self.flat_t.t().reshape(n, a, -1)
+        psi_bar = torch.einsum("pna,nak->pnk", pi, psi)
+        dm = torch.einsum("pna,nak->pnk", centred, psi)
+        c = (self.ce * pi + 2 * self.mse * e[..., None] * centred).view(len(w), -1)
+        second = torch.stack([(self.flat_t * cp) @ self.flat_t.t() for cp in c])
+        rank = (-self.ce * torch.einsum("pnk,pnl->pkl", psi_bar, psi_bar)
+                + 2 * self.mse * (torch.einsum("pnk,pnl->pkl", dm, dm)
+                                  - torch.einsum("pn,pnk,pnl->pkl", e, dm, psi_bar)
+                                  - torch.einsum("pn,pnk,pnl->pkl", e, psi_bar, dm)))
+        eye = torch.eye(self.flat_t.shape[0], dtype=w.dtype)
+        return (second + rank) * self.inv_n + 2 * self.prior[:, None, None] * eye
 
 
-def _fit_w_adam(loss: Callable[[torch.Tensor], torch.Tensor], w0: torch.Tensor, *, lr: float,
-                max_steps: int, tol: float) -> tuple[torch.Tensor, int]:
-    """Full-batch Adam on one w [12] until the relative loss change stays below ``tol`` for 20
-    steps, or ``max_steps``; returns w and the steps taken."""
-    w = w0.clone()[None].requires_grad_(True)
-    opt = torch.optim.Adam([w], lr=lr)
+def _fit_w_adam(problem: _WProblems, *, lr: float, max_steps: int, tol: float
+                ) -> tuple[torch.Tensor, int]:
+    """Full-batch Adam (torch.optim.Adam's update at its defaults, on closed-form gradients)
+    on one w [12] from the archetype's, until the relative loss change stays below ``tol`` for
+    20 steps, or ``max_steps``; returns w and the steps taken."""
+    beta1, beta2, eps = 0.9, 0.999, 1e-8
+    w = problem.w0.clone()[None]
+    m, v = torch.zeros_like(w), torch.zeros_like(w)
     prev, calm, steps = float("inf"), 0, 0
     while steps < max_steps and calm < 20:
         steps += 1
-        value = loss(w)[0]
-        opt.zero_grad(set_to_none=True)
-        value.backward()
-        opt.step()
-        cur = float(value.detach())
+        value, grad = problem.value_grad(w)
+        m.lerp_(grad, 1 - beta1)
+        v.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+        denom = (v.sqrt() / (1 - beta2 ** steps) ** 0.5).add_(eps)
+        w.addcdiv_(m, denom, value=-lr / (1 - beta1 ** steps))
+        cur = float(value)
         calm = calm + 1 if abs(prev - cur) <= tol * max(abs(cur), 1e-12) else 0
         prev = cur
-    return w.detach()[0], steps
+    return w[0], steps
 
 
-def _fit_w_lbfgs(loss: Callable[[torch.Tensor], torch.Tensor], w0: torch.Tensor, n: int
-                 ) -> torch.Tensor:
-    """n independent w's [n, 12] to their optimum by L-BFGS on the summed loss (the problems
-    do not interact, so the joint optimum is every problem's own)."""
-    w = w0.expand(n, -1).clone().requires_grad_(True)
+def _fit_w_lbfgs(problems: list[_WProblems]) -> torch.Tensor:
+    """Every problem's w [P, 12] (P the problems of all ``problems`` in order) by L-BFGS on
+    their summed loss, from the archetype's w (the problems do not interact, so the joint
+    optimum is every problem's own)."""
+    sizes = [len(p.prior) for p in problems]
+    w = problems[0].w0.expand(sum(sizes), -1).clone().requires_grad_(True)
     opt = torch.optim.LBFGS([w], lr=1.0, max_iter=200, history_size=20,
                             line_search_fn="strong_wolfe", tolerance_grad=1e-7,
                             tolerance_change=1e-9)
 
     def closure() -> torch.Tensor:
-        opt.zero_grad(set_to_none=True)
-        value = loss(w).sum()
-        value.backward()
-        return value
+        with torch.no_grad():
+            parts = [p.value_grad(wp) for p, wp in zip(problems, w.split(sizes), strict=True)]
+        w.grad = torch.cat([g for _, g in parts])
+        return torch.cat([v for v, _ in parts]).sum()
 
     opt.step(closure)  # type: ignore[no-untyped-call]
     return w.detach()
@@ -473,7 +535,8 @@ def _held_out_mse(psi: torch.Tensor, actions: torch.Tensor, grid: torch.Tensor, 
                   rows: torch.Tensor) -> torch.Tensor:
     """Sum over ``rows[p]`` of the squared error of the expected action under w[p]: [P]."""
     with torch.no_grad():
-        return (((_log_policy(psi, w).exp() @ grid - actions) ** 2) * rows.to(psi.dtype)).sum(1)
+        e = _log_policy(psi, w).exp() @ grid.to(psi.dtype) - actions.to(psi.dtype)
+        return (e * e * rows.to(psi.dtype)).sum(1)
 
 
 def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float | str, *,
@@ -493,23 +556,23 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
     fold_of = np.random.default_rng(seed).permutation(n_veh)[vehicle] % max(folds, 1)
     cv_rows = torch.from_numpy(np.stack([fold_of != k for k in range(folds) for _ in priors])
                                if folds else np.zeros((0, len(b)), bool))
-    cv_weights = torch.tensor([g / len(np.unique(vehicle[fold_of != k]))
-                               for k in range(folds) for g in priors])
-    all_rows = torch.ones(1, len(b), dtype=torch.bool)
     cfg = model.config
     history: list[dict[str, Any]] = []
     for k, net in enumerate((model.lon, model.lat)):
         a, w0 = b.actions[:, k], net.w.detach()[0]
         labels = net.two_hot(a)
 
-        def loss(w: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-            return _problem_losses(psi[k], labels, a, net.grid, w, w0, rows, weights,  # noqa: B023
-                                   cfg.ce_weight, cfg.mse_weight)
+        def problems(rows: np.ndarray, weights: list[float]) -> _WProblems:
+            i = torch.from_numpy(np.flatnonzero(rows))  # the rows fitted, as a copy of Ψ's
+            return _WProblems(psi[k][i], labels[i], a[i], net.grid,  # noqa: B023
+                              torch.tensor(weights), w0, cfg.ce_weight, cfg.mse_weight)
 
         cv: list[float] = []
         best = fixed
         if folds and AXES[k] in AUTO_AXES:  # folds >= 2 here
-            w_cv = _fit_w_lbfgs(lambda w: loss(w, cv_rows, cv_weights), w0, len(cv_rows))
+            w_cv = _fit_w_lbfgs([problems(fold_of != f, [g / len(np.unique(vehicle[fold_of != f]))
+                                                         for g in priors])
+                                 for f in range(folds)])
             held = _held_out_mse(psi[k], a, net.grid, w_cv, ~cv_rows).view(folds, len(priors))
             per_fold = (held / (~cv_rows).sum(1).view(folds, len(priors))).numpy()
             cv = (held.sum(0) / len(a)).tolist()
@@ -521,8 +584,7 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
             se = excess.std(axis=0, ddof=1) / np.sqrt(folds)
             best = max(g for g, m, e in zip(priors, excess.mean(axis=0), se, strict=True)
                        if m <= e)
-        weight = torch.tensor([best / n_veh])
-        w, steps = _fit_w_adam(lambda w: loss(w, all_rows, weight), w0, lr=lr,  # noqa: B023
+        w, steps = _fit_w_adam(problems(np.ones(len(b), bool), [best / n_veh]), lr=lr,
                                max_steps=max_steps, tol=tol)
         with torch.no_grad():
             net.w[0] = w
