@@ -15,6 +15,7 @@ from trainkit import idm_samples, toy_dataset
 
 from dlirl.cli import main
 from dlirl.features.samples import Samples
+from dlirl.models.checkpoint import load_model
 from dlirl.models.dlirl import DlirlConfig, DlirlModel
 from dlirl.models.transform import input_statistics
 from dlirl.train.commands import changed_parameters
@@ -106,9 +107,27 @@ def test_recalibrate_prints_the_changed_count_and_the_probes(tmp_path: Path,
     for who in ("archetype", "recalibrated"):
         assert [x["start_speed"] for x in r["probes"][who]["free_road"]] == [15.0, 27.0, 40.0]
     assert isinstance(r["probes"]["change"], str) and r["probes"]["change"]
+    posterior = r["w_posterior"]  # per axis and term: w and its 95 % Laplace interval
+    assert [(x["axis"], x["term"]) for x in posterior] == [
+        (ax, f"learned_{i}") for ax in ("lon", "lat") for i in range(12)]
+    model_w = json.loads((tmp_path / "r" / "model.json").read_text())["w_posterior"]
+    assert model_w == posterior
+    loaded = load_model(arch, kind="dlirl")
+    w_arch = [*loaded.lon.w.mean(0).tolist(), *loaded.lat.w.mean(0).tolist()]
+    for x, w0 in zip(posterior, w_arch, strict=True):
+        assert x["archetype"] == pytest.approx(w0)
+        if x["sd"] is not None:
+            assert x["low"] < x["w"] < x["high"]
     assert main(["train", "recalibrate", str(arch), str(tgt), "--fraction", "0.5",
                  "-o", str(tmp_path / "r"), "--force"]) == 0
     out = capsys.readouterr().out
     assert "changed parameters: 24 of " in out and "(lat.w, lon.w)" in out
     assert "archetype: free-road speed" in out and "recalibrated: free-road speed" in out
     assert f"the recalibrated driver {r['probes']['change']}" in out
+    assert "culture vector w (95 % Laplace interval at the fitted w):" in out
+    for ax in ("lon", "lat"):
+        assert sum(ln.startswith(f"  {ax}  learned_") for ln in out.splitlines()) == 12
+    first = next(x for x in posterior if x["axis"] == "lon")
+    row = next(ln.split() for ln in out.splitlines() if ln.startswith("  lon  learned_0 "))
+    assert float(row[2]) == pytest.approx(first["archetype"], abs=1e-4)
+    assert float(row[3]) == pytest.approx(first["w"], abs=1e-4)

@@ -150,7 +150,7 @@ def _run_recalibrate(args: argparse.Namespace) -> int:
     emit(_summary(model, args.output, started, mode=args.mode,
                   test_error=one_step_error(model, data.test) if len(data.test) else None,
                   changed_parameters=changed_parameters(archetype, model),
-                  probes=_probes(archetype, model)),
+                  w_posterior=model.meta.get("w_posterior"), probes=_probes(archetype, model)),
          args, _human_recalibrate)
     return 0
 
@@ -183,8 +183,23 @@ def _human_recalibrate(r: dict[str, Any]) -> str:
     summary, took = _human(r).rsplit("\n", 1)
     return "\n".join([summary, f"changed parameters: {c['count']:,} of {c['of']:,} "
                                f"({', '.join(c['tensors']) or 'none'})",
+                      *_w_table(r.get("w_posterior")),
                       format_report(before, "archetype"), format_report(after, "recalibrated"),
                       f"the recalibrated driver {p['change']}", took])
+
+
+def _w_table(rows: list[dict[str, Any]] | None) -> list[str]:
+    """The culture vector per axis and term: archetype w, recalibrated w, ± its 95 % Laplace
+    half-width (docs/models.md; "n/a" where the curvature is not positive definite)."""
+    if not rows:
+        return []
+    out = ["culture vector w (95 % Laplace interval at the fitted w):",
+           f"  {'axis':4s} {'term':14s} {'archetype':>10s} {'recalibrated':>12s} {'± 95 %':>9s}"]
+    for x in rows:
+        half = "n/a" if x["sd"] is None else f"{x['high'] - x['w']:.4f}"
+        out.append(f"  {x['axis']:4s} {x['term']:14s} {x['archetype']:10.4f} {x['w']:12.4f} "
+                   f"{'± ' + half:>9s}")
+    return out
 
 
 def _run_localized(args: argparse.Namespace) -> int:

@@ -15,6 +15,8 @@ from dlirl.errors import ConfigError
 from dlirl.features.samples import Samples
 from dlirl.features.schema import DIRECTIONS
 from dlirl.models.cumulants import (
+    CUMULANT_NAMES,
+    N_CUMULANTS,
     counterfactual_cumulants,
     cumulant_statistics,
     state_cumulants,
@@ -30,6 +32,8 @@ from dlirl.train.wiring import TrainerOptions, Wiring, len_params, samples_meta
 STATE_CUMULANT_COLUMNS = ("vx", "vy", "ax_prev", "ay_prev") + tuple(f"ttc_{d}" for d in DIRECTIONS)
 
 EVAL_CHUNK = 4096
+#: The two-sided 95 % quantile of the standard normal (the Laplace intervals of w).
+Z95 = 1.959963984540054
 
 
 @dataclass
@@ -364,13 +368,14 @@ def recalibrate(
         p.requires_grad_(False)
     tb = make_batch(model, target_train)
     history: list[dict[str, Any]]
+    posterior: list[dict[str, Any]] | None = None
     if mode == "w":
         params = [model.lon.w, model.lat.w]
         for p in params:
             p.requires_grad_(True)
         with single_thread():  # a tiny problem: thread barriers cost more than they give
-            history = _fit_w(model, tb, target_train.vehicle_keys(), prior, seed=seed, lr=lr,
-                             max_steps=max_steps, tol=tol)
+            history, posterior = _fit_w(model, tb, target_train.vehicle_keys(), prior,
+                                        seed=seed, lr=lr, max_steps=max_steps, tol=tol)
     else:
         if mode == "w+head":
             params = [model.lon.w, model.lat.w, *model.lon.psi_head.parameters(),
@@ -398,7 +403,7 @@ def recalibrate(
                               culture=culture, fraction=fraction, seed=seed, history=history,
                               prior=({"setting": prior, **{h["axis"]: h["prior"] for h in history}}
                                      if mode == "w" else None),
-                              trainable_parameters=n_trainable,
+                              w_posterior=posterior, trainable_parameters=n_trainable,
                               archetype={"samples_sha256": base.get("samples_sha256"),
                                          "culture": base.get("culture"),
                                          "cumulants": cfg.cumulants})
@@ -541,9 +546,10 @@ def _held_out_mse(psi: torch.Tensor, actions: torch.Tensor, grid: torch.Tensor, 
 
 def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float | str, *,
            seed: int, lr: float, max_steps: int, tol: float
-           ) -> list[dict[str, Any]]:
+           ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """Fit both axes' w (in place) on Ψ computed once with Adam; returns the history, one entry
-    per axis with the prior it used. ``prior="auto"``: on the axes of AUTO_AXES the entry of PRIOR_GRID
+    per axis with the prior it used, and the Laplace posterior of w (_laplace), one row per
+    axis and term. ``prior="auto"``: on the axes of AUTO_AXES the entry of PRIOR_GRID
     chosen by cross-validation over the vehicles (CV_FOLDS folds; every fold and prior fitted
     at once, by L-BFGS to the optimum, for speed), on the others RECALIBRATION_PRIOR."""
     psi = _psi_grids(model, b.states)
@@ -557,21 +563,20 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
     cv_rows = torch.from_numpy(np.stack([fold_of != k for k in range(folds) for _ in priors])
                                if folds else np.zeros((0, len(b)), bool))
     cfg = model.config
+    terms = (CUMULANT_NAMES if cfg.cumulants == "state"
+             else tuple(f"learned_{i}" for i in range(N_CUMULANTS)))
     history: list[dict[str, Any]] = []
+    posterior: list[dict[str, Any]] = []
     for k, net in enumerate((model.lon, model.lat)):
-        a, w0 = b.actions[:, k], net.w.detach()[0]
+        a, w0 = b.actions[:, k], net.w.detach()[0].clone()  # net.w is overwritten below
         labels = net.two_hot(a)
-
-        def problems(rows: np.ndarray, weights: list[float]) -> _WProblems:
-            i = torch.from_numpy(np.flatnonzero(rows))  # the rows fitted, as a copy of Ψ's
-            return _WProblems(psi[k][i], labels[i], a[i], net.grid,  # noqa: B023
-                              torch.tensor(weights), w0, cfg.ce_weight, cfg.mse_weight)
-
+        args = (psi[k], labels, a, net.grid, w0, cfg)
         cv: list[float] = []
         best = fixed
         if folds and AXES[k] in AUTO_AXES:  # folds >= 2 here
-            w_cv = _fit_w_lbfgs([problems(fold_of != f, [g / len(np.unique(vehicle[fold_of != f]))
-                                                         for g in priors])
+            w_cv = _fit_w_lbfgs([_axis_problems(*args, fold_of != f,
+                                                [g / len(np.unique(vehicle[fold_of != f]))
+                                                 for g in priors])
                                  for f in range(folds)])
             held = _held_out_mse(psi[k], a, net.grid, w_cv, ~cv_rows).view(folds, len(priors))
             per_fold = (held / (~cv_rows).sum(1).view(folds, len(priors))).numpy()
@@ -584,14 +589,46 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
             se = excess.std(axis=0, ddof=1) / np.sqrt(folds)
             best = max(g for g, m, e in zip(priors, excess.mean(axis=0), se, strict=True)
                        if m <= e)
-        w, steps = _fit_w_adam(problems(np.ones(len(b), bool), [best / n_veh]), lr=lr,
+        every = np.ones(len(b), bool)
+        w, steps = _fit_w_adam(_axis_problems(*args, every, [best / n_veh]), lr=lr,
                                max_steps=max_steps, tol=tol)
         with torch.no_grad():
             net.w[0] = w
+        posterior += _laplace(_axis_problems(psi[k].double(), *args[1:], every, [best / n_veh]),
+                              w, AXES[k], terms)
         history.append({"axis": AXES[k], "steps": steps, "prior": best,
                         "cv_mse": dict(zip([f"{g:g}" for g in priors], cv, strict=True))
                         if cv else None})
-    return history
+    return history, posterior
+
+
+def _axis_problems(psi: torch.Tensor, labels: torch.Tensor, actions: torch.Tensor,
+                   grid: torch.Tensor, w0: torch.Tensor, cfg: DlirlConfig, rows: np.ndarray,
+                   priors: list[float]) -> _WProblems:
+    """The problems of one axis on the rows ``rows`` (bool [N]), one per prior weight."""
+    i = torch.from_numpy(np.flatnonzero(rows))  # the rows fitted, as a copy of Ψ's
+    return _WProblems(psi[i], labels[i], actions[i], grid, torch.tensor(priors), w0,
+                      cfg.ce_weight, cfg.mse_weight)
+
+
+def _laplace(problem: _WProblems, w: torch.Tensor, axis: str, terms: tuple[str, ...]
+             ) -> list[dict[str, Any]]:
+    """The Laplace posterior of one axis' w around the fitted ``w`` [12], one row per term:
+    archetype w, fitted w, standard deviation and 95 % interval. N times the fitted
+    objective (N the samples) is the negative log posterior: the cross-entropy is −log π of
+    the recorded action's bins, the MSE a unit-variance Gaussian likelihood of the expected
+    action, and the prior N · prior / n_vehicles · ‖w − w0‖². Its Hessian at ``w`` (the
+    curvature where the early-stopped fit ended, not at the optimum) is the precision. sd
+    and the interval are None where that Hessian is not positive definite."""
+    n = problem.shape[0]
+    hess = problem.hessian(w.to(problem.w0.dtype)[None])[0] * n
+    chol, info = torch.linalg.cholesky_ex(hess)
+    sd = (torch.cholesky_inverse(chol).diagonal().sqrt().tolist() if int(info) == 0
+          else [None] * len(terms))
+    return [{"axis": axis, "term": t, "archetype": float(a), "w": float(x), "sd": s,
+             "low": None if s is None else float(x) - Z95 * s,
+             "high": None if s is None else float(x) + Z95 * s}
+            for t, a, x, s in zip(terms, problem.w0.tolist(), w.tolist(), sd, strict=True)]
 
 
 def one_step_error(model: Any, s: Samples) -> dict[str, float]:
