@@ -339,7 +339,10 @@ def recalibrate(
     strongly correlated): with a handful of vehicles, which may hold no lane change at all, it
     keeps w from fitting their quirks; with many it fades. ``prior="auto"`` picks the strength
     per axis by cross-validation over the target's vehicles (see _fit_w), a number fixes it,
-    ``prior=0`` is the paper's plain fit. The archetype is not modified.
+    ``prior=0`` is the paper's plain fit. The archetype is not modified. The losses are
+    evaluated in closed form on Ψ (_WProblems), the lateral axis on the axis thread; the
+    Laplace posterior of w (sd and 95 % interval per axis and term, from the Hessian at the
+    fitted w) is saved in ``meta["w_posterior"]`` (docs/models.md).
 
     mode "w+head": w and both Ψ output heads, "full": everything (ablations; minibatch epochs
     at ``finetune_lr`` with early stopping on a held-out tenth of the target samples).
@@ -565,12 +568,12 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
     cfg = model.config
     terms = (CUMULANT_NAMES if cfg.cumulants == "state"
              else tuple(f"learned_{i}" for i in range(N_CUMULANTS)))
-    history: list[dict[str, Any]] = []
-    posterior: list[dict[str, Any]] = []
-    for k, net in enumerate((model.lon, model.lat)):
-        a, w0 = b.actions[:, k], net.w.detach()[0].clone()  # net.w is overwritten below
-        labels = net.two_hot(a)
-        args = (psi[k], labels, a, net.grid, w0, cfg)
+    every = np.ones(len(b), bool)
+
+    def fit_axis(k: int) -> tuple[torch.Tensor, dict[str, Any], list[dict[str, Any]]]:
+        net = (model.lon, model.lat)[k]
+        a, w0 = b.actions[:, k], net.w.detach()[0].clone()
+        args = (psi[k], net.two_hot(a), a, net.grid, w0, cfg)
         cv: list[float] = []
         best = fixed
         if folds and AXES[k] in AUTO_AXES:  # folds >= 2 here
@@ -589,17 +592,21 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
             se = excess.std(axis=0, ddof=1) / np.sqrt(folds)
             best = max(g for g, m, e in zip(priors, excess.mean(axis=0), se, strict=True)
                        if m <= e)
-        every = np.ones(len(b), bool)
         w, steps = _fit_w_adam(_axis_problems(*args, every, [best / n_veh]), lr=lr,
                                max_steps=max_steps, tol=tol)
-        with torch.no_grad():
+        posterior = _laplace(_axis_problems(psi[k].double(), *args[1:], every, [best / n_veh]),
+                             w, AXES[k], terms)
+        return w, {"axis": AXES[k], "steps": steps, "prior": best,
+                   "cv_mse": dict(zip([f"{g:g}" for g in priors], cv, strict=True))
+                   if cv else None}, posterior
+
+    # the axes' fits share nothing: the lateral one runs on the axis thread beside the other
+    lat = axis_pool().submit(fit_axis, 1)
+    fits = [fit_axis(0), lat.result()]
+    with torch.no_grad():
+        for net, (w, _, _) in zip((model.lon, model.lat), fits, strict=True):
             net.w[0] = w
-        posterior += _laplace(_axis_problems(psi[k].double(), *args[1:], every, [best / n_veh]),
-                              w, AXES[k], terms)
-        history.append({"axis": AXES[k], "steps": steps, "prior": best,
-                        "cv_mse": dict(zip([f"{g:g}" for g in priors], cv, strict=True))
-                        if cv else None})
-    return history, posterior
+    return [h for _, h, _ in fits], [row for _, _, rows in fits for row in rows]
 
 
 def _axis_problems(psi: torch.Tensor, labels: torch.Tensor, actions: torch.Tensor,
@@ -607,6 +614,9 @@ def _axis_problems(psi: torch.Tensor, labels: torch.Tensor, actions: torch.Tenso
                    priors: list[float]) -> _WProblems:
     """The problems of one axis on the rows ``rows`` (bool [N]), one per prior weight."""
     i = torch.from_numpy(np.flatnonzero(rows))  # the rows fitted, as a copy of Ψ's
+    if len(i) == len(psi):
+        return _WProblems(psi, labels, actions, grid, torch.tensor(priors), w0,
+                          cfg.ce_weight, cfg.mse_weight)
     return _WProblems(psi[i], labels[i], actions[i], grid, torch.tensor(priors), w0,
                       cfg.ce_weight, cfg.mse_weight)
 
