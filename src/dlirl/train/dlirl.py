@@ -422,8 +422,21 @@ def _psi_grids(model: DlirlModel, states: torch.Tensor) -> list[torch.Tensor]:
 
 def _log_policy(psi: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """log π(a|s) [P, N, A] of P w's [P, 12] over Ψ [N, A, 12]."""
-    n, a, k = psi.shape
-    return torch.log_softmax((w @ psi.reshape(n * a, k).t()).view(-1, n, a), dim=-1)
+    return torch.log_softmax(torch.einsum("nak,pk->pna", psi, w), dim=-1)
+
+
+def _problem_losses(psi: torch.Tensor, labels: torch.Tensor, actions: torch.Tensor,
+                    grid: torch.Tensor, w: torch.Tensor, w0: torch.Tensor, fit_rows: torch.Tensor,
+                    prior_weights: torch.Tensor, ce_weight: float, mse_weight: float
+                    ) -> torch.Tensor:
+    """Recalibration loss [P] of P independent w's [P, 12] of one axis: cross-entropy +
+    expected-action MSE over the rows ``fit_rows[p]`` [P, N] (bool), plus the prior
+    ``prior_weights[p] · ‖w[p] − w0‖²``."""
+    m = fit_rows.to(psi.dtype)
+    logp = _log_policy(psi, w)
+    per_row = (ce_weight * -(labels * logp).sum(-1)
+               + mse_weight * (logp.exp() @ grid - actions) ** 2)  # [P, N]
+    return (per_row * m).sum(1) / m.sum(1).clamp(min=1.0) + prior_weights * ((w - w0) ** 2).sum(1)
 
 
 class _WProblems:
@@ -519,21 +532,20 @@ def _fit_w_adam(problem: _WProblems, *, lr: float, max_steps: int, tol: float
     return w[0], steps
 
 
-def _fit_w_lbfgs(problems: list[_WProblems]) -> torch.Tensor:
-    """Every problem's w [P, 12] (P the problems of all ``problems`` in order) by L-BFGS on
-    their summed loss, from the archetype's w (the problems do not interact, so the joint
-    optimum is every problem's own)."""
-    sizes = [len(p.prior) for p in problems]
-    w = problems[0].w0.expand(sum(sizes), -1).clone().requires_grad_(True)
+def _fit_w_lbfgs(loss: Callable[[torch.Tensor], torch.Tensor], w0: torch.Tensor, n: int
+                 ) -> torch.Tensor:
+    """n independent w's [n, 12] to their optimum by L-BFGS on the summed loss (the problems
+    do not interact, so the joint optimum is every problem's own)."""
+    w = w0.expand(n, -1).clone().requires_grad_(True)
     opt = torch.optim.LBFGS([w], lr=1.0, max_iter=200, history_size=20,
                             line_search_fn="strong_wolfe", tolerance_grad=1e-7,
                             tolerance_change=1e-9)
 
     def closure() -> torch.Tensor:
-        with torch.no_grad():
-            parts = [p.value_grad(wp) for p, wp in zip(problems, w.split(sizes), strict=True)]
-        w.grad = torch.cat([g for _, g in parts])
-        return torch.cat([v for v, _ in parts]).sum()
+        opt.zero_grad(set_to_none=True)
+        value = loss(w).sum()
+        value.backward()
+        return value
 
     opt.step(closure)  # type: ignore[no-untyped-call]
     return w.detach()
@@ -543,8 +555,7 @@ def _held_out_mse(psi: torch.Tensor, actions: torch.Tensor, grid: torch.Tensor, 
                   rows: torch.Tensor) -> torch.Tensor:
     """Sum over ``rows[p]`` of the squared error of the expected action under w[p]: [P]."""
     with torch.no_grad():
-        e = _log_policy(psi, w).exp() @ grid.to(psi.dtype) - actions.to(psi.dtype)
-        return (e * e * rows.to(psi.dtype)).sum(1)
+        return (((_log_policy(psi, w).exp() @ grid - actions) ** 2) * rows.to(psi.dtype)).sum(1)
 
 
 def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float | str, *,
@@ -565,22 +576,23 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
     fold_of = np.random.default_rng(seed).permutation(n_veh)[vehicle] % max(folds, 1)
     cv_rows = torch.from_numpy(np.stack([fold_of != k for k in range(folds) for _ in priors])
                                if folds else np.zeros((0, len(b)), bool))
+    cv_weights = torch.tensor([g / len(np.unique(vehicle[fold_of != k]))
+                               for k in range(folds) for g in priors])
     cfg = model.config
     terms = (CUMULANT_NAMES if cfg.cumulants == "state"
              else tuple(f"learned_{i}" for i in range(N_CUMULANTS)))
-    every = np.ones(len(b), bool)
 
     def fit_axis(k: int) -> tuple[torch.Tensor, dict[str, Any], list[dict[str, Any]]]:
         net = (model.lon, model.lat)[k]
         a, w0 = b.actions[:, k], net.w.detach()[0].clone()
-        args = (psi[k], net.two_hot(a), a, net.grid, w0, cfg)
+        labels = net.two_hot(a)
         cv: list[float] = []
         best = fixed
         if folds and AXES[k] in AUTO_AXES:  # folds >= 2 here
-            w_cv = _fit_w_lbfgs([_axis_problems(*args, fold_of != f,
-                                                [g / len(np.unique(vehicle[fold_of != f]))
-                                                 for g in priors])
-                                 for f in range(folds)])
+            w_cv = _fit_w_lbfgs(
+                lambda w: _problem_losses(psi[k], labels, a, net.grid, w, w0, cv_rows,
+                                          cv_weights, cfg.ce_weight, cfg.mse_weight),
+                w0, len(cv_rows))
             held = _held_out_mse(psi[k], a, net.grid, w_cv, ~cv_rows).view(folds, len(priors))
             per_fold = (held / (~cv_rows).sum(1).view(folds, len(priors))).numpy()
             cv = (held.sum(0) / len(a)).tolist()
@@ -592,10 +604,16 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
             se = excess.std(axis=0, ddof=1) / np.sqrt(folds)
             best = max(g for g, m, e in zip(priors, excess.mean(axis=0), se, strict=True)
                        if m <= e)
-        w, steps = _fit_w_adam(_axis_problems(*args, every, [best / n_veh]), lr=lr,
-                               max_steps=max_steps, tol=tol)
-        posterior = _laplace(_axis_problems(psi[k].double(), *args[1:], every, [best / n_veh]),
-                             w, AXES[k], terms)
+
+        def problem(grids: torch.Tensor) -> _WProblems:
+            return _WProblems(grids, labels, a, net.grid, torch.tensor([best / n_veh]), w0,
+                              cfg.ce_weight, cfg.mse_weight)
+
+        # the cross-validation above is the autograd L-BFGS of before, op for op: its pick of
+        # the prior flips under rounding-level changes (BENCHMARKS.md); the final fit is Adam
+        # on closed-form gradients, the curvature in float64
+        w, steps = _fit_w_adam(problem(psi[k]), lr=lr, max_steps=max_steps, tol=tol)
+        posterior = _laplace(problem(psi[k].double()), w, AXES[k], terms)
         return w, {"axis": AXES[k], "steps": steps, "prior": best,
                    "cv_mse": dict(zip([f"{g:g}" for g in priors], cv, strict=True))
                    if cv else None}, posterior
@@ -607,18 +625,6 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
         for net, (w, _, _) in zip((model.lon, model.lat), fits, strict=True):
             net.w[0] = w
     return [h for _, h, _ in fits], [row for _, _, rows in fits for row in rows]
-
-
-def _axis_problems(psi: torch.Tensor, labels: torch.Tensor, actions: torch.Tensor,
-                   grid: torch.Tensor, w0: torch.Tensor, cfg: DlirlConfig, rows: np.ndarray,
-                   priors: list[float]) -> _WProblems:
-    """The problems of one axis on the rows ``rows`` (bool [N]), one per prior weight."""
-    i = torch.from_numpy(np.flatnonzero(rows))  # the rows fitted, as a copy of Ψ's
-    if len(i) == len(psi):
-        return _WProblems(psi, labels, actions, grid, torch.tensor(priors), w0,
-                          cfg.ce_weight, cfg.mse_weight)
-    return _WProblems(psi[i], labels[i], actions[i], grid, torch.tensor(priors), w0,
-                      cfg.ce_weight, cfg.mse_weight)
 
 
 def _laplace(problem: _WProblems, w: torch.Tensor, axis: str, terms: tuple[str, ...]
