@@ -15,11 +15,13 @@ from dlirl.errors import ConfigError
 from dlirl.features.samples import Samples
 from dlirl.features.schema import DIRECTIONS
 from dlirl.models.cumulants import (
+    CUMULANT_NAMES,
+    N_CUMULANTS,
     counterfactual_cumulants,
     cumulant_statistics,
     state_cumulants,
 )
-from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel, axes_side_by_side, run_axes
+from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel, axes_side_by_side, axis_pool, run_axes
 from dlirl.torchdevice import resolve_device, single_thread
 from dlirl.train.copycat import for_schema
 from dlirl.train.loop import fit
@@ -30,6 +32,8 @@ from dlirl.train.wiring import TrainerOptions, Wiring, len_params, samples_meta
 STATE_CUMULANT_COLUMNS = ("vx", "vy", "ax_prev", "ay_prev") + tuple(f"ttc_{d}" for d in DIRECTIONS)
 
 EVAL_CHUNK = 4096
+#: The two-sided 95 % quantile of the standard normal (the Laplace intervals of w).
+Z95 = 1.959963984540054
 
 
 @dataclass
@@ -336,7 +340,10 @@ def recalibrate(
     strongly correlated): with a handful of vehicles, which may hold no lane change at all, it
     keeps w from fitting their quirks; with many it fades. ``prior="auto"`` picks the strength
     per axis by cross-validation over the target's vehicles (see _fit_w), a number fixes it,
-    ``prior=0`` is the paper's plain fit. The archetype is not modified.
+    ``prior=0`` is the paper's plain fit. The archetype is not modified. The losses are
+    evaluated in closed form on Ψ (_WProblems), the lateral axis on the axis thread; the
+    Laplace posterior of w (sd and 95 % interval per axis and term, from the Hessian at the
+    fitted w) is saved in ``meta["w_posterior"]`` (docs/models.md).
 
     mode "w+head": w and both Ψ output heads, "full": everything (ablations; minibatch epochs
     at ``finetune_lr`` with early stopping on a held-out tenth of the target samples).
@@ -365,13 +372,14 @@ def recalibrate(
         p.requires_grad_(False)
     tb = make_batch(model, target_train)
     history: list[dict[str, Any]]
+    posterior: list[dict[str, Any]] | None = None
     if mode == "w":
         params = [model.lon.w, model.lat.w]
         for p in params:
             p.requires_grad_(True)
         with single_thread():  # a tiny problem: thread barriers cost more than they give
-            history = _fit_w(model, tb, target_train.vehicle_keys(), prior, seed=seed, lr=lr,
-                             max_steps=max_steps, tol=tol)
+            history, posterior = _fit_w(model, tb, target_train.vehicle_keys(), prior,
+                                        seed=seed, lr=lr, max_steps=max_steps, tol=tol)
     else:
         if mode == "w+head":
             params = [model.lon.w, model.lat.w, *model.lon.psi_head.parameters(),
@@ -399,7 +407,7 @@ def recalibrate(
                               culture=culture, fraction=fraction, seed=seed, history=history,
                               prior=({"setting": prior, **{h["axis"]: h["prior"] for h in history}}
                                      if mode == "w" else None),
-                              trainable_parameters=n_trainable,
+                              w_posterior=posterior, trainable_parameters=n_trainable,
                               archetype={"samples_sha256": base.get("samples_sha256"),
                                          "culture": base.get("culture"),
                                          "cumulants": cfg.cumulants})
@@ -432,23 +440,97 @@ def _problem_losses(psi: torch.Tensor, labels: torch.Tensor, actions: torch.Tens
     return (per_row * m).sum(1) / m.sum(1).clamp(min=1.0) + prior_weights * ((w - w0) ** 2).sum(1)
 
 
-def _fit_w_adam(loss: Callable[[torch.Tensor], torch.Tensor], w0: torch.Tensor, *, lr: float,
-                max_steps: int, tol: float) -> tuple[torch.Tensor, int]:
-    """Full-batch Adam on one w [12] until the relative loss change stays below ``tol`` for 20
-    steps, or ``max_steps``; returns w and the steps taken."""
-    w = w0.clone()[None].requires_grad_(True)
-    opt = torch.optim.Adam([w], lr=lr)
+class _WProblems:
+    """P recalibration losses of one axis on the same rows, each in its own w [12]: the mean
+    over the rows of cross-entropy against the two-hot ``labels`` [N, A] + expected-action MSE
+    against ``actions`` [N], plus ``prior[p] · ‖w[p] − w0‖²``. Value and gradient (and, for
+    the Laplace interval, the Hessian) are closed-form on the precomputed Ψ [N, A, 12]: no
+    autograd graph per step, two passes over Ψ per evaluation."""
+
+    def __init__(self, psi: torch.Tensor, labels: torch.Tensor, actions: torch.Tensor,
+                 grid: torch.Tensor, prior: torch.Tensor, w0: torch.Tensor,
+                 ce_weight: float, mse_weight: float) -> None:
+        n, a, k = psi.shape
+        self.shape = (n, a)
+        # [12, N·A]: both products with Ψ stream it along its rows (2x faster than [N·A, 12])
+        self.flat_t = psi.reshape(n * a, k).t().contiguous()
+        self.grid, self.y = grid.to(psi.dtype), actions.to(psi.dtype)
+        self.prior, self.w0 = prior.to(psi.dtype), w0.to(psi.dtype)
+        self.ce, self.mse = ce_weight, mse_weight
+        self.inv_n = 1.0 / max(n, 1)
+        # the labels sum to 1 per row: cross-entropy = logsumexp(Ψ·w) − (label·Ψ)·w
+        self.label_psi = torch.einsum("na,nak->nk", labels.to(psi.dtype), psi)  # [N, 12]
+        self.label_psi_mean = self.label_psi.sum(0) * self.inv_n
+
+    def _policy(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """π [P, N, A], the log-partition [P, N] and the expected action [P, N] at w [P, 12]."""
+        z = (w @ self.flat_t).view(len(w), *self.shape)
+        top = z.amax(-1, keepdim=True)
+        pi = (z - top).exp_()
+        total = pi.sum(-1, keepdim=True)
+        pi /= total
+        return pi, (total.log_() + top)[..., 0], pi @ self.grid
+
+    def value_grad(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The P losses [P] and their gradients [P, 12] at w [P, 12].
+
+        With m = E_π[a] and e = m − y per row: ∂/∂z_a of logsumexp is π_a, of m is
+        π_a (a − m), so the loss's gradient in the logits is π_a (ce + 2·mse·e·(a − m))."""
+        pi, log_z, m = self._policy(w)
+        e = m - self.y
+        ce_rows = log_z - w @ self.label_psi.t()  # [P, N]
+        d = w - self.w0
+        value = ((self.ce * ce_rows + self.mse * e * e).sum(1) * self.inv_n
+                 + self.prior * (d * d).sum(1))
+        c = (2 * self.mse) * e  # [P, N]
+        # π (ce + c (a − m)) = π (c a + (ce − c m)), scaled by 1/N
+        g_z = pi * (c[..., None] * self.grid + (self.ce - c * m)[..., None]) * self.inv_n
+        grad = (g_z.view(len(w), -1) @ self.flat_t.t() - self.ce * self.label_psi_mean
+                + 2 * self.prior[:, None] * d)
+        return value, grad
+
+    def hessian(self, w: torch.Tensor) -> torch.Tensor:
+        """The Hessians [P, 12, 12] at w [P, 12].
+
+        With ψ̄ = E_π[Ψ] and ∇m = Σ_a π (a − m) Ψ per row: the cross-entropy's Hessian is
+        E_π[ΨΨᵀ] − ψ̄ψ̄ᵀ; the squared error's, 2(∇m∇mᵀ + e(Σ_a π (a − m) ΨΨᵀ − ∇mψ̄ᵀ − ψ̄∇mᵀ))."""
+        n, a = self.shape
+        pi, _, m = self._policy(w)
+        e = m - self.y
+        centred = pi * (self.grid - m[..., None])  # π (a − m) [P, N, A]
+        psi = self.flat_t.t().reshape(n, a, -1)
+        psi_bar = torch.einsum("pna,nak->pnk", pi, psi)
+        dm = torch.einsum("pna,nak->pnk", centred, psi)
+        c = (self.ce * pi + 2 * self.mse * e[..., None] * centred).view(len(w), -1)
+        second = torch.stack([(self.flat_t * cp) @ self.flat_t.t() for cp in c])
+        rank = (-self.ce * torch.einsum("pnk,pnl->pkl", psi_bar, psi_bar)
+                + 2 * self.mse * (torch.einsum("pnk,pnl->pkl", dm, dm)
+                                  - torch.einsum("pn,pnk,pnl->pkl", e, dm, psi_bar)
+                                  - torch.einsum("pn,pnk,pnl->pkl", e, psi_bar, dm)))
+        eye = torch.eye(self.flat_t.shape[0], dtype=w.dtype)
+        return (second + rank) * self.inv_n + 2 * self.prior[:, None, None] * eye
+
+
+def _fit_w_adam(problem: _WProblems, *, lr: float, max_steps: int, tol: float
+                ) -> tuple[torch.Tensor, int]:
+    """Full-batch Adam (torch.optim.Adam's update at its defaults, on closed-form gradients)
+    on one w [12] from the archetype's, until the relative loss change stays below ``tol`` for
+    20 steps, or ``max_steps``; returns w and the steps taken."""
+    beta1, beta2, eps = 0.9, 0.999, 1e-8
+    w = problem.w0.clone()[None]
+    m, v = torch.zeros_like(w), torch.zeros_like(w)
     prev, calm, steps = float("inf"), 0, 0
     while steps < max_steps and calm < 20:
         steps += 1
-        value = loss(w)[0]
-        opt.zero_grad(set_to_none=True)
-        value.backward()
-        opt.step()
-        cur = float(value.detach())
+        value, grad = problem.value_grad(w)
+        m.lerp_(grad, 1 - beta1)
+        v.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+        denom = (v.sqrt() / (1 - beta2 ** steps) ** 0.5).add_(eps)
+        w.addcdiv_(m, denom, value=-lr / (1 - beta1 ** steps))
+        cur = float(value)
         calm = calm + 1 if abs(prev - cur) <= tol * max(abs(cur), 1e-12) else 0
         prev = cur
-    return w.detach()[0], steps
+    return w[0], steps
 
 
 def _fit_w_lbfgs(loss: Callable[[torch.Tensor], torch.Tensor], w0: torch.Tensor, n: int
@@ -479,9 +561,10 @@ def _held_out_mse(psi: torch.Tensor, actions: torch.Tensor, grid: torch.Tensor, 
 
 def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float | str, *,
            seed: int, lr: float, max_steps: int, tol: float
-           ) -> list[dict[str, Any]]:
+           ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """Fit both axes' w (in place) on Ψ computed once with Adam; returns the history, one entry
-    per axis with the prior it used. ``prior="auto"``: on the axes of AUTO_AXES the entry of PRIOR_GRID
+    per axis with the prior it used, and the Laplace posterior of w (_laplace), one row per
+    axis and term. ``prior="auto"``: on the axes of AUTO_AXES the entry of PRIOR_GRID
     chosen by cross-validation over the vehicles (CV_FOLDS folds; every fold and prior fitted
     at once, by L-BFGS to the optimum, for speed), on the others RECALIBRATION_PRIOR."""
     psi = _psi_grids(model, b.states)
@@ -496,21 +579,21 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
                                if folds else np.zeros((0, len(b)), bool))
     cv_weights = torch.tensor([g / len(np.unique(vehicle[fold_of != k]))
                                for k in range(folds) for g in priors])
-    all_rows = torch.ones(1, len(b), dtype=torch.bool)
     cfg = model.config
-    history: list[dict[str, Any]] = []
-    for k, net in enumerate((model.lon, model.lat)):
-        a, w0 = b.actions[:, k], net.w.detach()[0]
+    terms = (CUMULANT_NAMES if cfg.cumulants == "state"
+             else tuple(f"learned_{i}" for i in range(N_CUMULANTS)))
+
+    def fit_axis(k: int) -> tuple[torch.Tensor, dict[str, Any], list[dict[str, Any]]]:
+        net = (model.lon, model.lat)[k]
+        a, w0 = b.actions[:, k], net.w.detach()[0].clone()
         labels = net.two_hot(a)
-
-        def loss(w: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-            return _problem_losses(psi[k], labels, a, net.grid, w, w0, rows, weights,  # noqa: B023
-                                   cfg.ce_weight, cfg.mse_weight)
-
         cv: list[float] = []
         best = fixed
         if folds and AXES[k] in AUTO_AXES:  # folds >= 2 here
-            w_cv = _fit_w_lbfgs(lambda w: loss(w, cv_rows, cv_weights), w0, len(cv_rows))
+            w_cv = _fit_w_lbfgs(
+                lambda w: _problem_losses(psi[k], labels, a, net.grid, w, w0, cv_rows,
+                                          cv_weights, cfg.ce_weight, cfg.mse_weight),
+                w0, len(cv_rows))
             held = _held_out_mse(psi[k], a, net.grid, w_cv, ~cv_rows).view(folds, len(priors))
             per_fold = (held / (~cv_rows).sum(1).view(folds, len(priors))).numpy()
             cv = (held.sum(0) / len(a)).tolist()
@@ -522,15 +605,47 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
             se = excess.std(axis=0, ddof=1) / np.sqrt(folds)
             best = max(g for g, m, e in zip(priors, excess.mean(axis=0), se, strict=True)
                        if m <= e)
-        weight = torch.tensor([best / n_veh])
-        w, steps = _fit_w_adam(lambda w: loss(w, all_rows, weight), w0, lr=lr,  # noqa: B023
-                               max_steps=max_steps, tol=tol)
-        with torch.no_grad():
+
+        def problem(grids: torch.Tensor) -> _WProblems:
+            return _WProblems(grids, labels, a, net.grid, torch.tensor([best / n_veh]), w0,
+                              cfg.ce_weight, cfg.mse_weight)
+
+        # the cross-validation above is the autograd L-BFGS of before, op for op: its pick of
+        # the prior flips under rounding-level changes (BENCHMARKS.md); the final fit is Adam
+        # on closed-form gradients, the curvature in float64
+        w, steps = _fit_w_adam(problem(psi[k]), lr=lr, max_steps=max_steps, tol=tol)
+        posterior = _laplace(problem(psi[k].double()), w, AXES[k], terms)
+        return w, {"axis": AXES[k], "steps": steps, "prior": best,
+                   "cv_mse": dict(zip([f"{g:g}" for g in priors], cv, strict=True))
+                   if cv else None}, posterior
+
+    # the axes' fits share nothing: the lateral one runs on the axis thread beside the other
+    lat = axis_pool().submit(fit_axis, 1)
+    fits = [fit_axis(0), lat.result()]
+    with torch.no_grad():
+        for net, (w, _, _) in zip((model.lon, model.lat), fits, strict=True):
             net.w[0] = w
-        history.append({"axis": AXES[k], "steps": steps, "prior": best,
-                        "cv_mse": dict(zip([f"{g:g}" for g in priors], cv, strict=True))
-                        if cv else None})
-    return history
+    return [h for _, h, _ in fits], [row for _, _, rows in fits for row in rows]
+
+
+def _laplace(problem: _WProblems, w: torch.Tensor, axis: str, terms: tuple[str, ...]
+             ) -> list[dict[str, Any]]:
+    """The Laplace posterior of one axis' w around the fitted ``w`` [12], one row per term:
+    archetype w, fitted w, standard deviation and 95 % interval. N times the fitted
+    objective (N the samples) is the negative log posterior: the cross-entropy is −log π of
+    the recorded action's bins, the MSE a unit-variance Gaussian likelihood of the expected
+    action, and the prior N · prior / n_vehicles · ‖w − w0‖². Its Hessian at ``w`` (the
+    curvature where the early-stopped fit ended, not at the optimum) is the precision. sd
+    and the interval are None where that Hessian is not positive definite."""
+    n = problem.shape[0]
+    hess = problem.hessian(w.to(problem.w0.dtype)[None])[0] * n
+    chol, info = torch.linalg.cholesky_ex(hess)
+    sd = (torch.cholesky_inverse(chol).diagonal().sqrt().tolist() if int(info) == 0
+          else [None] * len(terms))
+    return [{"axis": axis, "term": t, "archetype": float(a), "w": float(x), "sd": s,
+             "low": None if s is None else float(x) - Z95 * s,
+             "high": None if s is None else float(x) + Z95 * s}
+            for t, a, x, s in zip(terms, problem.w0.tolist(), w.tolist(), sd, strict=True)]
 
 
 def one_step_error(model: Any, s: Samples) -> dict[str, float]:
