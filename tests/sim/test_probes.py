@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from dlirl.cli import main
@@ -21,8 +23,11 @@ from dlirl.sim.probes import (
     free_road,
     headway,
     lane_change,
+    log_statistics,
+    preset_truth,
     probe,
 )
+from dlirl.synth.preset import DriverType
 
 IDM = IDMParams(v0=30.0, T=1.5, s0=2.0, a_max=1.0, b=1.5, k_p=0.5, k_d=1.0)
 
@@ -151,3 +156,62 @@ def test_same_policy_same_numbers() -> None:
     a = probe(idm_policy(), free_start_speeds=(20.0,), leader_speeds=(12.0,), duration=10.0)
     b = probe(idm_policy(), free_start_speeds=(20.0,), leader_speeds=(12.0,), duration=10.0)
     assert a.to_json() == b.to_json()
+
+
+def test_the_truth_of_a_preset_is_its_cars_preferences_weighted_by_the_driver_mix() -> None:
+    from dlirl.synth.preset import load_preset
+
+    t = preset_truth(load_preset("germany"))
+    # shares 0.3 / 0.5 / 0.2 of the conservative, moderate, aggressive drivers; limit 36.1 m/s
+    assert t.desired_speed == pytest.approx(36.1 * (0.3 * 0.85 + 0.5 * 0.97 + 0.2 * 1.15))
+    assert t.tau == pytest.approx(0.3 * 1.8 + 0.5 * 1.5 + 0.2 * 1.1)
+    assert (t.accel, t.decel) == pytest.approx((0.3 * 1.2 + 0.5 * 1.6 + 0.2 * 2.3,
+                                                0.3 * 2.5 + 0.5 * 3.0 + 0.2 * 3.5))
+    slower, longer = preset_truth(load_preset("germany-speedfactor")), preset_truth(
+        load_preset("germany-tau"))
+    assert slower.desired_speed == pytest.approx(0.8 * t.desired_speed, rel=1e-3)
+    assert longer.tau == pytest.approx(1.6 * t.tau, rel=1e-3)
+    assert longer.probe_headway > t.probe_headway + 0.6 * t.tau  # the gap grows by >= v 0.6 tau
+
+
+def test_the_headway_truth_is_what_the_probe_reads_of_that_idm_driver() -> None:
+    one = DriverType("only", 1.0, {"speedFactor": 1.0, "tau": IDM.T, "minGap": IDM.s0,
+                                   "delta": 4.0, "accel": IDM.a_max, "decel": IDM.b})
+    preset = SimpleNamespace(road={"speed_limit": IDM.v0}, drivers=(one,))
+    truth = preset_truth(preset)
+    read = [r["headway"] for r in headway(idm_policy())]
+    assert truth.desired_speed == IDM.v0
+    assert truth.probe_headway == pytest.approx(float(np.mean(read)), rel=0.003)
+    # behind a leader at or above the desired speed there is nothing to follow
+    assert preset_truth(preset, (20.0, 30.0)).probe_headway == pytest.approx(
+        (IDM.s0 + 20.0 * IDM.T) / np.sqrt(1.0 - (20.0 / 30.0) ** 4) / 20.0)
+
+
+def drives(rows: list[tuple[int, int, float, float, float, int, float, float]]) -> pd.DataFrame:
+    """A drives table of (rollout, track, t, x, vx, lane, ax, thw) rows, one recording."""
+    df = pd.DataFrame(rows, columns=["rollout", "track_id", "t", "x", "vx", "lane_id", "ax",
+                                     "thw"])
+    return df.assign(recording_id="r", y=0.0, simulated=True)
+
+
+def test_log_statistics_of_a_drives_table_by_hand() -> None:
+    rows = [(0, 1, float(t), 20.0 * t, 20.0, 1 if t < 3 else 2, 0.0, 1.0 + t) for t in range(5)]
+    rows += [(0, 2, float(t), 30.0 * t, 30.0, 2, 1.0, np.nan) for t in range(5)]
+    s = log_statistics(drives(rows))
+    # 80 m + 120 m driven, one lane change; half the frames at ax 0, half at 1
+    assert s == pytest.approx({"mean_speed": 25.0, "median_time_headway": 3.0, "std_ax": 0.5,
+                               "lane_changes_per_km": 1 / 0.2})
+    # a second rollout of track 1 starting back in lane 1 is a new run, not a lane change;
+    # frames not simulated are not measured; lane 0 (off the road) is no lane
+    again = [(1, 1, float(t), 20.0 * t, 20.0, 1, 0.0, 1.0 + t) for t in range(5)]
+    df = drives(rows + again + [(1, 1, 5.0, 100.0, 99.0, 0, 9.0, 99.0),
+                                (1, 1, 6.0, 120.0, 20.0, 1, 0.0, 1.0)])
+    df.loc[df["vx"] == 99.0, "simulated"] = False
+    s2 = log_statistics(df)
+    assert s2["lane_changes_per_km"] == pytest.approx(1 / 0.32)  # 200 m + 80 m + 40 m
+    assert s2["mean_speed"] == pytest.approx((25.0 * 10 + 20.0 * 6) / 16)
+
+
+def test_log_statistics_without_frames_are_none() -> None:
+    empty = drives([]).astype({"x": float, "vx": float, "ax": float, "thw": float})
+    assert set(log_statistics(empty).values()) == {None}

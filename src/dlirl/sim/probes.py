@@ -281,3 +281,83 @@ def format_report(r: ProbeReport, label: str = "") -> str:
              f"lane-change gap {q(r.accepted_gap, '.0f', 'm')}"]
     lines += [f"  note: {n}" for n in r.notes]
     return "\n".join(lines)
+
+
+# ------------------------------------------------------------------ what the probes should read
+@dataclass(frozen=True)
+class PresetTruth:
+    """What a synthetic culture's cars want, from its preset (the truth the probes are read
+    against): per driver type and weighted by the types' shares. ``desired_speed`` (m/s):
+    speedFactor x the speed limit; ``tau`` (s): the IDM desired time headway; ``probe_headway``
+    (s): the headway the headway probe reads of an IDM driver with these parameters, the
+    equilibrium bumper gap (s0 + v tau) / sqrt(1 - (v / v0)^delta) over v, averaged over the
+    probe's leader speeds below the driver's desired speed; ``accel``, ``decel`` (m/s²)."""
+
+    desired_speed: float
+    tau: float
+    probe_headway: float
+    accel: float
+    decel: float
+
+    def to_json(self) -> dict[str, float]:
+        return asdict(self)
+
+
+def preset_truth(preset: Any, leader_speeds: Sequence[float] = LEADER_SPEEDS) -> PresetTruth:
+    """The share-weighted preferences of a CulturePreset's cars (see PresetTruth). The trucks
+    have their own overrides and are left out: every probe drives a car."""
+    limit = float(preset.road["speed_limit"])
+    shares = np.array([d.share for d in preset.drivers], np.float64)
+    shares = shares / shares.sum()
+
+    def of(key: str) -> np.ndarray:
+        return np.array([float(d.params[key]) for d in preset.drivers], np.float64)
+
+    v0, tau, s0, delta = of("speedFactor") * limit, of("tau"), of("minGap"), of("delta")
+    v = np.asarray(leader_speeds, np.float64)[None, :]
+    free = v < v0[:, None]  # a leader at or above the desired speed is not followed
+    with np.errstate(invalid="ignore", divide="ignore"):
+        gap = (s0[:, None] + v * tau[:, None]) / np.sqrt(1.0 - (v / v0[:, None]) ** delta[:, None])
+    heads = np.where(free, gap / v, np.nan)
+    per_type = np.nanmean(heads, axis=1)
+    return PresetTruth(desired_speed=float(shares @ v0), tau=float(shares @ tau),
+                       probe_headway=float(shares @ per_type), accel=float(shares @ of("accel")),
+                       decel=float(shares @ of("decel")))
+
+
+def log_statistics(drives: pd.DataFrame) -> dict[str, float | None]:
+    """The statistics the preference shifts move, of a drives table (dlirl.sim.drives: the
+    logged egos replayed, or a scheme's rollouts; its simulated frames where it marks them):
+    ``mean_speed`` (m/s), ``median_time_headway`` (s, over the frames behind a leader),
+    ``std_ax`` (m/s²) and ``lane_changes_per_km`` (changes of lane between lanes on the road,
+    lane 0 being off it). None where there is no frame to measure it on."""
+    if "simulated" in drives.columns:
+        drives = drives.loc[drives["simulated"].to_numpy(bool)]
+    if drives.empty:
+        return {"mean_speed": None, "median_time_headway": None, "std_ax": None,
+                "lane_changes_per_km": None}
+    rollout = drives["rollout"].to_numpy() if "rollout" in drives.columns else np.zeros(len(drives))
+    df = drives.assign(_run=rollout).sort_values(["_run", "recording_id", "track_id", "t"],
+                                                 kind="stable")
+    key = df[["_run", "recording_id", "track_id"]]
+    same = np.zeros(len(df), dtype=bool)
+    same[1:] = (key.iloc[1:].to_numpy() == key.iloc[:-1].to_numpy()).all(axis=1)
+    x, y = df["x"].to_numpy(np.float64), df["y"].to_numpy(np.float64)
+    step = np.zeros(len(df))
+    step[1:] = np.hypot(np.diff(x), np.diff(y))
+    km = float(step[same].sum()) / 1000.0
+    # lane changes: consecutive frames of one run on the road (lane > 0) in different lanes
+    lane = df["lane_id"].to_numpy(np.int64)
+    on = lane > 0
+    run = np.cumsum(~same)  # one id per run
+    lr, ll = run[on], lane[on]
+    changes = int(((lr[1:] == lr[:-1]) & (ll[1:] != ll[:-1])).sum()) if ll.size > 1 else 0
+    thw = (df["thw"].to_numpy(np.float64) if "thw" in df.columns
+           else df["gap_front"].to_numpy(np.float64) / df["vx"].to_numpy(np.float64))
+    thw = thw[np.isfinite(thw)]
+    ax = df["ax"].to_numpy(np.float64)
+    ax = ax[np.isfinite(ax)]
+    return {"mean_speed": float(df["vx"].mean()),
+            "median_time_headway": float(np.median(thw)) if thw.size else None,
+            "std_ax": float(ax.std()) if ax.size else None,
+            "lane_changes_per_km": changes / km if km > 0 else None}
