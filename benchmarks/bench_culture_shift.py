@@ -61,13 +61,14 @@ from dlirl.sim.probes import ProbeReport, log_statistics, preset_truth, probe
 from dlirl.synth.preset import load_preset
 
 DEMO = Path(__file__).resolve().parents[1] / "src/dlirl/experiments/configs/demo.toml"
-#: shift name -> (target preset, the statistic it should move, the probe the issue names)
-SHIFTS: dict[str, tuple[str, str, str | None]] = {
-    "null": ("germany-null", "all", None),
-    "speedfactor": ("germany-speedfactor", "mean_speed", "free_road_mean"),
-    "tau": ("germany-tau", "median_time_headway", "time_headway"),
-    "accel": ("germany-accel", "std_ax", None),
-    "lcspeedgain": ("germany-lcspeedgain", "lane_changes_per_km", None),
+#: shift name -> (target preset, the statistic it should move, the probe the issue names,
+#: the known direction of both: the presets' comments say what each should move and which way)
+SHIFTS: dict[str, tuple[str, str, str | None, float]] = {
+    "null": ("germany-null", "all", None, 0.0),
+    "speedfactor": ("germany-speedfactor", "mean_speed", "free_road_mean", -1.0),
+    "tau": ("germany-tau", "median_time_headway", "time_headway", 1.0),
+    "accel": ("germany-accel", "std_ax", None, -1.0),
+    "lcspeedgain": ("germany-lcspeedgain", "lane_changes_per_km", None, 1.0),
 }
 SWAP = ("usa", "china")
 #: the statistics of log_statistics, measured alike on the log and on every rollout
@@ -278,7 +279,7 @@ def main() -> None:
     # sizes outermost: a run stopped early has every shift at the smaller sizes
     for n in sorted(args.sizes):
         for shift in [*shifts, *(SWAP if "swap" in args.shifts else ())]:
-            target, stat, probe_key = SHIFTS.get(shift, (shift, "all", None))
+            target, stat, probe_key, sign = SHIFTS.get(shift, (shift, "all", None, np.nan))
             direct = run(spec(target, "direct"), ctx)
             run(spec(target, "replay"), ctx)  # the floor, in the runner's cache
             stats = list(STATS) if stat == "all" else [stat]
@@ -316,8 +317,9 @@ def main() -> None:
                 **{f"probe.{k}": same_way([None if p[k] is None or direct_probe[k] is None
                                            else p[k] - direct_probe[k] for p in probes], v)
                    for k, v in known.items()},
-                **{k: same_way([diff(x["stats"], direct["stats"], k) for x in rec], moved[k])
-                   for k in stats}}
+                # the preset's direction for the shift's statistic; usa, china: the logs'
+                **{k: same_way([diff(x["stats"], direct["stats"], k) for x in rec],
+                               moved[k] if np.isnan(sign) else sign) for k in stats}}
             if shift == "null":  # how far recalibration moves the probes with nothing to find
                 null_probe[n] = {k: rms([None if p[k] is None or direct_probe[k] is None
                                          else p[k] - direct_probe[k] for p in probes])
@@ -340,7 +342,7 @@ def main() -> None:
             cell["w_change"] = [w_change(direct, x) for x in rec]
             if shift in SWAP:
                 other = SWAP[1 - SWAP.index(shift)]
-                sw = [swap_run(ctx.ws.run(run_key(spec(other, "cross", n, d), ctx)).model,
+                sw = [swap_run(ctx.ws.run(run(spec(other, "cross", n, d), ctx)["key"]).model,
                                target, ctx, d, args.work) for d in range(args.draws)]
                 cell["swap"] = {"w_from": other,
                                 "headline": {m: [x["metrics"].get(m) for x in sw]
@@ -423,6 +425,11 @@ def pm(xs: list[float | None], spec_: str = ".2f") -> str:
     return "n/a" if m is None else f"{m:{spec_}} ± {sd:{spec_}}"
 
 
+def way(d: dict[str, Any]) -> str:
+    """'same/of' draws that moved the known way; '-' where no way is known (the null)."""
+    return "-" if not d or d["known"] == 0 else f"{d['same']}/{d['of']}"
+
+
 def yes_no(x: bool | None) -> str:
     return "-" if x is None else "yes" if x else "no"
 
@@ -461,7 +468,7 @@ def markdown(out: dict[str, Any]) -> str:
                 f"{fmt(st['direct_diff'])} | {pm(st['recal_diff'], '.3f')} | "
                 f"{pm(st['recovered_pct'], '.0f')} | {pm(st['idm_recovered_pct'], '.0f')} | "
                 f"{'yes' if st['counts'] else 'no'} | "
-                f"{dr.get('same', 'n/a')}/{dr.get('of', 'n/a')} | {three(h, 'ade', '.1f')} | "
+                f"{way(dr)} | {three(h, 'ade', '.1f')} | "
                 f"{three(h, 'wasserstein.vx', '.2f')} | "
                 f"{three(h, 'at_fault_collisions_per_100km_abs_diff', '.1f')} |")
     lines += ["", "| shift | n | probe | truth germany -> target | direct | recal | moved % of "
@@ -474,7 +481,7 @@ def markdown(out: dict[str, Any]) -> str:
             known = pr["truth_target"] - pr["truth_source"]
             moved = [None if r is None or pr["direct"] is None or abs(known) < 1e-9
                      else 100.0 * (r - pr["direct"]) / known for r in pr["recal"]]
-            gap = c.get("probe_gap", {}) if k == SHIFTS.get(c["shift"], ("", "", None))[2] \
+            gap = c.get("probe_gap", {}) if k == SHIFTS.get(c["shift"], ("", "", None, 0.0))[2] \
                 else {}
             dr = c.get("direction", {}).get(f"probe.{k}", {})
             lines.append(
@@ -484,7 +491,7 @@ def markdown(out: dict[str, Any]) -> str:
                 f"{fmt(gap.get('direct_minus_truth'), '.2f')} | "
                 f"{fmt(gap.get('null_spread'), '.2f')} | "
                 f"{yes_no(gap.get('counts'))} | "
-                f"{dr.get('same', '-')}/{dr.get('of', '-')} |")
+                f"{way(dr)} |")
     swaps = [c for c in out["cells"] if "swap" in c]
     if swaps:
         lines += ["", "| driven on | n | w from | ADE m own w / swapped w | W1 vx m/s own / "
