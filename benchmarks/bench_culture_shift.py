@@ -492,6 +492,23 @@ def markdown(out: dict[str, Any]) -> str:
                 f"{fmt(gap.get('null_spread'), '.2f')} | "
                 f"{yes_no(gap.get('counts'))} | "
                 f"{way(dr)} |")
+    fms = [c for c in out["cells"] if c.get("fm")]
+    if fms:
+        lines += ["", "| shift | n | statistic | direct - log | likelihood recal - log | "
+                  "feature matching - log | recovered % likelihood / FM | ADE m direct / "
+                  "likelihood / FM | W1 vx m/s direct / likelihood / FM |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for c in fms:
+            h, fh = c["headline"], c["fm"]["headline"]
+            for k, st in c["statistics"].items():
+                lines.append(
+                    f"| {c['shift']} | {c['vehicles']} | {k} | {fmt(st['direct_diff'])} | "
+                    f"{pm(st['recal_diff'], '.3f')} | {pm(c['fm']['diffs'][k], '.3f')} | "
+                    f"{pm(st['recovered_pct'], '.0f')} / "
+                    f"{pm(c['fm']['recovered_pct'][k], '.0f')} | "
+                    f"{fmt(h['ade']['direct'], '.1f')} / {pm(h['ade']['recal'], '.1f')} / "
+                    f"{pm(fh['ade'], '.1f')} | {fmt(h['wasserstein.vx']['direct'])} / "
+                    f"{pm(h['wasserstein.vx']['recal'])} / {pm(fh['wasserstein.vx'])} |")
     swaps = [c for c in out["cells"] if "swap" in c]
     if swaps:
         lines += ["", "| driven on | n | w from | ADE m own w / swapped w | W1 vx m/s own / "
