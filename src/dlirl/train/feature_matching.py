@@ -5,7 +5,8 @@ actions likely; this fit makes its DRIVING look like the target's: w is chosen s
 statistics of the driver's closed-loop drives on the target's training vehicles (per-ego
 feature expectations: mean speed, squared accelerations, lateral speed, time headway, risk
 ahead, lane changes per km) match the same statistics of those vehicles' logged drives, the
-feature-matching criterion of maximum-entropy IRL (docs/models.md, "Recalibration").
+feature-matching criterion of maximum-entropy IRL (docs/models.md, "Recalibration that
+targets driving").
 
 The simulator is not differentiable, so the search is derivative-free (CMA-ES, the ``cma``
 package) with common random numbers: every candidate drives the same egos from the same
@@ -248,8 +249,11 @@ def recalibrate_closed_loop(
         raise ConfigError(f"feature matching: vehicle {missing[0][0]}/{missing[0][1]} is not in "
                           f"the target dataset ({len(missing)} of {len(keys)} unknown)")
     ds = ds.filter(recordings=sorted({r for r, _ in keys}))
-    if samples is None:
-        samples = extract_samples(ds.filter(tracks=keys), archetype.schema)
+    if samples is None:  # from the whole recordings: the neighbours are in the states
+        every = extract_samples(ds, archetype.schema)
+        samples = every.select(np.isin(every.vehicle_keys(), [f"{r}/{t}" for r, t in keys]))
+        if len(samples) == 0:
+            raise ConfigError("feature matching: the target vehicles have no samples")
     model0 = start if start is not None else recalibrate(archetype, samples, seed=seed)
     if model0.config.n_groups != 1:
         raise ConfigError("feature matching: the start model must have a single w "
