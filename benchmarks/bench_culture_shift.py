@@ -168,8 +168,11 @@ def fm_model(ctx: Context, target: str, n: int, draw: int, work: Path) -> Path:
     from dlirl.features.splits import select_vehicles
     from dlirl.models.checkpoint import load_model
 
+    spec_ = importlib.util.find_spec(FM_MODULE)
+    assert spec_ is not None and spec_.origin is not None
+    code = Path(spec_.origin).read_text()  # a changed fit is a new cache entry
     path = work / "fm" / content_hash([target, n, draw, ctx.archetypes["learned"],
-                                       CODE_VERSION]) / "model"
+                                       CODE_VERSION, code]) / "model"
     if path.is_dir():
         return path
     ds_path, feat_path, lon_only = ctx.cultures[target]
