@@ -34,6 +34,10 @@ STATE_CUMULANT_COLUMNS = ("vx", "vy", "ax_prev", "ay_prev") + tuple(f"ttc_{d}" f
 EVAL_CHUNK = 4096
 #: The two-sided 95 % quantile of the standard normal (the Laplace intervals of w).
 Z95 = 1.959963984540054
+#: A lane-change start (docs/models.md, "Lane-change starts"): the ego has no lateral speed yet
+#: (|vy| below this, m/s) and its logged lateral action is at least LC_START_AY (m/s²).
+LC_START_VY = 0.05
+LC_START_AY = 0.5
 
 
 @dataclass
@@ -53,6 +57,7 @@ class Batch:
     # the recorded action, and the nearest bins of the recorded a and a' (for inverse TD)
     labels: tuple[tuple[torch.Tensor, torch.Tensor, torch.Tensor], ...]
     bins: tuple[tuple[torch.Tensor, torch.Tensor], ...]
+    lat_weight: torch.Tensor | None = None  # [N] weight of each row in the lateral loss
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])
@@ -70,7 +75,8 @@ class Batch:
                      self.current[idx], self.nxt[idx],
                      None if self.group is None else self.group[idx],
                      tuple((lo[idx], hi[idx], fr[idx]) for lo, hi, fr in self.labels),
-                     tuple((a[idx], n[idx]) for a, n in self.bins))
+                     tuple((a[idx], n[idx]) for a, n in self.bins),
+                     None if self.lat_weight is None else self.lat_weight[idx])
 
 
 def _to(v: Any, device: torch.device) -> Any:
@@ -84,8 +90,21 @@ def _t(a: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
 
 
-def make_batch(model: DlirlModel, s: Samples, group_ids: np.ndarray | None = None) -> Batch:
-    """Tensors of ``s`` for ``model``; state-mode cumulants standardised with the model's stats."""
+def lane_change_starts(s: Samples) -> np.ndarray:
+    """[N] bool: the samples whose recorded lateral action starts a lane change (LC_START_VY,
+    LC_START_AY); none where the schema has no vy."""
+    if "vy" not in s.schema.columns:
+        return np.zeros(len(s), dtype=bool)
+    vy = np.asarray(s.states[:, -1, s.schema.columns.index("vy")], np.float64)
+    return (np.abs(vy) < LC_START_VY) & (np.abs(np.asarray(s.actions[:, 1])) >= LC_START_AY)
+
+
+def make_batch(model: DlirlModel, s: Samples, group_ids: np.ndarray | None = None, *,
+               lane_change_weight: float = 1.0) -> Batch:
+    """Tensors of ``s`` for ``model``; state-mode cumulants standardised with the model's stats.
+    ``lane_change_weight``: the weight of the lane-change starts in the lateral loss (the other
+    rows weigh 1): they are about 0.15 % of the samples, too rare for the lateral network to
+    learn when a lane change begins (docs/models.md, "Lane-change starts")."""
     model.schema.check_compatible(s.schema)
     phi = None
     if model.config.cumulants == "state":
@@ -99,7 +118,9 @@ def make_batch(model: DlirlModel, s: Samples, group_ids: np.ndarray | None = Non
     return Batch(_t(s.states), _t(s.next_states), actions, next_actions,
                  torch.from_numpy(np.asarray(s.has_next, dtype=bool)), phi,
                  _t(np.nan_to_num(s.states[:, -1])), _t(np.nan_to_num(s.next_states[:, -1])),
-                 group, labels, bins)
+                 group, labels, bins,
+                 None if lane_change_weight == 1.0
+                 else _t(np.where(lane_change_starts(s), lane_change_weight, 1.0)))
 
 
 def dlirl_loss(model: DlirlModel, b: Batch, *, itd: bool = True
@@ -163,9 +184,14 @@ def _axis_loss(model: DlirlModel, b: Batch, x: torch.Tensor, xn: torch.Tensor | 
     logp = torch.log_softmax(net.q_grid(hidden, group), dim=-1)
     lo, hi, frac = b.labels[col]
     # gather, not logp[rows, lo]: its backward is a scatter, not a sorting index_put
-    ce = -((1 - frac) * logp.gather(1, lo[:, None])[:, 0]
-           + frac * logp.gather(1, hi[:, None])[:, 0]).mean()
-    mse = ((logp.exp() @ net.grid - a) ** 2).mean()
+    ce_rows = -((1 - frac) * logp.gather(1, lo[:, None])[:, 0]
+                + frac * logp.gather(1, hi[:, None])[:, 0])
+    mse_rows = (logp.exp() @ net.grid - a) ** 2
+    wt = b.lat_weight if col == 1 else None
+    if wt is None:
+        ce, mse = ce_rows.mean(), mse_rows.mean()
+    else:  # a weighted mean: as if the weighted rows were repeated, on this axis only
+        ce, mse = (wt * ce_rows).sum() / wt.sum(), (wt * mse_rows).sum() / wt.sum()
     loss = cfg.ce_weight * ce + cfg.mse_weight * mse
     parts = {f"{axis}_ce": float(ce.detach()), f"{axis}_mse": float(mse.detach())}
     if xn is not None:
@@ -223,9 +249,13 @@ def train_archetype(
     config: DlirlConfig | None = None,
     culture: str | None = None,
     progress: bool = True,
+    lane_change_weight: float = 1.0,
     **options: Unpack[TrainerOptions],
 ) -> DlirlModel:
     """Learn the archetype Ψ (and Φ or w) on the source culture; returns the best-validation model.
+
+    ``lane_change_weight``: the weight of the lane-change starts in the lateral loss of the
+    training batches (make_batch; validation is unweighted).
 
     learned mode: w fixed to ones, Ψ, Φ and the encoders learned. state mode: Φ = the 12 readable
     cumulants, Ψ and w learned. With ``n_groups`` > 1, ``group_ids`` [N] (0..K-1) picks the w of
@@ -270,7 +300,7 @@ def train_archetype(
     if cfg.cumulants == "state":
         pm, ps = cumulant_statistics(state_cumulants(train.states, train.next_states, train.schema))
     model = DlirlModel(train.schema, cfg, input_mean=mean, input_std=std, phi_mean=pm, phi_std=ps)
-    tb = make_batch(model, train, group_ids)
+    tb = make_batch(model, train, group_ids, lane_change_weight=lane_change_weight)
     vb = make_batch(model, val)
     vb.group = None
     model.to(wiring.device)
@@ -279,7 +309,8 @@ def train_archetype(
     def rebuild(extra: Samples) -> None:
         nonlocal tb
         groups = None if group_ids is None else np.r_[group_ids, group_ids[rec.source]]
-        tb = make_batch(model, Samples.concat([train, extra]), groups)
+        tb = make_batch(model, Samples.concat([train, extra]), groups,
+                        lane_change_weight=lane_change_weight)
 
     def batch(idx: torch.Tensor) -> Batch:
         b = tb.take(wiring.rows(idx))

@@ -1,0 +1,52 @@
+"""The lane-change starts' weight in the lateral loss of the archetype (docs/models.md,
+"Lane-change starts")."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from dlirl.features.samples import Samples
+from dlirl.models.dlirl import DlirlConfig, DlirlModel
+from dlirl.train.dlirl import dlirl_loss, lane_change_starts, make_batch
+
+
+def _with_lateral(s: Samples) -> Samples:
+    """Four rows of ``s`` with lateral speed vy (last frame) and logged ay set by hand."""
+    s = s.select(np.arange(4))
+    states, actions = s.states.copy(), s.actions.copy()
+    iv = s.schema.columns.index("vy")
+    # start (vy 0, ay 1) | already moving (vy 0.3) | too small (ay 0.2) | start to the right
+    states[:, -1, iv] = [0.0, 0.3, 0.0, 0.04]
+    actions[:, 1] = [1.0, 1.0, 0.2, -0.6]
+    return replace(s, states=states, actions=actions)
+
+
+def test_starts_are_the_rows_with_no_lateral_speed_and_a_lane_change_sized_ay(
+        source_split: tuple[Samples, Samples]) -> None:
+    s = _with_lateral(source_split[0])
+    assert lane_change_starts(s).tolist() == [True, False, False, True]
+
+
+def test_weight_w_is_the_lateral_loss_of_the_starts_repeated_w_times(
+        source_split: tuple[Samples, Samples]) -> None:
+    """Weight 3 on the two starts = the unweighted loss with both starts twice more in the
+    batch, on the lateral axis; the longitudinal loss stays that of the unweighted rows."""
+    s = _with_lateral(source_split[0])
+    torch.manual_seed(0)
+    model = DlirlModel(s.schema, DlirlConfig(encoder="small")).eval()
+    starts = s.select(np.array([0, 3]))
+    with torch.no_grad():
+        _, weighted = dlirl_loss(model, make_batch(model, s, lane_change_weight=3.0), itd=False)
+        _, plain = dlirl_loss(model, make_batch(model, s), itd=False)
+        _, repeated = dlirl_loss(model, make_batch(model, Samples.concat([s, starts, starts])),
+                                 itd=False)
+    assert weighted["lat_ce"] == pytest.approx(repeated["lat_ce"], rel=1e-5)
+    assert weighted["lat_mse"] == pytest.approx(repeated["lat_mse"], rel=1e-5)
+    assert weighted["lat_ce"] != pytest.approx(plain["lat_ce"], rel=1e-3)
+    assert weighted["lon_ce"] == plain["lon_ce"] and weighted["lon_mse"] == plain["lon_mse"]
+    # weight 1 is the plain loss exactly (no weights built)
+    assert make_batch(model, s, lane_change_weight=1.0).lat_weight is None
