@@ -22,6 +22,7 @@ from dlirl.models.cumulants import (
     state_cumulants,
 )
 from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel, axes_side_by_side, axis_pool, run_axes
+from dlirl.models.lane_hazard import LC_START_AY, LC_START_VY
 from dlirl.torchdevice import resolve_device, single_thread
 from dlirl.train.copycat import for_schema
 from dlirl.train.loop import fit
@@ -34,10 +35,6 @@ STATE_CUMULANT_COLUMNS = ("vx", "vy", "ax_prev", "ay_prev") + tuple(f"ttc_{d}" f
 EVAL_CHUNK = 4096
 #: The two-sided 95 % quantile of the standard normal (the Laplace intervals of w).
 Z95 = 1.959963984540054
-#: A lane-change start (docs/models.md, "Lane-change starts"): the ego has no lateral speed yet
-#: (|vy| below this, m/s) and its logged lateral action is at least LC_START_AY (m/s²).
-LC_START_VY = 0.05
-LC_START_AY = 0.5
 
 
 @dataclass
