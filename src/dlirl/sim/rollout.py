@@ -87,15 +87,16 @@ class SimResult:
         return out
 
 
-def _vehicle_key_set(vehicles: Iterable[Any]) -> set[tuple[str, int]]:
+def vehicle_key_set(vehicles: Iterable[Any]) -> set[tuple[str, int]]:
+    """(recording, track) of each vehicle, given as such a pair or as a 'recording/track'
+    key; a key that is not one is a ConfigError naming it."""
     out = set()
     for v in vehicles:
         if isinstance(v, str):
             rec, _, track = v.rpartition("/")
-            try:
-                out.add((rec, int(track)))
-            except ValueError:
-                raise ConfigError(f"vehicle key {v!r} is not 'recording/track'") from None
+            if not rec or not track.lstrip("-").isdigit():
+                raise ConfigError(f"vehicle key {v!r} is not 'recording/track'")
+            out.add((rec, int(track)))
         else:
             rec, track = v
             out.add((str(rec), int(track)))
@@ -114,7 +115,7 @@ def _choose_egos(cands: pd.DataFrame, egos: int | Sequence[Any] | None, seed: in
         n = min(int(egos), len(cands))
         pick = np.sort(np.random.default_rng(seed).choice(len(cands), size=n, replace=False))
         return cands.iloc[pick].reset_index(drop=True), 0
-    wanted = _vehicle_key_set(egos)
+    wanted = vehicle_key_set(egos)
     known = set(zip(everyone["recording_id"], everyone["track_id"].astype(int)))
     unknown = wanted - known
     if unknown:
@@ -180,7 +181,7 @@ def choose_egos(path: str | Path, schema: FeatureSchema, egos: int, *, seed: int
     # simulate's candidates: one per vehicle, sorted by recording name, then track
     cands = pd.concat(parts).sort_values(["recording_id", "track_id"], kind="stable")
     if vehicles is not None:
-        cands = cands[_isin(cands, _vehicle_key_set(vehicles))]
+        cands = cands[_isin(cands, vehicle_key_set(vehicles))]
     chosen, _ = _choose_egos(cands.reset_index(drop=True), egos, seed, cands)
     return [(str(r), int(t)) for r, t in zip(chosen["recording_id"], chosen["track_id"])]
 
@@ -247,7 +248,7 @@ def simulate(
     w = schema.window
     cands = log.vehicle_segments(w + 1)
     if vehicles is not None:
-        cands = cands[_isin(cands, _vehicle_key_set(vehicles))].reset_index(drop=True)
+        cands = cands[_isin(cands, vehicle_key_set(vehicles))].reset_index(drop=True)
     if len(cands) == 0:
         raise DataFormatError(f"no vehicle has the {w + 1} consecutive decision frames at "
                               f"{rate:g} Hz needed to start an ego ({w} to fill the policy's "

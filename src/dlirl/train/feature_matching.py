@@ -40,7 +40,7 @@ from dlirl.features.samples import Samples
 from dlirl.models.dlirl import DlirlModel
 from dlirl.sim.drives import drives_table, reference_drives
 from dlirl.sim.log import LogIndex
-from dlirl.sim.rollout import simulate
+from dlirl.sim.rollout import simulate, vehicle_key_set
 from dlirl.torchdevice import single_thread
 from dlirl.train.choices import FEATURE_MATCHING_BUDGET
 
@@ -177,19 +177,6 @@ def search_directions(model: DlirlModel, samples: Samples, k: int) -> np.ndarray
     return np.concatenate(out)
 
 
-def _vehicle_keys(vehicles: Sequence[Any]) -> list[tuple[str, int]]:
-    out = []
-    for v in vehicles:
-        if isinstance(v, str):
-            rec, _, track = v.rpartition("/")
-            if not rec or not track.lstrip("-").isdigit():
-                raise ConfigError(f"vehicle key {v!r} is not 'recording/track'")
-            out.append((rec, int(track)))
-        else:
-            out.append((str(v[0]), int(v[1])))
-    return sorted(set(out))
-
-
 def _with_w(start: DlirlModel, w: np.ndarray) -> DlirlModel:
     """A copy of ``start`` whose (lon.w, lat.w) are the 24 numbers ``w``."""
     model = copy.deepcopy(start)
@@ -232,7 +219,7 @@ def recalibrate_closed_loop(
 
     from dlirl.train.dlirl import recalibrate
 
-    keys = _vehicle_keys(vehicles)
+    keys = sorted(vehicle_key_set(vehicles))
     if not keys:
         raise ConfigError("feature matching: no target vehicles to drive")
     if not 2 <= directions <= 24:
