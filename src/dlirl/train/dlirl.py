@@ -21,7 +21,7 @@ from dlirl.models.cumulants import (
     cumulant_statistics,
     state_cumulants,
 )
-from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel, axes_side_by_side, axis_pool, run_axes
+from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel, axes_side_by_side, run_axes
 from dlirl.models.lane_hazard import LC_START_AY, LC_START_VY
 from dlirl.torchdevice import resolve_device, single_thread
 from dlirl.train.copycat import for_schema
@@ -369,7 +369,7 @@ def recalibrate(
     keeps w from fitting their quirks; with many it fades. ``prior="auto"`` picks the strength
     per axis by cross-validation over the target's vehicles (see _fit_w), a number fixes it,
     ``prior=0`` is the paper's plain fit. The archetype is not modified. The losses are
-    evaluated in closed form on Ψ (_WProblems), the lateral axis on the axis thread; the
+    evaluated in closed form on Ψ (_WProblems), the two axes side by side where threads allow; the
     Laplace posterior of w (sd and 95 % interval per axis and term, from the Hessian at the
     fitted w) is saved in ``meta["w_posterior"]`` (docs/models.md).
 
@@ -405,7 +405,10 @@ def recalibrate(
         params = [model.lon.w, model.lat.w]
         for p in params:
             p.requires_grad_(True)
-        with single_thread():  # a tiny problem: thread barriers cost more than they give
+        # a tiny problem: thread barriers cost more than they give, so each axis' fit runs
+        # on one thread, the two side by side where the process has threads to spare (an
+        # experiment worker, on one, fits them one after the other)
+        with axes_side_by_side(), single_thread():
             history, posterior = _fit_w(model, tb, target_train.vehicle_keys(), prior,
                                         seed=seed, lr=lr, max_steps=max_steps, tol=tol)
     else:
@@ -647,9 +650,7 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
                    "cv_mse": dict(zip([f"{g:g}" for g in priors], cv, strict=True))
                    if cv else None}, posterior
 
-    # the axes' fits share nothing: the lateral one runs on the axis thread beside the other
-    lat = axis_pool().submit(fit_axis, 1)
-    fits = [fit_axis(0), lat.result()]
+    fits = run_axes(fit_axis)  # the axes' fits share nothing
     with torch.no_grad():
         for net, (w, _, _) in zip((model.lon, model.lat), fits, strict=True):
             net.w[0] = w
