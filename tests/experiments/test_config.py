@@ -51,6 +51,18 @@ def test_good_config_plans_every_scheme_amount_and_seed() -> None:
     assert parse_config(_with(train={"recalibration_prior": 0})).train.recalibration_prior == 0.0
 
 
+def test_lane_change_keys_enter_the_archetype_key_only_off_their_defaults() -> None:
+    """Caches made before the keys existed keep their archetype and run keys."""
+    from dlirl.experiments.runner import archetype_train_key
+
+    plain = parse_config(GOOD).train.__dict__
+    assert "lane_changes" not in archetype_train_key(plain)
+    assert "lane_change_weight" not in archetype_train_key(plain)
+    hazard = parse_config(_with(train={"lane_changes": "hazard", "lane_change_weight": 20}))
+    key = archetype_train_key(hazard.train.__dict__)
+    assert key["lane_changes"] == "hazard" and key["lane_change_weight"] == 20
+
+
 @pytest.mark.parametrize(("changes", "key"), [
     ({"source__preset": "atlantis"}, "source.preset"),
     ({"targets": [{"dataset": "/no/such/folder"}]}, "targets[0].dataset"),
@@ -62,6 +74,8 @@ def test_good_config_plans_every_scheme_amount_and_seed() -> None:
     ({"train": {"recalibration_prior": "strong"}}, "train.recalibration_prior"),
     ({"train": {"selection": "driving"}}, "train.selection"),
     ({"train": {"recovery": "magic"}}, "train.recovery"),
+    ({"train": {"lane_changes": "always"}}, "train.lane_changes"),
+    ({"train": {"lane_change_weight": 0.5}}, "train.lane_change_weight"),
     ({"train": {"recovery": "dagger", "schema": "paper"}}, "train.recovery"),  # no gap there
 ])
 def test_bad_values_name_their_key(changes: dict, key: str) -> None:

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from dlirl.errors import ConfigError
 from dlirl.features.samples import Samples
 from dlirl.models.dlirl import DlirlConfig, DlirlModel
 from dlirl.train.dlirl import dlirl_loss, lane_change_starts, make_batch
@@ -50,3 +51,24 @@ def test_weight_w_is_the_lateral_loss_of_the_starts_repeated_w_times(
     assert weighted["lon_ce"] == plain["lon_ce"] and weighted["lon_mse"] == plain["lon_mse"]
     # weight 1 is the plain loss exactly (no weights built)
     assert make_batch(model, s, lane_change_weight=1.0).lat_weight is None
+
+
+def test_hazard_training_fits_the_scale_whose_expected_starts_are_the_logged_ones(
+        source_split: tuple[Samples, Samples]) -> None:
+    """lane_changes="hazard": the model's config carries the c under which Σ q' over the
+    lane-keeping training samples equals their logged starts (recomputed here by hand from π)."""
+    from dlirl.models.lane_hazard import LC_START_VY, start_mass, start_probability
+    from dlirl.train import train_archetype
+
+    train, val = source_split
+    train = Samples.concat([_with_lateral(train), train])  # two starts, at least
+    model = train_archetype(train, val, epochs=1, progress=False, lane_changes="hazard")
+    c = model.config.lane_change_scale
+    assert c is not None and c > 0
+    keep = np.abs(train.states[:, -1, train.schema.columns.index("vy")]) < LC_START_VY
+    with torch.no_grad():
+        p_lat = model.policy_probs(torch.from_numpy(train.states[keep]))[1].numpy()
+    expected = start_probability(start_mass(p_lat, model.lat.grid.numpy()), c).sum()
+    assert expected == pytest.approx(lane_change_starts(train)[keep].sum(), rel=1e-6)
+    with pytest.raises(ConfigError, match="lane_changes"):
+        train_archetype(train, val, epochs=1, progress=False, lane_changes="always")

@@ -241,6 +241,12 @@ class TrainSettings(Table):
     # the validation loss, or driving the validation vehicles in closed loop
     selection: Annotated[StrictStr, _named(
         "dlirl.train.choices", "SELECTIONS", "selection")] = "closed-loop"
+    # the archetype's lane-change starts (docs/models.md, "Lane-change starts"): their weight in
+    # the lateral loss, and the lateral decision: "expected" (the expected ay) or "hazard"
+    # (starts drawn, the scale fitted to the source's logged starts). Left out of the cache
+    # keys at these defaults (dlirl.experiments.runner.archetype_train_key)
+    lane_change_weight: Annotated[StrictFloat | StrictInt, Field(ge=1, le=1e6)] = 1.0
+    lane_changes: Literal["expected", "hazard"] = "expected"
 
     @model_validator(mode="before")
     @classmethod

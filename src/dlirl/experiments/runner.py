@@ -277,7 +277,8 @@ def run_key(spec: RunSpec, ctx: Context) -> str:
                          "archetypes": {k: Path(v).name for k, v in ctx.archetypes.items()},
                          "data": Path(ctx.cultures[spec.target][1]).name,
                          "egos": ctx.egos[spec.target],
-                         "train": {k: v for k, v in ctx.train.items() if k != "device"},
+                         "train": {k: v for k, v in ctx.train.items() if k != "device"
+                                   and not at_later_default(k, v)},
                          "sim": ctx.sim, "v": CODE_VERSION})
 
 
@@ -527,6 +528,25 @@ def _run_pool(execute: Executor, specs: list[RunSpec], todo: list[int], ctx: Con
 
 
 # ------------------------------------------------------------------------- experiment
+#: [train] keys that do not change the archetype, and keys left out at their defaults (added
+#: later: an archetype cached before they existed keeps its key)
+_NOT_ARCHETYPE = ("recalibration_prior", "device")
+_LATER_DEFAULTS = {"lane_change_weight": 1.0, "lane_changes": "expected"}
+
+
+def at_later_default(key: str, value: Any) -> bool:
+    """Whether [train] ``key`` is one added after caches existed, at its default (left out of
+    the cache keys, so that those caches stay valid)."""
+    return key in _LATER_DEFAULTS and value == _LATER_DEFAULTS[key]
+
+
+def archetype_train_key(train: dict[str, Any]) -> dict[str, Any]:
+    """The [train] settings in the archetype's cache key: the recalibration prior and the
+    device do not change it (the device changes where, not what, is computed)."""
+    return {k: v for k, v in train.items()
+            if k not in _NOT_ARCHETYPE and not at_later_default(k, v)}
+
+
 def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True,
             stages: list[dict[str, Any]] | None = None) -> Context:
     """Cultures, features, archetypes, and the reference drives and profiles of the targets'
@@ -562,10 +582,7 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True,
                             Path(cultures["__source__"][1]), cfg.source.longitudinal_only)
     archetypes: dict[str, str] = {}
     for mode in cfg.schemes.cumulants:
-        # the recalibration prior does not change the archetype
-        # nor does the device (it changes where, not what, is computed)
-        train_key = {k: v for k, v in cfg.train.__dict__.items()
-                     if k not in ("recalibration_prior", "device")}
+        train_key = archetype_train_key(cfg.train.__dict__)
         key = content_hash({"data": Path(cultures["__source__"][1]).name, "mode": mode,
                             "train": train_key, "v": CODE_VERSION})
         path = cache.archetype(key)
@@ -578,6 +595,8 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True,
                                       seed=cfg.train.archetype_seed)
             model = train_archetype(src.train, src.val, cumulants=mode,
                                     epochs=cfg.train.archetype_epochs,
+                                    lane_change_weight=float(cfg.train.lane_change_weight),
+                                    lane_changes=cfg.train.lane_changes,
                                     batch_size=cfg.train.batch_size,
                                     seed=cfg.train.archetype_seed, checkpoint_dir=ckpt,
                                     config=DlirlConfig(encoder=cfg.train.encoder),

@@ -25,6 +25,7 @@ from dlirl.features.schema import FeatureSchema
 from dlirl.models import limits
 from dlirl.models.cumulants import N_CUMULANTS
 from dlirl.models.format import TorchModelFile
+from dlirl.models.lane_hazard import check_scale, hazard_lateral, lane_state
 from dlirl.models.policy import Observation
 from dlirl.models.transform import check_states
 
@@ -76,6 +77,10 @@ class DlirlConfig:
     # state mode: inverse TD only at the recorded action ("recorded", PsiPhi), or at every action
     # of the grid with counterfactual cumulants ("grid", experimental: fits the source worse)
     itd_actions: str = "recorded"
+    # the lateral decision of DlirlPolicy's deterministic act: None = the expected ay, a number
+    # c = lane-change starts drawn with the hazard q / (q + c·(1 - q)) (dlirl.models.lane_hazard;
+    # train_archetype(lane_changes="hazard") fits c to the source's logged starts)
+    lane_change_scale: float | None = None
 
     def __post_init__(self) -> None:
         """Every field against dlirl.models.limits (ConfigError naming the key)."""
@@ -88,6 +93,8 @@ class DlirlConfig:
         limits.number(self.gamma, "gamma", 0.0, 1.0, below_high=True)
         for key in ("ce_weight", "mse_weight", "itd_weight"):
             limits.number(getattr(self, key), key, 0.0, limits.MAX_LOSS_WEIGHT)
+        if self.lane_change_scale is not None:
+            check_scale(self.lane_change_scale, "lane_change_scale")
         for key in ("lon_grid", "lat_grid"):
             if not isinstance(getattr(self, key), AxisGrid):
                 raise ConfigError(f"{key} must be an AxisGrid, got {type(getattr(self, key))}")
@@ -351,15 +358,24 @@ def _axis_probs(net: AxisNetwork, x: torch.Tensor, group: int | None) -> torch.T
 
 
 class DlirlPolicy:
-    """Acts with a DlirlModel: the expected action under π, or a sample from π (per axis)."""
+    """Acts with a DlirlModel: the expected action under π, or a sample from π (per axis).
 
-    def __init__(self, model: DlirlModel, group: int | None = None) -> None:
+    With the model's ``lane_change_scale`` c, the deterministic act's ay is the hazard decision
+    (dlirl.models.lane_hazard.hazard_lateral): starts drawn from ``act``'s rng (the simulator's,
+    seeded), else from the policy's own, seeded with ``seed``."""
+
+    def __init__(self, model: DlirlModel, group: int | None = None, *, seed: int = 0) -> None:
         self.model = model.eval()
         self.schema = model.schema
         self.group = group
         self.device = torch.device("cpu")  # dlirl.torchdevice.policy_to moves it
         self._lon = model.lon.grid.numpy().copy()
         self._lat = model.lat.grid.numpy().copy()
+        self.lane_change_scale = model.config.lane_change_scale
+        if self.lane_change_scale is not None and "vy" not in self.schema.columns:
+            raise ConfigError("lane_change_scale needs the state column vy, which the model's "
+                              "schema lacks")
+        self._rng = np.random.default_rng(seed)
 
     def _probs(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
         x = check_states(obs.states, self.schema).to(self.device)
@@ -379,6 +395,14 @@ class DlirlPolicy:
     def act(self, obs: Observation, *, stochastic: bool = False,
             rng: np.random.Generator | None = None) -> np.ndarray:
         p_lon, p_lat = self._probs(obs)
+        if not stochastic and self.lane_change_scale is not None:  # drawn lane-change starts
+            ay = hazard_lateral(p_lat.numpy(), self._lat,
+                                obs.states[:, -1, self.schema.columns.index("vy")],
+                                lane_state(obs, self.schema), self.lane_change_scale,
+                                rng if rng is not None else self._rng)
+            with torch.inference_mode():
+                ax = (p_lon @ self.model.lon.grid.cpu()).numpy()
+            return np.stack([ax, ay], axis=1).astype(np.float32)
         if not stochastic:  # the expected action under π, per axis
             with torch.inference_mode():
                 a = torch.stack([p_lon @ self.model.lon.grid.cpu(),

@@ -14,6 +14,7 @@ import torch
 from dlirl.errors import ConfigError
 from dlirl.features.samples import Samples
 from dlirl.features.schema import DIRECTIONS
+from dlirl.models import limits
 from dlirl.models.cumulants import (
     CUMULANT_NAMES,
     N_CUMULANTS,
@@ -22,7 +23,7 @@ from dlirl.models.cumulants import (
     state_cumulants,
 )
 from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel, axes_side_by_side, run_axes
-from dlirl.models.lane_hazard import LC_START_AY, LC_START_VY
+from dlirl.models.lane_hazard import LC_START_AY, LC_START_VY, fit_hazard_scale, start_mass
 from dlirl.torchdevice import resolve_device, single_thread
 from dlirl.train.copycat import for_schema
 from dlirl.train.loop import fit
@@ -94,6 +95,26 @@ def lane_change_starts(s: Samples) -> np.ndarray:
         return np.zeros(len(s), dtype=bool)
     vy = np.asarray(s.states[:, -1, s.schema.columns.index("vy")], np.float64)
     return (np.abs(vy) < LC_START_VY) & (np.abs(np.asarray(s.actions[:, 1])) >= LC_START_AY)
+
+
+def lane_change_scale(model: DlirlModel, s: Samples) -> float:
+    """The hazard scale c (dlirl.models.lane_hazard.fit_hazard_scale) under which ``model``'s
+    drawn lane-change starts over the lane-keeping samples of ``s`` (|vy| < LC_START_VY) are
+    as many, in expectation, as the starts logged there (lane_change_starts). ConfigError where
+    the schema has no vy or the samples hold no start."""
+    if "vy" not in s.schema.columns:
+        raise ConfigError("lane_changes='hazard' needs the state column vy, which this schema "
+                          "lacks")
+    keep = np.abs(s.states[:, -1, s.schema.columns.index("vy")]) < LC_START_VY
+    rows = np.flatnonzero(keep)
+    grid = model.lat.grid.numpy()
+    q = np.empty(rows.size)
+    with torch.inference_mode():
+        for i in range(0, rows.size, EVAL_CHUNK):
+            x = torch.from_numpy(np.ascontiguousarray(s.states[rows[i:i + EVAL_CHUNK]],
+                                                      dtype=np.float32))
+            q[i:i + EVAL_CHUNK] = start_mass(model.policy_probs(x)[1].numpy(), grid)
+    return fit_hazard_scale(q, int(lane_change_starts(s)[rows].sum()))
 
 
 def make_batch(model: DlirlModel, s: Samples, group_ids: np.ndarray | None = None, *,
@@ -247,12 +268,16 @@ def train_archetype(
     culture: str | None = None,
     progress: bool = True,
     lane_change_weight: float = 1.0,
+    lane_changes: str = "expected",
     **options: Unpack[TrainerOptions],
 ) -> DlirlModel:
     """Learn the archetype Ψ (and Φ or w) on the source culture; returns the best-validation model.
 
     ``lane_change_weight``: the weight of the lane-change starts in the lateral loss of the
-    training batches (make_batch; validation is unweighted).
+    training batches (make_batch; validation is unweighted). ``lane_changes``: "expected" (the
+    policy's ay is the expected one) or "hazard": lane-change starts are drawn decisions, the
+    model's config gets the ``lane_change_scale`` fitted on the training samples
+    (lane_change_scale; docs/models.md, "Lane-change starts").
 
     learned mode: w fixed to ones, Ψ, Φ and the encoders learned. state mode: Φ = the 12 readable
     cumulants, Ψ and w learned. With ``n_groups`` > 1, ``group_ids`` [N] (0..K-1) picks the w of
@@ -276,8 +301,14 @@ def train_archetype(
     neighbours of ``dataset``, the training culture's Dataset, replaying their logs).
     """
     cfg = replace(config or DlirlConfig(), cumulants=cumulants, n_groups=n_groups)
+    if lane_changes not in ("expected", "hazard"):
+        raise ConfigError(f"lane_changes must be 'expected' or 'hazard', not {lane_changes!r}")
+    limits.number(lane_change_weight, "lane_change_weight", 1e-6, limits.MAX_LOSS_WEIGHT)
 
     def check(train: Samples) -> None:  # the samples the model sees, before anything is built
+        if lane_changes == "hazard" and "vy" not in train.schema.columns:
+            raise ConfigError("lane_changes='hazard' needs the state column vy, which this "
+                              "schema lacks")
         missing = [c for c in STATE_CUMULANT_COLUMNS if c not in train.schema.columns]
         if cfg.cumulants == "state" and missing:
             raise ConfigError(f"state cumulants need the state columns {missing}, which this "
@@ -337,6 +368,8 @@ def train_archetype(
     for p in model.parameters():
         p.requires_grad_(True)
     model.to("cpu")
+    if lane_changes == "hazard":  # the scale is a decision of the policy, not a weight
+        model.config = replace(model.config, lane_change_scale=lane_change_scale(model, train))
     model.meta = wiring.meta(history, params, role="archetype", culture=culture, fraction=1.0)
     return model.eval()
 
