@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_culture_shift.py --work DIR [--draws 5] [--sizes 2 5 10]
         [--shifts null speedfactor tau accel lcspeedgain swap] [--source-minutes 8]
-        [--json OUT.json]
+        [--lane-changes expected|hazard] [--json OUT.json]
 
 A germany archetype, trained with the demo's [train] settings (src/dlirl/experiments/configs/
 demo.toml: schema, recovery, selection, epochs) on germany (``--source-minutes``, seed 0), is
@@ -84,10 +84,13 @@ EGOS = 40
 
 
 def experiment(source_minutes: float, target_minutes: float, targets: list[str],
-               sizes: list[int], draws: int) -> ExperimentConfig:
+               sizes: list[int], draws: int, lane_changes: str = "expected") -> ExperimentConfig:
     """The experiment the benchmark runs: the demo's train settings and test share, the source
-    also a target (its own test vehicles), no realism rollouts (not read here)."""
+    also a target (its own test vehicles), no realism rollouts (not read here);
+    ``lane_changes`` the archetype's lateral decision ([train] lane_changes)."""
     demo = tomllib.loads(DEMO.read_text())
+    if lane_changes != "expected":
+        demo["train"] = {**demo["train"], "lane_changes": lane_changes}
     return parse_config({
         "name": "culture-shift", "seeds": list(range(draws)), "test_share": demo["test_share"],
         "source": {"preset": "germany", "minutes": float(source_minutes)},
@@ -219,6 +222,8 @@ def main() -> None:
                     choices=[*SHIFTS, "swap"], help="targets (null is always run)")
     ap.add_argument("--source-minutes", type=float, default=8.0)
     ap.add_argument("--target-minutes", type=float, default=8.0)
+    ap.add_argument("--lane-changes", choices=["expected", "hazard"], default="expected",
+                    help="the archetype's lateral decision ([train] lane_changes)")
     ap.add_argument("--fm", action="store_true",
                     help=f"also recalibrate by feature matching in closed loop ({FM_MODULE})")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
@@ -235,7 +240,8 @@ def main() -> None:
     shifts = ["null", *[s for s in args.shifts if s in SHIFTS and s != "null"]]
     targets = [SHIFTS[s][0] for s in shifts] + (list(SWAP) if "swap" in args.shifts else [])
     wall0, cpu0 = time.perf_counter(), time.process_time()
-    cfg = experiment(args.source_minutes, args.target_minutes, targets, args.sizes, args.draws)
+    cfg = experiment(args.source_minutes, args.target_minutes, targets, args.sizes, args.draws,
+                     args.lane_changes)
     ctx = prepare(cfg, args.work, progress=False)
     print(f"prepared in {time.perf_counter() - wall0:.0f} s wall, "
           f"{time.process_time() - cpu0:.0f} s CPU (load {os.getloadavg()[0]:.1f})", flush=True)

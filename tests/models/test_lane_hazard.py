@@ -115,7 +115,8 @@ def test_sampling_is_the_inner_policys_and_a_bad_scale_is_refused() -> None:
 
 def test_the_fitted_scale_makes_the_expected_starts_the_logged_ones() -> None:
     """100 states with q = 0.5 and 10 logged starts: 1 / (1 + c) = 0.1, so c = 9; the rarer
-    the starts the model predicts (q = 0.01 for the same 10), the smaller c (1/99 · 99/9...)."""
+    the starts the model predicts (q = 0.01 for the same 10), the smaller c. No start, only
+    starts, or no start mass: refused."""
     assert fit_hazard_scale(np.full(100, 0.5), 10) == pytest.approx(9.0, rel=1e-9)
     # q = 0.01: 0.01 / (0.01 + 0.99 c) = 0.1  ->  c = 0.09 / 0.99
     assert fit_hazard_scale(np.full(100, 0.01), 10) == pytest.approx(0.09 / 0.99, rel=1e-9)

@@ -593,6 +593,9 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True,
             options = trainer_options(cfg.train.__dict__, src.dataset_path, src.val,
                                       longitudinal_only=cfg.source.longitudinal_only,
                                       seed=cfg.train.archetype_seed)
+            if cfg.train.lane_changes == "hazard" and options.get("dataset") is None:
+                # the hazard scale is fitted in closed loop on the source's training vehicles
+                options["dataset"] = Dataset.open(src.dataset_path)
             model = train_archetype(src.train, src.val, cumulants=mode,
                                     epochs=cfg.train.archetype_epochs,
                                     lane_change_weight=float(cfg.train.lane_change_weight),

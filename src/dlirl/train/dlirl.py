@@ -117,6 +117,54 @@ def lane_change_scale(model: DlirlModel, s: Samples) -> float:
     return fit_hazard_scale(q, int(lane_change_starts(s)[rows].sum()))
 
 
+#: closed-loop fit of the hazard scale: the bisection's steps in log c, and its bracket around
+#: the open-loop scale (started lane changes that the ego does not complete need a lower c)
+CLOSED_LOOP_SCALE_STEPS = 8
+CLOSED_LOOP_SCALE_BRACKET = (1 / 64, 4.0)
+
+
+def closed_loop_lane_change_scale(model: DlirlModel, dataset: Any, vehicles: Any, start: float,
+                                  *, seed: int = 0) -> tuple[float, dict[str, Any]]:
+    """The hazard scale c under which ``model`` driving ``vehicles`` of ``dataset`` in closed
+    loop (dlirl.sim.simulate, deterministic act, every other vehicle replaying its log, the
+    same ``seed`` for every c: common random numbers) makes the lane changes per km of their
+    log: a bisection in log c over CLOSED_LOOP_SCALE_BRACKET × ``start`` (lane changes fall
+    with c). Returns c and the search (log and driven lane changes per km per c)."""
+    from dlirl.sim import simulate
+    from dlirl.sim.drives import drives_table, reference_drives
+    from dlirl.sim.probes import log_statistics
+
+    egos = sorted({str(k) for k in vehicles})
+    log_drives, _ = reference_drives(dataset, egos, model.schema)
+    target = log_statistics(log_drives)["lane_changes_per_km"]
+    if not target:
+        raise ConfigError("the vehicles to fit the lane-change hazard on make no lane change")
+    original = model.config
+
+    def rate(c: float) -> float:
+        model.config = replace(original, lane_change_scale=c)
+        try:
+            res = simulate(model.policy(), dataset, egos=egos, agents="log", seed=seed,
+                           progress=False)
+        finally:
+            model.config = original
+        return float(log_statistics(drives_table(res))["lane_changes_per_km"] or 0.0)
+
+    lo, hi = np.log(start * CLOSED_LOOP_SCALE_BRACKET[0]), np.log(start * CLOSED_LOOP_SCALE_BRACKET[1])
+    tried: list[tuple[float, float]] = []
+    for _ in range(CLOSED_LOOP_SCALE_STEPS):
+        mid = 0.5 * (lo + hi)
+        r = rate(float(np.exp(mid)))
+        tried.append((float(np.exp(mid)), r))
+        if r > target:
+            lo = mid
+        else:
+            hi = mid
+    c = min(tried, key=lambda t: abs(t[1] - target))[0]  # the closest of the driven ones
+    return c, {"log_lane_changes_per_km": target, "egos": len(egos),
+               "tried": [{"scale": a, "lane_changes_per_km": b} for a, b in tried]}
+
+
 def make_batch(model: DlirlModel, s: Samples, group_ids: np.ndarray | None = None, *,
                lane_change_weight: float = 1.0) -> Batch:
     """Tensors of ``s`` for ``model``; state-mode cumulants standardised with the model's stats.
@@ -277,7 +325,10 @@ def train_archetype(
     training batches (make_batch; validation is unweighted). ``lane_changes``: "expected" (the
     policy's ay is the expected one) or "hazard": lane-change starts are drawn decisions, the
     model's config gets the ``lane_change_scale`` fitted on the training samples
-    (lane_change_scale; docs/models.md, "Lane-change starts").
+    (lane_change_scale), then, where ``dataset`` (an option) is given, refitted so that the
+    training vehicles driven in it make their logged lane changes per km
+    (closed_loop_lane_change_scale; both in ``meta["lane_change_scale"]``; docs/models.md,
+    "Lane-change starts").
 
     learned mode: w fixed to ones, Ψ, Φ and the encoders learned. state mode: Φ = the 12 readable
     cumulants, Ψ and w learned. With ``n_groups`` > 1, ``group_ids`` [N] (0..K-1) picks the w of
@@ -368,9 +419,16 @@ def train_archetype(
     for p in model.parameters():
         p.requires_grad_(True)
     model.to("cpu")
-    if lane_changes == "hazard":  # the scale is a decision of the policy, not a weight
-        model.config = replace(model.config, lane_change_scale=lane_change_scale(model, train))
     model.meta = wiring.meta(history, params, role="archetype", culture=culture, fraction=1.0)
+    if lane_changes == "hazard":  # the scale is a decision of the policy, not a weight
+        model.eval()
+        scale = lane_change_scale(model, train)
+        fit: dict[str, Any] = {"open_loop": scale}
+        if wiring.dataset is not None:  # in closed loop, on the training vehicles
+            scale, fit["closed_loop"] = closed_loop_lane_change_scale(
+                model, wiring.dataset, train.vehicle_keys(), scale, seed=seed)
+        model.config = replace(model.config, lane_change_scale=scale)
+        model.meta["lane_change_scale"] = fit
     return model.eval()
 
 
