@@ -124,7 +124,7 @@ def main() -> None:
         for mode in MODES:
             c = prepare(config(seed, mode), args.work, progress=False)
             path = Path(c.archetypes["learned"])
-            scale = json.loads((path / "model.json").read_text())["config"]["lane_change_scale"]
+            scale = json.loads((path / "model.json").read_text())["config"].get("lane_change_scale")
             runs = [drive(path, c, s) for s in (args.sim_seeds if mode == "hazard"
                                                 else args.sim_seeds[:1])]
             row = {"train_seed": seed, "lane_changes": mode, "scale": scale, "runs": runs,

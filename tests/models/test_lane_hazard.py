@@ -158,3 +158,19 @@ def test_a_bad_scale_in_the_config_is_refused_naming_the_key() -> None:
     for bad in (0.0, -2.0, float("inf"), "1"):
         with pytest.raises(ConfigError, match="lane_change_scale"):
             replace(DlirlConfig(), lane_change_scale=bad)  # type: ignore[arg-type]
+
+
+def test_a_model_file_with_a_bad_scale_is_refused_naming_the_file_and_key(
+        tmp_path: Path) -> None:
+    import json
+
+    from dlirl.errors import ModelFileError
+
+    _uniform_lateral(2.0).save(tmp_path / "m")
+    meta = tmp_path / "m" / "model.json"
+    doc = json.loads(meta.read_text())
+    assert doc["config"]["lane_change_scale"] == 2.0
+    doc["config"]["lane_change_scale"] = -1.0
+    meta.write_text(json.dumps(doc))
+    with pytest.raises(ModelFileError, match=r"model\.json.*lane_change_scale"):
+        load_policy(tmp_path / "m")

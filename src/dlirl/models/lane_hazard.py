@@ -21,6 +21,7 @@ import numpy as np
 
 from dlirl.errors import ConfigError
 from dlirl.features.schema import FeatureSchema
+from dlirl.models import limits
 from dlirl.models.policy import Observation
 
 #: A lane-change start: no lateral speed yet (|vy| below this, m/s, last frame) and a lateral
@@ -39,17 +40,10 @@ LC_START_AY = 0.25
 LC_COMMIT_VY = 1.0
 LC_COMMIT_AY = 1.0
 LC_CARRY_OFFSET = 0.5
-#: the bracket of fit_hazard_scale's search (log-spaced bisection)
-SCALE_RANGE = (1e-12, 1e12)
-
-
 def check_scale(scale: Any, key: str = "lane-change hazard scale") -> float:
-    """``scale`` as a positive finite float (ConfigError naming ``key``)."""
-    ok = not isinstance(scale, bool) and isinstance(scale, int | float)
-    if not ok or not np.isfinite(scale) or not SCALE_RANGE[0] <= scale <= SCALE_RANGE[1]:
-        raise ConfigError(f"{key} must be a positive number in [{SCALE_RANGE[0]:g}, "
-                          f"{SCALE_RANGE[1]:g}], got {scale!r}")
-    return float(scale)
+    """``scale`` as a positive finite float within limits.HAZARD_SCALE (ConfigError naming
+    ``key``)."""
+    return limits.number(scale, key, *limits.HAZARD_SCALE)
 
 
 def start_mass(p_lat: np.ndarray, lat_grid: np.ndarray) -> np.ndarray:
@@ -75,7 +69,7 @@ def fit_hazard_scale(q: np.ndarray, starts: int) -> float:
     if not (q > 0).any():
         raise ConfigError("the lateral network gives no lane-change start any probability; "
                           "no hazard scale can match the logged starts")
-    lo, hi = np.log(SCALE_RANGE[0]), np.log(SCALE_RANGE[1])
+    lo, hi = np.log(limits.HAZARD_SCALE[0]), np.log(limits.HAZARD_SCALE[1])
     for _ in range(200):  # the bracket is 55 e-folds wide: 2^-200 of it is far below float
         mid = 0.5 * (lo + hi)
         if start_probability(q, float(np.exp(mid))).sum() > starts:

@@ -19,6 +19,7 @@ MAX_GRID = 401  # actions per axis grid
 MAX_ACCELERATION = 50.0  # m/s², largest |bound| of an action grid
 MAX_GROUPS = 1024  # driver groups (one w each)
 MAX_LOSS_WEIGHT = 1e6
+HAZARD_SCALE = (1e-12, 1e12)  # the lane-change hazard's scale c (dlirl.models.lane_hazard)
 
 
 def integer(value: Any, key: str, low: int, high: int) -> int:
