@@ -121,14 +121,17 @@ def lane_change_scale(model: DlirlModel, s: Samples) -> float:
 #: the open-loop scale (started lane changes that the ego does not complete need a lower c)
 CLOSED_LOOP_SCALE_STEPS = 8
 CLOSED_LOOP_SCALE_BRACKET = (1 / 64, 4.0)
+#: rollouts of every training vehicle per c: with one, the fitted c of germany swung by a
+#: factor of 2 with the simulator seed (0.029 / 0.059 for seeds 0 / 1 of one archetype)
+CLOSED_LOOP_SCALE_ROLLOUTS = 4
 
 
 def closed_loop_lane_change_scale(model: DlirlModel, dataset: Any, vehicles: Any, start: float,
                                   *, seed: int = 0) -> tuple[float, dict[str, Any]]:
     """The hazard scale c under which ``model`` driving ``vehicles`` of ``dataset`` in closed
-    loop (dlirl.sim.simulate, deterministic act, every other vehicle replaying its log, the
-    same ``seed`` for every c: common random numbers) makes the lane changes per km of their
-    log: a bisection in log c over CLOSED_LOOP_SCALE_BRACKET × ``start`` (lane changes fall
+    loop (dlirl.sim.simulate, deterministic act, CLOSED_LOOP_SCALE_ROLLOUTS rollouts, every
+    other vehicle replaying its log, the same ``seed`` for every c: common random numbers)
+    makes the lane changes per km of their log: a bisection in log c over CLOSED_LOOP_SCALE_BRACKET × ``start`` (lane changes fall
     with c). Returns c and the search (log and driven lane changes per km per c)."""
     from dlirl.sim import simulate
     from dlirl.sim.drives import drives_table, reference_drives
@@ -145,7 +148,7 @@ def closed_loop_lane_change_scale(model: DlirlModel, dataset: Any, vehicles: Any
         model.config = replace(original, lane_change_scale=c)
         try:
             res = simulate(model.policy(), dataset, egos=egos, agents="log", seed=seed,
-                           progress=False)
+                           rollouts=CLOSED_LOOP_SCALE_ROLLOUTS, progress=False)
         finally:
             model.config = original
         return float(log_statistics(drives_table(res))["lane_changes_per_km"] or 0.0)
