@@ -72,3 +72,35 @@ def test_hazard_training_fits_the_scale_whose_expected_starts_are_the_logged_one
     assert expected == pytest.approx(lane_change_starts(train)[keep].sum(), rel=1e-6)
     with pytest.raises(ConfigError, match="lane_changes"):
         train_archetype(train, val, epochs=1, progress=False, lane_changes="always")
+
+
+def test_the_closed_loop_scale_is_the_one_whose_drives_make_the_logged_rate(
+        monkeypatch: pytest.MonkeyPatch, source_split: tuple[Samples, Samples]) -> None:
+    """A stand-in simulator whose lane changes per km are 0.01 / c, against a log of 0.4 per
+    km: c = 0.025, found from the open-loop 0.05 within the bisection's resolution (8 steps
+    over 8 octaves: 1/32 octave, 2.2 %); every c driven with the same seed and the model's
+    config left as it was."""
+    import pandas as pd
+
+    import dlirl.sim as sim
+    import dlirl.sim.drives as drives
+    import dlirl.sim.probes as probes
+    from dlirl.train.dlirl import CLOSED_LOOP_SCALE_STEPS, closed_loop_lane_change_scale
+
+    model = DlirlModel(source_split[0].schema, DlirlConfig(encoder="small"))
+    seen: list[tuple[float, int]] = []
+
+    def fake_simulate(policy, dataset, *, seed, **kw):  # type: ignore[no-untyped-def]
+        seen.append((policy.lane_change_scale, seed))
+        return policy.lane_change_scale
+
+    monkeypatch.setattr(sim, "simulate", fake_simulate)
+    monkeypatch.setattr(drives, "reference_drives", lambda ds, egos, schema: ("log", None))
+    monkeypatch.setattr(drives, "drives_table", lambda res: res)
+    monkeypatch.setattr(probes, "log_statistics", lambda d: {
+        "lane_changes_per_km": 0.4 if isinstance(d, str) else 0.01 / d})
+    c, info = closed_loop_lane_change_scale(model, pd.DataFrame(), ["r:1", "r:2"], 0.05, seed=3)
+    assert abs(c / 0.025 - 1) < 0.022
+    assert len(seen) == CLOSED_LOOP_SCALE_STEPS and {s for _, s in seen} == {3}
+    assert info["log_lane_changes_per_km"] == 0.4 and info["egos"] == 2
+    assert model.config.lane_change_scale is None
