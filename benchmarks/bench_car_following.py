@@ -74,6 +74,10 @@ from dlirl.train.selection import CRITERION, ClosedLoopValidator
 from dlirl.train.unroll import UNROLL_EVERY, UNROLL_HORIZON, UNROLL_WEIGHT
 
 LEARNED = ("localized LSTM 100 %", "DLIRL archetype", "localized LSTM + IDM prior")
+#: m/s: the bands of the logged speed over which the speed error is broken down (where in the
+#: speed profile a model fails: the SUMO ``usa`` regime reaches speeds and closing speeds that
+#: the I-80 stop-and-go never shows).
+SPEED_BANDS = (0.0, 5.0, 10.0, 15.0, 20.0, 25.0, np.inf)
 ORACLE = "true SUMO IDM (oracle)"
 
 
@@ -136,7 +140,24 @@ def closed_loop(drivers: list[tuple[Policy, list[str]]], ds: Dataset, log: pd.Da
         "clipped_share": float(pe["clipped_actions"].sum() / steps) if steps else 0.0,
         "ade_m": float(pe.loc[pe["steps"] > 0, "ade_m"].mean()),
         "egos": len(pe), "ego_steps": steps, "led_share": float(led.mean()),
+        "speed_error_by_band": speed_error_by_band(m["vx_log"].to_numpy(), spd_err),
     }
+
+
+def speed_error_by_band(vx_log: np.ndarray, err: np.ndarray) -> list[dict[str, Any]]:
+    """Per band of SPEED_BANDS of the logged speed (m/s): its steps, the mean (bias; positive =
+    the model drives faster than the log) and the RMSE of the simulated minus the logged
+    speed."""
+    band = np.digitize(vx_log, SPEED_BANDS[1:-1], right=True)
+    n = np.bincount(band, minlength=len(SPEED_BANDS) - 1)
+    total = np.bincount(band, err, minlength=n.size)
+    sq = np.bincount(band, err ** 2, minlength=n.size)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return [{"low_mps": SPEED_BANDS[k],
+                 "high_mps": SPEED_BANDS[k + 1] if np.isfinite(SPEED_BANDS[k + 1]) else None,
+                 "steps": int(n[k]),
+                 "mean_mps": float(total[k] / n[k]), "rmse_mps": float(np.sqrt(sq[k] / n[k]))}
+                for k in range(n.size)]
 
 
 def sumo_usa(minutes: float, cache: str) -> Dataset:
@@ -374,8 +395,23 @@ def _table(r: dict[str, Any]) -> str:
                      f"lane-keeping cars, longitudinal only); x IDM = x {t['reference']} "
                      "calibrated on I-80; x oracle = x the true IDM per driver type")
         lines += _rows(t["models"], oracle=True)
+        lines += _band_rows(t["models"])
     lines.append(f"\nwall {r['wall_s']:.0f} s (training {r['train_s']}), load {r['load_avg']}")
     return "\n".join(lines)
+
+
+def _band_rows(models: dict[str, dict[str, Any]]) -> list[str]:
+    """The speed error per band of the logged speed: mean / RMSE (m/s) per model."""
+    first = next(iter(models.values()))["speed_error_by_band"]
+    names = [f"{b['low_mps']:g}-{b['high_mps']:g}" if b["high_mps"] is not None
+             else f">{b['low_mps']:g}" for b in first]
+    lines = ["\nspeed error (simulated - logged) per band of the logged speed (m/s): "
+             "mean / RMSE; steps " + ", ".join(f"{n} {b['steps']}" for n, b in zip(names, first)),
+             f"{'model':<30}" + "".join(f"{n:>14}" for n in names)]
+    for name, m in models.items():
+        lines.append(f"{name:<30}" + "".join(f"{b['mean_mps']:>+7.2f} /{b['rmse_mps']:>5.2f}"
+                                             for b in m["speed_error_by_band"]))
+    return lines
 
 
 def _rows(models: dict[str, dict[str, Any]], oracle: bool = False) -> list[str]:
