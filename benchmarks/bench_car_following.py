@@ -19,7 +19,9 @@ leader (``agents="log"``: the other vehicles replay their logs; lateral action h
 Per model: spacing RMSE (m; while the ego has a logged leader, its simulated gap minus its logged
 gap, which is the logged minus the simulated position), speed RMSE (m/s), min speed, at-fault
 collisions, clipped share, ADE, and the ratios of the two RMSEs to the better calibrated IDM
-(the lower spacing RMSE of the one-step and the spacing fit on these test egos). Models: replay
+(the lower spacing RMSE of the one-step and the spacing fit on these test egos); in the JSON
+also the speed error per band of the logged speed (``speed_error_by_band``: steps, mean,
+RMSE per SPEED_BANDS band), which the table prints for the transfer. Models: replay
 (the floor), constant velocity, IDM one-step, IDM spacing-calibrated, and per ``--recovery``
 method the localized LSTM at 100 % and the DLIRL archetype (learned cumulants) trained on
 I-80, each choosing its epoch by ``--selection`` (closed-loop: dlirl.train.selection on the
