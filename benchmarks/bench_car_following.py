@@ -8,7 +8,7 @@ on SUMO `usa` car following (transfer), and what the learned models' actions res
         [--drop-prev-action]
         [--usa-minutes 3]
         [--usa-egos 40] [--no-transfer] [--cache out/bench-cache] [--test-share 0.3]
-        [--val-share 0.1] [--seed 0] [--json]
+        [--val-share 0.1] [--val-egos 20] [--seed 0] [--json]
 
 Split by time block, because a platoon's vehicles are correlated: the vehicles that enter in the
 last ``--test-share`` of the recording's time are the test egos, those entering in the
@@ -72,7 +72,7 @@ from dlirl.train import SELECTIONS, train_archetype, train_localized
 from dlirl.train.choices import RECOVERY_METHODS
 from dlirl.train.copycat import sensitivities
 from dlirl.train.recovery import RecoveryOptions
-from dlirl.train.selection import CRITERION, ClosedLoopValidator
+from dlirl.train.selection import CRITERION, VALIDATION_EGOS, ClosedLoopValidator
 from dlirl.train.unroll import UNROLL_EVERY, UNROLL_HORIZON, UNROLL_WEIGHT
 
 LEARNED = ("localized LSTM 100 %", "DLIRL archetype", "localized LSTM + IDM prior")
@@ -236,6 +236,9 @@ def main() -> int:
     ap.add_argument("--cache", default="out/bench-cache", help="where SUMO's usa is kept")
     ap.add_argument("--test-share", type=float, default=0.3)
     ap.add_argument("--val-share", type=float, default=0.1)
+    ap.add_argument("--val-egos", type=int, default=VALIDATION_EGOS,
+                    help="validation egos of closed-loop selection (at most the validation "
+                         "block's vehicles)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -270,8 +273,9 @@ def main() -> int:
               "unroll_horizon": args.unroll_horizon, "unroll_weight": args.unroll_weight,
               "unroll_every": args.unroll_every}
     if args.selection == "closed-loop":
-        options["validate"] = ClosedLoopValidator(past, blocks["val"], seed=args.seed,
-                                                  longitudinal_only=True, schema=schema)
+        options["validate"] = ClosedLoopValidator(past, blocks["val"], egos=args.val_egos,
+                                                  seed=args.seed, longitudinal_only=True,
+                                                  schema=schema)
     idm1 = timed("IDM one-step", lambda: calibrate_idm(part["train"], lateral=False))
     idms = timed("IDM spacing", lambda: calibrate_idm(part["train"], lateral=False,
                                                         method="spacing"))
