@@ -68,7 +68,7 @@ SHIFTS: dict[str, tuple[str, str, str | None, float]] = {
     "speedfactor": ("germany-speedfactor", "mean_speed", "free_road_mean", -1.0),
     "tau": ("germany-tau", "median_time_headway", "time_headway", 1.0),
     "accel": ("germany-accel", "std_ax", None, -1.0),
-    "lcspeedgain": ("germany-lcspeedgain", "lane_changes_per_km", None, 1.0),
+    "lcspeedgain": ("germany-lcspeedgain", "lane_changes_per_km", None, -1.0),
 }
 SWAP = ("usa", "china")
 #: the statistics of log_statistics, measured alike on the log and on every rollout

@@ -18,7 +18,7 @@ SHIFTS: dict[str, dict[str, float]] = {
     "germany-speedfactor": {"speedFactor": 0.8},
     "germany-tau": {"tau": 1.6},
     "germany-accel": {"accel": 0.6, "decel": 0.7},
-    "germany-lcspeedgain": {"lcSpeedGain": 4.0},
+    "germany-lcspeedgain": {"lcSpeedGain": 0.01},
     "germany-null": {},
 }
 
@@ -64,7 +64,7 @@ def test_the_moderate_drivers_values_by_hand() -> None:
     assert moderate["germany-speedfactor"]["speedFactor"] == 0.776  # 0.97 x 0.8
     assert moderate["germany-tau"]["tau"] == 2.4  # 1.5 x 1.6
     assert (moderate["germany-accel"]["accel"], moderate["germany-accel"]["decel"]) == (0.96, 2.1)
-    assert moderate["germany-lcspeedgain"]["lcSpeedGain"] == 4.0  # 1.0 x 4
+    assert moderate["germany-lcspeedgain"]["lcSpeedGain"] == 0.01  # 1.0 x 0.01
 
 
 def _write(tmp_path: Path, text: str, name: str = "mine.toml") -> Path:
