@@ -7,10 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 import pytest
 
 from dlirl.data.dataset import (
     Dataset,
+    DatasetColumns,
     DatasetMeta,
     RecordingMeta,
     assign_lanes,
@@ -70,6 +72,36 @@ def test_validate_names_column_and_row(edit, match: str) -> None:  # type: ignor
     bad = Dataset(edit(ds.tracks.copy()), ds.meta)
     with pytest.raises(DataFormatError, match=match):
         bad.validate()
+    with pytest.raises(DataFormatError, match=match):  # the same rows as numpy columns
+        _as_columns(bad).validate()
+
+
+def _as_columns(ds: Dataset) -> DatasetColumns:
+    """``ds`` as the numpy columns ``dlirl ingest`` builds (strings as codes)."""
+    strings = {}
+    for c in ("recording_id", "vehicle_class"):
+        codes, values = pd.factorize(ds.tracks[c])
+        strings[c] = (codes, [str(v) for v in values])
+    numbers = {c: ds.tracks[c].to_numpy() for c in ds.tracks.columns if c not in strings}
+    return DatasetColumns(numbers=numbers, strings=strings, meta=ds.meta)
+
+
+def test_columns_summarise_and_write_as_the_frame(tmp_path: Path) -> None:
+    """The numpy columns of ``dlirl ingest`` give the Dataset's summary, table and frame;
+    classes with as many vehicles come in order of first appearance (pandas' value_counts):
+    by hand, a/1 truck, a/2 car, b/1 car, and with b/1 a truck too, 2 trucks then 1 car."""
+    ds = _ds()
+    ds.tracks["vehicle_class"] = np.where(ds.tracks["track_id"].to_numpy() == 1, "truck", "car")
+    ds.tracks["vehicle_class"] = ds.tracks["vehicle_class"].astype("str")
+    cols = _as_columns(ds)
+    cols.validate()
+    assert cols.summary() == ds.summary()
+    assert list(ds.summary()["vehicle_classes"].items()) == [("truck", 2), ("car", 1)]
+    tie = ds.filter(recordings=["a"])
+    assert list(tie.summary()["vehicle_classes"].items()) == [("truck", 1), ("car", 1)]
+    table = pa.Table.from_pandas(ds.tracks, preserve_index=False)
+    assert cols.to_arrow().equals(table.replace_schema_metadata(None))
+    pd.testing.assert_frame_equal(cols.to_dataset().tracks, ds.tracks)
 
 
 def test_failed_write_leaves_nothing_and_keeps_old(tmp_path: Path) -> None:

@@ -4,6 +4,9 @@ everything at once, and nothing written when a later recording is bad."""
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pandas as pd
@@ -49,3 +52,18 @@ def test_a_bad_later_recording_leaves_nothing(tmp_path: Path, capsys) -> None:
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "02_tracksMeta.csv" in err[0] and "Lorry" in err[0]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["raw"]  # no half-written dataset
+
+
+def test_ingest_of_highd_imports_no_pandas(tmp_path: Path) -> None:
+    """``dlirl ingest --format highd`` reads, checks and writes numpy and Arrow columns: it
+    never imports pandas (a third of its start-up; BENCHMARKS.md, "Full size")."""
+    src = _two_recordings(tmp_path / "raw")
+    code = ("import sys, contextlib, io\nfrom dlirl.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()):\n"
+            f"    rc = main(['ingest', '--format', 'highd', {str(src)!r}, '-o', "
+            f"{str(tmp_path / 'canon')!r}, '--json'])\n"
+            "print(rc, 'pandas' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    assert out.stdout.split() == ["0", "False"]
+    assert Dataset.open(tmp_path / "canon").summary()["vehicles"] == 5

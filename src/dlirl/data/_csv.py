@@ -15,8 +15,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 
 from dlirl.errors import DataFormatError
@@ -136,25 +136,43 @@ def read_columns(
         raise DataFormatError("no data rows (header only)", file=path)
     out: dict[str, np.ndarray] = {}
     for col in num:
-        arr = table.column(col).to_numpy(zero_copy_only=False)  # float64 NaN where missing
+        arr = _numpy(table.column(col))  # float64 NaN where missing
         if arr.dtype.kind != "i":
             arr = arr.astype(np.float64, copy=False)
             if col not in allow_missing:
                 _check_finite(path, col, arr)
         out[col] = arr
     for col in txt:
-        arr = table.column(col).to_numpy(zero_copy_only=False)
-        if col in strings:
-            nulls = pd.isna(arr)
-            if nulls.any():
-                raise DataFormatError("missing value", file=path, column=col,
-                                      row=int(np.flatnonzero(nulls)[0]) + 1)
-        out[col] = arr
+        column = table.column(col)
+        if col in strings and column.null_count:
+            nulls = column.is_null().to_numpy(zero_copy_only=False)
+            raise DataFormatError("missing value", file=path, column=col,
+                                  row=int(np.flatnonzero(nulls)[0]) + 1)
+        out[col] = _numpy(column)
     return out
+
+
+def _numpy(column: pa.ChunkedArray) -> np.ndarray:
+    """A parsed column (int64, float64 or string) as numpy, without pyarrow's ``to_numpy``
+    (which imports pandas: `dlirl ingest` of highD never loads it): numbers as a read-only
+    view of the combined chunks, those with a missing value as float64 with NaN; strings as
+    an object array of str (None where missing)."""
+    arr = column.combine_chunks()
+    if pa.types.is_string(arr.type) or pa.types.is_large_string(arr.type):
+        return np.array(arr.to_pylist(), dtype=object)
+    if arr.null_count:
+        arr = pc.fill_null(arr.cast(pa.float64()), float("nan"))
+    dtype = np.dtype(np.int64 if pa.types.is_int64(arr.type) else np.float64)
+    if len(arr) == 0:
+        return np.zeros(0, dtype=dtype)
+    return np.frombuffer(arr.buffers()[1], dtype=dtype, count=len(arr),
+                         offset=arr.offset * dtype.itemsize)
 
 
 def read_whitespace(path: Path, names: Sequence[str]) -> dict[str, np.ndarray]:
     """Read a headerless whitespace-separated numeric file with the given column names."""
+    import pandas as pd
+
     if not path.is_file():
         raise DataFormatError("missing file", file=path)
     try:

@@ -8,14 +8,15 @@ from pathlib import Path
 from typing import Any
 
 from dlirl.cliutil import add_json_flag, add_output_flags, emit, output
-from dlirl.data.builtin import is_builtin, list_builtin, load_builtin
-from dlirl.data.dataset import Dataset, merge_summaries, write_parts
+from dlirl.data.dataset import Dataset, DatasetColumns, merge_summaries, write_parts
 from dlirl.data.readers import READERS, read_raw_parts
 from dlirl.errors import DataFormatError
 
 
 def open_dataset(ref: str | Path) -> Dataset:
     """A canonical dataset folder, or a built-in dataset ``NAME`` or ``NAME:SERIES``."""
+    from dlirl.data.builtin import is_builtin, list_builtin, load_builtin  # pandas, scipy
+
     p = Path(ref)
     if p.exists():
         return Dataset.open(p)
@@ -45,7 +46,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     parts, extra = read_raw_parts(args.format, args.src, culture=args.culture)
     summaries = []
 
-    def counted() -> Iterator[Dataset]:  # one recording file in memory at a time
+    def counted() -> Iterator[Dataset | DatasetColumns]:  # one recording file at a time
         for ds in parts:
             summaries.append(ds.summary())
             yield ds
@@ -62,6 +63,8 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
+    from dlirl.data.builtin import list_builtin
+
     items = list_builtin()
     emit(items, args, lambda r: "\n".join(f"{d['name']}: {d['description']} (culture "
                                           f"{d['culture']}, series {', '.join(d['series'])})"

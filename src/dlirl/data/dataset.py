@@ -13,10 +13,9 @@ from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
@@ -24,6 +23,9 @@ import pyarrow.parquet as pq
 from dlirl.errors import DataFormatError, short_repr
 from dlirl.io import atomic_dir, read_json
 from dlirl.names import check_name
+
+if TYPE_CHECKING:  # pandas is imported where a frame is used: `dlirl ingest` never loads it
+    import pandas as pd
 
 FORMAT_VERSION = 1
 TRACKS_FILE = "tracks.parquet"
@@ -339,11 +341,13 @@ class Dataset:
         """Check columns, dtypes, value bounds, uniqueness and frame order, and the meta entries
         (RecordingMeta.check); coerce dtypes in place (docs/data.md, "Validation at load").
 
-        Rows must be in the canonical order: each (recording_id, track_id) one contiguous
+        Rows must be in canonical order: each (recording_id, track_id) one contiguous
         block with strictly increasing frames (which also rules out duplicates). String columns
         may be pandas' ``str`` dtype or object arrays of str. Integer columns may be floats
         holding whole numbers. Rows in errors are 1-based.
         """
+        import pandas as pd
+
         file = file if file is not None else "tracks"
         for name, rec in self.meta.recordings.items():
             rec.check(name, file=meta_file if meta_file is not None else file)
@@ -363,48 +367,9 @@ class Dataset:
             raise DataFormatError(f"unknown vehicle class {short_repr(df['vehicle_class'].iloc[row])} "
                                   f"(known: {', '.join(VEHICLE_CLASSES)})", file=file,
                                   column="vehicle_class", row=row + 1)
-        if len(df) == 0:
-            raise DataFormatError("dataset has no rows", file=file)
         rec_codes, rec_names = pd.factorize(df["recording_id"])
-        for rec in rec_names:  # ids become path parts and 'recording/track' keys
-            check_name(rec, "recording id", partial(DataFormatError, file=file, column="recording_id"))
-        unknown = set(rec_names) - set(self.meta.recordings)
-        if unknown:
-            raise DataFormatError(
-                f"recording {sorted(unknown)[0]!r} has no entry in meta.json", file=file,
-                column="recording_id",
-            )
-        n_lanes = np.array([self.meta.recordings[r].n_lanes for r in rec_names], dtype=np.int64)
-        beyond = df["lane_id"].to_numpy() > n_lanes[rec_codes]
-        if beyond.any():
-            row = int(np.flatnonzero(beyond)[0])
-            rid = rec_names[rec_codes[row]]
-            raise DataFormatError(f"lane {df['lane_id'].iloc[row]} does not exist: recording "
-                                  f"{rid!r} has {n_lanes[rec_codes[row]]} lanes in meta.json",
-                                  file=file, column="lane_id", row=row + 1)
-        tid = df["track_id"].to_numpy()
-        frame = df["frame"].to_numpy()
-        same_track = (rec_codes[1:] == rec_codes[:-1]) & (tid[1:] == tid[:-1])
-        step = np.diff(frame)
-        dup = same_track & (step == 0)
-        if dup.any():
-            row = int(np.flatnonzero(dup)[0]) + 2
-            raise DataFormatError("duplicate (recording_id, track_id, frame)", file=file,
-                                  column="frame", row=row)
-        back = same_track & (step < 0)
-        if back.any():
-            row = int(np.flatnonzero(back)[0]) + 2
-            raise DataFormatError("frames go backwards within a track (rows must be sorted by "
-                                  "recording_id, track_id, frame)", file=file, column="frame", row=row)
-        # each track one block: the (recording, track) keys at block starts must be unique
-        starts = np.r_[0, np.flatnonzero(~same_track) + 1]
-        keys = pd.MultiIndex.from_arrays([rec_codes[starts], tid[starts]])
-        split = keys.duplicated()
-        if split.any():
-            row = int(starts[np.flatnonzero(split)[0]]) + 1
-            raise DataFormatError("a track's rows are not contiguous (rows must be sorted by "
-                                  "recording_id, track_id, frame)", file=file, column="track_id",
-                                  row=row)
+        _check_rows(self.meta, file, rec_codes, [str(r) for r in rec_names],
+                    df["lane_id"].to_numpy(), df["track_id"].to_numpy(), df["frame"].to_numpy())
 
     # --------------------------------------------------------------- queries
     def filter(
@@ -417,6 +382,8 @@ class Dataset:
     ) -> Dataset:
         """Rows of the given recordings, vehicles ((recording, track) pairs or track ids) and
         time window [t_min, t_max]; meta keeps only the recordings that remain."""
+        import pandas as pd
+
         df = self.tracks
         mask = np.ones(len(df), dtype=bool)
         if recordings is not None:
@@ -445,63 +412,158 @@ class Dataset:
 
     def _vehicle_spans(self) -> pd.DataFrame:
         """``vehicles()`` with each vehicle's first and last t (t0, t1) for its duration,
-        sorted by recording_id, track_id. From the blocks of rows where each vehicle's rows
-        are contiguous (the canonical order: no hashing of a million keys), else grouped."""
+        sorted by recording_id, track_id (``vehicle_spans``)."""
+        import pandas as pd
+
         df = self.tracks
         rec_codes, rec_names = pd.factorize(df["recording_id"])
-        tid = df["track_id"].to_numpy()
-        new = np.ones(len(df), dtype=bool)
-        new[1:] = (rec_codes[1:] != rec_codes[:-1]) | (tid[1:] != tid[:-1])
-        starts = np.flatnonzero(new)
-        name_rank = np.argsort(np.argsort(np.asarray(rec_names, dtype=str), kind="stable"))
-        order = np.lexsort((tid[starts], name_rank[rec_codes[starts]]))
-        first = starts[order]
-        if np.any((rec_codes[first[1:]] == rec_codes[first[:-1]])
-                  & (tid[first[1:]] == tid[first[:-1]])):  # a vehicle in several blocks
-            g = df.groupby(["recording_id", "track_id"], sort=True)
-            out = g.agg(n_frames=("frame", "size"), t0=("t", "min"), t1=("t", "max"),
-                        x0=("x", "first"), x1=("x", "last"),
-                        vehicle_class=("vehicle_class", "first"))
-            out["distance"] = (out.pop("x1") - out.pop("x0")).abs()
-            return out.reset_index()
-        last = np.append(starts[1:], len(df))[order] - 1
-        t, x = df["t"].to_numpy(), df["x"].to_numpy()
+        sp = vehicle_spans(rec_codes, [str(r) for r in rec_names], df["track_id"].to_numpy(),
+                           df["t"].to_numpy(), df["x"].to_numpy())
         return pd.DataFrame({
-            "recording_id": df["recording_id"].iloc[first].reset_index(drop=True),
-            "track_id": tid[first], "n_frames": last - first + 1,
-            "t0": np.minimum.reduceat(t, starts)[order],
-            "t1": np.maximum.reduceat(t, starts)[order],
-            "vehicle_class": df["vehicle_class"].iloc[first].reset_index(drop=True),
-            "distance": np.abs(x[last] - x[first]),
+            "recording_id": df["recording_id"].iloc[sp["first"]].reset_index(drop=True),
+            "track_id": sp["track_id"], "n_frames": sp["n_frames"], "t0": sp["t0"],
+            "t1": sp["t1"],
+            "vehicle_class": df["vehicle_class"].iloc[sp["first"]].reset_index(drop=True),
+            "distance": sp["distance"],
         })
 
     def summary(self) -> dict[str, Any]:
         """What ``dlirl data info`` prints: counts, duration, kilometres, lanes, culture."""
-        v = self._vehicle_spans()
-        by_rec = v.groupby("recording_id", sort=True)
-        dur = by_rec["t1"].max() - by_rec["t0"].min()
-        rec_codes = pd.factorize(self.tracks["recording_id"])[0]
-        frame = self.tracks["frame"].to_numpy()
-        span = int(frame.max()) - int(frame.min()) + 1 if len(frame) else 1
-        return {
-            "culture": self.meta.culture,
-            "source_format": self.meta.source_format,
-            "recordings": len(self.meta.recordings),
-            "vehicles": len(v),
-            "rows": len(self.tracks),
-            "frames": int(np.unique(rec_codes * span + (frame - frame.min())).size)
-            if len(frame) else 0,
-            "duration_s": float(dur.sum()),
-            "km_driven": float(v["distance"].sum() / 1000.0),
-            "lanes": {k: r.n_lanes for k, r in self.meta.recordings.items()},
-            "frame_rates_hz": sorted({r.frame_rate for r in self.meta.recordings.values()}),
-            "vehicle_classes": {str(k): int(c) for k, c in v["vehicle_class"].value_counts().items()},
-        }
+        import pandas as pd
+
+        df = self.tracks
+        rec_codes, rec_names = pd.factorize(df["recording_id"])
+        cls_codes, cls_names = pd.factorize(df["vehicle_class"])
+        return summarize(self.meta, rec_codes, [str(r) for r in rec_names],
+                         df["track_id"].to_numpy(), df["frame"].to_numpy(), df["t"].to_numpy(),
+                         df["x"].to_numpy(), cls_codes, [str(c) for c in cls_names])
+
+
+def vehicle_spans(rec_codes: np.ndarray, rec_names: Sequence[str], tid: np.ndarray,
+                  t: np.ndarray, x: np.ndarray) -> dict[str, np.ndarray]:
+    """Per vehicle (recording, track), sorted by recording name then track id: its first and
+    last row (``first``, ``last``: indices of the rows as given), ``track_id``, ``n_frames``,
+    first and last t (``t0``, ``t1``: min and max) and ``distance`` |x_last - x_first|. From
+    the blocks of rows of each vehicle: no hashing of a million keys; rows scattered over
+    several blocks are first put together by a stable sort (their order kept)."""
+    rec_codes = np.asarray(rec_codes, dtype=np.int64)
+    name_rank = np.argsort(np.argsort(np.asarray(rec_names, dtype=str), kind="stable"))
+    rank = name_rank[rec_codes] if len(rec_names) else rec_codes
+    n = len(tid)
+    in_order = n < 2 or bool(np.all((rank[1:] > rank[:-1]) | (
+        (rank[1:] == rank[:-1]) & (tid[1:] >= tid[:-1]))))
+    rows = np.arange(n) if in_order else np.lexsort((tid, rank))  # lexsort is stable
+    r_rank, r_tid = rank[rows], tid[rows]
+    new = np.ones(n, dtype=bool)
+    new[1:] = (r_rank[1:] != r_rank[:-1]) | (r_tid[1:] != r_tid[:-1])
+    starts = np.flatnonzero(new)
+    ends = np.append(starts[1:], n) - 1
+    t_sorted = t[rows]
+    first, last = rows[starts], rows[ends]
+    return {
+        "first": first, "last": last, "track_id": tid[first], "n_frames": ends - starts + 1,
+        "t0": np.minimum.reduceat(t_sorted, starts) if n else np.zeros(0),
+        "t1": np.maximum.reduceat(t_sorted, starts) if n else np.zeros(0),
+        "distance": np.abs(x[last] - x[first]),
+    }
+
+
+def summarize(meta: DatasetMeta, rec_codes: np.ndarray, rec_names: Sequence[str],
+              tid: np.ndarray, frame: np.ndarray, t: np.ndarray, x: np.ndarray,
+              class_codes: np.ndarray, class_names: Sequence[str]) -> dict[str, Any]:
+    """``Dataset.summary`` of rows given as arrays, the string columns as codes into their
+    distinct values (``rec_names``, ``class_names``), in the order the rows come."""
+    rec_codes = np.asarray(rec_codes, dtype=np.int64)
+    sp = vehicle_spans(rec_codes, rec_names, tid, t, x)
+    v_rec = rec_codes[sp["first"]]
+    # per recording (by name): the last t of its vehicles minus the first
+    t0 = np.full(len(rec_names), np.inf)
+    t1 = np.full(len(rec_names), -np.inf)
+    np.minimum.at(t0, v_rec, sp["t0"])
+    np.maximum.at(t1, v_rec, sp["t1"])
+    present = np.zeros(len(rec_names), dtype=bool)
+    present[v_rec] = True
+    by_name = [k for k in np.argsort(np.asarray(rec_names, dtype=str), kind="stable")
+               if present[k]]
+    dur = (t1 - t0)[by_name]
+    span = int(frame.max()) - int(frame.min()) + 1 if len(frame) else 1
+    # vehicles per class, most first (ties: in order of first appearance)
+    v_cls = np.asarray(class_codes, dtype=np.int64)[sp["first"]]
+    counts = np.bincount(v_cls, minlength=len(class_names))
+    seen = np.full(len(class_names), len(v_cls))
+    np.minimum.at(seen, v_cls, np.arange(len(v_cls)))
+    by_count = np.lexsort((seen, -counts))
+    return {
+        "culture": meta.culture,
+        "source_format": meta.source_format,
+        "recordings": len(meta.recordings),
+        "vehicles": len(sp["first"]),
+        "rows": len(tid),
+        "frames": int(np.unique(rec_codes * span + (frame - frame.min())).size)
+        if len(frame) else 0,
+        "duration_s": float(dur.sum()),
+        "km_driven": float(sp["distance"].sum() / 1000.0),
+        "lanes": {k: r.n_lanes for k, r in meta.recordings.items()},
+        "frame_rates_hz": sorted({r.frame_rate for r in meta.recordings.values()}),
+        "vehicle_classes": {str(class_names[k]): int(counts[k]) for k in by_count
+                            if counts[k] > 0},
+    }
+
+
+def _check_rows(meta: DatasetMeta, file: object, rec_codes: np.ndarray,
+                rec_names: Sequence[str], lane: np.ndarray, tid: np.ndarray,
+                frame: np.ndarray) -> None:
+    """The checks of ``Dataset.validate`` across rows: at least one row, valid recording ids
+    with meta entries, lanes that exist, and the canonical order (each track one block of
+    strictly increasing frames). ``rec_codes`` index ``rec_names``, one per row."""
+    if len(tid) == 0:
+        raise DataFormatError("dataset has no rows", file=file)
+    for rec in rec_names:  # ids become path parts and 'recording/track' keys
+        check_name(rec, "recording id", partial(DataFormatError, file=file, column="recording_id"))
+    unknown = set(rec_names) - set(meta.recordings)
+    if unknown:
+        raise DataFormatError(
+            f"recording {sorted(unknown)[0]!r} has no entry in meta.json", file=file,
+            column="recording_id",
+        )
+    n_lanes = np.array([meta.recordings[r].n_lanes for r in rec_names], dtype=np.int64)
+    beyond = lane > n_lanes[rec_codes]
+    if beyond.any():
+        row = int(np.flatnonzero(beyond)[0])
+        rid = rec_names[rec_codes[row]]
+        raise DataFormatError(f"lane {lane[row]} does not exist: recording "
+                              f"{rid!r} has {n_lanes[rec_codes[row]]} lanes in meta.json",
+                              file=file, column="lane_id", row=row + 1)
+    same_track = (rec_codes[1:] == rec_codes[:-1]) & (tid[1:] == tid[:-1])
+    step = np.diff(frame)
+    dup = same_track & (step == 0)
+    if dup.any():
+        row = int(np.flatnonzero(dup)[0]) + 2
+        raise DataFormatError("duplicate (recording_id, track_id, frame)", file=file,
+                              column="frame", row=row)
+    back = same_track & (step < 0)
+    if back.any():
+        row = int(np.flatnonzero(back)[0]) + 2
+        raise DataFormatError("frames go backwards within a track (rows must be sorted by "
+                              "recording_id, track_id, frame)", file=file, column="frame", row=row)
+    # each track one block: the (recording, track) keys at block starts must be unique
+    starts = np.r_[0, np.flatnonzero(~same_track) + 1]
+    k_rec, k_tid = rec_codes[starts], tid[starts]
+    order = np.lexsort((k_tid, k_rec))  # stable: a repeated key's later blocks come later
+    again = (k_rec[order][1:] == k_rec[order][:-1]) & (k_tid[order][1:] == k_tid[order][:-1])
+    if again.any():
+        row = int(starts[order[1:][again].min()]) + 1
+        raise DataFormatError("a track's rows are not contiguous (rows must be sorted by "
+                              "recording_id, track_id, frame)", file=file, column="track_id",
+                              row=row)
+
 
 
 def _check_column(df: pd.DataFrame, col: str, dtype: str, file: object) -> None:
     """One column of ``df``: its dtype (coerced in place where lossless), finiteness, whole
     numbers in integer columns and the physical BOUNDS."""
+    import pandas as pd
+
     if dtype == "string":
         if df[col].isna().any():
             row = int(np.flatnonzero(df[col].isna().to_numpy())[0]) + 1
@@ -511,10 +573,17 @@ def _check_column(df: pd.DataFrame, col: str, dtype: str, file: object) -> None:
                 and pd.api.types.infer_dtype(df[col], skipna=False) == "string"):
             df[col] = df[col].astype(str)
         return
-    values = df[col].to_numpy()
+    coerced = _check_values(df[col].to_numpy(), col, dtype, file)
+    if coerced is not None:
+        df[col] = coerced
+
+
+def _check_values(values: np.ndarray, col: str, dtype: str, file: object) -> np.ndarray | None:
+    """The checks of one numeric or bool column ``col`` (``_check_column``); the values
+    coerced to ``dtype`` where they must be stored so (None: keep them as they are)."""
     if values.dtype == bool:
         if dtype == "bool":
-            return
+            return None
         values = values.astype(np.int64)  # then checked like any number (a length of 0 is bad)
     if not np.issubdtype(values.dtype, np.number):
         raise DataFormatError(f"non-numeric dtype {values.dtype}", file=file, column=col)
@@ -531,8 +600,7 @@ def _check_column(df: pd.DataFrame, col: str, dtype: str, file: object) -> None:
             row = int(np.flatnonzero(bad)[0]) + 1
             raise DataFormatError(f"expected true/false (or 0/1), got {values[row - 1].item()!r}",
                                   file=file, column=col, row=row)
-        df[col] = values.astype(bool)
-        return
+        return values.astype(bool)
     if dtype == "int64" and not np.issubdtype(values.dtype, np.integer):
         bad = (values != np.round(values)) | (np.abs(values) > MAX_INT)
         if bad.any():
@@ -554,10 +622,102 @@ def _check_column(df: pd.DataFrame, col: str, dtype: str, file: object) -> None:
             raise DataFormatError(f"value {values[row - 1].item()!r} is physically impossible "
                                   f"(must be {span}, SI units)", file=file, column=col, row=row)
     if values.dtype != np.dtype(dtype):
-        df[col] = values.astype(dtype)
+        return values.astype(dtype)
+    return None
 
 
-def write_parts(path: str | Path, parts: Iterable[Dataset], *, validate: bool = True,
+@dataclass
+class DatasetColumns:
+    """A canonical dataset (or a part of one) as numpy columns, without pandas: what
+    ``dlirl ingest`` reads, checks, summarises and writes. The string columns are codes into
+    their distinct values (``strings[col] = (codes, values)``), every other column of
+    COLUMNS/OPTIONAL_COLUMNS a numpy array in ``numbers``; rows in canonical order.
+    ``Dataset.tracks`` of the same rows is ``to_dataset().tracks``."""
+
+    numbers: dict[str, np.ndarray]
+    strings: dict[str, tuple[np.ndarray, list[str]]]
+    meta: DatasetMeta
+
+    def validate(self, *, file: object = None) -> None:
+        """``Dataset.validate`` of these rows (the same checks and messages)."""
+        file = file if file is not None else "tracks"
+        for name, rec in self.meta.recordings.items():
+            rec.check(name, file=file)
+        for col in COLUMNS:
+            if col not in self.numbers and col not in self.strings:
+                raise DataFormatError("missing required column", file=file, column=col)
+        for col, dtype in {**COLUMNS, **OPTIONAL_COLUMNS}.items():
+            if col in self.numbers:
+                coerced = _check_values(self.numbers[col], col, dtype, file)
+                if coerced is not None:
+                    self.numbers[col] = coerced
+        codes, classes = self.strings["vehicle_class"]
+        unknown = ~np.isin(np.asarray(classes, dtype=str), VEHICLE_CLASSES)
+        if unknown.any():
+            row = int(np.flatnonzero(unknown[codes])[0])
+            raise DataFormatError(f"unknown vehicle class {short_repr(classes[codes[row]])} "
+                                  f"(known: {', '.join(VEHICLE_CLASSES)})", file=file,
+                                  column="vehicle_class", row=row + 1)
+        rec_codes, rec_names = self.strings["recording_id"]
+        _check_rows(self.meta, file, rec_codes, rec_names, self.numbers["lane_id"],
+                    self.numbers["track_id"], self.numbers["frame"])
+
+    def summary(self) -> dict[str, Any]:
+        """``Dataset.summary`` of these rows."""
+        n = self.numbers
+        return summarize(self.meta, *self.strings["recording_id"], n["track_id"], n["frame"],
+                         n["t"], n["x"], *self.strings["vehicle_class"])
+
+    def to_arrow(self) -> pa.Table:
+        """The rows as the table ``write_parts`` writes (strings as large_string, the column
+        order of COLUMNS then OPTIONAL_COLUMNS): the same table as a ``Dataset``'s."""
+        cols: dict[str, pa.Array] = {}
+        for col in (*COLUMNS, *OPTIONAL_COLUMNS):
+            if col in self.strings:
+                codes, values = self.strings[col]
+                cols[col] = pa.DictionaryArray.from_arrays(
+                    _arrow_array(np.asarray(codes, dtype=np.int64)),
+                    _arrow_strings(values)).cast(pa.large_string())
+            elif col in self.numbers:
+                cols[col] = _arrow_array(self.numbers[col])
+        return pa.Table.from_arrays(list(cols.values()), names=list(cols))
+
+    def to_dataset(self) -> Dataset:
+        """The same rows as a ``Dataset`` (a pandas frame on the same arrays)."""
+        import pandas as pd
+
+        cols: dict[str, Any] = {}
+        for col in (*COLUMNS, *OPTIONAL_COLUMNS):
+            if col in self.strings:
+                codes, values = self.strings[col]
+                cols[col] = pd.Series(np.asarray(values, dtype=object)[codes], dtype="str")
+            elif col in self.numbers:
+                cols[col] = self.numbers[col]
+        return Dataset(tracks=pd.DataFrame(cols, copy=False), meta=self.meta)
+
+
+def _arrow_array(values: np.ndarray) -> pa.Array:
+    """A numeric or bool numpy array as an Arrow array (numbers without a copy), built from
+    its buffer: ``pa.array`` would import pandas to ask whether it is a pandas object."""
+    values = np.ascontiguousarray(values)
+    if values.dtype == bool:
+        bits = np.packbits(values, bitorder="little")
+        return pa.Array.from_buffers(pa.bool_(), len(values), [None, pa.py_buffer(bits)])
+    return pa.Array.from_buffers(pa.from_numpy_dtype(values.dtype), len(values),
+                                 [None, pa.py_buffer(values)])
+
+
+def _arrow_strings(values: Sequence[str]) -> pa.Array:
+    """A few str values as an Arrow large_string array (from its buffers, as _arrow_array)."""
+    data = [v.encode() for v in values]
+    offsets = np.zeros(len(data) + 1, dtype=np.int64)
+    np.cumsum([len(d) for d in data], out=offsets[1:])
+    return pa.Array.from_buffers(pa.large_string(), len(data),
+                                 [None, pa.py_buffer(offsets), pa.py_buffer(b"".join(data))])
+
+
+def write_parts(path: str | Path, parts: Iterable[Dataset | DatasetColumns], *,
+                validate: bool = True,
                 extra: dict[str, Any] | None = None) -> Path:
     """Write the dataset folder ``path`` from ``parts`` (datasets of different recordings,
     in turn: one part in memory at a time; each validated unless its reader did) atomically,
@@ -576,7 +736,8 @@ def write_parts(path: str | Path, parts: Iterable[Dataset], *, validate: bool = 
                     raise DataFormatError(f"recording {rec!r} appears twice", file=path)
                 meta = part.meta if meta is None else replace(
                     meta, recordings={**meta.recordings, **part.meta.recordings})
-                table = pa.Table.from_pandas(part.tracks, preserve_index=False)
+                table = (part.to_arrow() if isinstance(part, DatasetColumns)
+                         else pa.Table.from_pandas(part.tracks, preserve_index=False))
                 if writer is None:
                     writer = pq.ParquetWriter(tmp / TRACKS_FILE, table.schema, compression="zstd")
                 try:

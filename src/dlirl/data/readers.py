@@ -9,7 +9,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from dlirl.data.dataset import Dataset
+from dlirl.data.dataset import Dataset, DatasetColumns
 from dlirl.errors import ConfigError
 
 #: format name -> (module, function). Imported lazily so that a reader's dependencies (and a
@@ -53,10 +53,11 @@ def read_raw(format: str, src: str | Path, *, culture: str | None = None) -> Dat
 
 
 def read_raw_parts(format: str, src: str | Path, *, culture: str | None = None
-                   ) -> tuple[Iterator[Dataset], dict[str, Any]]:
+                   ) -> tuple[Iterator[Dataset | DatasetColumns], dict[str, Any]]:
     """``read_raw`` one recording file at a time where the format's reader can
-    (``iter_<reader>``: highD, AD4CHE), so that ``dlirl ingest`` holds one in memory; else the
-    whole dataset as one part. Also the meta ``extra`` of all, complete once exhausted."""
+    (``iter_<reader>``: highD, AD4CHE, as numpy columns without pandas), so that ``dlirl
+    ingest`` holds one in memory; else the whole dataset as one part. Also the meta ``extra``
+    of all, complete once exhausted."""
     module, func = READERS.get(format, ("", ""))
     get_reader(format)  # the error for an unknown format
     label = culture if culture is not None else DEFAULT_CULTURE.get(format)
@@ -66,9 +67,9 @@ def read_raw_parts(format: str, src: str | Path, *, culture: str | None = None
         return iter([ds]), ds.meta.extra
     parts, extra = by_file(Path(src))
 
-    def relabelled() -> Iterator[Dataset]:
+    def relabelled() -> Iterator[Dataset | DatasetColumns]:
         for ds in parts:
-            yield ds if label is None or label == ds.meta.culture else Dataset(
-                tracks=ds.tracks, meta=replace(ds.meta, culture=label))
+            yield ds if label is None or label == ds.meta.culture else replace(
+                ds, meta=replace(ds.meta, culture=label))
 
     return relabelled(), extra

@@ -8,7 +8,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from dlirl.data.dataset import Dataset
+from dlirl.data.dataset import Dataset, DatasetColumns
 from dlirl.data.formats.levelx import Layout, iter_levelx, read_levelx
 
 #: AD4CHE: laneId >= 100 marks ramps and other areas off the main line.
@@ -30,6 +30,6 @@ def read_ad4che(path: str | Path, *, culture: str = "china") -> Dataset:
 
 
 def iter_ad4che(path: str | Path, *, culture: str = "china"
-                ) -> tuple[Iterator[Dataset], dict[str, Any]]:
+                ) -> tuple[Iterator[DatasetColumns], dict[str, Any]]:
     """``read_ad4che`` one recording file at a time (dlirl.data.formats.levelx.iter_levelx)."""
     return iter_levelx(path, AD4CHE, culture)

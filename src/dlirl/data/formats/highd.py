@@ -6,14 +6,13 @@ from __future__ import annotations
 import re
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 import pyarrow.csv as pacsv
 
-from dlirl.data.dataset import NEIGHBOUR_COLUMNS, Dataset
+from dlirl.data.dataset import NEIGHBOUR_COLUMNS, Dataset, DatasetColumns
 from dlirl.data.formats.levelx import (
     NEIGHBOUR_MAP,
     RECORDING_META_HEADER,
@@ -26,6 +25,9 @@ from dlirl.data.formats.levelx import (
 )
 from dlirl.errors import DataFormatError
 from dlirl.io import atomic_dir
+
+if TYPE_CHECKING:  # only the writer uses pandas: reading highD (dlirl ingest) never loads it
+    import pandas as pd
 
 __all__ = ["HIGHD", "NEIGHBOUR_MAP", "RECORDING_META_HEADER", "TRACKS_HEADER",
            "TRACKS_META_HEADER", "find_recordings", "iter_highd", "read_highd", "write_highd"]
@@ -43,7 +45,7 @@ def read_highd(path: str | Path, *, culture: str = "germany") -> Dataset:
 
 
 def iter_highd(path: str | Path, *, culture: str = "germany"
-               ) -> tuple[Iterator[Dataset], dict[str, Any]]:
+               ) -> tuple[Iterator[DatasetColumns], dict[str, Any]]:
     """``read_highd`` one recording file at a time (dlirl.data.formats.levelx.iter_levelx)."""
     return iter_levelx(path, HIGHD, culture)
 
@@ -127,6 +129,8 @@ def write_highd(dataset: Dataset, out_dir: str | Path, recording_number: int = 1
 
 def _write_one(ds: Dataset, tmp: Path, number: int, up_name: str | None,
                low_name: str | None, decimals: int | None) -> None:
+    import pandas as pd
+
     df_all = ds.tracks
     rid = df_all["recording_id"].to_numpy()
     parts, bounds_img, limits, rates = [], {}, [], set()

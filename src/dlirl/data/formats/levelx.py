@@ -27,18 +27,17 @@ Conversions (see docs/data.md, "highD"):
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pandas as pd
-import pyarrow as pa
 
 from dlirl.data._csv import check_integer, check_track_order, header_of, read_columns
 from dlirl.data.dataset import (
     NEIGHBOUR_COLUMNS,
     Dataset,
+    DatasetColumns,
     DatasetMeta,
     RecordingMeta,
     assign_lanes,
@@ -142,6 +141,8 @@ def _derived_boundaries(y: np.ndarray, lane_raw: np.ndarray) -> tuple[np.ndarray
     """Boundaries (descending) and lane ids from lateral positions when no markings are given:
     the median y of each raw lane id, ordered left to right; boundaries midway between
     neighbouring lanes, outer edges half a median lane spacing (3.5 m for one lane) outside."""
+    import pandas as pd
+
     _, inv = np.unique(lane_raw, return_inverse=True)
     med = pd.Series(y).groupby(inv).median().to_numpy()
     order = np.argsort(-med)  # leftmost (largest y) first
@@ -271,7 +272,7 @@ def _lanes(layout: Layout, direction: np.ndarray, y: np.ndarray, lane_raw: np.nd
 
 
 def _read_levelx(prefix: str, tracks_p: Path, meta_p: Path, rec_p: Path, layout: Layout,
-                 ) -> tuple[pd.DataFrame, dict[str, RecordingMeta], dict[str, Any]]:
+                 culture: str) -> tuple[DatasetColumns, dict[str, Any]]:
     rate, limit, up, low = _recording_meta(rec_p, layout)
     smid, morder, mdir, classes = _vehicle_meta(meta_p, layout)
     tr, have_nb = _tracks(tracks_p)
@@ -303,11 +304,8 @@ def _read_levelx(prefix: str, tracks_p: Path, meta_p: Path, rec_p: Path, layout:
     else:
         order = np.lexsort((frame, tid, rec_code))
     f0 = min(1, int(frame.min()))
-    rec_str = pa.DictionaryArray.from_arrays(
-        pa.array(rec_code[order]), pa.array([f"{prefix}-lower", f"{prefix}-upper"]),
-    ).cast(pa.large_string())
-    cols: dict[str, Any] = {
-        "recording_id": None,
+    cls_names, cls_codes = np.unique(classes, return_inverse=True)
+    numbers: dict[str, np.ndarray] = {
         "track_id": tid,
         "frame": frame,
         "t": (frame - f0) / rate,
@@ -320,16 +318,18 @@ def _read_levelx(prefix: str, tracks_p: Path, meta_p: Path, rec_p: Path, layout:
         "length": length,
         "width": width,
         "lane_id": lane,
-        "vehicle_class": classes.astype(object)[mrow],
     }
     if have_nb:
         for raw, canon in NEIGHBOUR_MAP.items():
-            cols[canon] = check_integer(tracks_p, raw, tr[raw])
+            numbers[canon] = check_integer(tracks_p, raw, tr[raw])
     if layout.main_line_max_lane is not None:
-        cols["on_main_line"] = on_main
+        numbers["on_main_line"] = on_main
     take = (lambda a: a) if sorted_already else (lambda a: a[order])
-    df = pd.DataFrame({k: (pd.Series(rec_str, dtype="str") if v is None else take(np.asarray(v)))
-                       for k, v in cols.items()}, copy=False)  # no block consolidation copy
+    sides = [d for d in (2, 1) if (direction == d).any()]  # "-lower" sorts before "-upper"
+    rec_names = [f"{prefix}-{_SIDE[d]}" for d in sides]
+    rec_of_row = (rec_code if len(sides) == 2 else np.zeros(len(tid), dtype=np.int32))
+    strings = {"recording_id": (take(rec_of_row), rec_names),
+               "vehicle_class": (take(cls_codes[mrow]), [str(c) for c in cls_names])}
     recs: dict[str, RecordingMeta] = {}
     for d in (2, 1):
         sel = direction == d
@@ -343,14 +343,18 @@ def _read_levelx(prefix: str, tracks_p: Path, meta_p: Path, rec_p: Path, layout:
     extra: dict[str, Any] = {"t_origin_frame": f0}
     if derived:
         extra[f"derived_lanes_{prefix}"] = derived
-    return df, recs, extra
+    meta = DatasetMeta(source_format=layout.name, culture=culture, recordings=recs, extra={})
+    return DatasetColumns(numbers={k: take(v) for k, v in numbers.items()}, strings=strings,
+                          meta=meta), extra
 
 
 def read_levelx(path: str | Path, layout: Layout, culture: str) -> Dataset:
     """Every recording under ``path`` in the highD layout, read as ``layout`` says, as one
     validated canonical dataset."""
+    import pandas as pd
+
     parts, extra = iter_levelx(path, layout, culture, validate=False)
-    got = list(parts)
+    got = [p.to_dataset() for p in parts]
     tracks = got[0].tracks if len(got) == 1 else pd.concat([d.tracks for d in got],
                                                            ignore_index=True)
     recs = {k: v for d in got for k, v in d.meta.recordings.items()}
@@ -361,10 +365,11 @@ def read_levelx(path: str | Path, layout: Layout, culture: str) -> Dataset:
 
 
 def iter_levelx(path: str | Path, layout: Layout, culture: str, *, validate: bool = True
-                ) -> tuple[Iterator[Dataset], dict[str, Any]]:
-    """The recordings under ``path`` one file at a time (each validated, naming its
-    ``XX_tracks.csv``, unless not ``validate``), for a writer that keeps one in memory at a
-    time; and the meta ``extra`` of them all, complete once the iterator is exhausted."""
+                ) -> tuple[Iterator[DatasetColumns], dict[str, Any]]:
+    """The recordings under ``path`` one file at a time, as numpy columns (no pandas; each
+    validated, naming its ``XX_tracks.csv``, unless not ``validate``), for a writer that
+    keeps one in memory at a time; and the meta ``extra`` of them all, complete once the
+    iterator is exhausted."""
     found = find_recordings(path)
     extra: dict[str, Any] = {
         "reader": layout.name,
@@ -377,19 +382,18 @@ def iter_levelx(path: str | Path, layout: Layout, culture: str, *, validate: boo
     if layout.lanes_note is not None:
         extra["lanes"] = layout.lanes_note
 
-    def parts() -> Iterator[Dataset]:
+    def parts() -> Iterator[DatasetColumns]:
         for prefix, tracks_p, meta_p, rec_p in found:
-            df, r, e = _read_levelx(prefix, tracks_p, meta_p, rec_p, layout)
+            part, e = _read_levelx(prefix, tracks_p, meta_p, rec_p, layout, culture)
             extra["files"].append(str(tracks_p))
             for k, v in e.items():
                 if k == "t_origin_frame":
                     extra.setdefault(k, v)
                 else:
                     extra[k] = v
-            ds = Dataset(tracks=df, meta=DatasetMeta(source_format=layout.name, culture=culture,
-                                                     recordings=r, extra=extra))
+            part.meta = replace(part.meta, extra=extra)
             if validate:
-                ds.validate(file=tracks_p)
-            yield ds
+                part.validate(file=tracks_p)
+            yield part
 
     return parts(), extra
