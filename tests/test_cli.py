@@ -369,3 +369,12 @@ def test_features_without_a_bar_imports_no_tqdm(tmp_path: Path) -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
     assert out.stdout.split() == ["True", "False", "True"]
+
+
+def test_features_imports_pandas_only_while_it_reads() -> None:
+    """``dlirl features`` imports pandas on its own while a second thread reads the dataset
+    (the two overlap): importing the command imports none of it."""
+    code = "import sys\nimport dlirl.features.commands\nprint('pandas' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    assert out.stdout.split() == ["False"]

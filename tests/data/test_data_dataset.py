@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 from dlirl.data.dataset import (
@@ -77,7 +78,8 @@ def test_validate_names_column_and_row(edit, match: str) -> None:  # type: ignor
 
 
 def _as_columns(ds: Dataset) -> DatasetColumns:
-    """``ds`` as the numpy columns ``dlirl ingest`` builds (strings as codes)."""
+    """``ds`` as the numpy columns ``dlirl ingest`` builds (strings as codes), whatever its
+    column dtypes (``Dataset.columns`` is for a validated frame)."""
     strings = {}
     for c in ("recording_id", "vehicle_class"):
         codes, values = pd.factorize(ds.tracks[c])
@@ -181,3 +183,28 @@ def test_opened_tracks_are_views_a_copy_takes_edits(tmp_path: Path) -> None:
     edited = tracks.copy()
     edited.loc[0, "x"] = 5.0
     assert edited["x"].iloc[0] == 5.0 and tracks["x"].iloc[0] == 0.0
+
+
+def test_open_keeping_some_rows_checks_them_all(tmp_path: Path) -> None:
+    """``Dataset.open(keep=...)`` returns the rows of the mask, the frame of the file
+    filtered, after checking every row: a NaN in a row it drops is refused all the same
+    (row 2 of the file); a file with other column types (float track ids) is checked as a
+    frame and gives the same rows."""
+    ds = _ds()
+    ds.write(tmp_path / "d")
+    even = Dataset.open(tmp_path / "d", keep=lambda c: c.numbers["frame"] % 2 == 0)
+    want = ds.tracks[ds.tracks["frame"] % 2 == 0].reset_index(drop=True)
+    pd.testing.assert_frame_equal(even.tracks, want)
+    assert even.meta == ds.meta
+    bad = ds.tracks.copy()
+    bad.loc[1, "x"] = np.nan
+    odd_dir, nan_dir = tmp_path / "odd", tmp_path / "nan"
+    for folder, frame in ((nan_dir, bad), (odd_dir, ds.tracks.astype({"track_id": float}))):
+        folder.mkdir()
+        pq.write_table(pa.Table.from_pandas(frame, preserve_index=False),
+                       folder / "tracks.parquet")
+        (folder / "meta.json").write_text((tmp_path / "d" / "meta.json").read_text())
+    with pytest.raises(DataFormatError, match=r"'x'.*row 2.*NaN"):
+        Dataset.open(nan_dir, keep=lambda c: c.numbers["frame"] % 2 == 0)
+    odd = Dataset.open(odd_dir, keep=lambda c: c.numbers["frame"] % 2 == 0)
+    pd.testing.assert_frame_equal(odd.tracks, want)

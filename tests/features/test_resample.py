@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
+import pandas as pd
 import pytest
 
+from dlirl.data.dataset import Dataset
 from dlirl.errors import ConfigError
-from dlirl.features.resample import decimation, resample, resample_dataset
+from dlirl.features.resample import decimation, decision_rows, resample, resample_dataset
 from dlirl.testing.features import constant_accel_track, make_dataset
 
 
@@ -106,3 +110,22 @@ def test_resample_dataset_sets_the_decision_rate_and_is_idempotent() -> None:
     again = resample(d5, 5.0)
     np.testing.assert_allclose(again["vx"].to_numpy()[1:], d5.tracks["vx"].to_numpy()[1:])
     np.testing.assert_allclose(again["action_ax"].to_numpy()[:-1], 1.0, atol=1e-9)
+
+
+def test_reading_only_the_decision_frames_gives_the_same_resample(tmp_path) -> None:
+    """``dlirl features`` reads only the rows ``resample`` keeps (``decision_rows``): by
+    hand, track 2 starts at native frame 3 of a recording from frame 0 at 25 Hz, so it keeps
+    frames 5, 10, ..., 60 (12 rows) and track 1 frames 0..55 (12 rows); resampling those
+    rows again gives the same frame, neighbour ids included."""
+    ds = make_dataset({1: constant_accel_track(60), 2: {**constant_accel_track(60),
+                                                        "frame": np.arange(3, 63)}})
+    for c in ("preceding_id", "following_id", "left_preceding_id", "left_alongside_id",
+              "left_following_id", "right_preceding_id", "right_alongside_id",
+              "right_following_id"):
+        ds.tracks[c] = 0
+    ds.tracks.loc[ds.tracks.track_id == 2, "following_id"] = 1
+    ds.write(tmp_path / "d")
+    part = Dataset.open(tmp_path / "d", keep=partial(decision_rows, rate_hz=5.0))
+    assert part.tracks.groupby("track_id")["frame"].apply(list).to_dict() == {
+        1: list(range(0, 60, 5)), 2: list(range(5, 65, 5))}
+    pd.testing.assert_frame_equal(resample(part, 5.0), resample(Dataset.open(tmp_path / "d"), 5.0))

@@ -9,7 +9,7 @@ it, the simulator writes its rollouts in it, and the culture profile reads it.
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from pathlib import Path
@@ -259,9 +259,16 @@ class Dataset:
     # ------------------------------------------------------------------ I/O
     @classmethod
     def open(cls, path: str | Path, *, validate: bool = True,
-             recordings: Sequence[str] | None = None) -> Dataset:
+             recordings: Sequence[str] | None = None,
+             keep: Callable[[DatasetColumns], np.ndarray] | None = None) -> Dataset:
         """Read a canonical dataset folder (only the rows and meta entries of ``recordings``,
         where given: see ``recording_groups``). Raises DataFormatError naming the bad file.
+
+        ``keep``: a function of all the rows read (as ``DatasetColumns``, validated first)
+        that gives the mask of the rows to return, such as the decision frames of ``dlirl
+        features``: only those become a pandas frame (the checks are those of ``validate``,
+        on numpy columns; a file whose columns have other types than the canonical ones is
+        validated as a frame, then masked).
 
         The numeric columns of ``tracks`` are read-only views of the file's Arrow buffers (no
         copy of every row): set values on a copy (``tracks.copy()``, or any derived frame),
@@ -269,14 +276,31 @@ class Dataset:
         path = Path(path)
         meta_path, tracks_path = path / META_FILE, path / TRACKS_FILE
         meta = cls.open_meta(path)
+        odd = False  # a file with other column types than the canonical ones
         try:
-            if recordings is None:
+            # strings as indices into their distinct values where only some rows are kept
+            read_dictionary = (None if keep is None else [
+                c for c in pq.read_schema(tracks_path).names if COLUMNS.get(c) == "string"
+                or OPTIONAL_COLUMNS.get(c) == "string"])
+            if recordings is None and keep is not None:  # a chunk per row group: no copies
+                table = pq.ParquetFile(tracks_path, read_dictionary=read_dictionary).read()
+            elif recordings is None:
                 table = pq.read_table(tracks_path)
             else:
-                table = pq.read_table(tracks_path, filters=[
+                table = pq.read_table(tracks_path, read_dictionary=read_dictionary, filters=[
                     ("recording_id", "in", list(recordings))])
                 meta = replace(meta, recordings={r: meta.recordings[r] for r in recordings
                                                  if r in meta.recordings})
+            if keep is not None:
+                cols = DatasetColumns.from_arrow(table, meta)
+                odd = cols is None  # then checked (and coerced) as a frame, as without keep
+                if cols is not None:
+                    if validate:
+                        cols.validate(file=tracks_path, meta_file=meta_path)
+                    table = table.filter(pa.array(keep(cols)))
+                    validate = False
+                del cols
+                table = _decoded(table)
             # a block per column on the Arrow buffers: no copy of every row into pandas'
             # consolidated 2-D blocks (its page faults were most of dlirl features' sys time)
             tracks = table.to_pandas(split_blocks=True, self_destruct=True)
@@ -286,6 +310,8 @@ class Dataset:
         ds = cls(tracks=tracks, meta=meta)
         if validate:
             ds.validate(file=tracks_path, meta_file=meta_path)
+        if odd and keep is not None:
+            ds = cls(tracks=ds.tracks.loc[keep(ds.columns())].reset_index(drop=True), meta=meta)
         return ds
 
     @staticmethod
@@ -429,14 +455,24 @@ class Dataset:
 
     def summary(self) -> dict[str, Any]:
         """What ``dlirl data info`` prints: counts, duration, kilometres, lanes, culture."""
+        return self.columns().summary()
+
+    def columns(self) -> DatasetColumns:
+        """The rows as ``DatasetColumns`` (the frame's arrays; the known string columns as
+        codes into their distinct values). For a validated frame."""
         import pandas as pd
 
-        df = self.tracks
-        rec_codes, rec_names = pd.factorize(df["recording_id"])
-        cls_codes, cls_names = pd.factorize(df["vehicle_class"])
-        return summarize(self.meta, rec_codes, [str(r) for r in rec_names],
-                         df["track_id"].to_numpy(), df["frame"].to_numpy(), df["t"].to_numpy(),
-                         df["x"].to_numpy(), cls_codes, [str(c) for c in cls_names])
+        strings: dict[str, tuple[np.ndarray, list[str]]] = {}
+        numbers: dict[str, np.ndarray] = {}
+        for col, dtype in {**COLUMNS, **OPTIONAL_COLUMNS}.items():
+            if col not in self.tracks.columns:
+                continue
+            if dtype == "string":
+                codes, values = pd.factorize(self.tracks[col])
+                strings[col] = (codes, [str(v) for v in values])
+            else:
+                numbers[col] = self.tracks[col].to_numpy()
+        return DatasetColumns(numbers=numbers, strings=strings, meta=self.meta)
 
 
 def vehicle_spans(rec_codes: np.ndarray, rec_names: Sequence[str], tid: np.ndarray,
@@ -638,11 +674,51 @@ class DatasetColumns:
     strings: dict[str, tuple[np.ndarray, list[str]]]
     meta: DatasetMeta
 
-    def validate(self, *, file: object = None) -> None:
+    @classmethod
+    def from_arrow(cls, table: pa.Table, meta: DatasetMeta) -> DatasetColumns | None:
+        """The columns of a table read from a canonical file, its string columns dictionary
+        encoded, as numpy arrays (numbers without a copy); None unless every column of
+        COLUMNS is there and every known column has its canonical type and no null (a file
+        that ``Dataset.validate`` must check, or coerce, as a frame)."""
+        if len(set(table.column_names)) != table.num_columns or any(
+                c not in table.column_names for c in COLUMNS):
+            return None
+        types = {"int64": pa.int64(), "float64": pa.float64(), "bool": pa.bool_()}
+        numbers: dict[str, np.ndarray] = {}
+        strings: dict[str, tuple[np.ndarray, list[str]]] = {}
+        for col, dtype in {**COLUMNS, **OPTIONAL_COLUMNS}.items():
+            if col not in table.column_names:
+                continue
+            column = table.column(col)
+            if column.null_count:
+                return None
+            if dtype != "string":
+                if column.type != types[dtype]:
+                    return None
+                numbers[col] = column.to_numpy()
+                continue
+            if not (pa.types.is_dictionary(column.type) and (
+                    pa.types.is_string(column.type.value_type)
+                    or pa.types.is_large_string(column.type.value_type))):
+                return None
+            arr = column.unify_dictionaries().combine_chunks()
+            codes = arr.indices.to_numpy(zero_copy_only=False).astype(np.int64)
+            values = arr.dictionary.to_pylist()
+            used = np.flatnonzero(np.bincount(codes, minlength=len(values)))
+            if len(used) < len(values):  # only the values of the rows read
+                remap = np.zeros(len(values), dtype=np.int64)
+                remap[used] = np.arange(len(used))
+                codes, values = remap[codes], [values[k] for k in used]
+            if len(set(values)) != len(values):
+                return None
+            strings[col] = (codes, [str(v) for v in values])
+        return cls(numbers=numbers, strings=strings, meta=meta)
+
+    def validate(self, *, file: object = None, meta_file: object = None) -> None:
         """``Dataset.validate`` of these rows (the same checks and messages)."""
         file = file if file is not None else "tracks"
         for name, rec in self.meta.recordings.items():
-            rec.check(name, file=file)
+            rec.check(name, file=meta_file if meta_file is not None else file)
         for col in COLUMNS:
             if col not in self.numbers and col not in self.strings:
                 raise DataFormatError("missing required column", file=file, column=col)
@@ -694,6 +770,14 @@ class DatasetColumns:
             elif col in self.numbers:
                 cols[col] = self.numbers[col]
         return Dataset(tracks=pd.DataFrame(cols, copy=False), meta=self.meta)
+
+
+def _decoded(table: pa.Table) -> pa.Table:
+    """``table`` with its dictionary-encoded columns as plain (large) strings again."""
+    for k, f in enumerate(table.schema):
+        if pa.types.is_dictionary(f.type):
+            table = table.set_column(k, f.name, table.column(k).cast(pa.large_string()))
+    return table
 
 
 def _arrow_array(values: np.ndarray) -> pa.Array:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import shutil
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +26,7 @@ from dlirl.cliutil import (
 from dlirl.data.dataset import PART_ROWS, Dataset
 from dlirl.errors import ConfigError
 from dlirl.features.extract import MIN_STEPS, ExtractReport, extract_parts, no_samples
+from dlirl.features.resample import decision_rows
 from dlirl.features.samples import Samples, write_shard
 from dlirl.features.schema import LANE_STATE, SCHEMA_NAMES, FeatureSchema
 from dlirl.features.splits import METHODS, SPLITS, make_split
@@ -70,7 +73,9 @@ def write_features(dataset_path: str | Path, out: str | Path, *, lane_state: boo
         report: ExtractReport | None = None
         for k, names in enumerate(progress_bar(groups, progress and len(groups) >= 2,
                                                desc="features", unit="part")):
-            ds = Dataset.open(dataset_path, recordings=None if len(groups) == 1 else names)
+            ds = (_open_importing_pandas if k == 0 else Dataset.open)(
+                dataset_path, recordings=None if len(groups) == 1 else names,
+                keep=partial(decision_rows, rate_hz=schema.decision_rate_hz))
             got, rep = extract_parts(ds, schema, min_steps=min_steps,
                                      progress=progress and len(groups) == 1)
             del ds
@@ -115,6 +120,16 @@ def write_features(dataset_path: str | Path, out: str | Path, *, lane_state: boo
                                     "dataset": str(dataset_path)})
         write_json(tmp / SUMMARY, summary)
     return summary
+
+
+def _open_importing_pandas(path: str | Path, **kw: Any) -> Dataset:
+    """``Dataset.open(path, **kw)`` on a second thread while this one imports pandas (a third
+    of the command's start-up; nothing imports it before): the read, on Arrow's threads
+    without the GIL, and the import overlap."""
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="dlirl-read") as pool:
+        opened = pool.submit(Dataset.open, path, **kw)
+        import pandas  # noqa: F401
+        return opened.result()
 
 
 def _selected(parts: list[Samples], masks: list[np.ndarray]) -> Iterator[Samples]:

@@ -12,10 +12,9 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
 from dlirl.cliutil import progress_bar
 from dlirl.data.dataset import Dataset
@@ -24,6 +23,9 @@ from dlirl.features.resample import resample
 from dlirl.features.samples import Samples
 from dlirl.features.schema import FeatureSchema
 from dlirl.features.state import compute_state, world_from_rows
+
+if TYPE_CHECKING:  # pandas is imported where a frame is used (dlirl features: during its read)
+    import pandas as pd
 
 #: Tracks (segments) with fewer decision steps than this are skipped.
 MIN_STEPS = 5
@@ -51,6 +53,8 @@ class ExtractReport:
 
 def _run_positions(rs: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Position of each row within its gap-free run, the run's length and the run id."""
+    import pandas as pd
+
     n = len(rs)
     rec = np.asarray(pd.factorize(rs["recording_id"])[0], dtype=np.int64)
     tid = rs["track_id"].to_numpy(np.int64)
@@ -125,6 +129,8 @@ def extract_parts(dataset: Dataset, schema: FeatureSchema, *, min_steps: int = M
                   progress: bool = True) -> tuple[list[Samples], ExtractReport]:
     """The samples of each recording of ``dataset`` that has any (possibly none), and the
     report; what ``extract`` concatenates, and ``dlirl features`` writes part by part."""
+    import pandas as pd
+
     no_lanes = [r for r, m in dataset.meta.recordings.items() if m.n_lanes < 1]
     if schema.lane_state and no_lanes:  # the lane values would be made up (as the simulator)
         raise SchemaError(f"the lane-state values need lane boundaries, but recording "

@@ -22,12 +22,15 @@ are kept as they were. Neighbour-id columns keep only neighbours present at the 
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
-from dlirl.data.dataset import NEIGHBOUR_COLUMNS, Dataset
+from dlirl.data.dataset import NEIGHBOUR_COLUMNS, Dataset, DatasetColumns
 from dlirl.errors import ConfigError
+
+if TYPE_CHECKING:  # pandas is imported where a frame is used (dlirl features: during its read)
+    import pandas as pd
 
 #: Columns that resample adds to the canonical ones.
 RESAMPLED_COLUMNS = ("segment", "ax_prev", "ay_prev", "action_ax", "action_ay")
@@ -53,6 +56,8 @@ def resample(dataset: Dataset, rate_hz: float = 5.0) -> pd.DataFrame:
     in, canonical order out); vx/vy are replaced by the backward
     differences of the kept positions.
     """
+    import pandas as pd
+
     df = dataset.tracks
     codes, names = pd.factorize(df["recording_id"])
     rec_all = np.asarray(codes, dtype=np.int64)
@@ -60,10 +65,8 @@ def resample(dataset: Dataset, rate_hz: float = 5.0) -> pd.DataFrame:
     ks = np.array([decimation(fr, rate_hz, recording=str(r)) for fr, r in zip(rates, names)],
                   dtype=np.int64)
     frame_all = df["frame"].to_numpy(np.int64)
-    f0s = np.full(len(names), np.iinfo(np.int64).max)
-    np.minimum.at(f0s, rec_all, frame_all)
-    keep = (frame_all - f0s[rec_all]) % ks[rec_all] == 0
-    out = df.loc[keep].reset_index(drop=True)
+    keep = _at_decision_frames(rec_all, ks, frame_all)
+    out = df if keep.all() else df.loc[keep].reset_index(drop=True)
     rec = rec_all[keep]
     tid = out["track_id"].to_numpy(np.int64)
     fr = frame_all[keep]
@@ -114,6 +117,24 @@ def resample(dataset: Dataset, rate_hz: float = 5.0) -> pd.DataFrame:
         out[c] = cols[c]
     _drop_absent_neighbours(out, rec)
     return out
+
+
+def decision_rows(rows: DatasetColumns, rate_hz: float) -> np.ndarray:
+    """Whether each row is at a decision frame of ``rate_hz``: the rows ``resample`` keeps,
+    for ``Dataset.open(..., keep=...)`` to read only those (``resample`` of them is then
+    ``resample`` of all: each recording's first frame stays)."""
+    codes, names = rows.strings["recording_id"]
+    ks = np.array([decimation(rows.meta.recordings[r].frame_rate, rate_hz, recording=r)
+                   for r in names], dtype=np.int64)
+    return _at_decision_frames(np.asarray(codes, dtype=np.int64), ks,
+                               rows.numbers["frame"].astype(np.int64, copy=False))
+
+
+def _at_decision_frames(rec: np.ndarray, ks: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """Every ``ks[r]``-th frame of each recording r, counted from its first frame."""
+    f0s = np.full(len(ks), np.iinfo(np.int64).max)
+    np.minimum.at(f0s, rec, frame)
+    return (frame - f0s[rec]) % ks[rec] == 0
 
 
 def _drop_absent_neighbours(out: pd.DataFrame, rec: np.ndarray) -> None:

@@ -20,8 +20,9 @@ import hashlib
 import json
 import zipfile
 import zlib
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Iterable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -37,6 +38,8 @@ SHARD_MANIFEST = "samples.json"
 SHARD_FORMAT = "dlirl-samples"
 #: Rows per pass of the checks and copies of a shard (bounded memory whatever its length).
 CHUNK_ROWS = 262_144
+#: Arrays of a shard handed to its writing thread and not yet written and hashed, at most.
+WRITES_AHEAD = 2 * 11
 
 
 @dataclass
@@ -188,33 +191,44 @@ def write_shard(path: str | Path, schema: FeatureSchema, n: int, parts: Iterable
     add up to ``n``), atomically: each part is checked, copied into memory-mapped ``.npy``
     files and hashed, so that only one part is in memory at a time. ``samples.json`` records
     the length, dtypes, shapes, schema and a sha256 of the contents. ``id_width``: characters
-    of the longest recording id of all parts (default: the first part's)."""
-    with atomic_dir(path) as tmp, contextlib.ExitStack() as stack:
+    of the longest recording id of all parts (default: the first part's).
+
+    The writes and hashes run on a second thread, in order (both release the GIL), while
+    this one checks and copies the next part; at most WRITES_AHEAD arrays wait for it."""
+    with atomic_dir(path) as tmp, contextlib.ExitStack() as stack, \
+            ThreadPoolExecutor(max_workers=1, thread_name_prefix="dlirl-shard") as pool:
         files: dict[str, Any] = {}  # array -> (open file, dtype)
         hashes: dict[str, Any] = {k: hashlib.sha256() for k in Samples._ARRAYS}
+        pending: deque[Future[None]] = deque()
         at = 0
-        for part in parts:
-            part.check(file=path)
-            m = len(part)
-            if at + m > n:
-                raise ValueError(f"parts hold more than the {n} samples announced")
-            for k in Samples._ARRAYS:
-                a = getattr(part, k)
-                if k not in files:  # dtypes from the first part
-                    dtype = (np.dtype(f"U{max(id_width or a.astype('U').dtype.itemsize // 4, 1)}")
-                             if k == "recording_id" else a.dtype)
-                    fh = stack.enter_context(open(tmp / f"{k}.npy", "wb"))
-                    np.lib.format.write_array_header_1_0(fh, {
-                        "descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False,
-                        "shape": (n, *a.shape[1:])})
-                    files[k] = (fh, dtype)
-                fh, dtype = files[k]
-                if k == "recording_id" and a.astype("U").dtype.itemsize > dtype.itemsize:
-                    raise ValueError("a recording id longer than id_width")
-                data = np.ascontiguousarray(a, dtype=dtype).data
-                fh.write(data)  # sequential writes: no page faults of a memory map
-                hashes[k].update(data)
-            at += m
+        try:
+            for part in parts:
+                part.check(file=path)
+                m = len(part)
+                if at + m > n:
+                    raise ValueError(f"parts hold more than the {n} samples announced")
+                for k in Samples._ARRAYS:
+                    a = getattr(part, k)
+                    if k not in files:  # dtypes from the first part
+                        dtype = (np.dtype(f"U{max(id_width or a.astype('U').dtype.itemsize // 4, 1)}")
+                                 if k == "recording_id" else a.dtype)
+                        fh = stack.enter_context(open(tmp / f"{k}.npy", "wb"))
+                        np.lib.format.write_array_header_1_0(fh, {
+                            "descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False,
+                            "shape": (n, *a.shape[1:])})
+                        files[k] = (fh, dtype)
+                    fh, dtype = files[k]
+                    if k == "recording_id" and a.astype("U").dtype.itemsize > dtype.itemsize:
+                        raise ValueError("a recording id longer than id_width")
+                    data = np.ascontiguousarray(a, dtype=dtype).data
+                    # sequential writes (no page faults of a memory map), hashed in turn
+                    pending.append(pool.submit(_write_and_hash, fh, hashes[k], data))
+                    while len(pending) > WRITES_AHEAD:
+                        pending.popleft().result()
+                at += m
+        finally:  # every write done (or failed) before the files close
+            while pending:
+                pending.popleft().result()
         if at != n:
             raise ValueError(f"parts hold {at} samples, not the {n} announced")
         if not files:
@@ -225,6 +239,11 @@ def write_shard(path: str | Path, schema: FeatureSchema, n: int, parts: Iterable
         write_json(tmp / SHARD_MANIFEST, {
             "format": SHARD_FORMAT, "version": 1, "samples": n, "schema": schema.to_json(),
             "arrays": arrays, "sha256": _digest(hashes)})
+
+
+def _write_and_hash(fh: Any, hash_: Any, data: memoryview) -> None:
+    fh.write(data)
+    hash_.update(data)
 
 
 def _digest(hashes: dict[str, Any]) -> str:

@@ -42,9 +42,9 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from dlirl.data.dataset import NEIGHBOUR_COLUMNS, DatasetMeta, lane_centres
 from dlirl.errors import DataFormatError, SchemaError
@@ -58,6 +58,9 @@ from dlirl.features.schema import (
     FeatureSchema,
     neighbour_columns,
 )
+
+if TYPE_CHECKING:  # pandas is imported where a frame is used (dlirl features: during its read)
+    import pandas as pd
 
 
 @dataclass
@@ -424,6 +427,8 @@ def world_from_rows(
     NEIGHBOUR_COLUMNS when all are present and ``use_neighbour_ids``. ``recording_codes``
     (codes per row, names) saves factorising recording_id again where the caller has them.
     """
+    import pandas as pd
+
     if recording_codes is None:
         codes, names = pd.factorize(df["recording_id"])
     else:
