@@ -15,11 +15,11 @@ from dlirl.errors import DataFormatError
 
 def open_dataset(ref: str | Path) -> Dataset:
     """A canonical dataset folder, or a built-in dataset ``NAME`` or ``NAME:SERIES``."""
-    from dlirl.data.builtin import is_builtin, list_builtin, load_builtin  # pandas, scipy
-
     p = Path(ref)
     if p.exists():
         return Dataset.open(p)
+    from dlirl.data.builtin import is_builtin, list_builtin, load_builtin  # pandas, scipy
+
     name, _, series = str(ref).partition(":")
     if is_builtin(name):
         return load_builtin(name, series) if series else load_builtin(name)
