@@ -16,6 +16,7 @@ from dlirl.data.formats.highd import (
     read_highd,
     write_highd,
 )
+from dlirl.errors import DataFormatError
 from dlirl.testing.raw import highd_track_rows, write_highd_recording
 
 
@@ -186,3 +187,28 @@ def test_the_old_import_paths_give_the_same_readers() -> None:
     assert [readers.get_reader(f) for f in ("highd", "ad4che", "ngsim", "sumo-fcd")] == [
         read_highd, read_ad4che, f_ngsim.read_ngsim, f_sumo.read_sumo_fcd]
 
+
+
+@pytest.mark.parametrize(("column", "value", "match"), [
+    ("height", "0", "vehicle size must be positive"),
+    ("x", "nan", "missing, NaN or infinite value"),
+    ("precedingId", "2.5", "not a whole number"),
+])
+def test_a_bad_value_deep_in_a_large_file_names_its_row(tmp_path: Path, column: str, value: str,
+                                                         match: str) -> None:
+    """XX_tracks.csv is parsed in blocks of about 1 MB and checked block by block; an error
+    names the file's row all the same: here data row 20,001 of 24,000 (about 3 MB, the
+    third block or later)."""
+    out = write_highd(_canonical(n_frames=8000), tmp_path / "hd", recording_number=7)
+    path = out / "07_tracks.csv"
+    lines = path.read_text().splitlines()
+    assert len(lines) == 24_001 and path.stat().st_size > 2_500_000
+    k = TRACKS_HEADER.index(column)
+    fields = lines[20_001].split(",")
+    fields[k] = value
+    lines[20_001] = ",".join(fields)
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataFormatError, match=rf"07_tracks.csv.*'{column}'.*row 20001.*|"
+                                              rf"07_tracks.csv.*row 20001.*'{column}'") as err:
+        read_highd(out)
+    assert match in str(err.value)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import csv
 import io
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -103,6 +103,69 @@ def read_columns(
     of the file's is a plain integer (parsed as such: no float round trip), else as float64
     like the others, for ``check_integer`` to name the first value that is not one.
     """
+    table, num, txt = _parse(path, numeric=numeric, strings=strings,
+                             optional_numeric=optional_numeric,
+                             optional_strings=optional_strings, integers=integers,
+                             delimiter=delimiter)
+    out: dict[str, np.ndarray] = {}
+    for col in num:
+        out[col] = _joined(_checked_chunks(path, col, table.column(col), col not in allow_missing))
+    for col in txt:
+        column = table.column(col)
+        if col in strings and column.null_count:
+            nulls = column.is_null().to_numpy(zero_copy_only=False)
+            raise DataFormatError("missing value", file=path, column=col,
+                                  row=int(np.flatnonzero(nulls)[0]) + 1)
+        out[col] = np.array(column.to_pylist(), dtype=object)  # no pandas (see _chunks)
+    return out
+
+
+def read_column_chunks(path: Path, *, numeric: Sequence[str],
+                       optional_numeric: Sequence[str] = (), integers: Sequence[str] = (),
+                       delimiter: str = ",") -> dict[str, list[np.ndarray]]:
+    """``read_columns`` of numeric columns, each as the list of the parser's chunks (numpy
+    views of its buffers, in file order, each checked finite): for a reader that puts the
+    rows in its own order with one copy (``gather``) instead of two."""
+    table, num, _ = _parse(path, numeric=numeric, optional_numeric=optional_numeric,
+                           integers=integers, delimiter=delimiter)
+    return {col: _checked_chunks(path, col, table.column(col), True) for col in num}
+
+
+def gather(chunks: Sequence[np.ndarray], dest: np.ndarray | None = None) -> np.ndarray:
+    """The rows of ``chunks`` (one column, in file order) as one array, with one copy: in
+    file order, or row i of the file at ``dest[i]`` (a permutation)."""
+    if dest is None or len(chunks) == 0:
+        return _joined(chunks)
+    out = np.empty(len(dest), dtype=chunks[0].dtype)
+    at = 0
+    for c in chunks:
+        out[dest[at:at + len(c)]] = c
+        at += len(c)
+    return out
+
+
+def in_chunks(path: Path, name: str, chunks: list[np.ndarray],
+              check: Callable[[Path, str, np.ndarray], np.ndarray]) -> list[np.ndarray]:
+    """``check(path, name, chunk)`` of every chunk of a column; where one fails, the error
+    of the whole column (its row counted from the file's start)."""
+    try:
+        return [check(path, name, c) for c in chunks]
+    except DataFormatError:
+        check(path, name, _joined(chunks))
+        raise
+
+
+def _joined(chunks: Sequence[np.ndarray]) -> np.ndarray:
+    return chunks[0] if len(chunks) == 1 else np.concatenate(chunks)
+
+
+def _parse(path: Path, *, numeric: Sequence[str], strings: Sequence[str] = (),
+           optional_numeric: Sequence[str] = (), optional_strings: Sequence[str] = (),
+           integers: Sequence[str] = (), delimiter: str = ","
+           ) -> tuple[pa.Table, list[str], list[str]]:
+    """The Arrow table of the named columns (see ``read_columns``) and the numeric and
+    string columns present; DataFormatError for a missing column, a file pyarrow refuses
+    (the first bad row found by a slow scan) or one without data rows."""
     names = header_of(path, delimiter)
     present = set(names)
     for col in (*numeric, *strings):
@@ -134,39 +197,38 @@ def read_columns(
         raise _scan_for_error(path, names, set(num), delimiter, header=True) from None
     if table.num_rows == 0:
         raise DataFormatError("no data rows (header only)", file=path)
-    out: dict[str, np.ndarray] = {}
-    for col in num:
-        arr = _numpy(table.column(col))  # float64 NaN where missing
-        if arr.dtype.kind != "i":
-            arr = arr.astype(np.float64, copy=False)
-            if col not in allow_missing:
-                _check_finite(path, col, arr)
-        out[col] = arr
-    for col in txt:
-        column = table.column(col)
-        if col in strings and column.null_count:
-            nulls = column.is_null().to_numpy(zero_copy_only=False)
-            raise DataFormatError("missing value", file=path, column=col,
-                                  row=int(np.flatnonzero(nulls)[0]) + 1)
-        out[col] = _numpy(column)
+    return table, num, txt
+
+
+def _checked_chunks(path: Path, name: str, column: pa.ChunkedArray,
+                    finite: bool) -> list[np.ndarray]:
+    """A parsed numeric column as its chunks (``_chunks``), float ones checked finite where
+    ``finite`` (errors name the file's row)."""
+    chunks = _chunks(column)
+    if finite and chunks[0].dtype.kind == "f":
+        in_chunks(path, name, chunks, _finite)
+    return chunks
+
+
+def _finite(path: Path, name: str, values: np.ndarray) -> np.ndarray:
+    _check_finite(path, name, values)
+    return values
+
+
+def _chunks(column: pa.ChunkedArray) -> list[np.ndarray]:
+    """A parsed int64 or float64 column as numpy views of its chunks' buffers (no copy;
+    pyarrow's ``to_numpy`` would import pandas: `dlirl ingest` of highD never loads it);
+    a chunk with a missing value as float64 with NaN."""
+    out = []
+    for arr in column.chunks or [column.combine_chunks()]:
+        if arr.null_count:
+            arr = pc.fill_null(arr.cast(pa.float64()), float("nan"))
+        dtype = np.dtype(np.int64 if pa.types.is_int64(arr.type) else np.float64)
+        out.append(np.zeros(0, dtype=dtype) if len(arr) == 0 else np.frombuffer(
+            arr.buffers()[1], dtype=dtype, count=len(arr), offset=arr.offset * dtype.itemsize))
+    if len({c.dtype for c in out}) > 1:  # int chunks and float chunks (with a missing id)
+        out = [c.astype(np.float64) for c in out]
     return out
-
-
-def _numpy(column: pa.ChunkedArray) -> np.ndarray:
-    """A parsed column (int64, float64 or string) as numpy, without pyarrow's ``to_numpy``
-    (which imports pandas: `dlirl ingest` of highD never loads it): numbers as a read-only
-    view of the combined chunks, those with a missing value as float64 with NaN; strings as
-    an object array of str (None where missing)."""
-    arr = column.combine_chunks()
-    if pa.types.is_string(arr.type) or pa.types.is_large_string(arr.type):
-        return np.array(arr.to_pylist(), dtype=object)
-    if arr.null_count:
-        arr = pc.fill_null(arr.cast(pa.float64()), float("nan"))
-    dtype = np.dtype(np.int64 if pa.types.is_int64(arr.type) else np.float64)
-    if len(arr) == 0:
-        return np.zeros(0, dtype=dtype)
-    return np.frombuffer(arr.buffers()[1], dtype=dtype, count=len(arr),
-                         offset=arr.offset * dtype.itemsize)
 
 
 def read_whitespace(path: Path, names: Sequence[str]) -> dict[str, np.ndarray]:

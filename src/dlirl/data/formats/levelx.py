@@ -33,7 +33,15 @@ from typing import Any
 
 import numpy as np
 
-from dlirl.data._csv import check_integer, check_track_order, header_of, read_columns
+from dlirl.data._csv import (
+    check_integer,
+    check_track_order,
+    gather,
+    header_of,
+    in_chunks,
+    read_column_chunks,
+    read_columns,
+)
 from dlirl.data.dataset import (
     NEIGHBOUR_COLUMNS,
     Dataset,
@@ -213,27 +221,35 @@ def _vehicle_meta(meta_p: Path, layout: Layout
     return smid, morder, mdir, classes
 
 
-def _tracks(tracks_p: Path) -> tuple[dict[str, np.ndarray], bool]:
-    """The numeric columns of XX_tracks.csv, checked, and whether it has the neighbour ids."""
+def _tracks(tracks_p: Path) -> tuple[dict[str, np.ndarray], dict[str, list[np.ndarray]], bool]:
+    """The numeric columns of XX_tracks.csv, checked: the id, frame and laneId columns
+    whole, the others as the parser's chunks (``read_column_chunks``), and whether the file
+    has the neighbour ids."""
     header = set(header_of(tracks_p))
     have_nb = all(c in header for c in NEIGHBOUR_MAP)
     if not have_nb and any(c in header for c in NEIGHBOUR_MAP):  # all eight or none
         missing = next(c for c in NEIGHBOUR_MAP if c not in header)
         raise DataFormatError("missing column (the file has some of the eight neighbour-id "
                               "columns but not this one)", file=tracks_p, column=missing)
-    tr = read_columns(tracks_p, numeric=_TRACK_NUMERIC,
-                      optional_numeric=list(NEIGHBOUR_MAP) if have_nb else [],
-                      integers=("frame", "id", "laneId", *NEIGHBOUR_MAP))
-    tr["id"] = check_integer(tracks_p, "id", tr["id"])
-    tr["frame"] = check_integer(tracks_p, "frame", tr["frame"])
-    tr["laneId"] = check_integer(tracks_p, "laneId", tr["laneId"])
+    tr = read_column_chunks(tracks_p, numeric=_TRACK_NUMERIC,
+                            optional_numeric=list(NEIGHBOUR_MAP) if have_nb else [],
+                            integers=("frame", "id", "laneId", *NEIGHBOUR_MAP))
+    whole = {c: check_integer(tracks_p, c, gather(tr.pop(c))) for c in ("id", "frame", "laneId")}
     for c in ("width", "height"):
-        if (tr[c] <= 0).any():
-            r = int(np.flatnonzero(tr[c] <= 0)[0]) + 1
-            raise DataFormatError(f"vehicle size must be positive, got {tr[c][r - 1]}",
-                                  file=tracks_p, column=c, row=r)
-    check_track_order(tracks_p, tr["id"], tr["frame"], id_col="id", frame_col="frame")
-    return tr, have_nb
+        in_chunks(tracks_p, c, tr[c], _positive)
+    check_track_order(tracks_p, whole["id"], whole["frame"], id_col="id", frame_col="frame")
+    if have_nb:
+        for c in NEIGHBOUR_MAP:
+            tr[c] = in_chunks(tracks_p, c, tr[c], check_integer)
+    return whole, tr, have_nb
+
+
+def _positive(path: Path, name: str, size: np.ndarray) -> np.ndarray:
+    if (size <= 0).any():
+        r = int(np.flatnonzero(size <= 0)[0]) + 1
+        raise DataFormatError(f"vehicle size must be positive, got {size[r - 1]}",
+                              file=path, column=name, row=r)
+    return size
 
 
 def _lanes(layout: Layout, direction: np.ndarray, y: np.ndarray, lane_raw: np.ndarray,
@@ -275,8 +291,8 @@ def _read_levelx(prefix: str, tracks_p: Path, meta_p: Path, rec_p: Path, layout:
                  culture: str) -> tuple[DatasetColumns, dict[str, Any]]:
     rate, limit, up, low = _recording_meta(rec_p, layout)
     smid, morder, mdir, classes = _vehicle_meta(meta_p, layout)
-    tr, have_nb = _tracks(tracks_p)
-    tid, frame, lane_raw = tr["id"], tr["frame"], tr["laneId"]
+    whole, tr, have_nb = _tracks(tracks_p)
+    tid, frame, lane_raw = whole["id"], whole["frame"], whole["laneId"]
 
     pos = np.searchsorted(smid, tid)
     pos_c = np.minimum(pos, len(smid) - 1)
@@ -287,22 +303,37 @@ def _read_levelx(prefix: str, tracks_p: Path, meta_p: Path, rec_p: Path, layout:
                               column="id", row=r)
     mrow = morder[pos_c]
     direction = mdir[mrow]
-    sign = np.where(direction == 1, -1.0, 1.0)
-    length, width = tr["width"], tr["height"]
-    x = sign * (tr["x"] + length / 2.0)
-    y = -sign * (tr["y"] + width / 2.0)
-    on_main = (np.ones(len(tid), dtype=bool) if layout.main_line_max_lane is None
-               else lane_raw < layout.main_line_max_lane)
-    lane, bounds, derived = _lanes(layout, direction, y, lane_raw, on_main, up, low)
 
-    rec_code = (direction == 1).astype(np.int32)  # "-lower" sorts before "-upper"
-    sorted_already = _is_sorted(rec_code, tid, frame)
-    if sorted_already:
-        order = np.arange(len(tid))
+    # the rows in canonical order, (carriageway, id, frame), "-lower" before "-upper": the
+    # whole columns taken by ``order``, the chunked ones put there with one copy (``dest``)
+    rec_code = (direction == 1).astype(np.int32)
+    if _is_sorted(rec_code, tid, frame):
+        order: np.ndarray | None = None
     elif _is_sorted(np.zeros_like(rec_code), tid, frame):  # highD: by id, carriageways mixed
         order = np.argsort(rec_code, kind="stable")
     else:
         order = np.lexsort((frame, tid, rec_code))
+    dest = None
+    if order is not None:
+        dest = np.empty_like(order)
+        dest[order] = np.arange(len(order))
+
+    def take(a: np.ndarray) -> np.ndarray:
+        return a if order is None else a[order]
+
+    def ordered(chunks: list[np.ndarray]) -> np.ndarray:
+        return gather(chunks, dest)
+
+    tid, frame, lane_raw, direction, mrow = map(take, (tid, frame, lane_raw, direction, mrow))
+    rec_code = take(rec_code)
+    sign = np.where(direction == 1, -1.0, 1.0)
+    length, width = ordered(tr["width"]), ordered(tr["height"])
+    x = sign * (ordered(tr["x"]) + length / 2.0)
+    y = -sign * (ordered(tr["y"]) + width / 2.0)
+    on_main = (np.ones(len(tid), dtype=bool) if layout.main_line_max_lane is None
+               else lane_raw < layout.main_line_max_lane)
+    lane, bounds, derived = _lanes(layout, direction, y, lane_raw, on_main, up, low)
+
     f0 = min(1, int(frame.min()))
     cls_names, cls_codes = np.unique(classes, return_inverse=True)
     numbers: dict[str, np.ndarray] = {
@@ -311,25 +342,24 @@ def _read_levelx(prefix: str, tracks_p: Path, meta_p: Path, rec_p: Path, layout:
         "t": (frame - f0) / rate,
         "x": x,
         "y": y,
-        "vx": sign * tr["xVelocity"],
-        "vy": -sign * tr["yVelocity"],
-        "ax": sign * tr["xAcceleration"],
-        "ay": -sign * tr["yAcceleration"],
+        "vx": sign * ordered(tr["xVelocity"]),
+        "vy": -sign * ordered(tr["yVelocity"]),
+        "ax": sign * ordered(tr["xAcceleration"]),
+        "ay": -sign * ordered(tr["yAcceleration"]),
         "length": length,
         "width": width,
         "lane_id": lane,
     }
     if have_nb:
         for raw, canon in NEIGHBOUR_MAP.items():
-            numbers[canon] = check_integer(tracks_p, raw, tr[raw])
+            numbers[canon] = ordered(tr[raw])
     if layout.main_line_max_lane is not None:
         numbers["on_main_line"] = on_main
-    take = (lambda a: a) if sorted_already else (lambda a: a[order])
     sides = [d for d in (2, 1) if (direction == d).any()]  # "-lower" sorts before "-upper"
     rec_names = [f"{prefix}-{_SIDE[d]}" for d in sides]
     rec_of_row = (rec_code if len(sides) == 2 else np.zeros(len(tid), dtype=np.int32))
-    strings = {"recording_id": (take(rec_of_row), rec_names),
-               "vehicle_class": (take(cls_codes[mrow]), [str(c) for c in cls_names])}
+    strings = {"recording_id": (rec_of_row, rec_names),
+               "vehicle_class": (cls_codes[mrow], [str(c) for c in cls_names])}
     recs: dict[str, RecordingMeta] = {}
     for d in (2, 1):
         sel = direction == d
@@ -344,8 +374,7 @@ def _read_levelx(prefix: str, tracks_p: Path, meta_p: Path, rec_p: Path, layout:
     if derived:
         extra[f"derived_lanes_{prefix}"] = derived
     meta = DatasetMeta(source_format=layout.name, culture=culture, recordings=recs, extra={})
-    return DatasetColumns(numbers={k: take(v) for k, v in numbers.items()}, strings=strings,
-                          meta=meta), extra
+    return DatasetColumns(numbers=numbers, strings=strings, meta=meta), extra
 
 
 def read_levelx(path: str | Path, layout: Layout, culture: str) -> Dataset:
