@@ -367,7 +367,7 @@ class Dataset:
         """Check columns, dtypes, value bounds, uniqueness and frame order, and the meta entries
         (RecordingMeta.check); coerce dtypes in place (docs/data.md, "Validation at load").
 
-        Rows must be in canonical order: each (recording_id, track_id) one contiguous
+        Rows must be in the canonical order: each (recording_id, track_id) one contiguous
         block with strictly increasing frames (which also rules out duplicates). String columns
         may be pandas' ``str`` dtype or object arrays of str. Integer columns may be floats
         holding whole numbers. Rows in errors are 1-based.
@@ -535,8 +535,7 @@ def summarize(meta: DatasetMeta, rec_codes: np.ndarray, rec_names: Sequence[str]
         "recordings": len(meta.recordings),
         "vehicles": len(sp["first"]),
         "rows": len(tid),
-        "frames": int(np.unique(rec_codes * span + (frame - frame.min())).size)
-        if len(frame) else 0,
+        "frames": _distinct(rec_codes * span + (frame - frame.min())) if len(frame) else 0,
         "duration_s": float(dur.sum()),
         "km_driven": float(sp["distance"].sum() / 1000.0),
         "lanes": {k: r.n_lanes for k, r in meta.recordings.items()},
@@ -544,6 +543,14 @@ def summarize(meta: DatasetMeta, rec_codes: np.ndarray, rec_names: Sequence[str]
         "vehicle_classes": {str(class_names[k]): int(counts[k]) for k in by_count
                             if counts[k] > 0},
     }
+
+
+def _distinct(keys: np.ndarray) -> int:
+    """How many distinct values the integers ``keys`` hold: counted in bins where they are
+    non-negative and their range is at most a few times their number (no sort or hash)."""
+    if int(keys.min()) >= 0 and int(keys.max()) < 4 * len(keys) + 1024:
+        return int(np.count_nonzero(np.bincount(keys)))
+    return int(np.unique(keys).size)
 
 
 def _check_rows(meta: DatasetMeta, file: object, rec_codes: np.ndarray,
