@@ -87,7 +87,9 @@ def _apply_track_edit(t: pd.DataFrame, edit: tuple[Any, ...], seed: int) -> pd.D
     if edit[0] == "column":
         conv = {"str": lambda s: s.astype(str), "bool": lambda s: s.astype(bool),
                 "float": lambda s: s.astype(np.float64) if _numeric(s) else s,
-                "int8": lambda s: s.astype(np.int8) if _numeric(s) else s,
+                # only values int8 holds: casting NaN or 1e300 fails in pandas, not in dlirl
+                "int8": lambda s: (s.astype(np.int8) if _numeric(s) and np.isfinite(s).all()
+                                   and (s.abs() < 128).all() else s),
                 "nan": lambda s: pd.Series(np.nan, index=s.index),
                 "huge": lambda s: pd.Series(1e300, index=s.index)}[value]
         t[col] = conv(t[col])
