@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Unpack
@@ -452,35 +451,17 @@ def _psi_grids(model: DlirlModel, states: torch.Tensor) -> list[torch.Tensor]:
     return [torch.cat([p[k] for p in parts]) for k in range(2)]
 
 
-def _log_policy(psi: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """log π(a|s) [P, N, A] of P w's [P, 12] over Ψ [N, A, 12]."""
-    return torch.log_softmax(torch.einsum("nak,pk->pna", psi, w), dim=-1)
-
-
-def _problem_losses(psi: torch.Tensor, labels: torch.Tensor, actions: torch.Tensor,
-                    grid: torch.Tensor, w: torch.Tensor, w0: torch.Tensor, fit_rows: torch.Tensor,
-                    prior_weights: torch.Tensor, ce_weight: float, mse_weight: float
-                    ) -> torch.Tensor:
-    """Recalibration loss [P] of P independent w's [P, 12] of one axis: cross-entropy +
-    expected-action MSE over the rows ``fit_rows[p]`` [P, N] (bool), plus the prior
-    ``prior_weights[p] · ‖w[p] − w0‖²``."""
-    m = fit_rows.to(psi.dtype)
-    logp = _log_policy(psi, w)
-    per_row = (ce_weight * -(labels * logp).sum(-1)
-               + mse_weight * (logp.exp() @ grid - actions) ** 2)  # [P, N]
-    return (per_row * m).sum(1) / m.sum(1).clamp(min=1.0) + prior_weights * ((w - w0) ** 2).sum(1)
-
-
 class _WProblems:
-    """P recalibration losses of one axis on the same rows, each in its own w [12]: the mean
-    over the rows of cross-entropy against the two-hot ``labels`` [N, A] + expected-action MSE
-    against ``actions`` [N], plus ``prior[p] · ‖w[p] − w0‖²``. Value and gradient (and, for
-    the Laplace interval, the Hessian) are closed-form on the precomputed Ψ [N, A, 12]: no
-    autograd graph per step, two passes over Ψ per evaluation."""
+    """P recalibration losses of one axis, each in its own w [12]: the mean over its rows of
+    cross-entropy against the two-hot ``labels`` [N, A] + expected-action MSE against
+    ``actions`` [N], plus ``prior[p] · ‖w[p] − w0‖²``. ``rows`` [P, N] (bool) gives each
+    problem its rows (the cross-validation's folds); None: one problem on every row. Value,
+    gradient and Hessian are closed-form on the precomputed Ψ [N, A, 12]: no autograd graph,
+    two passes over Ψ per value and gradient."""
 
     def __init__(self, psi: torch.Tensor, labels: torch.Tensor, actions: torch.Tensor,
                  grid: torch.Tensor, prior: torch.Tensor, w0: torch.Tensor,
-                 ce_weight: float, mse_weight: float) -> None:
+                 ce_weight: float, mse_weight: float, rows: torch.Tensor | None = None) -> None:
         n, a, k = psi.shape
         self.shape = (n, a)
         # [12, N·A]: both products with Ψ stream it along its rows (2x faster than [N·A, 12])
@@ -488,58 +469,116 @@ class _WProblems:
         self.grid, self.y = grid.to(psi.dtype), actions.to(psi.dtype)
         self.prior, self.w0 = prior.to(psi.dtype), w0.to(psi.dtype)
         self.ce, self.mse = ce_weight, mse_weight
-        self.inv_n = 1.0 / max(n, 1)
+        # each row's share of its problem's mean [P, N] (one shared row of 1/N without rows)
+        if rows is None:
+            self.share = torch.full((1, n), 1.0 / max(n, 1), dtype=psi.dtype)
+        else:
+            m = rows.to(psi.dtype)
+            self.share = m / m.sum(1, keepdim=True).clamp(min=1.0)
         # the labels sum to 1 per row: cross-entropy = logsumexp(Ψ·w) − (label·Ψ)·w
         self.label_psi = torch.einsum("na,nak->nk", labels.to(psi.dtype), psi)  # [N, 12]
-        self.label_psi_mean = self.label_psi.sum(0) * self.inv_n
+        self.label_psi_mean = self.share @ self.label_psi  # [P or 1, 12]
+        self._tables: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+
+    def take(self, idx: torch.Tensor) -> _WProblems:
+        """The problems ``idx`` only (sharing Ψ)."""
+        sub = copy.copy(self)
+        sub.prior = self.prior[idx]
+        if len(self.share) > 1:
+            sub.share, sub.label_psi_mean = self.share[idx], self.label_psi_mean[idx]
+        return sub
 
     def _policy(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """π [P, N, A], the log-partition [P, N] and the expected action [P, N] at w [P, 12]."""
         z = (w @ self.flat_t).view(len(w), *self.shape)
         top = z.amax(-1, keepdim=True)
-        pi = (z - top).exp_()
+        pi = z.sub_(top).exp_()  # in place: one [P, N, A] buffer for logits and π
         total = pi.sum(-1, keepdim=True)
         pi /= total
         return pi, (total.log_() + top)[..., 0], pi @ self.grid
+
+    def _value(self, w: torch.Tensor, log_z: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+        ce_rows = log_z - w @ self.label_psi.t()  # [P, N]
+        d = w - self.w0
+        return (((self.ce * ce_rows + self.mse * e * e) * self.share).sum(1)
+                + self.prior * (d * d).sum(1))
+
+    def value(self, w: torch.Tensor) -> torch.Tensor:
+        """The P losses [P] at w [P, 12]."""
+        _, log_z, m = self._policy(w)
+        return self._value(w, log_z, m - self.y)
+
+    def expected_action(self, w: torch.Tensor) -> torch.Tensor:
+        """E_π[a] [P, N] of every row under w [P, 12]."""
+        return self._policy(w)[2]
 
     def value_grad(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The P losses [P] and their gradients [P, 12] at w [P, 12].
 
         With m = E_π[a] and e = m − y per row: ∂/∂z_a of logsumexp is π_a, of m is
-        π_a (a − m), so the loss's gradient in the logits is π_a (ce + 2·mse·e·(a − m))."""
+        π_a (a − m), so the loss's gradient in the logits is π_a (ce + 2·mse·e·(a − m)),
+        times the row's share r."""
         pi, log_z, m = self._policy(w)
         e = m - self.y
-        ce_rows = log_z - w @ self.label_psi.t()  # [P, N]
-        d = w - self.w0
-        value = ((self.ce * ce_rows + self.mse * e * e).sum(1) * self.inv_n
-                 + self.prior * (d * d).sum(1))
-        c = (2 * self.mse) * e  # [P, N]
-        # π (ce + c (a − m)) = π (c a + (ce − c m)), scaled by 1/N
-        g_z = pi * (c[..., None] * self.grid + (self.ce - c * m)[..., None]) * self.inv_n
+        value = self._value(w, log_z, e)
+        c = (2 * self.mse) * e * self.share  # [P, N]
+        # r π (ce + c (a − m)) = π (c' a + (r ce − c' m)) with c' = r c: one [P, N, A]
+        # product for the bracket, π multiplied in place
+        g_z = torch.addcmul((self.ce * self.share - c * m)[..., None], c[..., None], self.grid)
+        g_z.mul_(pi)
         grad = (g_z.view(len(w), -1) @ self.flat_t.t() - self.ce * self.label_psi_mean
-                + 2 * self.prior[:, None] * d)
+                + 2 * self.prior[:, None] * (w - self.w0))
         return value, grad
+
+    def curvature_tables(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Tables that make hessian() of many problems cheaper, from then on (make them
+        before take() copies that should share them): the upper triangle's indices [2, 78],
+        the upper triangles of every ΨΨᵀ [N·A, 78] (float32, half the memory to stream: this
+        Hessian only steers Newton's steps) and Ψ as [N, A, 12]."""
+        if self._tables is None:
+            n, a = self.shape
+            k = self.flat_t.shape[0]
+            upper = torch.triu_indices(k, k)
+            flat = self.flat_t.t().contiguous()  # [N·A, 12]
+            f32 = flat.float()
+            # row i of the upper triangle: Ψ_i Ψ_j for j >= i (triu_indices' order)
+            outer = torch.cat([f32[:, i:i + 1] * f32[:, i:] for i in range(k)], dim=1)
+            self._tables = (upper, outer, flat.view(n, a, k))
+        return self._tables
 
     def hessian(self, w: torch.Tensor) -> torch.Tensor:
         """The Hessians [P, 12, 12] at w [P, 12].
 
         With ψ̄ = E_π[Ψ] and ∇m = Σ_a π (a − m) Ψ per row: the cross-entropy's Hessian is
-        E_π[ΨΨᵀ] − ψ̄ψ̄ᵀ; the squared error's, 2(∇m∇mᵀ + e(Σ_a π (a − m) ΨΨᵀ − ∇mψ̄ᵀ − ψ̄∇mᵀ))."""
+        E_π[ΨΨᵀ] − ψ̄ψ̄ᵀ; the squared error's, 2(∇m∇mᵀ + e(Σ_a π (a − m) ΨΨᵀ − ∇mψ̄ᵀ − ψ̄∇mᵀ));
+        each row weighted by its share r. The second moments Σ c ΨΨᵀ: one product per problem
+        in float64, or, once curvature_tables() exist, one product [P, N·A] @ [N·A, 78] with
+        their float32 upper triangles of every ΨΨᵀ for all problems."""
         n, a = self.shape
+        k, p = self.flat_t.shape[0], len(w)
         pi, _, m = self._policy(w)
         e = m - self.y
+        r = self.share.expand(p, -1)
         centred = pi * (self.grid - m[..., None])  # π (a − m) [P, N, A]
-        psi = self.flat_t.t().reshape(n, a, -1)
-        psi_bar = torch.einsum("pna,nak->pnk", pi, psi)
-        dm = torch.einsum("pna,nak->pnk", centred, psi)
-        c = (self.ce * pi + 2 * self.mse * e[..., None] * centred).view(len(w), -1)
-        second = torch.stack([(self.flat_t * cp) @ self.flat_t.t() for cp in c])
-        rank = (-self.ce * torch.einsum("pnk,pnl->pkl", psi_bar, psi_bar)
-                + 2 * self.mse * (torch.einsum("pnk,pnl->pkl", dm, dm)
-                                  - torch.einsum("pn,pnk,pnl->pkl", e, dm, psi_bar)
-                                  - torch.einsum("pn,pnk,pnl->pkl", e, psi_bar, dm)))
-        eye = torch.eye(self.flat_t.shape[0], dtype=w.dtype)
-        return (second + rank) * self.inv_n + 2 * self.prior[:, None, None] * eye
+        c = (r[..., None] * (self.ce * pi + 2 * self.mse * e[..., None] * centred)).view(p, -1)
+        if self._tables is None:  # one [12, N·A] @ [N·A, 12] product per problem, float64
+            psi_rows = self.flat_t.t().reshape(n, a, k)
+            second = torch.stack([(self.flat_t * cp) @ self.flat_t.t() for cp in c])
+        else:  # many problems: one product with the tables
+            upper_idx, outer, psi_rows = self._tables
+            second = torch.zeros(p, k, k, dtype=w.dtype)
+            second[:, upper_idx[0], upper_idx[1]] = (c.float() @ outer).to(w.dtype)
+            second = second + second.transpose(1, 2) * (1 - torch.eye(k, dtype=w.dtype))
+        # E_π[Ψ] and ∇m per row: one batched [2P, A] @ [A, 12] product per row
+        both = torch.bmm(torch.cat([pi, centred]).transpose(0, 1), psi_rows)  # [N, 2P, 12]
+        psi_bar, dm = both[:, :p].transpose(0, 1), both[:, p:].transpose(0, 1)  # [P, N, 12]
+        rb, re_dm = r[..., None] * psi_bar, (r * e)[..., None] * dm
+        cross = re_dm.transpose(1, 2) @ psi_bar  # Σ r e ∇m ψ̄ᵀ
+        rank = (-self.ce * rb.transpose(1, 2) @ psi_bar
+                + 2 * self.mse * ((r[..., None] * dm).transpose(1, 2) @ dm
+                                  - cross - cross.transpose(1, 2)))
+        eye = torch.eye(k, dtype=w.dtype)
+        return second + rank + 2 * self.prior[:, None, None] * eye
 
 
 def _fit_w_adam(problem: _WProblems, *, lr: float, max_steps: int, tol: float
@@ -564,30 +603,54 @@ def _fit_w_adam(problem: _WProblems, *, lr: float, max_steps: int, tol: float
     return w[0], steps
 
 
-def _fit_w_lbfgs(loss: Callable[[torch.Tensor], torch.Tensor], w0: torch.Tensor, n: int
-                 ) -> torch.Tensor:
-    """n independent w's [n, 12] to their optimum by L-BFGS on the summed loss (the problems
-    do not interact, so the joint optimum is every problem's own)."""
-    w = w0.expand(n, -1).clone().requires_grad_(True)
-    opt = torch.optim.LBFGS([w], lr=1.0, max_iter=200, history_size=20,
-                            line_search_fn="strong_wolfe", tolerance_grad=1e-7,
-                            tolerance_change=1e-9)
-
-    def closure() -> torch.Tensor:
-        opt.zero_grad(set_to_none=True)
-        value = loss(w).sum()
-        value.backward()
-        return value
-
-    opt.step(closure)  # type: ignore[no-untyped-call]
-    return w.detach()
+#: Newton's method of the cross-validation: a problem stops when the decrease its Newton step
+#: predicts is below NEWTON_TOL times its loss (float64), or after NEWTON_STEPS steps.
+NEWTON_TOL = 1e-10
+NEWTON_STEPS = 50
 
 
-def _held_out_mse(psi: torch.Tensor, actions: torch.Tensor, grid: torch.Tensor, w: torch.Tensor,
-                  rows: torch.Tensor) -> torch.Tensor:
-    """Sum over ``rows[p]`` of the squared error of the expected action under w[p]: [P]."""
-    with torch.no_grad():
-        return (((_log_policy(psi, w).exp() @ grid - actions) ** 2) * rows.to(psi.dtype)).sum(1)
+def _newton(problems: _WProblems, w0: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """Every problem's w [P, 12] to its optimum from ``w0`` [12] by damped Newton steps with a
+    backtracking (Armijo) line search, all P at once (a converged problem drops out).
+    Returns w and the steps taken by the slowest problem."""
+    w = w0.to(problems.w0.dtype).expand(len(problems.prior), -1).clone()
+    k = w.shape[1]
+    eye = torch.eye(k, dtype=w.dtype)
+    active = torch.ones(len(w), dtype=torch.bool)
+    steps = 0
+    while active.any() and steps < NEWTON_STEPS:
+        steps += 1
+        idx = torch.nonzero(active)[:, 0]
+        sub = problems.take(idx)
+        value, grad = sub.value_grad(w[idx])
+        hess = sub.hessian(w[idx])
+        # Levenberg damping where the Hessian is not positive definite (the MSE term is not
+        # convex everywhere): a descent direction either way
+        scale = hess.diagonal(dim1=1, dim2=2).abs().mean(1).clamp(min=1e-12)
+        damping = torch.zeros(len(idx), dtype=w.dtype)
+        while True:
+            chol, info = torch.linalg.cholesky_ex(hess + (damping * scale)[:, None, None] * eye)
+            bad = info > 0
+            if not bad.any():
+                break
+            damping = torch.where(bad, torch.where(damping > 0, damping * 10, 1e-6), damping)
+        d = -torch.cholesky_solve(grad[..., None], chol)[..., 0]
+        decrease = -(grad * d).sum(1)  # twice the decrease the quadratic model predicts
+        done = decrease <= 2 * NEWTON_TOL * value.abs().clamp(min=1e-12)
+        t = torch.ones(len(idx), dtype=w.dtype)
+        pending = ~done
+        for _ in range(40):
+            if not pending.any():
+                break
+            trial = w[idx] + t[:, None] * d
+            ok = sub.value(trial) <= value - 1e-4 * t * decrease
+            accept = pending & ok
+            w[idx[accept]] = trial[accept]
+            pending &= ~ok
+            t = torch.where(pending, t / 2, t)
+        done |= pending  # no step lowers the loss any more: at the optimum in float64
+        active[idx[done]] = False
+    return w, steps
 
 
 def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float | str, *,
@@ -597,7 +660,8 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
     per axis with the prior it used, and the Laplace posterior of w (_laplace), one row per
     axis and term. ``prior="auto"``: on the axes of AUTO_AXES the entry of PRIOR_GRID
     chosen by cross-validation over the vehicles (CV_FOLDS folds; every fold and prior fitted
-    at once, by L-BFGS to the optimum, for speed), on the others RECALIBRATION_PRIOR."""
+    at once, in float64 by Newton's method to the optimum), on the others
+    RECALIBRATION_PRIOR."""
     psi = _psi_grids(model, b.states)
     keys, vehicle = np.unique(vehicle_keys, return_inverse=True)
     n_veh = len(keys)
@@ -609,44 +673,62 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
     cv_rows = torch.from_numpy(np.stack([fold_of != k for k in range(folds) for _ in priors])
                                if folds else np.zeros((0, len(b)), bool))
     cv_weights = torch.tensor([g / len(np.unique(vehicle[fold_of != k]))
-                               for k in range(folds) for g in priors])
+                               for k in range(folds) for g in priors], dtype=torch.float64)
     cfg = model.config
     terms = (CUMULANT_NAMES if cfg.cumulants == "state"
              else tuple(f"learned_{i}" for i in range(N_CUMULANTS)))
 
-    def fit_axis(k: int) -> tuple[torch.Tensor, dict[str, Any], list[dict[str, Any]]]:
+    def axis_data(k: int) -> tuple[Any, torch.Tensor, torch.Tensor, torch.Tensor]:
         net = (model.lon, model.lat)[k]
-        a, w0 = b.actions[:, k], net.w.detach()[0].clone()
-        labels = net.two_hot(a)
-        cv: list[float] = []
-        best = fixed
-        if folds and AXES[k] in AUTO_AXES:  # folds >= 2 here
-            w_cv = _fit_w_lbfgs(
-                lambda w: _problem_losses(psi[k], labels, a, net.grid, w, w0, cv_rows,
-                                          cv_weights, cfg.ce_weight, cfg.mse_weight),
-                w0, len(cv_rows))
-            held = _held_out_mse(psi[k], a, net.grid, w_cv, ~cv_rows).view(folds, len(priors))
-            per_fold = (held / (~cv_rows).sum(1).view(folds, len(priors))).numpy()
-            cv = (held.sum(0) / len(a)).tolist()
-            # the one-standard-error rule, paired over folds (the folds' vehicles differ far
-            # more than the priors do): the strongest prior whose excess error over the best
-            # is within one standard error of its fold-to-fold spread
-            lowest = int(np.argmin(cv))
-            excess = per_fold - per_fold[:, lowest:lowest + 1]  # [folds, priors]
-            se = excess.std(axis=0, ddof=1) / np.sqrt(folds)
-            best = max(g for g, m, e in zip(priors, excess.mean(axis=0), se, strict=True)
-                       if m <= e)
+        a = b.actions[:, k]
+        return net, a, net.w.detach()[0].clone(), net.two_hot(a)
+
+    def cross_validate(k: int) -> tuple[float, list[float], int]:
+        """The prior of axis ``k`` picked by cross-validation, the held-out errors per prior
+        and Newton's steps. The 12 problems (folds x priors) are independent: Newton's method
+        runs on two halves, side by side where threads allow (the same halves on one thread,
+        so the numbers do not depend on the thread count)."""
+        net, a, w0, labels = axis_data(k)
+        psi64 = psi[k].double()
+        problems = _WProblems(psi64, labels, a, net.grid, cv_weights, w0, cfg.ce_weight,
+                              cfg.mse_weight, cv_rows)
+        problems.curvature_tables()  # made once, shared by the halves
+        halves = (torch.arange(0, len(cv_rows), 2), torch.arange(1, len(cv_rows), 2))
+        parts = run_axes(lambda h: _newton(problems.take(halves[h]), w0))
+        w_cv = torch.empty(len(cv_rows), w0.shape[0], dtype=torch.float64)
+        for half, (w_half, _) in zip(halves, parts, strict=True):
+            w_cv[half] = w_half
+        # held-out squared error of the expected action [folds, priors]
+        err = problems.expected_action(w_cv) - a.double()
+        held = ((err * err) * (~cv_rows).double()).sum(1).view(folds, len(priors))
+        per_fold = (held / (~cv_rows).sum(1).view(folds, len(priors))).numpy()
+        cv = (held.sum(0) / len(a)).tolist()
+        # the one-standard-error rule, paired over folds (the folds' vehicles differ far
+        # more than the priors do): the strongest prior whose excess error over the best
+        # is within one standard error of its fold-to-fold spread
+        lowest = int(np.argmin(cv))
+        excess = per_fold - per_fold[:, lowest:lowest + 1]  # [folds, priors]
+        se = excess.std(axis=0, ddof=1) / np.sqrt(folds)
+        best = max(g for g, m, e in zip(priors, excess.mean(axis=0), se, strict=True)
+                   if m <= e)
+        return best, cv, max(steps for _, steps in parts)
+
+    chosen = {k: cross_validate(k) for k in range(2)
+              if folds and AXES[k] in AUTO_AXES}  # folds >= 2 here
+
+    def fit_axis(k: int) -> tuple[torch.Tensor, dict[str, Any], list[dict[str, Any]]]:
+        net, a, w0, labels = axis_data(k)
+        best, cv, cv_steps = chosen.get(k, (fixed, [], 0))
 
         def problem(grids: torch.Tensor) -> _WProblems:
             return _WProblems(grids, labels, a, net.grid, torch.tensor([best / n_veh]), w0,
                               cfg.ce_weight, cfg.mse_weight)
 
-        # the cross-validation above is the autograd L-BFGS of before, op for op: its pick of
-        # the prior flips under rounding-level changes (BENCHMARKS.md); the final fit is Adam
-        # on closed-form gradients, the curvature in float64
+        # the final fit is the early-stopped Adam on closed-form gradients (it drives better
+        # than the optimum, BENCHMARKS.md), the curvature in float64
         w, steps = _fit_w_adam(problem(psi[k]), lr=lr, max_steps=max_steps, tol=tol)
         posterior = _laplace(problem(psi[k].double()), w, AXES[k], terms)
-        return w, {"axis": AXES[k], "steps": steps, "prior": best,
+        return w, {"axis": AXES[k], "steps": steps, "cv_steps": cv_steps, "prior": best,
                    "cv_mse": dict(zip([f"{g:g}" for g in priors], cv, strict=True))
                    if cv else None}, posterior
 
