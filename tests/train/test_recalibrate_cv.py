@@ -74,8 +74,7 @@ def test_the_tables_hessian_is_the_direct_one() -> None:
     direct = _WProblems(psi, labels, y, grid, prior, w0, 1.0, 1.0, rows).hessian(w)
     tabled = _WProblems(psi, labels, y, grid, prior, w0, 1.0, 1.0, rows)
     tabled.curvature_tables()
-    # float32 tables: agreement to float32's resolution
-    torch.testing.assert_close(tabled.hessian(w), direct, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(tabled.hessian(w), direct, rtol=1e-10, atol=1e-12)
     # and each problem's Hessian is that of its own rows alone
     for p in range(3):
         alone = _WProblems(psi[rows[p]], labels[rows[p]], y[rows[p]], grid, prior[p:p + 1], w0,

@@ -533,16 +533,16 @@ class _WProblems:
     def curvature_tables(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Tables that make hessian() of many problems cheaper, from then on (make them
         before take() copies that should share them): the upper triangle's indices [2, 78],
-        the upper triangles of every ΨΨᵀ [N·A, 78] (float32, half the memory to stream: this
-        Hessian only steers Newton's steps) and Ψ as [N, A, 12]."""
+        the upper triangles of every ΨΨᵀ [N·A, 78] (in Ψ's dtype: float32 tables made
+        Newton crawl to its step limit on the paper encoder's ill-conditioned problems) and Ψ
+        as [N, A, 12]."""
         if self._tables is None:
             n, a = self.shape
             k = self.flat_t.shape[0]
             upper = torch.triu_indices(k, k)
             flat = self.flat_t.t().contiguous()  # [N·A, 12]
-            f32 = flat.float()
             # row i of the upper triangle: Ψ_i Ψ_j for j >= i (triu_indices' order)
-            outer = torch.cat([f32[:, i:i + 1] * f32[:, i:] for i in range(k)], dim=1)
+            outer = torch.cat([flat[:, i:i + 1] * flat[:, i:] for i in range(k)], dim=1)
             self._tables = (upper, outer, flat.view(n, a, k))
         return self._tables
 
@@ -553,7 +553,7 @@ class _WProblems:
         E_π[ΨΨᵀ] − ψ̄ψ̄ᵀ; the squared error's, 2(∇m∇mᵀ + e(Σ_a π (a − m) ΨΨᵀ − ∇mψ̄ᵀ − ψ̄∇mᵀ));
         each row weighted by its share r. The second moments Σ c ΨΨᵀ: one product per problem
         in float64, or, once curvature_tables() exist, one product [P, N·A] @ [N·A, 78] with
-        their float32 upper triangles of every ΨΨᵀ for all problems."""
+        their upper triangles of every ΨΨᵀ for all problems."""
         n, a = self.shape
         k, p = self.flat_t.shape[0], len(w)
         pi, _, m = self._policy(w)
@@ -567,7 +567,7 @@ class _WProblems:
         else:  # many problems: one product with the tables
             upper_idx, outer, psi_rows = self._tables
             second = torch.zeros(p, k, k, dtype=w.dtype)
-            second[:, upper_idx[0], upper_idx[1]] = (c.float() @ outer).to(w.dtype)
+            second[:, upper_idx[0], upper_idx[1]] = c @ outer
             second = second + second.transpose(1, 2) * (1 - torch.eye(k, dtype=w.dtype))
         # E_π[Ψ] and ∇m per row: one batched [2P, A] @ [A, 12] product per row
         both = torch.bmm(torch.cat([pi, centred]).transpose(0, 1), psi_rows)  # [N, 2P, 12]
