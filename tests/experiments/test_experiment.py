@@ -112,8 +112,11 @@ def test_rollouts_and_reference_drives_carry_headways(finished: Path) -> None:
 
     ref = pd.read_parquet(finished / "cache" / "reference" / "china.parquet")
     assert tuple(ref.columns) == DRIVES_COLUMNS
-    run = next(p for p in (finished / "runs").glob("*/result.json")
-               if json.loads(p.read_text())["run"]["scheme"] == "localized")
+    # the localized LSTM at 100 % (glob order is the file system's; a 2-vehicle model may
+    # fall back beyond the sensing range, which is driving, not what this test is about)
+    run = next(p for p in sorted((finished / "runs").glob("*/result.json"))
+               if json.loads(p.read_text())["run"]["scheme"] == "localized"
+               and json.loads(p.read_text())["run"].get("fraction") == 1.0)
     tracks = pd.read_parquet(run.parent / "rollouts" / "tracks.parquet")
     for df in (ref, tracks):
         has = df["thw"].notna()
