@@ -601,7 +601,6 @@ def _check_rows(meta: DatasetMeta, file: object, rec_codes: np.ndarray,
                               row=row)
 
 
-
 def _check_column(df: pd.DataFrame, col: str, dtype: str, file: object) -> None:
     """One column of ``df``: its dtype (coerced in place where lossless), finiteness, whole
     numbers in integer columns and the physical BOUNDS."""

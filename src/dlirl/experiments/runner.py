@@ -34,7 +34,7 @@ from tqdm import tqdm
 from dlirl import __version__
 from dlirl.data.dataset import Dataset
 from dlirl.errors import ConfigError, DataFormatError, DlirlError
-from dlirl.experiments.config import CultureSpec, ExperimentConfig
+from dlirl.experiments.config import CultureSpec, ExperimentConfig, default
 from dlirl.experiments.metrics import build_metrics, culture_vector
 from dlirl.experiments.schemes import AGENTS_SUFFIX, SCHEMES, FitInput, scheme, trainer_options
 from dlirl.experiments.workspace import (
@@ -531,7 +531,7 @@ def _run_pool(execute: Executor, specs: list[RunSpec], todo: list[int], ctx: Con
 #: [train] keys that do not change the archetype, and keys left out at their defaults (added
 #: later: an archetype cached before they existed keeps its key)
 _NOT_ARCHETYPE = ("recalibration_prior", "device")
-_LATER_DEFAULTS = {"lane_change_weight": 1.0, "lane_changes": "expected"}
+_LATER_DEFAULTS = {k: default(f"train.{k}") for k in ("lane_change_weight", "lane_changes")}
 
 
 def at_later_default(key: str, value: Any) -> bool:

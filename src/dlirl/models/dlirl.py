@@ -25,7 +25,7 @@ from dlirl.features.schema import FeatureSchema
 from dlirl.models import limits
 from dlirl.models.cumulants import N_CUMULANTS
 from dlirl.models.format import TorchModelFile
-from dlirl.models.lane_hazard import check_scale, hazard_lateral, lane_state
+from dlirl.models.lane_hazard import check_scale, hazard_lateral, lane_state, require_vy
 from dlirl.models.policy import Observation
 from dlirl.models.transform import check_states
 
@@ -372,9 +372,8 @@ class DlirlPolicy:
         self._lon = model.lon.grid.numpy().copy()
         self._lat = model.lat.grid.numpy().copy()
         self.lane_change_scale = model.config.lane_change_scale
-        if self.lane_change_scale is not None and "vy" not in self.schema.columns:
-            raise ConfigError("lane_change_scale needs the state column vy, which the model's "
-                              "schema lacks")
+        if self.lane_change_scale is not None:
+            require_vy(self.schema, "lane_change_scale")
         self._rng = np.random.default_rng(seed)
 
     def _probs(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:

@@ -40,6 +40,15 @@ LC_START_AY = 0.25
 LC_COMMIT_VY = 1.0
 LC_COMMIT_AY = 1.0
 LC_CARRY_OFFSET = 0.5
+
+
+def require_vy(schema: FeatureSchema, what: str) -> None:
+    """ConfigError unless ``schema`` has the state column vy, which every hazard decision reads
+    (``what``: the setting that needs it, for the message)."""
+    if "vy" not in schema.columns:
+        raise ConfigError(f"{what} needs the state column vy, which this schema lacks")
+
+
 def check_scale(scale: Any, key: str = "lane-change hazard scale") -> float:
     """``scale`` as a positive finite float within limits.HAZARD_SCALE (ConfigError naming
     ``key``)."""
@@ -128,9 +137,7 @@ class HazardLaneChanges:
 
     def __init__(self, inner: Any, scale: float = 1.0, seed: int = 0) -> None:
         self.scale = check_scale(scale)
-        if "vy" not in inner.schema.columns:
-            raise ConfigError("lane-change hazard needs the state column vy, which the model's "
-                              "schema lacks")
+        require_vy(inner.schema, "the lane-change hazard")
         self.inner = inner
         self.schema: FeatureSchema = inner.schema
         self._iv = self.schema.columns.index("vy")

@@ -22,7 +22,13 @@ from dlirl.models.cumulants import (
     state_cumulants,
 )
 from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel, axes_side_by_side, run_axes
-from dlirl.models.lane_hazard import LC_START_AY, LC_START_VY, fit_hazard_scale, start_mass
+from dlirl.models.lane_hazard import (
+    LC_START_AY,
+    LC_START_VY,
+    fit_hazard_scale,
+    require_vy,
+    start_mass,
+)
 from dlirl.torchdevice import resolve_device, single_thread
 from dlirl.train.copycat import for_schema
 from dlirl.train.loop import fit
@@ -101,9 +107,7 @@ def lane_change_scale(model: DlirlModel, s: Samples) -> float:
     drawn lane-change starts over the lane-keeping samples of ``s`` (|vy| < LC_START_VY) are
     as many, in expectation, as the starts logged there (lane_change_starts). ConfigError where
     the schema has no vy or the samples hold no start."""
-    if "vy" not in s.schema.columns:
-        raise ConfigError("lane_changes='hazard' needs the state column vy, which this schema "
-                          "lacks")
+    require_vy(s.schema, "lane_changes='hazard'")
     keep = np.abs(s.states[:, -1, s.schema.columns.index("vy")]) < LC_START_VY
     rows = np.flatnonzero(keep)
     grid = model.lat.grid.numpy()
@@ -359,9 +363,8 @@ def train_archetype(
     limits.number(lane_change_weight, "lane_change_weight", 1e-6, limits.MAX_LOSS_WEIGHT)
 
     def check(train: Samples) -> None:  # the samples the model sees, before anything is built
-        if lane_changes == "hazard" and "vy" not in train.schema.columns:
-            raise ConfigError("lane_changes='hazard' needs the state column vy, which this "
-                              "schema lacks")
+        if lane_changes == "hazard":
+            require_vy(train.schema, "lane_changes='hazard'")
         missing = [c for c in STATE_CUMULANT_COLUMNS if c not in train.schema.columns]
         if cfg.cumulants == "state" and missing:
             raise ConfigError(f"state cumulants need the state columns {missing}, which this "
