@@ -79,18 +79,24 @@ STATS = ("mean_speed", "median_time_headway", "std_ax", "lane_changes_per_km")
 #: mean shows where its speeds went
 PROBE_TRUTH = {"free_road_mean": "desired_speed", "time_headway": "probe_headway"}
 HEADLINE = ("ade", "wasserstein.vx", "at_fault_collisions_per_100km_abs_diff")
+#: more of the registry's metrics in the faithfulness rows
+EXTRA = ("at_fault_collisions_per_100km",)
 FM_MODULE = "dlirl.train.feature_matching"
 EGOS = 40
 
 
 def experiment(source_minutes: float, target_minutes: float, targets: list[str],
-               sizes: list[int], draws: int, lane_changes: str = "expected") -> ExperimentConfig:
+               sizes: list[int], draws: int, lane_changes: str = "expected",
+               groups: str = "none") -> ExperimentConfig:
     """The experiment the benchmark runs: the demo's train settings and test share, the source
     also a target (its own test vehicles), no realism rollouts (not read here);
-    ``lane_changes`` the archetype's lateral decision ([train] lane_changes)."""
+    ``lane_changes`` the archetype's lateral decision ([train] lane_changes), ``groups`` its
+    culture vectors ([train] groups: "driver_type" = one w per germany driver type)."""
     demo = tomllib.loads(DEMO.read_text())
     if lane_changes != "expected":
         demo["train"] = {**demo["train"], "lane_changes": lane_changes}
+    if groups != "none":
+        demo["train"] = {**demo["train"], "groups": groups}
     return parse_config({
         "name": "culture-shift", "seeds": list(range(draws)), "test_share": demo["test_share"],
         "source": {"preset": "germany", "minutes": float(source_minutes)},
@@ -135,6 +141,59 @@ def probe_of(model_dir: Path, work: Path) -> dict[str, Any]:
             doc = probe(load_policy(model_dir)).to_json()
         write_json(path, doc)
     return {**doc, "free_road_mean": float(np.mean([r["speed"] for r in doc["free_road"]]))}
+
+
+def group_models(archetype: Path, work: Path) -> dict[str, Path]:
+    """A grouped archetype's single-w copies (dlirl.train.dlirl.single_w), saved under
+    WORK/groups/<archetype folder>: one per driver group (its name) and ``mean`` (the groups'
+    mean w, where recalibration starts); empty for an archetype with one w."""
+    from dlirl.experiments.workspace import is_model
+    from dlirl.models.checkpoint import load_model
+    from dlirl.train.dlirl import single_w
+
+    model = load_model(archetype, kind="dlirl")
+    if model.config.n_groups == 1:
+        return {}
+    names = [*model.meta["groups"]["names"], "mean"]
+    out = {n: work / "groups" / archetype.name / n for n in names}
+    for g, n in enumerate(names):
+        if not is_model(out[n]):
+            single_w(model, None if n == "mean" else g).save(out[n])
+    return out
+
+
+def group_truth(preset_name: str) -> dict[str, dict[str, float]]:
+    """preset_truth of each driver type of a preset alone (its cars' desired speed, tau and
+    the headway the probe should read of them)."""
+    from dataclasses import replace
+
+    pr = load_preset(preset_name)
+    return {d.name: preset_truth(replace(pr, drivers=(d,))).to_json() for d in pr.drivers}
+
+
+def groups_section(archetype: Path, own: dict[str, Any], ctx: Context, work: Path
+                   ) -> dict[str, Any] | None:
+    """Per driver group of a grouped archetype, its w alone (and the groups' mean w, and GPI
+    over them: the archetype as deployed): the probes beside the type's truth, and the
+    closed-loop statistics and headline metrics on germany's test egos."""
+    models = group_models(archetype, work)
+    if not models:
+        return None
+    truth = group_truth("germany")
+    rows: dict[str, Any] = {}
+    for name, m in models.items():
+        p = probe_of(m, work)
+        cl = swap_run(m, "germany", ctx, 0, work)
+        rows[name] = {"probes": {k: p[k] for k in PROBE_TRUTH},
+                      "free_road": [r["speed"] for r in p["free_road"]],
+                      "truth": truth.get(name), "stats": cl["stats"],
+                      "headline": {k: cl["metrics"].get(k) for k in (*HEADLINE, *EXTRA)}}
+    p = probe_of(archetype, work)
+    rows["gpi"] = {"probes": {k: p[k] for k in PROBE_TRUTH},
+                   "free_road": [r["speed"] for r in p["free_road"]], "truth": None,
+                   "stats": own["stats"],
+                   "headline": {k: own["metrics"].get(k) for k in (*HEADLINE, *EXTRA)}}
+    return rows
 
 
 def swap_run(model_dir: Path, target: str, ctx: Context, seed: int, work: Path
@@ -224,6 +283,9 @@ def main() -> None:
     ap.add_argument("--target-minutes", type=float, default=8.0)
     ap.add_argument("--lane-changes", choices=["expected", "hazard"], default="expected",
                     help="the archetype's lateral decision ([train] lane_changes)")
+    ap.add_argument("--groups", choices=["none", "driver_type"], default="none",
+                    help="the archetype's culture vectors ([train] groups): one w for all "
+                         "(none) or one per germany driver type")
     ap.add_argument("--fm", action="store_true",
                     help=f"also recalibrate by feature matching in closed loop ({FM_MODULE})")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
@@ -241,7 +303,7 @@ def main() -> None:
     targets = [SHIFTS[s][0] for s in shifts] + (list(SWAP) if "swap" in args.shifts else [])
     wall0, cpu0 = time.perf_counter(), time.process_time()
     cfg = experiment(args.source_minutes, args.target_minutes, targets, args.sizes, args.draws,
-                     args.lane_changes)
+                     args.lane_changes, args.groups)
     ctx = prepare(cfg, args.work, progress=False)
     print(f"prepared in {time.perf_counter() - wall0:.0f} s wall, "
           f"{time.process_time() - cpu0:.0f} s CPU (load {os.getloadavg()[0]:.1f})", flush=True)
@@ -262,7 +324,8 @@ def main() -> None:
         "log": {k: {"log": logs["germany"][k], "archetype": own["stats"][k],
                     "null_log": logs["germany-null"][k], "seed_spread": spread[k]}
                 for k in STATS},
-        "headline": {m: own["metrics"].get(m) for m in HEADLINE}}
+        "headline": {m: own["metrics"].get(m) for m in (*HEADLINE, *EXTRA)},
+        "groups": groups_section(archetype, own, ctx, args.work)}
     for k, v in faithful["probes"].items():
         print(f"faithful probe {k}: archetype {fmt(v['archetype'], '.2f')} vs truth "
               f"{v['truth']:.2f}", flush=True)
@@ -462,6 +525,24 @@ def markdown(out: dict[str, Any]) -> str:
         lines.append(f"| {k} | | {fmt(v['log'])} | {fmt(v['null_log'])} | "
                      f"{fmt(v['seed_spread'])} | {fmt(v['archetype'])} | "
                      f"{'yes' if ok else 'no'} |")
+    if f.get("groups"):
+        lines += ["", "| the archetype's w | free-road probe m/s (starts 15, 27, 40) | truth | "
+                  "headway probe s | truth (tau) | germany closed loop: mean speed | "
+                  "median THW s | std ax | LC/km | ADE m | W1 vx | at-fault /100 km |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for name, g in f["groups"].items():
+            t = g["truth"] or {}
+            st, h = g["stats"], g["headline"]
+            lines.append(
+                f"| {name} | {fmt(g['probes']['free_road_mean'], '.2f')} ("
+                f"{', '.join(f'{x:.1f}' for x in g['free_road'])}) | "
+                f"{fmt(t.get('desired_speed'), '.2f')} | "
+                f"{fmt(g['probes']['time_headway'], '.2f')} | "
+                f"{fmt(t.get('probe_headway'), '.2f')} ({fmt(t.get('tau'), '.1f')}) | "
+                f"{fmt(st['mean_speed'], '.2f')} | {fmt(st['median_time_headway'])} | "
+                f"{fmt(st['std_ax'])} | {fmt(st['lane_changes_per_km'])} | "
+                f"{fmt(h['ade'], '.2f')} | {fmt(h['wasserstein.vx'], '.3f')} | "
+                f"{fmt(h['at_fault_collisions_per_100km'], '.1f')} |")
     lines += ["", "| shift | n | statistic | target log | direct - log | recal - log | "
               "recovered % | IDM recovered % | counts | recal moves the known way | "
               "ADE m direct / recal / IDM | W1 vx m/s direct / recal / IDM | "

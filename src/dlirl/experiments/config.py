@@ -247,6 +247,11 @@ class TrainSettings(Table):
     # keys at these defaults (dlirl.experiments.runner.archetype_train_key)
     lane_change_weight: Annotated[StrictFloat | StrictInt, Field(ge=1, le=1e6)] = 1.0
     lane_changes: Literal["expected", "hazard"] = "expected"
+    # the archetype's culture vectors: "none" (one w for every source driver, the paper) or
+    # "driver_type" (one w per value of the source dataset's driver_type column, learned on
+    # the source; acting uses GPI over them, recalibration starts from their mean; docs/
+    # models.md, "Culture vector"). Left out of the cache keys at the default
+    groups: Literal["none", "driver_type"] = "none"
 
     @model_validator(mode="before")
     @classmethod

@@ -531,7 +531,8 @@ def _run_pool(execute: Executor, specs: list[RunSpec], todo: list[int], ctx: Con
 #: [train] keys that do not change the archetype, and keys left out at their defaults (added
 #: later: an archetype cached before they existed keeps its key)
 _NOT_ARCHETYPE = ("recalibration_prior", "device")
-_LATER_DEFAULTS = {k: default(f"train.{k}") for k in ("lane_change_weight", "lane_changes")}
+_LATER_DEFAULTS = {k: default(f"train.{k}")
+                   for k in ("lane_change_weight", "lane_changes", "groups")}
 
 
 def at_later_default(key: str, value: Any) -> bool:
@@ -545,6 +546,28 @@ def archetype_train_key(train: dict[str, Any]) -> dict[str, Any]:
     device do not change it (the device changes where, not what, is computed)."""
     return {k: v for k, v in train.items()
             if k not in _NOT_ARCHETYPE and not at_later_default(k, v)}
+
+
+def sample_groups(dataset_path: Path, samples: Samples, column: str
+                  ) -> tuple[np.ndarray, list[str]]:
+    """The group of each sample: the index, in ``names`` (sorted), of its vehicle's value of
+    the dataset's track column ``column`` (e.g. driver_type: the driver types of a synthetic
+    culture). A vehicle with several values takes its first row's."""
+    ds = Dataset.open(dataset_path, validate=False)
+    if column not in ds.tracks.columns:
+        raise ConfigError(f"{dataset_path}: [train] groups = {column!r}, but the dataset has no "
+                          f"{column!r} column")
+    per = ds.tracks[["recording_id", "track_id", column]].drop_duplicates(
+        ["recording_id", "track_id"])
+    keys = (per["recording_id"].astype(str) + "/" + per["track_id"].astype(str)).to_numpy()
+    value = dict(zip(keys.tolist(), per[column].astype(str).tolist(), strict=True))
+    vk, run = samples.vehicle_runs()
+    missing = [k for k in vk.tolist() if k not in value]
+    if missing:
+        raise ConfigError(f"{dataset_path}: vehicle {missing[0]} of the samples is not in the dataset")
+    names = sorted({value[k] for k in vk.tolist()})
+    index = {n: i for i, n in enumerate(names)}
+    return np.array([index[value[k]] for k in vk.tolist()], dtype=np.int64)[run], names
 
 
 def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True,
@@ -596,6 +619,11 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True,
             if cfg.train.lane_changes == "hazard" and options.get("dataset") is None:
                 # the hazard scale is fitted in closed loop on the source's training vehicles
                 options["dataset"] = Dataset.open(src.dataset_path)
+            groups: dict[str, Any] = {}
+            if cfg.train.groups != "none":  # one w per driver group of the source
+                ids, names = sample_groups(src.dataset_path, src.train,
+                                           cfg.train.groups)
+                groups = {"n_groups": len(names), "group_ids": ids}
             model = train_archetype(src.train, src.val, cumulants=mode,
                                     epochs=cfg.train.archetype_epochs,
                                     lane_change_weight=float(cfg.train.lane_change_weight),
@@ -604,7 +632,10 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True,
                                     seed=cfg.train.archetype_seed, checkpoint_dir=ckpt,
                                     config=DlirlConfig(encoder=cfg.train.encoder),
                                     device=cfg.train.device,
-                                    resume=ckpt.exists(), progress=progress, **options)
+                                    resume=ckpt.exists(), progress=progress, **groups,
+                                    **options)
+            if groups:
+                model.meta["groups"] = {"column": cfg.train.groups, "names": names}
             model.save(path)
             shutil.rmtree(ckpt, ignore_errors=True)
             stages.append({"stage": "archetype", "name": mode, "s": time.perf_counter() - t0,

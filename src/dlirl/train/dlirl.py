@@ -437,6 +437,19 @@ def train_archetype(
     return model.eval()
 
 
+def single_w(model: DlirlModel, group: int | None = None) -> DlirlModel:
+    """A copy of ``model`` with one culture vector per axis: group ``group``'s w, or (None) the
+    mean of its groups' w (the start of recalibrate on a grouped archetype)."""
+    new = DlirlModel(model.schema, replace(model.config, n_groups=1))
+    sd = model.state_dict()
+    for ax in ("lon", "lat"):
+        w = sd[f"{ax}.w"]
+        sd[f"{ax}.w"] = w.mean(dim=0, keepdim=True) if group is None else w[group:group + 1]
+    new.load_state_dict(sd)
+    new.meta = copy.deepcopy(model.meta)
+    return new.train(model.training)
+
+
 def recalibrate(
     archetype: DlirlModel,
     target_train: Samples,
@@ -486,12 +499,8 @@ def recalibrate(
     torch.manual_seed(seed)
     cfg = model.config
     if cfg.n_groups > 1:  # one target culture: a single w, started from the groups' mean
-        new = DlirlModel(model.schema, replace(cfg, n_groups=1))
-        sd = model.state_dict()
-        for ax in ("lon", "lat"):
-            sd[f"{ax}.w"] = sd[f"{ax}.w"].mean(dim=0, keepdim=True)
-        new.load_state_dict(sd)
-        model, cfg = new, new.config
+        model = single_w(model)
+        cfg = model.config
     for p in model.parameters():
         p.requires_grad_(False)
     tb = make_batch(model, target_train)
