@@ -50,3 +50,48 @@ def test_the_default_leaves_the_archetype_cache_key_as_before() -> None:
     assert archetype_train_key({**base, "groups": "none"}) == {"archetype_epochs": 4}
     assert archetype_train_key({**base, "groups": "driver_type"}) == {
         "archetype_epochs": 4, "groups": "driver_type"}
+
+
+def _experiment(tmp_path: Path, types: list[str] | None) -> tuple[object, Path]:
+    """A one-epoch experiment on a toy source of 12 vehicles (driver types by track, where
+    given), grouped by driver_type."""
+    from dlirl.experiments.config import parse_config
+
+    ds = toy_dataset(12, 20.0, seed=0)
+    tracks = ds.tracks.copy()
+    if types is not None:
+        tracks["driver_type"] = np.array(types, dtype=object)[tracks["track_id"].to_numpy() - 1]
+    Dataset(tracks=tracks, meta=ds.meta).write(tmp_path / "src")
+    toy_dataset(10, 20.0, seed=1).write(tmp_path / "tgt")
+    cfg = parse_config({
+        "name": "g", "seeds": [0], "source": {"dataset": "src"},
+        "targets": [{"dataset": "tgt", "name": "tgt"}],
+        "schemes": {"cross_cultural": [], "localized": [1.0], "idm": [], "ablations": [],
+                    "cumulants": ["learned"]},
+        "train": {"archetype_epochs": 1, "groups": "driver_type", "selection": "loss"},
+        "sim": {"egos": 2}, "metrics": {"realism_rollouts": 0}}, base_dir=tmp_path)
+    return cfg, tmp_path / "out"
+
+
+def test_a_grouped_experiment_trains_one_w_per_driver_type(tmp_path: Path) -> None:
+    from dlirl.experiments.runner import prepare
+    from dlirl.models.checkpoint import load_model
+
+    cfg, out = _experiment(tmp_path, ["calm", "brisk"] * 6)
+    ctx = prepare(cfg, out, progress=False)  # type: ignore[arg-type]
+    model = load_model(ctx.archetypes["learned"], kind="dlirl")
+    assert model.config.n_groups == 2 and model.lon.w.shape == (2, 12)
+    assert model.meta["groups"] == {"column": "driver_type", "names": ["brisk", "calm"]}
+    assert not np.array_equal(model.lon.w[0].detach().numpy(), model.lon.w[1].detach().numpy())
+
+
+def test_a_grouped_experiment_on_a_source_without_types_fails_before_training(
+        tmp_path: Path) -> None:
+    from dlirl.experiments.runner import prepare
+
+    cfg, out = _experiment(tmp_path, None)
+    with pytest.raises(ConfigError) as e:
+        prepare(cfg, out, progress=False)  # type: ignore[arg-type]
+    assert str(e.value) == (f"source 'src' ({tmp_path / 'src'}): [train] groups = "
+                            "'driver_type', but the dataset has no 'driver_type' column")
+    assert not any((out / "cache" / "archetypes").glob("*/model.json"))

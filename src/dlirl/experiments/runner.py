@@ -548,14 +548,16 @@ def archetype_train_key(train: dict[str, Any]) -> dict[str, Any]:
             if k not in _NOT_ARCHETYPE and not at_later_default(k, v)}
 
 
-def sample_groups(dataset_path: Path, samples: Samples, column: str
-                  ) -> tuple[np.ndarray, list[str]]:
+def sample_groups(dataset_path: Path, samples: Samples, column: str, *,
+                  what: str | None = None) -> tuple[np.ndarray, list[str]]:
     """The group of each sample: the index, in ``names`` (sorted), of its vehicle's value of
     the dataset's track column ``column`` (e.g. driver_type: the driver types of a synthetic
-    culture). A vehicle with several values takes its first row's."""
+    culture). A vehicle with several values takes its first row's. ``what`` names the dataset
+    in errors (default: its path)."""
+    what = what or str(dataset_path)
     ds = Dataset.open(dataset_path, validate=False)
     if column not in ds.tracks.columns:
-        raise ConfigError(f"{dataset_path}: [train] groups = {column!r}, but the dataset has no "
+        raise ConfigError(f"{what}: [train] groups = {column!r}, but the dataset has no "
                           f"{column!r} column")
     per = ds.tracks[["recording_id", "track_id", column]].drop_duplicates(
         ["recording_id", "track_id"])
@@ -564,7 +566,7 @@ def sample_groups(dataset_path: Path, samples: Samples, column: str
     vk, run = samples.vehicle_runs()
     missing = [k for k in vk.tolist() if k not in value]
     if missing:
-        raise ConfigError(f"{dataset_path}: vehicle {missing[0]} of the samples is not in the dataset")
+        raise ConfigError(f"{what}: vehicle {missing[0]} of the samples is not in the dataset")
     names = sorted({value[k] for k in vk.tolist()})
     index = {n: i for i, n in enumerate(names)}
     return np.array([index[value[k]] for k in vk.tolist()], dtype=np.int64)[run], names
@@ -621,8 +623,9 @@ def prepare(cfg: ExperimentConfig, out: Path, *, progress: bool = True,
                 options["dataset"] = Dataset.open(src.dataset_path)
             groups: dict[str, Any] = {}
             if cfg.train.groups != "none":  # one w per driver group of the source
-                ids, names = sample_groups(src.dataset_path, src.train,
-                                           cfg.train.groups)
+                where = cfg.source.dataset or cfg.source.preset or cfg.source.builtin
+                ids, names = sample_groups(src.dataset_path, src.train, cfg.train.groups,
+                                           what=f"source {cfg.source.name!r} ({where})")
                 groups = {"n_groups": len(names), "group_ids": ids}
             model = train_archetype(src.train, src.val, cumulants=mode,
                                     epochs=cfg.train.archetype_epochs,
