@@ -154,7 +154,9 @@ def group_models(archetype: Path, work: Path) -> dict[str, Path]:
     model = load_model(archetype, kind="dlirl")
     if model.config.n_groups == 1:
         return {}
-    names = [*model.meta["groups"]["names"], "mean"]
+    groups = model.meta.get("groups", {}).get("names") or [
+        f"group {k}" for k in range(model.config.n_groups)]  # trained outside the runner
+    names = [*groups, "mean"]
     out = {n: work / "groups" / archetype.name / n for n in names}
     for g, n in enumerate(names):
         if not is_model(out[n]):
