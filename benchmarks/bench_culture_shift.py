@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_culture_shift.py --work DIR [--draws 5] [--sizes 2 5 10]
         [--shifts null speedfactor tau accel lcspeedgain swap] [--source-minutes 8]
-        [--lane-changes expected|hazard] [--json OUT.json]
+        [--lane-changes expected|hazard] [--groups none|driver_type] [--json OUT.json]
 
 A germany archetype, trained with the demo's [train] settings (src/dlirl/experiments/configs/
 demo.toml: schema, recovery, selection, epochs) on germany (``--source-minutes``, seed 0), is
@@ -25,6 +25,12 @@ the headline metrics (ADE, W1 vx, at-fault collisions), and whether the shift co
 moved by more than 3 x the null seed spread). Everything is cached in ``--work``: the
 experiment runner's cache (cultures, features, archetype, references, one folder per run) and
 the probes, so a second run with more draws or sizes only does the new cells.
+
+``--groups driver_type`` trains the archetype with one w per germany driver type ([train]
+groups; it acts with GPI over them, recalibration starts from their mean) and adds, to the
+faithfulness check, each group's w alone and the groups' mean w: their probes beside the
+type's truth and their closed loop on germany's test egos (BENCHMARKS.md, "One w per driver
+type").
 
 ``--fm`` adds the feature-matching recalibration in closed loop (``FM_MODULE``, started from
 each draw's likelihood fit) where that module exists; without it the column is left out and
