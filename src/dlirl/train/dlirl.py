@@ -572,10 +572,19 @@ class _WProblems:
         else:
             m = rows.to(psi.dtype)
             self.share = m / m.sum(1, keepdim=True).clamp(min=1.0)
-        # the labels sum to 1 per row: cross-entropy = logsumexp(Ψ·w) − (label·Ψ)·w
-        self.label_psi = torch.einsum("na,nak->nk", labels.to(psi.dtype), psi)  # [N, 12]
-        self.label_psi_mean = self.share @ self.label_psi  # [P or 1, 12]
+        # the labels sum to 1 per row: cross-entropy = logsumexp(Ψ·w) − (label·Ψ)·w, and
+        # the mean of (label·Ψ)·w over a problem's rows is its label_psi_mean · w
+        label_psi = torch.einsum("na,nak->nk", labels.to(psi.dtype), psi)  # [N, 12]
+        self.label_psi_mean = self.share @ label_psi  # [P or 1, 12]
+        # [2, A]: the gradient in the logits is π̃ (u + v·a) per row (value_grad)
+        self.basis = torch.stack([torch.ones_like(self.grid), self.grid])
         self._tables: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        self._weights()
+
+    def _weights(self) -> None:
+        """Each row's weights in the loss and its gradient, [P or 1, N] (from share)."""
+        self.ce_share, self.mse_share = self.ce * self.share, self.mse * self.share
+        self.ce_label_psi = self.ce * self.label_psi_mean  # [P or 1, 12]
 
     def take(self, idx: torch.Tensor) -> _WProblems:
         """The problems ``idx`` only (sharing Ψ)."""
@@ -583,47 +592,56 @@ class _WProblems:
         sub.prior = self.prior[idx]
         if len(self.share) > 1:
             sub.share, sub.label_psi_mean = self.share[idx], self.label_psi_mean[idx]
+            sub._weights()
         return sub
+
+    def _softmax(self, w: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """At w [P, 12]: the unnormalised π̃ = exp(z − max z) [P, N, A] (in the logits'
+        buffer), 1 / Σ_a π̃ [P, N], the log-partition [P, N] and the expected action [P, N]."""
+        z = torch.mm(w, self.flat_t).view(len(w), *self.shape)
+        top = z.amax(-1, keepdim=True)
+        pi = z.sub_(top).exp_()  # in place: one [P, N, A] buffer for logits and π̃
+        total = pi.sum(-1)
+        inv = total.reciprocal()
+        return pi, inv, total.log_().add_(top[..., 0]), (pi @ self.grid).mul_(inv)
 
     def _policy(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """π [P, N, A], the log-partition [P, N] and the expected action [P, N] at w [P, 12]."""
-        z = (w @ self.flat_t).view(len(w), *self.shape)
-        top = z.amax(-1, keepdim=True)
-        pi = z.sub_(top).exp_()  # in place: one [P, N, A] buffer for logits and π
-        total = pi.sum(-1, keepdim=True)
-        pi /= total
-        return pi, (total.log_() + top)[..., 0], pi @ self.grid
+        pi, inv, log_z, m = self._softmax(w)
+        return pi.mul_(inv[..., None]), log_z, m
 
     def _value(self, w: torch.Tensor, log_z: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
-        ce_rows = log_z - w @ self.label_psi.t()  # [P, N]
         d = w - self.w0
-        return (((self.ce * ce_rows + self.mse * e * e) * self.share).sum(1)
-                + self.prior * (d * d).sum(1))
+        return ((self.ce_share * log_z + self.mse_share * e * e).sum(1)
+                - (w * self.ce_label_psi).sum(1) + self.prior * (d * d).sum(1))
 
     def value(self, w: torch.Tensor) -> torch.Tensor:
         """The P losses [P] at w [P, 12]."""
-        _, log_z, m = self._policy(w)
+        _, _, log_z, m = self._softmax(w)
         return self._value(w, log_z, m - self.y)
 
     def expected_action(self, w: torch.Tensor) -> torch.Tensor:
         """E_π[a] [P, N] of every row under w [P, 12]."""
-        return self._policy(w)[2]
+        return self._softmax(w)[3]
 
     def value_grad(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The P losses [P] and their gradients [P, 12] at w [P, 12].
 
         With m = E_π[a] and e = m − y per row: ∂/∂z_a of logsumexp is π_a, of m is
         π_a (a − m), so the loss's gradient in the logits is π_a (ce + 2·mse·e·(a − m)),
-        times the row's share r."""
-        pi, log_z, m = self._policy(w)
+        times the row's share r: π̃_a (u + v·a) with the normalisation folded into the
+        per-row u = (r·ce − v'·m) / Σπ̃ and v = v' / Σπ̃, v' = 2·mse·e·r."""
+        a = self.shape[1]
+        pi, inv, log_z, m = self._softmax(w)
         e = m - self.y
         value = self._value(w, log_z, e)
-        c = (2 * self.mse) * e * self.share  # [P, N]
-        # r π (ce + c (a − m)) = π (c' a + (r ce − c' m)) with c' = r c: one [P, N, A]
-        # product for the bracket, π multiplied in place
-        g_z = torch.addcmul((self.ce * self.share - c * m)[..., None], c[..., None], self.grid)
-        g_z.mul_(pi)
-        grad = (g_z.view(len(w), -1) @ self.flat_t.t() - self.ce * self.label_psi_mean
+        v = 2 * self.mse_share * e * inv
+        u = self.ce_share * inv - v * m
+        # [P·N, 2] @ [2, A], the coefficients stacked first (a stack along the last dim
+        # costs more than the product)
+        g_z = torch.mm(torch.stack([u, v]).view(2, -1).t(), self.basis).mul_(pi.view(-1, a))
+        grad = (g_z.view(len(w), -1) @ self.flat_t.t() - self.ce_label_psi
                 + 2 * self.prior[:, None] * (w - self.w0))
         return value, grad
 
