@@ -437,13 +437,22 @@ def train_archetype(
     return model.eval()
 
 
+#: The final Adam fit of recalibrate(mode="w"): its learning rate and its step limit. On the
+#: demo's targets the longitudinal fit nearly always ends at the limit: lr x steps is the
+#: early stopping that keeps w near the archetype (the optimum drives worse, BENCHMARKS.md).
+#: The paper's 0.01 x 2,000 and 0.02 x 1,000 drive alike in closed loop (no target and
+#: fraction worse beyond the seed spread; 0.04 x 500 is worse on china), at half the steps.
+RECALIBRATION_LR = 0.02
+RECALIBRATION_STEPS = 1000
+
+
 def recalibrate(
     archetype: DlirlModel,
     target_train: Samples,
     *,
     seed: int = 0,
-    lr: float = 0.01,
-    max_steps: int = 2000,
+    lr: float = RECALIBRATION_LR,
+    max_steps: int = RECALIBRATION_STEPS,
     tol: float = 1e-5,
     prior: float | str = "auto",
     mode: str = "w",
@@ -457,8 +466,9 @@ def recalibrate(
     """Fit the culture vector w of ``archetype`` on target samples; returns a NEW model.
 
     mode "w": every other parameter frozen (24 numbers for both axes); Ψ(s, a_grid) of the target
-    computed once, then w fitted full-batch with Adam to convergence (relative loss change below
-    ``tol`` for 20 steps, or ``max_steps``) on cross-entropy + expected-action MSE, plus a
+    computed once, then w fitted full-batch with Adam at ``lr`` until the relative loss change
+    stays below ``tol`` for 20 steps, or for ``max_steps`` (RECALIBRATION_LR,
+    RECALIBRATION_STEPS), on cross-entropy + expected-action MSE, plus a
     Gaussian prior around the archetype's w, ``prior / n_vehicles · ‖w − w_archetype‖²``. The
     prior counts the target's evidence by vehicle, not by sample (a vehicle's samples are
     strongly correlated): with a handful of vehicles, which may hold no lane change at all, it
