@@ -80,6 +80,11 @@ def test_the_tables_hessian_is_the_direct_one() -> None:
         alone = _WProblems(psi[rows[p]], labels[rows[p]], y[rows[p]], grid, prior[p:p + 1], w0,
                            1.0, 1.0).hessian(w[p:p + 1])
         torch.testing.assert_close(direct[p:p + 1], alone, rtol=1e-10, atol=1e-12)
+    # Newton's one-softmax call gives the separate calls' numbers exactly
+    value, grad, hess = tabled.value_grad_hessian(w)
+    value1, grad1 = tabled.value_grad(w)
+    assert torch.equal(value, value1) and torch.equal(grad, grad1)
+    assert torch.equal(hess, tabled.hessian(w))
 
 
 def test_auto_prior_gives_the_same_numbers_on_one_thread_and_on_two() -> None:
