@@ -450,13 +450,22 @@ def single_w(model: DlirlModel, group: int | None = None) -> DlirlModel:
     return new.train(model.training)
 
 
+#: The final Adam fit of recalibrate(mode="w"): its learning rate and its step limit. On the
+#: demo's targets the longitudinal fit nearly always ends at the limit: lr x steps is the
+#: early stopping that keeps w near the archetype (the optimum drives worse, BENCHMARKS.md).
+#: The paper's 0.01 x 2,000 and 0.02 x 1,000 drive alike in closed loop (no target and
+#: fraction worse beyond the seed spread; 0.04 x 500 is worse on china), at half the steps.
+RECALIBRATION_LR = 0.02
+RECALIBRATION_STEPS = 1000
+
+
 def recalibrate(
     archetype: DlirlModel,
     target_train: Samples,
     *,
     seed: int = 0,
-    lr: float = 0.01,
-    max_steps: int = 2000,
+    lr: float = RECALIBRATION_LR,
+    max_steps: int = RECALIBRATION_STEPS,
     tol: float = 1e-5,
     prior: float | str = "auto",
     mode: str = "w",
@@ -470,8 +479,9 @@ def recalibrate(
     """Fit the culture vector w of ``archetype`` on target samples; returns a NEW model.
 
     mode "w": every other parameter frozen (24 numbers for both axes); Ψ(s, a_grid) of the target
-    computed once, then w fitted full-batch with Adam to convergence (relative loss change below
-    ``tol`` for 20 steps, or ``max_steps``) on cross-entropy + expected-action MSE, plus a
+    computed once, then w fitted full-batch with Adam at ``lr`` until the relative loss change
+    stays below ``tol`` for 20 steps, or for ``max_steps`` (RECALIBRATION_LR,
+    RECALIBRATION_STEPS), on cross-entropy + expected-action MSE, plus a
     Gaussian prior around the archetype's w, ``prior / n_vehicles · ‖w − w_archetype‖²``. The
     prior counts the target's evidence by vehicle, not by sample (a vehicle's samples are
     strongly correlated): with a handful of vehicles, which may hold no lane change at all, it
@@ -551,10 +561,15 @@ def recalibrate(
 
 
 def _psi_grids(model: DlirlModel, states: torch.Tensor) -> list[torch.Tensor]:
-    """Ψ over both grids of every sample, in chunks (no grad): [[N, A_lon, 12], [N, A_lat, 12]]."""
-    with torch.no_grad():
-        parts = [model.psi_grids(states[i:i + EVAL_CHUNK]) for i in range(0, len(states), EVAL_CHUNK)]
-    return [torch.cat([p[k] for p in parts]) for k in range(2)]
+    """Ψ over both grids of every sample, in chunks (no grad): [[N, A_lon, 12], [N, A_lat, 12]],
+    the two axes side by side where threads allow (run_axes; DlirlModel.psi_grids' numbers)."""
+    def axis(col: int) -> torch.Tensor:
+        net = model.axes()[col]
+        with torch.no_grad():
+            return torch.cat([net.psi_grid(model.transform(states[i:i + EVAL_CHUNK]))
+                              for i in range(0, len(states), EVAL_CHUNK)])
+
+    return list(run_axes(axis))
 
 
 class _WProblems:
@@ -581,10 +596,19 @@ class _WProblems:
         else:
             m = rows.to(psi.dtype)
             self.share = m / m.sum(1, keepdim=True).clamp(min=1.0)
-        # the labels sum to 1 per row: cross-entropy = logsumexp(Ψ·w) − (label·Ψ)·w
-        self.label_psi = torch.einsum("na,nak->nk", labels.to(psi.dtype), psi)  # [N, 12]
-        self.label_psi_mean = self.share @ self.label_psi  # [P or 1, 12]
+        # the labels sum to 1 per row: cross-entropy = logsumexp(Ψ·w) − (label·Ψ)·w, and
+        # the mean of (label·Ψ)·w over a problem's rows is its label_psi_mean · w
+        label_psi = torch.einsum("na,nak->nk", labels.to(psi.dtype), psi)  # [N, 12]
+        self.label_psi_mean = self.share @ label_psi  # [P or 1, 12]
+        # [2, A]: the gradient in the logits is π̃ (u + v·a) per row (value_grad)
+        self.basis = torch.stack([torch.ones_like(self.grid), self.grid])
         self._tables: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        self._weights()
+
+    def _weights(self) -> None:
+        """Each row's weights in the loss and its gradient, [P or 1, N] (from share)."""
+        self.ce_share, self.mse_share = self.ce * self.share, self.mse * self.share
+        self.ce_label_psi = self.ce * self.label_psi_mean  # [P or 1, 12]
 
     def take(self, idx: torch.Tensor) -> _WProblems:
         """The problems ``idx`` only (sharing Ψ)."""
@@ -592,64 +616,76 @@ class _WProblems:
         sub.prior = self.prior[idx]
         if len(self.share) > 1:
             sub.share, sub.label_psi_mean = self.share[idx], self.label_psi_mean[idx]
+            sub._weights()
         return sub
+
+    def _softmax(self, w: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """At w [P, 12]: the unnormalised π̃ = exp(z − max z) [P, N, A] (in the logits'
+        buffer), 1 / Σ_a π̃ [P, N], the log-partition [P, N] and the expected action [P, N]."""
+        z = torch.mm(w, self.flat_t).view(len(w), *self.shape)
+        top = z.amax(-1, keepdim=True)
+        pi = z.sub_(top).exp_()  # in place: one [P, N, A] buffer for logits and π̃
+        total = pi.sum(-1)
+        inv = total.reciprocal()
+        return pi, inv, total.log_().add_(top[..., 0]), (pi @ self.grid).mul_(inv)
 
     def _policy(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """π [P, N, A], the log-partition [P, N] and the expected action [P, N] at w [P, 12]."""
-        z = (w @ self.flat_t).view(len(w), *self.shape)
-        top = z.amax(-1, keepdim=True)
-        pi = z.sub_(top).exp_()  # in place: one [P, N, A] buffer for logits and π
-        total = pi.sum(-1, keepdim=True)
-        pi /= total
-        return pi, (total.log_() + top)[..., 0], pi @ self.grid
+        pi, inv, log_z, m = self._softmax(w)
+        return pi.mul_(inv[..., None]), log_z, m
 
     def _value(self, w: torch.Tensor, log_z: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
-        ce_rows = log_z - w @ self.label_psi.t()  # [P, N]
         d = w - self.w0
-        return (((self.ce * ce_rows + self.mse * e * e) * self.share).sum(1)
-                + self.prior * (d * d).sum(1))
+        return ((self.ce_share * log_z + self.mse_share * e * e).sum(1)
+                - (w * self.ce_label_psi).sum(1) + self.prior * (d * d).sum(1))
 
     def value(self, w: torch.Tensor) -> torch.Tensor:
         """The P losses [P] at w [P, 12]."""
-        _, log_z, m = self._policy(w)
+        _, _, log_z, m = self._softmax(w)
         return self._value(w, log_z, m - self.y)
 
     def expected_action(self, w: torch.Tensor) -> torch.Tensor:
         """E_π[a] [P, N] of every row under w [P, 12]."""
-        return self._policy(w)[2]
+        return self._softmax(w)[3]
 
     def value_grad(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The P losses [P] and their gradients [P, 12] at w [P, 12].
 
         With m = E_π[a] and e = m − y per row: ∂/∂z_a of logsumexp is π_a, of m is
         π_a (a − m), so the loss's gradient in the logits is π_a (ce + 2·mse·e·(a − m)),
-        times the row's share r."""
-        pi, log_z, m = self._policy(w)
+        times the row's share r: π̃_a (u + v·a) with the normalisation folded into the
+        per-row u = (r·ce − v'·m) / Σπ̃ and v = v' / Σπ̃, v' = 2·mse·e·r."""
+        return self._value_grad(w, *self._softmax(w))
+
+    def _value_grad(self, w: torch.Tensor, pi: torch.Tensor, inv: torch.Tensor,
+                    log_z: torch.Tensor, m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """value_grad from _softmax's parts at w (``pi`` unchanged)."""
+        a = self.shape[1]
         e = m - self.y
         value = self._value(w, log_z, e)
-        c = (2 * self.mse) * e * self.share  # [P, N]
-        # r π (ce + c (a − m)) = π (c' a + (r ce − c' m)) with c' = r c: one [P, N, A]
-        # product for the bracket, π multiplied in place
-        g_z = torch.addcmul((self.ce * self.share - c * m)[..., None], c[..., None], self.grid)
-        g_z.mul_(pi)
-        grad = (g_z.view(len(w), -1) @ self.flat_t.t() - self.ce * self.label_psi_mean
+        v = 2 * self.mse_share * e * inv
+        u = self.ce_share * inv - v * m
+        # [P·N, 2] @ [2, A], the coefficients stacked first (a stack along the last dim
+        # costs more than the product)
+        g_z = torch.mm(torch.stack([u, v]).view(2, -1).t(), self.basis).mul_(pi.view(-1, a))
+        grad = (g_z.view(len(w), -1) @ self.flat_t.t() - self.ce_label_psi
                 + 2 * self.prior[:, None] * (w - self.w0))
         return value, grad
 
     def curvature_tables(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Tables that make hessian() of many problems cheaper, from then on (make them
         before take() copies that should share them): the upper triangle's indices [2, 78],
-        the upper triangles of every ΨΨᵀ [N·A, 78] (in Ψ's dtype: float32 tables made
-        Newton crawl to its step limit on the paper encoder's ill-conditioned problems) and Ψ
-        as [N, A, 12]."""
+        the upper triangles of every ΨΨᵀ as [78, N·A] (in Ψ's dtype: float32 tables made
+        Newton crawl to its step limit on the paper encoder's ill-conditioned problems; this
+        layout, not [N·A, 78], makes the product 2.5x faster) and Ψ as [N, A, 12]."""
         if self._tables is None:
             n, a = self.shape
             k = self.flat_t.shape[0]
             upper = torch.triu_indices(k, k)
-            flat = self.flat_t.t().contiguous()  # [N·A, 12]
-            # row i of the upper triangle: Ψ_i Ψ_j for j >= i (triu_indices' order)
-            outer = torch.cat([flat[:, i:i + 1] * flat[:, i:] for i in range(k)], dim=1)
-            self._tables = (upper, outer, flat.view(n, a, k))
+            # Ψ_i Ψ_j for j >= i, i by i (triu_indices' order)
+            outer = torch.cat([self.flat_t[i:i + 1] * self.flat_t[i:] for i in range(k)])
+            self._tables = (upper, outer, self.flat_t.t().contiguous().view(n, a, k))
         return self._tables
 
     def hessian(self, w: torch.Tensor) -> torch.Tensor:
@@ -658,11 +694,22 @@ class _WProblems:
         With ψ̄ = E_π[Ψ] and ∇m = Σ_a π (a − m) Ψ per row: the cross-entropy's Hessian is
         E_π[ΨΨᵀ] − ψ̄ψ̄ᵀ; the squared error's, 2(∇m∇mᵀ + e(Σ_a π (a − m) ΨΨᵀ − ∇mψ̄ᵀ − ψ̄∇mᵀ));
         each row weighted by its share r. The second moments Σ c ΨΨᵀ: one product per problem
-        in float64, or, once curvature_tables() exist, one product [P, N·A] @ [N·A, 78] with
-        their upper triangles of every ΨΨᵀ for all problems."""
+        in float64, or, once curvature_tables() exist, one product [78, N·A] @ [N·A, P] of
+        the upper triangles of every ΨΨᵀ with every problem's weights."""
+        pi, _, m = self._policy(w)
+        return self._hessian(w, pi, m)
+
+    def value_grad_hessian(self, w: torch.Tensor
+                           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """value_grad and hessian at w [P, 12] from one softmax (the same numbers)."""
+        pi, inv, log_z, m = self._softmax(w)
+        value, grad = self._value_grad(w, pi, inv, log_z, m)
+        return value, grad, self._hessian(w, pi.mul_(inv[..., None]), m)
+
+    def _hessian(self, w: torch.Tensor, pi: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+        """hessian from π [P, N, A] and the expected action [P, N] at w."""
         n, a = self.shape
         k, p = self.flat_t.shape[0], len(w)
-        pi, _, m = self._policy(w)
         e = m - self.y
         r = self.share.expand(p, -1)
         centred = pi * (self.grid - m[..., None])  # π (a − m) [P, N, A]
@@ -673,7 +720,7 @@ class _WProblems:
         else:  # many problems: one product with the tables
             upper_idx, outer, psi_rows = self._tables
             second = torch.zeros(p, k, k, dtype=w.dtype)
-            second[:, upper_idx[0], upper_idx[1]] = c @ outer
+            second[:, upper_idx[0], upper_idx[1]] = (outer @ c.t()).t()
             second = second + second.transpose(1, 2) * (1 - torch.eye(k, dtype=w.dtype))
         # E_π[Ψ] and ∇m per row: one batched [2P, A] @ [A, 12] product per row
         both = torch.bmm(torch.cat([pi, centred]).transpose(0, 1), psi_rows)  # [N, 2P, 12]
@@ -728,8 +775,7 @@ def _newton(problems: _WProblems, w0: torch.Tensor) -> tuple[torch.Tensor, int]:
         steps += 1
         idx = torch.nonzero(active)[:, 0]
         sub = problems.take(idx)
-        value, grad = sub.value_grad(w[idx])
-        hess = sub.hessian(w[idx])
+        value, grad, hess = sub.value_grad_hessian(w[idx])
         # Levenberg damping where the Hessian is not positive definite (the MSE term is not
         # convex everywhere): a descent direction either way
         scale = hess.diagonal(dim1=1, dim2=2).abs().mean(1).clamp(min=1e-12)
