@@ -562,14 +562,16 @@ def recalibrate(
 
 def _psi_grids(model: DlirlModel, states: torch.Tensor) -> list[torch.Tensor]:
     """Ψ over both grids of every sample, in chunks (no grad): [[N, A_lon, 12], [N, A_lat, 12]],
-    the two axes side by side where threads allow (run_axes; DlirlModel.psi_grids' numbers)."""
-    def axis(col: int) -> torch.Tensor:
-        net = model.axes()[col]
-        with torch.no_grad():
-            return torch.cat([net.psi_grid(model.transform(states[i:i + EVAL_CHUNK]))
-                              for i in range(0, len(states), EVAL_CHUNK)])
+    the two axes side by side where threads allow (run_axes; DlirlModel.psi_grids' numbers)
+    on the states transformed once."""
+    with torch.no_grad():
+        xs = [model.transform(states[i:i + EVAL_CHUNK]) for i in range(0, len(states), EVAL_CHUNK)]
 
-    return list(run_axes(axis))
+        def axis(col: int) -> torch.Tensor:
+            net = model.axes()[col]
+            return torch.cat([net.psi_grid(x) for x in xs])
+
+        return list(run_axes(axis))
 
 
 class _WProblems:
