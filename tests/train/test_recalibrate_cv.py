@@ -6,13 +6,12 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import torch
 from trainkit import idm_samples
 
 from dlirl.train.dlirl import _newton, _WProblems, recalibrate
 
-from test_recalibrate_known_w import softmax_target, whitened_archetype  # isort: skip
+from test_recalibrate_known_w import random_w, softmax_target, whitened_archetype  # isort: skip
 
 
 def logistic_rows(counts: list[int], q: list[float]
@@ -90,8 +89,7 @@ def test_the_tables_hessian_is_the_direct_one() -> None:
 def test_auto_prior_gives_the_same_numbers_on_one_thread_and_on_two() -> None:
     states = idm_samples(30.0, 60, 12, seed=4)
     archetype = whitened_archetype(states)
-    rng = np.random.default_rng(2)
-    w_star = [torch.from_numpy(rng.normal(0.0, 1.0, 12).astype(np.float32)) for _ in range(2)]
+    w_star = random_w(2)
     target = softmax_target(archetype, states, w_star, seed=3)
     before = torch.get_num_threads()
     fits = []

@@ -40,6 +40,12 @@ def whitened_archetype(s: Samples, seed: int = 0) -> DlirlModel:
     return model
 
 
+def random_w(seed: int) -> list[torch.Tensor]:
+    """A w* [12] per axis, every entry drawn from N(0, 1) (float32)."""
+    rng = np.random.default_rng(seed)
+    return [torch.from_numpy(rng.normal(0.0, 1.0, 12).astype(np.float32)) for _ in range(2)]
+
+
 def softmax_target(model: DlirlModel, s: Samples, w_star: list[torch.Tensor],
                    seed: int) -> Samples:
     """``s`` with each axis' action drawn from π(a|s) ∝ exp(Ψ(s, a)·w*) on the model's grid."""
@@ -57,8 +63,7 @@ def softmax_target(model: DlirlModel, s: Samples, w_star: list[torch.Tensor],
 def test_recalibration_recovers_a_known_w() -> None:
     states = idm_samples(30.0, 120, 40, seed=3)
     archetype = whitened_archetype(states)
-    rng = np.random.default_rng(0)
-    w_star = [torch.from_numpy(rng.normal(0.0, 1.0, 12).astype(np.float32)) for _ in range(2)]
+    w_star = random_w(0)
     target = softmax_target(archetype, states, w_star, seed=1)
     # the plain likelihood fit, run to convergence: with the default tol (1e-5) Adam stops
     # while the norm of w (the softmax temperature, a flat direction) is still 10-22 % short

@@ -18,7 +18,7 @@ from dlirl.models.cumulants import CUMULANT_NAMES
 from dlirl.models.dlirl import DlirlConfig, DlirlModel
 from dlirl.train.dlirl import Z95, _laplace, _WProblems, recalibrate
 
-from test_recalibrate_known_w import softmax_target, whitened_archetype  # isort: skip
+from test_recalibrate_known_w import random_w, softmax_target, whitened_archetype  # isort: skip
 
 
 def plain_loss(psi: torch.Tensor, labels: torch.Tensor, y: torch.Tensor, grid: torch.Tensor,
@@ -110,8 +110,7 @@ def test_laplace_reports_no_interval_where_the_curvature_is_flat() -> None:
 def test_recalibrated_intervals_narrow_with_more_samples() -> None:
     states = idm_samples(30.0, 80, 40, seed=3)
     archetype = whitened_archetype(states)
-    rng = np.random.default_rng(0)
-    w_star = [torch.from_numpy(rng.normal(0.0, 1.0, 12).astype(np.float32)) for _ in range(2)]
+    w_star = random_w(0)
     target = softmax_target(archetype, states, w_star, seed=1)
     quarter = target.select(np.flatnonzero(target.track_id % 4 == 0))
     sd = {}
