@@ -8,7 +8,7 @@ on SUMO `usa` car following (transfer), and what the learned models' actions res
         [--drop-prev-action]
         [--usa-minutes 3]
         [--usa-egos 40] [--no-transfer] [--cache out/bench-cache] [--test-share 0.3]
-        [--val-share 0.1] [--val-egos 20] [--seed 0] [--json]
+        [--val-share 0.1] [--val-egos 20] [--seed 0] [--ensemble 1] [--json]
 
 Split by time block, because a platoon's vehicles are correlated: the vehicles that enter in the
 last ``--test-share`` of the recording's time are the test egos, those entering in the
@@ -41,6 +41,14 @@ keep their lane throughout, longitudinally only, behind their logged leaders. Th
 is the better I-80 IDM; the oracle is the true IDM of each ego's SUMO driver type (the
 preset's accel, decel, tau, minGap; v0 = speedFactor x the speed limit), driven per type.
 
+Ensemble (``--ensemble K`` > 1): each learned model is K members trained with seeds ``--seed``
+S, S+1, ..., S+K-1, each choosing its own epoch by ``--selection`` on its own seed's validation
+egos (so member k is the single model of ``--seed S+k``), driven as one policy
+(dlirl.models.policy.EnsemblePolicy: the mean of the members' expected actions); the row
+"<model> ensemble of K" is the ensemble, the rows "<model> seed s" its members driven alone on the
+same egos. The usa egos are chosen by ``--seed`` S, as for the single model of seed S. Its
+training time is the K members'.
+
 Sensitivity (dlirl.train.copycat.sensitivities; BENCHMARKS.md): on the test samples, the change
 of the mean predicted ax (m/s²) when ax_prev gets -1 m/s² in the last frame / in every frame,
 when vx gets -1 m/s in every frame, and when the front gap is halved (the state's front gap and
@@ -66,7 +74,7 @@ from dlirl.features.extract import extract_samples
 from dlirl.features.resample import resample
 from dlirl.features.schema import SCHEMA_NAMES, FeatureSchema
 from dlirl.models.idm import IDMParams, IDMPolicy, calibrate_idm
-from dlirl.models.policy import LongitudinalOnly, Policy
+from dlirl.models.policy import EnsemblePolicy, LongitudinalOnly, Policy
 from dlirl.sim import ConstantVelocityPolicy, ReplayPolicy, simulate
 from dlirl.train import SELECTIONS, train_archetype, train_localized
 from dlirl.train.choices import RECOVERY_METHODS
@@ -240,8 +248,12 @@ def main() -> int:
                     help="validation egos of closed-loop selection (at most the validation "
                          "block's vehicles)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--ensemble", type=int, default=1,
+                    help="K: each learned model an ensemble of K members, seeds S..S+K-1")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    if args.ensemble < 1:
+        ap.error(f"--ensemble must be at least 1, not {args.ensemble}")
     started = time.perf_counter()
     ds = load_builtin("ngsim-i80-lane1")
     schema = FeatureSchema.named(args.schema)
@@ -272,10 +284,14 @@ def main() -> int:
     rec_kw = {"recovery_options": RecoveryOptions(speed_std=args.speed_std, gap_std=args.gap_std),
               "unroll_horizon": args.unroll_horizon, "unroll_weight": args.unroll_weight,
               "unroll_every": args.unroll_every}
-    if args.selection == "closed-loop":
-        options["validate"] = ClosedLoopValidator(past, blocks["val"], egos=args.val_egos,
-                                                  seed=args.seed, longitudinal_only=True,
-                                                  schema=schema)
+    seeds = list(range(args.seed, args.seed + args.ensemble))
+
+    def member_options(seed: int) -> dict[str, Any]:
+        if args.selection != "closed-loop":
+            return options
+        return options | {"validate": ClosedLoopValidator(
+            past, blocks["val"], egos=args.val_egos, seed=seed, longitudinal_only=True,
+            schema=schema)}
     idm1 = timed("IDM one-step", lambda: calibrate_idm(part["train"], lateral=False))
     idms = timed("IDM spacing", lambda: calibrate_idm(part["train"], lateral=False,
                                                         method="spacing"))
@@ -283,25 +299,39 @@ def main() -> int:
         "replay": ReplayPolicy(schema), "constant velocity": ConstantVelocityPolicy(schema),
         "IDM one-step": idm1, "IDM spacing": idms,
     }
-    learned: dict[str, Any] = {}
+    learned: dict[str, list[Any]] = {}  # per learned model its members (one without --ensemble)
+    members: dict[str, Policy] = {}  # with --ensemble: "<model> seed s" -> that member alone
+    member_cpu: dict[str, list[float]] = {}
     for method in args.recovery:
         # the recovery keywords exist once the recovery methods are merged: "none" passes none
-        kw = dict(options, **({"recovery": method, "dataset": past, **rec_kw}
-                              if method != "none" else {}))
+        rec = {"recovery": method, "dataset": past, **rec_kw} if method != "none" else {}
         tag = f" [{method}]" if len(args.recovery) > 1 else ""
-        if "localized" in args.models:
-            learned[LEARNED[0] + tag] = timed(LEARNED[0] + tag, lambda kw=kw: train_localized(
-                part["train"], part["val"], epochs=le, seed=args.seed, progress=False, **kw))
-        if "archetype" in args.models:
-            learned[LEARNED[1] + tag] = timed(LEARNED[1] + tag, lambda kw=kw: train_archetype(
-                part["train"], part["val"], epochs=ae, seed=args.seed, progress=False, **kw))
-        if "localized+idm" in args.models:  # the residual on the better IDM of training
-            learned[LEARNED[2] + tag] = timed(LEARNED[2] + tag, lambda kw=kw: train_localized(
-                part["train"], part["val"], epochs=le, seed=args.seed, progress=False,
-                prior="idm", **kw))
-    models.update({name: m.policy() for name, m in learned.items()})
+        trainers = {
+            LEARNED[0]: (train_localized, le, {}),
+            LEARNED[1]: (train_archetype, ae, {}),
+            LEARNED[2]: (train_localized, le, {"prior": "idm"}),  # the residual on the IDM
+        }
+        for flag, base in (("localized", LEARNED[0]), ("archetype", LEARNED[1]),
+                           ("localized+idm", LEARNED[2])):
+            if flag not in args.models:
+                continue
+            train, epochs, extra = trainers[base]
+            name = base + tag + (f" ensemble of {args.ensemble}" if args.ensemble > 1 else "")
+            got: list[Any] = []
+            t0, c0 = time.perf_counter(), time.process_time()
+            for seed in seeds:
+                c1 = time.process_time()
+                got.append(train(part["train"], part["val"], epochs=epochs, seed=seed,
+                                 progress=False, **member_options(seed), **rec, **extra))
+                member_cpu.setdefault(name, []).append(time.process_time() - c1)
+                if args.ensemble > 1:
+                    members[f"{base}{tag} seed {seed}"] = got[-1].policy()
+            learned[name] = got
+            timings[name], cpu[name] = time.perf_counter() - t0, time.process_time() - c0
+    models.update({name: EnsemblePolicy([m.policy() for m in got]) if len(got) > 1
+                   else got[0].policy() for name, got in learned.items()})
     rows: dict[str, dict[str, Any]] = {}
-    for name, pol in models.items():
+    for name, pol in (models | members).items():
         driven = pol if name in ("replay", "constant velocity") else LongitudinalOnly(pol)
         rows[name] = closed_loop([(driven, blocks["test"])], ds, log, rate)
         if name.startswith("IDM") or name in learned:
@@ -314,8 +344,11 @@ def main() -> int:
         "split": {b: len(v) for b, v in blocks.items()} | {"t_test_s": t_test},
         "samples": {b: len(p) for b, p in part.items()},
         "epochs": {"localized": le, "archetype": ae},
-        "chosen_epoch": {name: best_epoch(m.meta) for name, m in learned.items()},
-        "validation": {name: chosen_validation(m.meta) for name, m in learned.items()},
+        "ensemble": {"k": args.ensemble, "seeds": seeds},
+        "chosen_epoch": {name: _one([best_epoch(m.meta) for m in got])
+                         for name, got in learned.items()},
+        "validation": {name: _one([chosen_validation(m.meta) for m in got])
+                       for name, got in learned.items()},
         "recovery_settings": {"speed_std": args.speed_std, "gap_std": args.gap_std,
                               "unroll_horizon": args.unroll_horizon,
                               "unroll_weight": args.unroll_weight,
@@ -325,8 +358,9 @@ def main() -> int:
     }
     if not args.no_transfer:
         result["transfer"] = timed("transfer", lambda: transfer(
-            {n: models[n] for n in (better, *learned)}, better, args, schema))
-    result |= {"train_s": timings, "train_cpu_s": cpu, "wall_s": time.perf_counter() - started,
+            {n: models[n] for n in (better, *learned)} | members, better, args, schema))
+    result |= {"train_s": timings, "train_cpu_s": cpu, "member_train_cpu_s": member_cpu,
+               "wall_s": time.perf_counter() - started,
                "load_avg": os.getloadavg(), "cpus": os.cpu_count()}
     if args.json:
         json.dump(result, sys.stdout, indent=2)
@@ -352,6 +386,11 @@ def transfer(models: dict[str, Policy], better: str, args: argparse.Namespace,
         r["oracle_speed_ratio"] = r["speed_rmse_mps"] / rows[ORACLE]["speed_rmse_mps"]
     return {"data": f"SUMO usa, {args.usa_minutes:g} min, seed 0", "egos": len(egos),
             "reference": better, "models": rows}
+
+
+def _one(values: list[Any]) -> Any:
+    """A single model's value itself, an ensemble's list of its members' values."""
+    return values[0] if len(values) == 1 else values
 
 
 def _ratios(rows: dict[str, dict[str, Any]], better: str) -> None:
