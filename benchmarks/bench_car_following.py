@@ -47,7 +47,7 @@ egos (so member k is the single model of ``--seed S+k``), driven as one policy
 (dlirl.models.policy.EnsemblePolicy: the mean of the members' expected actions); the row
 "<model> ensemble of K" is the ensemble, the rows "<model> seed s" its members driven alone on the
 same egos. The usa egos are chosen by ``--seed`` S, as for the single model of seed S. Its
-training time is the K members'.
+training time is the K members' (each member's in the JSON's ``member_train_cpu_s``).
 
 Sensitivity (dlirl.train.copycat.sensitivities; BENCHMARKS.md): on the test samples, the change
 of the mean predicted ax (m/s²) when ax_prev gets -1 m/s² in the last frame / in every frame,
@@ -302,20 +302,18 @@ def main() -> int:
     learned: dict[str, list[Any]] = {}  # per learned model its members (one without --ensemble)
     members: dict[str, Policy] = {}  # with --ensemble: "<model> seed s" -> that member alone
     member_cpu: dict[str, list[float]] = {}
+    trainers = (  # --models flag, row name, trainer, epochs, extra keywords
+        ("localized", LEARNED[0], train_localized, le, {}),
+        ("archetype", LEARNED[1], train_archetype, ae, {}),
+        ("localized+idm", LEARNED[2], train_localized, le, {"prior": "idm"}),  # IDM residual
+    )
     for method in args.recovery:
         # the recovery keywords exist once the recovery methods are merged: "none" passes none
         rec = {"recovery": method, "dataset": past, **rec_kw} if method != "none" else {}
         tag = f" [{method}]" if len(args.recovery) > 1 else ""
-        trainers = {
-            LEARNED[0]: (train_localized, le, {}),
-            LEARNED[1]: (train_archetype, ae, {}),
-            LEARNED[2]: (train_localized, le, {"prior": "idm"}),  # the residual on the IDM
-        }
-        for flag, base in (("localized", LEARNED[0]), ("archetype", LEARNED[1]),
-                           ("localized+idm", LEARNED[2])):
+        for flag, base, train, epochs, extra in trainers:
             if flag not in args.models:
                 continue
-            train, epochs, extra = trainers[base]
             name = base + tag + (f" ensemble of {args.ensemble}" if args.ensemble > 1 else "")
             got: list[Any] = []
             t0, c0 = time.perf_counter(), time.process_time()
