@@ -2,7 +2,8 @@
 
     .venv/bin/python benchmarks/bench_culture_shift.py --work DIR [--draws 5] [--sizes 2 5 10]
         [--shifts null speedfactor tau accel lcspeedgain swap] [--source-minutes 8]
-        [--lane-changes expected|hazard] [--groups none|driver_type] [--json OUT.json]
+        [--lane-changes expected|hazard] [--groups none|driver_type]
+        [--cumulants learned|state|rollout] [--json OUT.json]
 
 A germany archetype, trained with the demo's [train] settings (src/dlirl/experiments/configs/
 demo.toml: schema, recovery, selection, epochs) on germany (``--source-minutes``, seed 0), is
@@ -31,6 +32,11 @@ groups; it acts with GPI over them, recalibration starts from their mean) and ad
 faithfulness check, each group's w alone and the groups' mean w: their probes beside the
 type's truth and their closed loop on germany's test egos (BENCHMARKS.md, "One w per driver
 type").
+
+``--cumulants`` picks the archetype's cumulant mode (default learned, the demo's): with
+``rollout`` (Ψ computed by a rollout of the ego dynamics, dlirl.models.rollout) the figures also
+hold the quantities derived from w (preferred speed and headway, w's scale) of the archetype and
+of every recalibrated w, beside the preset's truth.
 
 ``--fm`` adds the feature-matching recalibration in closed loop (``FM_MODULE``, started from
 each draw's likelihood fit) where that module exists; without it the column is left out and
@@ -88,6 +94,8 @@ HEADLINE = ("ade", "wasserstein.vx", "at_fault_collisions_per_100km_abs_diff")
 #: more of the registry's metrics in the faithfulness rows
 EXTRA = ("at_fault_collisions_per_100km",)
 FM_MODULE = "dlirl.train.feature_matching"
+#: the archetype's cumulant mode, set by --cumulants (the demo's "learned" by default)
+CUMULANTS = "learned"
 EGOS = 40
 
 
@@ -109,14 +117,14 @@ def experiment(source_minutes: float, target_minutes: float, targets: list[str],
         "targets": [{"preset": "germany", "minutes": float(source_minutes)}]
         + [{"preset": t, "minutes": float(target_minutes)} for t in targets],
         "schemes": {"replay": True, "constant_velocity": False, "direct": True,
-                    "cross_cultural": [], "cumulants": ["learned"], "localized": [1.0],
+                    "cross_cultural": [], "cumulants": [CUMULANTS], "localized": [1.0],
                     "idm": [], "ablations": [], "vehicles": sorted(sizes)},
         "train": demo["train"], "sim": {"egos": EGOS, "agents": "log"},
         "metrics": {"realism_rollouts": 0}})
 
 
 def spec(target: str, scheme: str, vehicles: int | None = None, seed: int = 0) -> RunSpec:
-    cum = "learned" if scheme in ("direct", "cross") else None
+    cum = CUMULANTS if scheme in ("direct", "cross") else None
     return RunSpec(target, scheme, cum, "w" if scheme == "cross" else None, None, vehicles, seed)
 
 
@@ -241,7 +249,7 @@ def fm_model(ctx: Context, target: str, n: int, draw: int, work: Path) -> Path:
     spec_ = importlib.util.find_spec(FM_MODULE)
     assert spec_ is not None and spec_.origin is not None
     code = Path(spec_.origin).read_text()  # a changed fit is a new cache entry
-    path = work / "fm" / content_hash([target, n, draw, ctx.archetypes["learned"],
+    path = work / "fm" / content_hash([target, n, draw, ctx.archetypes[CUMULANTS],
                                        CODE_VERSION, code]) / "model"
     if path.is_dir():
         return path
@@ -250,10 +258,23 @@ def fm_model(ctx: Context, target: str, n: int, draw: int, work: Path) -> Path:
     keys = select_vehicles(data.train_keys(), n, draw)  # the runner's draw (same seed)
     start = ctx.ws.run(run_key(spec(target, "cross", n, draw), ctx)).model
     model = importlib.import_module(FM_MODULE).recalibrate_closed_loop(
-        load_model(Path(ctx.archetypes["learned"]), kind="dlirl"), ds_path, keys,
+        load_model(Path(ctx.archetypes[CUMULANTS]), kind="dlirl"), ds_path, keys,
         samples=data.subset(keys), start=load_model(start, kind="dlirl"), seed=draw)
     model.save(path)
     return path
+
+
+def derived_of(model_dir: Path) -> dict[str, Any] | None:
+    """The quantities a rollout model's w says (dlirl.models.rollout.derived_quantities), None
+    for the other cumulant modes."""
+    from dlirl.models.checkpoint import load_model
+    from dlirl.models.rollout import derived_quantities
+
+    model = load_model(model_dir, kind="dlirl")
+    if not model.rollout:
+        return None
+    return derived_quantities(model.lon.w.detach()[0].numpy(), model.lat.w.detach()[0].numpy(),
+                              model.phi_std.numpy())
 
 
 def mean_sd(xs: list[float | None]) -> tuple[float | None, float | None]:
@@ -299,7 +320,12 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
     ap.add_argument("--tables", type=Path, default=None, metavar="JSON",
                     help="only print the tables of a --json file (of a finished or stopped run)")
+    ap.add_argument("--cumulants", choices=["learned", "state", "rollout"], default="learned",
+                    help="the archetype's cumulant mode (rollout: Ψ by a rollout of the ego "
+                         "dynamics; the figures then hold the quantities w says)")
     args = ap.parse_args()
+    global CUMULANTS
+    CUMULANTS = args.cumulants
     if args.tables is not None:
         print(markdown(read_json(args.tables, what="benchmark figures")))
         return
@@ -315,7 +341,7 @@ def main() -> None:
     ctx = prepare(cfg, args.work, progress=False)
     print(f"prepared in {time.perf_counter() - wall0:.0f} s wall, "
           f"{time.process_time() - cpu0:.0f} s CPU (load {os.getloadavg()[0]:.1f})", flush=True)
-    archetype = Path(ctx.archetypes["learned"])
+    archetype = Path(ctx.archetypes[CUMULANTS])
     truth = {t: preset_truth(load_preset(t)).to_json() for t in ["germany", *targets]}
     logs = {t: log_statistics(pd.read_parquet(ctx.ws.cache.reference(t).drives))
             for t in ["germany", *targets]}
@@ -333,7 +359,15 @@ def main() -> None:
                     "null_log": logs["germany-null"][k], "seed_spread": spread[k]}
                 for k in STATS},
         "headline": {m: own["metrics"].get(m) for m in (*HEADLINE, *EXTRA)},
-        "groups": groups_section(archetype, own, ctx, args.work)}
+        "groups": groups_section(archetype, own, ctx, args.work),
+        "derived": derived_of(archetype)}
+    if faithful["derived"] is not None:
+        dq = faithful["derived"]
+        print(f"archetype w says: preferred speed {fmt(dq['preferred_speed'], '.2f')} m/s "
+              f"(truth {truth['germany']['desired_speed']:.2f}), preferred headway "
+              f"{fmt(dq['preferred_headway'], '.2f')} s (truth tau "
+              f"{truth['germany']['tau']:.2f}), |w| lon {dq['lon_norm']:.2f} lat "
+              f"{dq['lat_norm']:.2f}", flush=True)
     for k, v in faithful["probes"].items():
         print(f"faithful probe {k}: archetype {fmt(v['archetype'], '.2f')} vs truth "
               f"{v['truth']:.2f}", flush=True)
@@ -390,6 +424,7 @@ def main() -> None:
                     "truth_target": truth[target][PROBE_TRUTH[k]] if target in truth else None}
                 for k in PROBE_TRUTH}
             cell["probe_changes"] = [describe(direct_probe, p) for p in probes]
+            cell["derived"] = [derived_of(m) for m in models]
             # the direction of change: does recalibration move the way the truth moved?
             known = {k: truth[target][PROBE_TRUTH[k]] - truth["germany"][PROBE_TRUTH[k]]
                      for k in PROBE_TRUTH} if target in truth else {}

@@ -4,7 +4,8 @@ Per axis: input transform -> recurrent encoder over the 4 frames (the paper's RN
 LSTM(64) -> LSTM(64) -> GRU(64) as the authors, or one GRU(64), the faster default) -> fusion of the state code with an embedding of
 every action of the axis grid (batched: [B, A, M], no loop over actions) -> Ψ(s, a) ∈ R^12 and,
 in the ``learned`` cumulant mode, Φ(s, a) ∈ R^12. Q = Ψ·w with w ∈ R^12 (one per driver group),
-π(a|s) = softmax_a Q.
+π(a|s) = softmax_a Q. In the ``rollout`` mode Ψ is not learned but computed from the raw state
+by a short rollout of the ego dynamics (dlirl.models.rollout): the encoders are not used.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from dlirl.models.cumulants import N_CUMULANTS
 from dlirl.models.format import TorchModelFile
 from dlirl.models.lane_hazard import check_scale, hazard_lateral, lane_state, require_vy
 from dlirl.models.policy import Observation
+from dlirl.models.rollout import check_rollout_schema, rollout_grids, rollout_steps
 from dlirl.models.transform import check_states
 
 #: The authors' encoder ("paper") and the faster default ("small"), both measured in BENCHMARKS.md.
@@ -61,7 +63,9 @@ class AxisGrid:
 class DlirlConfig:
     """Everything that defines the networks and the losses; saved in model.json."""
 
-    cumulants: str = "learned"  # "learned" (Φ head, w = 1 on the source) | "state"
+    # "learned" (Φ head, w = 1 on the source) | "state" | "rollout" (Ψ computed by a rollout
+    # of the ego dynamics, dlirl.models.rollout; only w is fitted)
+    cumulants: str = "learned"
     # a key of ENCODERS; "small" by default: the paper's stack misses the speed targets on 2 cores
     # (7,300 vs 14,300 training samples/s, BENCHMARKS.md)
     encoder: str = "small"
@@ -81,10 +85,13 @@ class DlirlConfig:
     # c = lane-change starts drawn with the hazard q / (q + c·(1 - q)) (dlirl.models.lane_hazard;
     # train_archetype(lane_changes="hazard") fits c to the source's logged starts)
     lane_change_scale: float | None = None
+    # rollout mode: the lookahead (s) over which the action is held (dlirl.models.rollout)
+    rollout_horizon: float = 3.0
 
     def __post_init__(self) -> None:
         """Every field against dlirl.models.limits (ConfigError naming the key)."""
-        limits.choice(self.cumulants, "cumulants", ("learned", "state"))
+        limits.choice(self.cumulants, "cumulants", ("learned", "state", "rollout"))
+        limits.number(self.rollout_horizon, "rollout_horizon", 1e-3, 60.0)
         limits.choice(self.encoder, "encoder", tuple(ENCODERS))
         limits.choice(self.itd_actions, "itd_actions", ("grid", "recorded"))
         limits.integer(self.action_embed, "action_embed", 1, limits.MAX_LAYER)
@@ -242,18 +249,42 @@ class DlirlModel(TorchModelFile, nn.Module):
         self.lat = AxisNetwork(self.transform.out_features, self.config, self.config.lat_grid)
         self.phi_mean, self.phi_std = self.register_statistics("phi", phi_mean, phi_std,
                                                                N_CUMULANTS)
+        if self.config.cumulants == "rollout":
+            check_rollout_schema(schema)
+
+    @property
+    def rollout(self) -> bool:
+        """Ψ computed by a rollout of the ego dynamics (the ``rollout`` mode), not learned."""
+        return self.config.cumulants == "rollout"
+
+    def raw_rollout_grids(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The rollout mode's unscaled Ψ over both grids from raw states [B, W, F]."""
+        return rollout_grids(states, self.lon.grid, self.lat.grid, self.schema,
+                             gamma=self.config.gamma,
+                             steps=rollout_steps(self.config.rollout_horizon, self.schema))
+
+    def _rollout_psi(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        lon, lat = self.raw_rollout_grids(states)
+        return lon / self.phi_std, lat / self.phi_std
 
     def axes(self) -> tuple[AxisNetwork, AxisNetwork]:
         return self.lon, self.lat
 
     def psi_grids(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Ψ over both grids ([B, A_lon, 12], [B, A_lat, 12]) from raw states [B, W, F]."""
+        if self.rollout:
+            return self._rollout_psi(states)
         x = self.transform(states)
         return self.lon.psi_grid(x), self.lat.psi_grid(x)
 
     def policy_probs(self, states: torch.Tensor, group: int | None = None
                      ) -> tuple[torch.Tensor, torch.Tensor]:
         """π(a|s) per axis ([B, A_lon], [B, A_lat]); ``group`` None with several w = GPI."""
+        if self.rollout:
+            g = 0 if self.config.n_groups == 1 and group is None else group
+            lon, lat = self._rollout_psi(states)
+            return (torch.softmax(self.lon.q_values(lon, g), dim=-1),
+                    torch.softmax(self.lat.q_values(lat, g), dim=-1))
         x = self.transform(states)
         return self._probs(self.lon, x, group), self._probs(self.lat, x, group)
 
@@ -270,6 +301,8 @@ class DlirlModel(TorchModelFile, nn.Module):
         """E_π[ax] [B] of the longitudinal axis alone (the unrolled loss drives with it: the
         lateral network's forward pass, and the zero gradient autograd sends back through it,
         would double that loss's cost)."""
+        if self.rollout:
+            return self.policy_probs(states, group)[0] @ self.lon.grid
         return self._probs(self.lon, self.transform(states), group) @ self.lon.grid
 
     def trainable_parameters(self) -> int:
@@ -378,6 +411,10 @@ class DlirlPolicy:
 
     def _probs(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
         x = check_states(obs.states, self.schema).to(self.device)
+        if self.model.rollout:  # Ψ from the raw states: no networks to run side by side
+            with torch.inference_mode():
+                lon, lat = self.model.policy_probs(x, self.group)
+            return lon.cpu(), lat.cpu()
         with torch.inference_mode():
             x = self.model.transform(x)
         g = 0 if self.model.config.n_groups == 1 and self.group is None else self.group

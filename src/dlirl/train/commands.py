@@ -334,8 +334,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
     a = tsub.add_parser("archetype", help="learn the archetype Ψ on a source culture")
     a.add_argument("dataset", metavar="DATASET", help="canonical dataset folder or features folder")
-    a.add_argument("--cumulants", choices=("learned", "state"), default="learned",
-                   help="learned Φ head with w = 1 (the paper) or the 12 readable state cumulants")
+    a.add_argument("--cumulants", choices=("learned", "state", "rollout"), default="learned",
+                   help="learned Φ head with w = 1 (the paper), the 12 readable state cumulants, "
+                   "or rollout: Ψ computed by a 3 s rollout of the ego dynamics, only w fitted")
     a.add_argument("--encoder", choices=("paper", "small"), default=default("train.encoder"),
                    help="state encoder: the authors' RNN(32)-LSTM(64)-LSTM(64)-GRU(64) ('paper') "
                    "or one GRU(64) ('small': twice as fast); default "

@@ -29,6 +29,7 @@ from dlirl.models.lane_hazard import (
     require_vy,
     start_mass,
 )
+from dlirl.models.rollout import ROLLOUT_TERMS, check_rollout_schema, rollout_scale
 from dlirl.torchdevice import resolve_device, single_thread
 from dlirl.train.copycat import for_schema
 from dlirl.train.loop import fit
@@ -369,6 +370,10 @@ def train_archetype(
         if cfg.cumulants == "state" and missing:
             raise ConfigError(f"state cumulants need the state columns {missing}, which this "
                               "schema lacks; use the learned cumulants")
+        if cfg.cumulants == "rollout":
+            check_rollout_schema(train.schema)
+            if n_groups > 1:
+                raise ConfigError("rollout cumulants take one w (n_groups = 1)")
         if n_groups > 1:
             if group_ids is None or len(group_ids) != len(train):
                 raise ConfigError(f"n_groups={n_groups} needs group_ids, one per training sample")
@@ -383,6 +388,8 @@ def train_archetype(
     pm = ps = None
     if cfg.cumulants == "state":
         pm, ps = cumulant_statistics(state_cumulants(train.states, train.next_states, train.schema))
+    if cfg.cumulants == "rollout":
+        return _train_rollout(wiring, cfg, mean, std, culture=culture, lane_changes=lane_changes)
     model = DlirlModel(train.schema, cfg, input_mean=mean, input_std=std, phi_mean=pm, phi_std=ps)
     tb = make_batch(model, train, group_ids, lane_change_weight=lane_change_weight)
     vb = make_batch(model, val)
@@ -435,6 +442,44 @@ def train_archetype(
         model.config = replace(model.config, lane_change_scale=scale)
         model.meta["lane_change_scale"] = fit
     return model.eval()
+
+
+def _train_rollout(wiring: Wiring, cfg: DlirlConfig, mean: np.ndarray, std: np.ndarray, *,
+                   culture: str | None, lane_changes: str) -> DlirlModel:
+    """The rollout-mode archetype (docs/models.md, "Cumulant modes"): Ψ is computed, so only
+    w is fitted, per axis, by Newton's method to the optimum of the recalibration's loss
+    (cross-entropy + expected-action MSE, no prior) on the source's training samples, from
+    w = 0 (the uniform policy). Recovery samples, the unrolled loss and selection by driving
+    do not apply (nothing is trained by epochs); the hazard lane-change scale does."""
+    train = wiring.train
+    model = DlirlModel(train.schema, cfg, input_mean=mean, input_std=std)
+    b = make_batch(model, train)
+    raw = _psi_grids(model, b.states)  # phi_std is 1 here: Ψ unscaled
+    model.phi_std.copy_(torch.from_numpy(rollout_scale(*raw)))
+    psi = _psi_grids(model, b.states)
+    history = []
+    with torch.no_grad():
+        for k, net in enumerate(model.axes()):
+            a = b.actions[:, k].double()
+            w0 = torch.zeros(N_CUMULANTS, dtype=torch.float64)
+            problem = _WProblems(psi[k].double(), net.two_hot(b.actions[:, k]), a, net.grid,
+                                 torch.zeros(1), w0, cfg.ce_weight, cfg.mse_weight)
+            w, steps = _newton(problem, w0)
+            net.w[0] = w[0].to(net.w.dtype)
+            history.append({"axis": AXES[k], "steps": steps,
+                            "loss": float(problem.value(w)[0])})
+    params = [model.lon.w, model.lat.w]
+    model.meta = wiring.meta(history, params, role="archetype", culture=culture, fraction=1.0)
+    model.eval()
+    if lane_changes == "hazard":  # as train_archetype's
+        scale = lane_change_scale(model, train)
+        fit: dict[str, Any] = {"open_loop": scale}
+        if wiring.dataset is not None:
+            scale, fit["closed_loop"] = closed_loop_lane_change_scale(
+                model, wiring.dataset, train.vehicle_keys(), scale, seed=wiring.seed)
+        model.config = replace(model.config, lane_change_scale=scale)
+        model.meta["lane_change_scale"] = fit
+    return model
 
 
 def single_w(model: DlirlModel, group: int | None = None) -> DlirlModel:
@@ -500,6 +545,9 @@ def recalibrate(
     dev = resolve_device(device)
     if mode not in ("w", "w+head", "full"):
         raise ConfigError(f"mode must be 'w', 'w+head' or 'full', not {mode!r}")
+    if mode != "w" and archetype.rollout:
+        raise ConfigError(f"mode {mode!r}: a rollout-cumulant model has no Ψ network to "
+                          "fine-tune; recalibrate its w (mode 'w')")
     prior = check_prior(prior)
     target_train = for_schema(target_train, archetype.schema)
     archetype.schema.check_compatible(target_train.schema, what="target samples")
@@ -565,6 +613,10 @@ def _psi_grids(model: DlirlModel, states: torch.Tensor) -> list[torch.Tensor]:
     the two axes side by side where threads allow (run_axes; DlirlModel.psi_grids' numbers)
     on the states transformed once."""
     with torch.no_grad():
+        if model.rollout:  # computed from the raw states, chunk by chunk
+            parts = [model.psi_grids(states[i:i + EVAL_CHUNK])
+                     for i in range(0, len(states), EVAL_CHUNK)]
+            return [torch.cat([p[col] for p in parts]) for col in range(2)]
         xs = [model.transform(states[i:i + EVAL_CHUNK]) for i in range(0, len(states), EVAL_CHUNK)]
 
         def axis(col: int) -> torch.Tensor:
@@ -829,8 +881,8 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
     cv_weights = torch.tensor([g / len(np.unique(vehicle[fold_of != k]))
                                for k in range(folds) for g in priors], dtype=torch.float64)
     cfg = model.config
-    terms = (CUMULANT_NAMES if cfg.cumulants == "state"
-             else tuple(f"learned_{i}" for i in range(N_CUMULANTS)))
+    terms = (CUMULANT_NAMES if cfg.cumulants == "state" else ROLLOUT_TERMS
+             if cfg.cumulants == "rollout" else tuple(f"learned_{i}" for i in range(N_CUMULANTS)))
 
     def axis_data(k: int) -> tuple[Any, torch.Tensor, torch.Tensor, torch.Tensor]:
         net = (model.lon, model.lat)[k]
