@@ -488,6 +488,13 @@ def main() -> None:
     print(json.dumps({"cells": len(cells), "seconds": out["seconds"]}))
 
 
+def cosine(a: dict[str, Any], b: dict[str, Any]) -> float:
+    """Cosine of two derived_quantities' longitudinal directions (1: only the scale moved)."""
+    x = np.array(list(a["lon_direction"].values()))
+    y = np.array(list(b["lon_direction"].values()))
+    return float(x @ y / max(np.linalg.norm(x) * np.linalg.norm(y), 1e-12))
+
+
 def same_way(changes: list[float | None], truth: float) -> dict[str, Any]:
     """How many draws changed in the direction of the known change ``truth`` (a change within
     1e-9 of none, or a known change of none, counts as no direction)."""
@@ -625,6 +632,26 @@ def markdown(out: dict[str, Any]) -> str:
                 f"{fmt(gap.get('null_spread'), '.2f')} | "
                 f"{yes_no(gap.get('counts'))} | "
                 f"{way(dr)} |")
+    derived = [c for c in out["cells"] if any(c.get("derived") or [])]
+    if derived and f.get("derived"):
+        src = f["derived"]
+        lines += ["", "| shift | n | preferred speed m/s: archetype -> recal per draw "
+                  "(truth germany -> target) | preferred headway s: archetype -> recal "
+                  "(truth tau) | ‖w‖ lon: archetype -> recal | cosine lon w to the archetype's |",
+                  "|---|---|---|---|---|---|"]
+        for c in derived:
+            t0, t1 = out["truth"]["germany"], out["truth"].get(c["target"], {})
+            ds = [d for d in c["derived"] if d]
+            norms = ", ".join(f"{d['lon_norm']:.1f}" for d in ds)
+            lines.append(
+                f"| {c['shift']} | {c['vehicles']} | {fmt(src['preferred_speed'], '.1f')} -> "
+                f"{', '.join(fmt(d['preferred_speed'], '.1f') for d in ds)} "
+                f"({t0['desired_speed']:.1f} -> {fmt(t1.get('desired_speed'), '.1f')}) | "
+                f"{fmt(src['preferred_headway'], '.2f')} -> "
+                f"{', '.join(fmt(d['preferred_headway'], '.2f') for d in ds)} "
+                f"({t0['tau']:.2f} -> {fmt(t1.get('tau'), '.2f')}) | "
+                f"{src['lon_norm']:.1f} -> {norms} | "
+                f"{', '.join(f'{cosine(src, d):.3f}' for d in ds)} |")
     fms = [c for c in out["cells"] if c.get("fm")]
     if fms:
         lines += ["", "| shift | n | statistic | direct - log | likelihood recal - log | "

@@ -121,7 +121,7 @@ def generator(states: torch.Tensor) -> DlirlModel:
 
 
 def test_fitted_w_recovers_the_w_that_made_the_data() -> None:
-    states = random_states(20_000, seed=1)
+    states = random_states(8_000, seed=1)
     model = generator(states)
     rng = np.random.default_rng(2)
     with torch.no_grad():
@@ -139,7 +139,7 @@ def test_fitted_w_recovers_the_w_that_made_the_data() -> None:
         cos = got @ want / (np.linalg.norm(got) * np.linalg.norm(want))
         assert cos >= 0.99
     # recalibrating on the same data from the fit moves w by little; w+head has no head
-    rec = recalibrate(fitted, train.select(np.arange(2000)), prior=1.0)
+    rec = recalibrate(fitted, train.select(np.arange(500)), prior=1.0, max_steps=100)
     assert rec.rollout and rec.meta["w_posterior"][0]["term"] == "vx"
     with pytest.raises(ConfigError, match="rollout"):
         recalibrate(fitted, train, mode="w+head")

@@ -64,7 +64,7 @@ def check_rollout_schema(schema: FeatureSchema) -> None:
 
 def rollout_steps(horizon: float, schema: FeatureSchema) -> int:
     """Decision steps of a ``horizon`` (s) lookahead at the schema's dt (at least 1)."""
-    return max(int(round(horizon / schema.dt)), 1)
+    return max(round(horizon / schema.dt), 1)
 
 
 def rollout_psi(states: torch.Tensor, ax: torch.Tensor, ay: torch.Tensor, schema: FeatureSchema,

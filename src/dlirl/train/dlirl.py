@@ -457,7 +457,7 @@ def _train_rollout(wiring: Wiring, cfg: DlirlConfig, mean: np.ndarray, std: np.n
     raw = _psi_grids(model, b.states)  # phi_std is 1 here: Ψ unscaled
     model.phi_std.copy_(torch.from_numpy(rollout_scale(*raw)))
     psi = _psi_grids(model, b.states)
-    history = []
+    history: list[dict[str, float]] = []  # per axis (0 lon, 1 lat)
     with torch.no_grad():
         for k, net in enumerate(model.axes()):
             a = b.actions[:, k].double()
@@ -466,7 +466,7 @@ def _train_rollout(wiring: Wiring, cfg: DlirlConfig, mean: np.ndarray, std: np.n
                                  torch.zeros(1), w0, cfg.ce_weight, cfg.mse_weight)
             w, steps = _newton(problem, w0)
             net.w[0] = w[0].to(net.w.dtype)
-            history.append({"axis": AXES[k], "steps": steps,
+            history.append({"axis": float(k), "newton_steps": float(steps),
                             "loss": float(problem.value(w)[0])})
     params = [model.lon.w, model.lat.w]
     model.meta = wiring.meta(history, params, role="archetype", culture=culture, fraction=1.0)
@@ -931,8 +931,14 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
                               cfg.ce_weight, cfg.mse_weight)
 
         # the final fit is the early-stopped Adam on closed-form gradients (it drives better
-        # than the optimum, BENCHMARKS.md), the curvature in float64
-        w, steps = _fit_w_adam(problem(psi[k]), lr=lr, max_steps=max_steps, tol=tol)
+        # than the optimum, BENCHMARKS.md), the curvature in float64; rollout cumulants: the
+        # optimum by Newton's method (there the early-stopped Adam leaves w where it started,
+        # BENCHMARKS.md, "Rollout successor features")
+        if cfg.cumulants == "rollout":
+            w64, steps = _newton(problem(psi[k].double()), w0)
+            w = w64[0].to(w0.dtype)
+        else:
+            w, steps = _fit_w_adam(problem(psi[k]), lr=lr, max_steps=max_steps, tol=tol)
         posterior = _laplace(problem(psi[k].double()), w, AXES[k], terms)
         return w, {"axis": AXES[k], "steps": steps, "cv_steps": cv_steps, "prior": best,
                    "cv_mse": dict(zip([f"{g:g}" for g in priors], cv, strict=True))
