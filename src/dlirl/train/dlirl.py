@@ -931,14 +931,8 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
                               cfg.ce_weight, cfg.mse_weight)
 
         # the final fit is the early-stopped Adam on closed-form gradients (it drives better
-        # than the optimum, BENCHMARKS.md), the curvature in float64; rollout cumulants: the
-        # optimum by Newton's method (there the early-stopped Adam leaves w where it started,
-        # BENCHMARKS.md, "Rollout successor features")
-        if cfg.cumulants == "rollout":
-            w64, steps = _newton(problem(psi[k].double()), w0)
-            w = w64[0].to(w0.dtype)
-        else:
-            w, steps = _fit_w_adam(problem(psi[k]), lr=lr, max_steps=max_steps, tol=tol)
+        # than the optimum, BENCHMARKS.md; with rollout cumulants too), the curvature in float64
+        w, steps = _fit_w_adam(problem(psi[k]), lr=lr, max_steps=max_steps, tol=tol)
         posterior = _laplace(problem(psi[k].double()), w, AXES[k], terms)
         return w, {"axis": AXES[k], "steps": steps, "cv_steps": cv_steps, "prior": best,
                    "cv_mse": dict(zip([f"{g:g}" for g in priors], cv, strict=True))
