@@ -161,6 +161,9 @@ def test_derived_preferred_speed_and_the_speed_it_drives(tmp_path) -> None:
     flipped = w_lon.copy()
     flipped[1] = -flipped[1]  # a positive weight on v²: faster is always better
     assert derived_quantities(flipped, w_lat, scale)["preferred_speed"] is None
+    backwards = w_lon.copy()
+    backwards[0] = -backwards[0]  # concave, but the maximum at -30 m/s: slower is always better
+    assert derived_quantities(backwards, w_lat, scale)["preferred_speed"] is None
     # the model with that w, saved and loaded, drives to 30 m/s alone on the road
     model = DlirlModel(SCHEMA, DlirlConfig(cumulants="rollout"), phi_std=scale)
     with torch.no_grad():

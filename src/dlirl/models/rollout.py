@@ -157,8 +157,12 @@ def raw_weights(w: np.ndarray, scale: np.ndarray) -> np.ndarray:
 
 
 def _vertex(linear: float, square: float) -> float | None:
-    """The maximiser −linear / (2·square) of linear·x + square·x², None unless square < 0."""
-    return None if not square < 0 else float(-linear / (2.0 * square))
+    """The maximiser −linear / (2·square) of linear·x + square·x² over x > 0 (a speed, a
+    headway): None unless square < 0 and the maximiser is positive."""
+    if not square < 0:
+        return None
+    x = float(-linear / (2.0 * square))
+    return x if x > 0 else None
 
 
 def derived_quantities(w_lon: np.ndarray, w_lat: np.ndarray, scale: np.ndarray
@@ -166,7 +170,8 @@ def derived_quantities(w_lon: np.ndarray, w_lat: np.ndarray, scale: np.ndarray
     """What a traffic engineer reads off a rollout model's w (one w per axis, standardised):
     the preferred speed v* = −w_vx / (2 w_vx2) (m/s) and the preferred time headway
     h* = −w_headway / (2 w_headway2) (s), in raw units (None where the square's weight is not
-    negative: no preferred value, the reward grows without bound one way); w's scale per
+    negative or the maximum is not positive: no preferred value, the reward grows without bound
+    one way or falls over every positive value); w's scale per
     axis (‖w‖ on the terms the axis' action moves: the inverse softmax temperature) and its
     direction (w / ‖w‖ there, by term name)."""
     r = raw_weights(w_lon, scale)
