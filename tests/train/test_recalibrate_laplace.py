@@ -16,7 +16,7 @@ from trainkit import idm_samples
 
 from dlirl.models.cumulants import CUMULANT_NAMES
 from dlirl.models.dlirl import DlirlConfig, DlirlModel
-from dlirl.train.dlirl import Z95, _laplace, _WProblems, recalibrate
+from dlirl.train.dlirl import Z95, _laplace, _OneProblem, _WProblems, recalibrate
 
 from test_recalibrate_known_w import random_w, softmax_target, whitened_archetype  # isort: skip
 
@@ -30,9 +30,9 @@ def plain_loss(psi: torch.Tensor, labels: torch.Tensor, y: torch.Tensor, grid: t
     return per_row.mean() + prior * ((w - w0) ** 2).sum()
 
 
-def test_closed_form_value_gradient_and_hessian_equal_autograd() -> None:
-    g = torch.Generator().manual_seed(0)
-    n, a = 50, 7
+def random_problem(g: torch.Generator, n: int = 50, a: int = 7
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Ψ [n, a, 12], two-hot labels of actions y between grid points, y, the grid, w0."""
     psi = torch.randn(n, a, 12, generator=g, dtype=torch.float64)
     grid = torch.linspace(-2.0, 1.0, a, dtype=torch.float64)
     hi = torch.randint(1, a, (n,), generator=g)
@@ -41,7 +41,12 @@ def test_closed_form_value_gradient_and_hessian_equal_autograd() -> None:
     labels[torch.arange(n), hi - 1] = 1 - frac
     labels[torch.arange(n), hi] = frac
     y = grid[hi - 1] + frac * (grid[1] - grid[0])
-    w0 = torch.randn(12, generator=g, dtype=torch.float64)
+    return psi, labels, y, grid, torch.randn(12, generator=g, dtype=torch.float64)
+
+
+def test_closed_form_value_gradient_and_hessian_equal_autograd() -> None:
+    g = torch.Generator().manual_seed(0)
+    psi, labels, y, grid, w0 = random_problem(g)
     w = w0 + 0.3 * torch.randn(12, generator=g, dtype=torch.float64)
     problem = _WProblems(psi, labels, y, grid, torch.tensor([0.2, 0.0], dtype=torch.float64), w0,
                          1.0, 1.0)
@@ -56,6 +61,42 @@ def test_closed_form_value_gradient_and_hessian_equal_autograd() -> None:
         assert float(value[p]) == pytest.approx(float(ref.detach()), rel=1e-12)
         torch.testing.assert_close(grad[p], ref_grad, rtol=1e-10, atol=1e-12)
         torch.testing.assert_close(hess[p], ref_hess, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("scale", [1.0, 300.0])
+@pytest.mark.parametrize("weights", [(1.0, 1.0), (0.0, 1.0), (1.0, 0.0)])
+def test_the_final_fits_objective_equals_autograd_at_any_logit_size(
+        scale: float, weights: tuple[float, float]) -> None:
+    # logits of hundreds overflow exp without a shift: the objective shifts each row by its
+    # log-partition (renewed as w moves) and gives the plain loss's value and gradient
+    g = torch.Generator().manual_seed(2)
+    psi, labels, y, grid, w0 = random_problem(g)
+    psi = psi * scale
+    ce, mse = weights
+    problem = _WProblems(psi, labels, y, grid, torch.tensor([0.2], dtype=torch.float64), w0,
+                         ce, mse)
+    objective = _OneProblem(problem)
+    shifted = []
+    for step in (0.0, 0.3, 30.0, 0.3):  # far from w0 and back
+        w = w0 + step * torch.randn(12, generator=g, dtype=torch.float64)
+        value, grad = objective.value_grad(w)
+        wr = w.clone().requires_grad_(True)
+        logp = torch.log_softmax(torch.einsum("nak,k->na", psi, wr), -1)
+        ref = (-(ce * labels * logp).sum(-1) + mse * (logp.exp() @ grid - y) ** 2).mean() \
+            + 0.2 * ((wr - w0) ** 2).sum()
+        (ref_grad,) = torch.autograd.grad(ref, wr)
+        assert value == pytest.approx(float(ref.detach()), rel=1e-12)
+        torch.testing.assert_close(grad, ref_grad, rtol=1e-10, atol=1e-10)
+        shifted.append(objective.shift is not None)
+        # in float32, what runs: no overflow, the same numbers to float32's rounding
+        single = _OneProblem(_WProblems(psi.float(), labels, y, grid, torch.tensor([0.2]),
+                                        w0.float(), ce, mse))
+        value32, grad32 = single.value_grad(w.float())
+        assert value32 == pytest.approx(value, rel=1e-5)
+        torch.testing.assert_close(grad32.double(), grad, rtol=1e-4,
+                                   atol=1e-4 * float(grad.abs().max()))
+    # unit logits need no shift until w is 30 away; logits of hundreds need one from the start
+    assert shifted == ([False, False, True, True] if scale == 1 else [True] * 4)
 
 
 def logistic_problem(counts: list[int], q: list[float], prior: float

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Unpack
@@ -736,26 +737,119 @@ class _WProblems:
         return second + rank + 2 * self.prior[:, None, None] * eye
 
 
+#: The final fit's softmax takes 2^(z·log2 e − b) (torch's exp2 kernel is about twice as fast as
+#: exp on this CPU) with a shift b per row held fixed over many steps (no max pass per step): b
+#: is renewed, and the step redone, where a row's total Σ_a 2^(…) leaves [2^-SAFE_LOG2_TOTAL,
+#: 2^SAFE_LOG2_TOTAL] (there every π that counts is a normal float and nothing overflows).
+SAFE_LOG2_TOTAL = 60
+_SAFE_LOW, _SAFE_HIGH = 2.0 ** -SAFE_LOG2_TOTAL, 2.0 ** SAFE_LOG2_TOTAL
+
+
+class _OneProblem:
+    """The loss and gradient of one _WProblems problem on every row (share 1/N), the final
+    Adam fit's: value_grad's numbers (to rounding) in preallocated buffers, without a max pass
+    over the logits and with a third of its small operations (each costs a few µs, as much as
+    a pass over a [2,000] vector)."""
+
+    def __init__(self, problem: _WProblems) -> None:
+        if len(problem.share) != 1 or len(problem.prior) != 1:
+            raise ValueError("one problem on every row")
+        n, a = problem.shape
+        dtype = problem.flat_t.dtype
+        self.n, self.a = n, a
+        self.flat2 = problem.flat_t * (1.0 / math.log(2.0))  # [12, N·A]: base-2 logits
+        self.flat2_t = self.flat2.t()
+        self.shift: torch.Tensor | None = None  # −b per row as [N·A], None: b = 0
+        self.shift_value = 0.0  # the loss's share of b: ce / N · ln 2 · Σ b
+        self.y, self.w0 = problem.y, problem.w0
+        self.ce, self.mse = problem.ce / n, problem.mse / n
+        self.prior = float(problem.prior[0])
+        self.label = problem.ce_label_psi[0]  # [12]
+        # the logits' gradient is ln 2 · π̃ (α + β e (a − m)) / Σ π̃ per row (π̃ = 2^(z' − b)):
+        # [u, v] @ [α 1; β a] with v = e / Σ π̃, u = (1 − (β / α) e m) / Σ π̃, or without
+        # cross-entropy (α = 0) [u, v] @ [−β 1; β a] with u = v m
+        alpha, beta = math.log(2.0) * self.ce, math.log(2.0) * 2 * self.mse
+        self.ratio = beta / alpha if alpha else None
+        self.basis = torch.stack([torch.full_like(problem.grid, alpha if alpha else -beta),
+                                  beta * problem.grid])
+        self.sum_basis = torch.stack([torch.ones_like(problem.grid), problem.grid])
+        # the buffers, and the views of them each step uses
+        self.z = torch.empty(n * a, dtype=dtype)
+        self.pi = self.z.view(n, a)
+        self.pi_t = self.pi.t()
+        self.sums = torch.empty(2, n, dtype=dtype)  # Σ π̃ and Σ π̃ a per row
+        self.total, self.first = self.sums[0], self.sums[1]
+        self.m, self.e = torch.empty(n, dtype=dtype), torch.empty(n, dtype=dtype)
+        self.uv = torch.empty(2, n, dtype=dtype)
+        self.u, self.v, self.uv_t = self.uv[0], self.uv[1], self.uv.t()
+        self.g_z = torch.empty(n, a, dtype=dtype)
+        self.g_flat = self.g_z.view(-1)
+        self.grad = torch.empty(12, dtype=dtype)
+
+    def _exp(self, w: torch.Tensor) -> bool:
+        """π̃ at w [12] under the current shift into ``pi``, Σ π̃ and Σ π̃ a into ``sums``; False
+        where a row's total is out of range (or not finite)."""
+        if self.shift is None:
+            torch.mv(self.flat2_t, w, out=self.z)
+        else:
+            torch.addmv(self.shift, self.flat2_t, w, out=self.z)
+        self.z.exp2_()
+        torch.mm(self.sum_basis, self.pi_t, out=self.sums)
+        low, high = torch.aminmax(self.total)
+        return _SAFE_LOW <= float(low) and float(high) <= _SAFE_HIGH
+
+    def _renew_shift(self, w: torch.Tensor) -> None:
+        """b = each row's base-2 log-partition at w [12] (computed with its max)."""
+        z = torch.mv(self.flat2_t, w).view(self.n, self.a)
+        top = z.amax(-1, keepdim=True)
+        b = (z - top).exp2_().sum(-1, keepdim=True).log2_().add_(top)  # [N, 1]
+        self.shift = (-b).expand(self.n, self.a).reshape(-1)
+        self.shift_value = self.ce * math.log(2.0) * float(b.sum())
+
+    def value_grad(self, w: torch.Tensor) -> tuple[float, torch.Tensor]:
+        """The loss and its gradient [12] (a buffer, overwritten by the next call) at w [12]."""
+        if not self._exp(w):
+            self._renew_shift(w)
+            self._exp(w)  # still out of range: logits that are not finite, NaN in, NaN out
+        inv = self.total.reciprocal_()
+        m = torch.mul(self.first, inv, out=self.m)
+        e = torch.sub(m, self.y, out=self.e)
+        torch.mul(e, inv, out=self.v)
+        if self.ratio is None:
+            torch.mul(self.v, m, out=self.u)
+        else:
+            torch.addcmul(inv, self.v, m, value=-self.ratio, out=self.u)
+        torch.mm(self.uv_t, self.basis, out=self.g_z).mul_(self.pi)
+        grad = torch.mv(self.flat2, self.g_flat, out=self.grad)
+        d = w - self.w0
+        grad.add_(d, alpha=2 * self.prior).sub_(self.label)
+        # ce · mean log Z + mse · mean e² − w · (ce · label Ψ mean) + prior · ‖w − w0‖²
+        value = (-self.ce * float(inv.log_().sum()) + self.shift_value
+                 + self.mse * float(torch.dot(e, e)) - float(torch.dot(w, self.label))
+                 + self.prior * float(torch.dot(d, d)))
+        return value, grad
+
+
 def _fit_w_adam(problem: _WProblems, *, lr: float, max_steps: int, tol: float
                 ) -> tuple[torch.Tensor, int]:
-    """Full-batch Adam (torch.optim.Adam's update at its defaults, on closed-form gradients)
-    on one w [12] from the archetype's, until the relative loss change stays below ``tol`` for
-    20 steps, or ``max_steps``; returns w and the steps taken."""
-    beta1, beta2, eps = 0.9, 0.999, 1e-8
-    w = problem.w0.clone()[None]
+    """Full-batch Adam (torch.optim.Adam(fused=True)'s update at its defaults, on closed-form
+    gradients) on one w [12] from the archetype's, until the relative loss change stays below
+    ``tol`` for 20 steps, or ``max_steps``; returns w and the steps taken."""
+    objective = _OneProblem(problem)
+    w = problem.w0.clone()
     m, v = torch.zeros_like(w), torch.zeros_like(w)
+    step = torch.zeros((), dtype=torch.float32)  # Adam's step count, as the fused kernel reads it
     prev, calm, steps = float("inf"), 0, 0
     while steps < max_steps and calm < 20:
         steps += 1
-        value, grad = problem.value_grad(w)
-        m.lerp_(grad, 1 - beta1)
-        v.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-        denom = (v.sqrt() / (1 - beta2 ** steps) ** 0.5).add_(eps)
-        w.addcdiv_(m, denom, value=-lr / (1 - beta1 ** steps))
-        cur = float(value)
+        cur, grad = objective.value_grad(w)
+        step.fill_(steps)
+        # one kernel for the whole update (written out in torch ops it is 7, 3x the time)
+        torch._fused_adam_([w], [grad], [m], [v], [], [step], lr=lr, beta1=0.9, beta2=0.999,
+                           weight_decay=0.0, eps=1e-8, amsgrad=False, maximize=False)
         calm = calm + 1 if abs(prev - cur) <= tol * max(abs(cur), 1e-12) else 0
         prev = cur
-    return w[0], steps
+    return w, steps
 
 
 #: Newton's method of the cross-validation: a problem stops when the decrease its Newton step
