@@ -681,15 +681,24 @@ class _WProblems:
         before take() copies that should share them): the upper triangle's indices [2, 78],
         the upper triangles of every ΨΨᵀ as [78, N·A] (in Ψ's dtype: float32 tables made
         Newton crawl to its step limit on the paper encoder's ill-conditioned problems; this
-        layout, not [N·A, 78], makes the product 2.5x faster) and Ψ as [N, A, 12]."""
+        layout, not [N·A, 78], makes the product 2.5x faster) and [Ψ, a·Ψ] as [N, A, 24]."""
         if self._tables is None:
-            n, a = self.shape
             k = self.flat_t.shape[0]
             upper = torch.triu_indices(k, k)
-            # Ψ_i Ψ_j for j >= i, i by i (triu_indices' order)
-            outer = torch.cat([self.flat_t[i:i + 1] * self.flat_t[i:] for i in range(k)])
-            self._tables = (upper, outer, self.flat_t.t().contiguous().view(n, a, k))
+            # Ψ_i Ψ_j for j >= i, i by i (triu_indices' order), written in place
+            outer = torch.empty(len(upper[0]), self.flat_t.shape[1], dtype=self.flat_t.dtype)
+            start = 0
+            for i in range(k):
+                torch.mul(self.flat_t[i:i + 1], self.flat_t[i:], out=outer[start:start + k - i])
+                start += k - i
+            self._tables = (upper, outer, self._psi_and_a_psi())
         return self._tables
+
+    def _psi_and_a_psi(self) -> torch.Tensor:
+        """[Ψ, a·Ψ] [N, A, 24]: E_π[Ψ] and E_π[aΨ] per row in one batched product."""
+        n, a = self.shape
+        rows = self.flat_t.t().reshape(n, a, -1)
+        return torch.cat([rows, rows * self.grid[:, None]], -1)
 
     def hessian(self, w: torch.Tensor) -> torch.Tensor:
         """The Hessians [P, 12, 12] at w [P, 12].
@@ -711,23 +720,28 @@ class _WProblems:
 
     def _hessian(self, w: torch.Tensor, pi: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
         """hessian from π [P, N, A] and the expected action [P, N] at w."""
-        n, a = self.shape
+        a = self.shape[1]
         k, p = self.flat_t.shape[0], len(w)
         e = m - self.y
         r = self.share.expand(p, -1)
-        centred = pi * (self.grid - m[..., None])  # π (a − m) [P, N, A]
-        c = (r[..., None] * (self.ce * pi + 2 * self.mse * e[..., None] * centred)).view(p, -1)
+        # the second moments' weights r π (ce + 2 mse e (a − m)) [P, N·A]: per-row
+        # coefficients @ [1; a], times π
+        v = 2 * self.mse * r * e
+        c = torch.mm(torch.stack([self.ce * r - v * m, v]).view(2, -1).t(), self.basis)
+        c = c.mul_(pi.view(-1, a)).view(p, -1)
         if self._tables is None:  # one [12, N·A] @ [N·A, 12] product per problem, float64
-            psi_rows = self.flat_t.t().reshape(n, a, k)
+            psi_aug = self._psi_and_a_psi()
             second = torch.stack([(self.flat_t * cp) @ self.flat_t.t() for cp in c])
         else:  # many problems: one product with the tables
-            upper_idx, outer, psi_rows = self._tables
+            upper_idx, outer, psi_aug = self._tables
             second = torch.zeros(p, k, k, dtype=w.dtype)
             second[:, upper_idx[0], upper_idx[1]] = (outer @ c.t()).t()
             second = second + second.transpose(1, 2) * (1 - torch.eye(k, dtype=w.dtype))
-        # E_π[Ψ] and ∇m per row: one batched [2P, A] @ [A, 12] product per row
-        both = torch.bmm(torch.cat([pi, centred]).transpose(0, 1), psi_rows)  # [N, 2P, 12]
-        psi_bar, dm = both[:, :p].transpose(0, 1), both[:, p:].transpose(0, 1)  # [P, N, 12]
+        # E_π[Ψ] and E_π[aΨ] per row: one batched [P, A] @ [A, 24] product per row; then
+        # ∇m = E_π[aΨ] − m E_π[Ψ]
+        both = torch.bmm(pi.transpose(0, 1), psi_aug)  # [N, P, 24]
+        psi_bar = both[..., :k].transpose(0, 1)  # [P, N, 12]
+        dm = both[..., k:].transpose(0, 1) - m[..., None] * psi_bar
         rb, re_dm = r[..., None] * psi_bar, (r * e)[..., None] * dm
         cross = re_dm.transpose(1, 2) @ psi_bar  # Σ r e ∇m ψ̄ᵀ
         rank = (-self.ce * rb.transpose(1, 2) @ psi_bar
