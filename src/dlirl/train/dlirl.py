@@ -870,6 +870,11 @@ def _fit_w_adam(problem: _WProblems, *, lr: float, max_steps: int, tol: float
 #: predicts is below NEWTON_TOL times its loss (float64), or after NEWTON_STEPS steps.
 NEWTON_TOL = 1e-10
 NEWTON_STEPS = 50
+#: Where every problem still running last predicted a decrease below NEWTON_REUSE times its
+#: loss (near its optimum, where the Hessian hardly changes), their last factors are used again
+#: instead of a new Hessian: on the bench's problems that is the last step, which only
+#: confirms convergence (w bit for bit as with a new Hessian, one Hessian less per half).
+NEWTON_REUSE = 1e-6
 
 
 def _newton(problems: _WProblems, w0: torch.Tensor) -> tuple[torch.Tensor, int]:
@@ -880,24 +885,33 @@ def _newton(problems: _WProblems, w0: torch.Tensor) -> tuple[torch.Tensor, int]:
     k = w.shape[1]
     eye = torch.eye(k, dtype=w.dtype)
     active = torch.ones(len(w), dtype=torch.bool)
+    factors = torch.zeros(len(w), k, k, dtype=w.dtype)  # each problem's last Cholesky factor
+    near = torch.zeros(len(w), dtype=torch.bool)
     steps = 0
     while active.any() and steps < NEWTON_STEPS:
         steps += 1
         idx = torch.nonzero(active)[:, 0]
         sub = problems.take(idx)
-        value, grad, hess = sub.value_grad_hessian(w[idx])
-        # Levenberg damping where the Hessian is not positive definite (the MSE term is not
-        # convex everywhere): a descent direction either way
-        scale = hess.diagonal(dim1=1, dim2=2).abs().mean(1).clamp(min=1e-12)
-        damping = torch.zeros(len(idx), dtype=w.dtype)
-        while True:
-            chol, info = torch.linalg.cholesky_ex(hess + (damping * scale)[:, None, None] * eye)
-            bad = info > 0
-            if not bad.any():
-                break
-            damping = torch.where(bad, torch.where(damping > 0, damping * 10, 1e-6), damping)
+        if bool(near[idx].all()):
+            value, grad = sub.value_grad(w[idx])
+            chol = factors[idx]
+        else:
+            value, grad, hess = sub.value_grad_hessian(w[idx])
+            # Levenberg damping where the Hessian is not positive definite (the MSE term is
+            # not convex everywhere): a descent direction either way
+            scale = hess.diagonal(dim1=1, dim2=2).abs().mean(1).clamp(min=1e-12)
+            damping = torch.zeros(len(idx), dtype=w.dtype)
+            while True:
+                chol, info = torch.linalg.cholesky_ex(
+                    hess + (damping * scale)[:, None, None] * eye)
+                bad = info > 0
+                if not bad.any():
+                    break
+                damping = torch.where(bad, torch.where(damping > 0, damping * 10, 1e-6), damping)
+            factors[idx] = chol
         d = -torch.cholesky_solve(grad[..., None], chol)[..., 0]
         decrease = -(grad * d).sum(1)  # twice the decrease the quadratic model predicts
+        near[idx] = decrease <= 2 * NEWTON_REUSE * value.abs()
         done = decrease <= 2 * NEWTON_TOL * value.abs().clamp(min=1e-12)
         t = torch.ones(len(idx), dtype=w.dtype)
         pending = ~done
