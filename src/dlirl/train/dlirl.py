@@ -575,6 +575,10 @@ def _psi_grids(model: DlirlModel, states: torch.Tensor) -> list[torch.Tensor]:
         return list(run_axes(axis))
 
 
+#: _WProblems._softmax's parts at some w: π̃ [P, N, A], 1 / Σ π̃, log-partition, expected action.
+_Softmax = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+
+
 class _WProblems:
     """P recalibration losses of one axis, each in its own w [12]: the mean over its rows of
     cross-entropy against the two-hot ``labels`` [N, A] + expected-action MSE against
@@ -622,8 +626,7 @@ class _WProblems:
             sub._weights()
         return sub
 
-    def _softmax(self, w: torch.Tensor
-                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _softmax(self, w: torch.Tensor) -> _Softmax:
         """At w [P, 12]: the unnormalised π̃ = exp(z − max z) [P, N, A] (in the logits'
         buffer), 1 / Σ_a π̃ [P, N], the log-partition [P, N] and the expected action [P, N]."""
         z = torch.mm(w, self.flat_t).view(len(w), *self.shape)
@@ -645,21 +648,27 @@ class _WProblems:
 
     def value(self, w: torch.Tensor) -> torch.Tensor:
         """The P losses [P] at w [P, 12]."""
-        _, _, log_z, m = self._softmax(w)
-        return self._value(w, log_z, m - self.y)
+        return self.value_and_softmax(w)[0]
+
+    def value_and_softmax(self, w: torch.Tensor) -> tuple[torch.Tensor, _Softmax]:
+        """The P losses [P] at w [P, 12] and the softmax they came from (_softmax's parts)."""
+        parts = self._softmax(w)
+        return self._value(w, parts[2], parts[3] - self.y), parts
 
     def expected_action(self, w: torch.Tensor) -> torch.Tensor:
         """E_π[a] [P, N] of every row under w [P, 12]."""
         return self._softmax(w)[3]
 
-    def value_grad(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The P losses [P] and their gradients [P, 12] at w [P, 12].
+    def value_grad(self, w: torch.Tensor, parts: _Softmax | None = None
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The P losses [P] and their gradients [P, 12] at w [P, 12] (``parts``: its softmax,
+        already computed at w).
 
         With m = E_π[a] and e = m − y per row: ∂/∂z_a of logsumexp is π_a, of m is
         π_a (a − m), so the loss's gradient in the logits is π_a (ce + 2·mse·e·(a − m)),
         times the row's share r: π̃_a (u + v·a) with the normalisation folded into the
         per-row u = (r·ce − v'·m) / Σπ̃ and v = v' / Σπ̃, v' = 2·mse·e·r."""
-        return self._value_grad(w, *self._softmax(w))
+        return self._value_grad(w, *(self._softmax(w) if parts is None else parts))
 
     def _value_grad(self, w: torch.Tensor, pi: torch.Tensor, inv: torch.Tensor,
                     log_z: torch.Tensor, m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -711,10 +720,11 @@ class _WProblems:
         pi, _, m = self._policy(w)
         return self._hessian(w, pi, m)
 
-    def value_grad_hessian(self, w: torch.Tensor
+    def value_grad_hessian(self, w: torch.Tensor, parts: _Softmax | None = None
                            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """value_grad and hessian at w [P, 12] from one softmax (the same numbers)."""
-        pi, inv, log_z, m = self._softmax(w)
+        """value_grad and hessian at w [P, 12] from one softmax (the same numbers); ``parts``:
+        that softmax, already computed at w (value_and_softmax; used up here)."""
+        pi, inv, log_z, m = self._softmax(w) if parts is None else parts
         value, grad = self._value_grad(w, pi, inv, log_z, m)
         return value, grad, self._hessian(w, pi.mul_(inv[..., None]), m)
 
@@ -887,16 +897,25 @@ def _newton(problems: _WProblems, w0: torch.Tensor) -> tuple[torch.Tensor, int]:
     active = torch.ones(len(w), dtype=torch.bool)
     factors = torch.zeros(len(w), k, k, dtype=w.dtype)  # each problem's last Cholesky factor
     near = torch.zeros(len(w), dtype=torch.bool)
+    # the line search's softmax at the new w where every problem still running took its full
+    # step at the first try (the next step's softmax, not computed twice): (problems, parts)
+    ahead: tuple[torch.Tensor, _Softmax] | None = None
     steps = 0
     while active.any() and steps < NEWTON_STEPS:
         steps += 1
         idx = torch.nonzero(active)[:, 0]
         sub = problems.take(idx)
+        parts: _Softmax | None = None
+        if ahead is not None:
+            keep = active[ahead[0]]
+            pi, inv, log_z, m = ahead[1] if bool(keep.all()) else (x[keep] for x in ahead[1])
+            parts = (pi, inv, log_z, m)
+            ahead = None
         if bool(near[idx].all()):
-            value, grad = sub.value_grad(w[idx])
+            value, grad = sub.value_grad(w[idx], parts)
             chol = factors[idx]
         else:
-            value, grad, hess = sub.value_grad_hessian(w[idx])
+            value, grad, hess = sub.value_grad_hessian(w[idx], parts)
             # Levenberg damping where the Hessian is not positive definite (the MSE term is
             # not convex everywhere): a descent direction either way
             scale = hess.diagonal(dim1=1, dim2=2).abs().mean(1).clamp(min=1e-12)
@@ -915,13 +934,16 @@ def _newton(problems: _WProblems, w0: torch.Tensor) -> tuple[torch.Tensor, int]:
         done = decrease <= 2 * NEWTON_TOL * value.abs().clamp(min=1e-12)
         t = torch.ones(len(idx), dtype=w.dtype)
         pending = ~done
-        for _ in range(40):
+        for tries in range(40):
             if not pending.any():
                 break
             trial = w[idx] + t[:, None] * d
-            ok = sub.value(trial) <= value - 1e-4 * t * decrease
+            trial_value, trial_parts = sub.value_and_softmax(trial)
+            ok = trial_value <= value - 1e-4 * t * decrease
             accept = pending & ok
             w[idx[accept]] = trial[accept]
+            if tries == 0 and bool(ok[pending].all()):  # the rest stop here
+                ahead = (idx, trial_parts)
             pending &= ~ok
             t = torch.where(pending, t / 2, t)
         done |= pending  # no step lowers the loss any more: at the optimum in float64
