@@ -700,14 +700,14 @@ class _WProblems:
             for i in range(k):
                 torch.mul(self.flat_t[i:i + 1], self.flat_t[i:], out=outer[start:start + k - i])
                 start += k - i
-            self._tables = (upper, outer, self._psi_and_a_psi())
+            # [Ψ, a·Ψ] [N, A, 24]: E_π[Ψ] and E_π[aΨ] per row in one batched product
+            n, a = self.shape
+            rows = self.flat_t.t().view(n, a, k)
+            psi_aug = torch.empty(n, a, 2 * k, dtype=self.flat_t.dtype)
+            psi_aug[..., :k] = rows
+            torch.mul(rows, self.grid[:, None], out=psi_aug[..., k:])
+            self._tables = (upper, outer, psi_aug)
         return self._tables
-
-    def _psi_and_a_psi(self) -> torch.Tensor:
-        """[Ψ, a·Ψ] [N, A, 24]: E_π[Ψ] and E_π[aΨ] per row in one batched product."""
-        n, a = self.shape
-        rows = self.flat_t.t().reshape(n, a, -1)
-        return torch.cat([rows, rows * self.grid[:, None]], -1)
 
     def hessian(self, w: torch.Tensor) -> torch.Tensor:
         """The Hessians [P, 12, 12] at w [P, 12].
@@ -739,19 +739,20 @@ class _WProblems:
         v = 2 * self.mse * r * e
         c = torch.mm(torch.stack([self.ce * r - v * m, v]).view(2, -1).t(), self.basis)
         c = c.mul_(pi.view(-1, a)).view(p, -1)
+        # E_π[Ψ] and E_π[aΨ] per row, ψ̄ and φ [P, N, 12], by one batched product per row
         if self._tables is None:  # one [12, N·A] @ [N·A, 12] product per problem, float64
-            psi_aug = self._psi_and_a_psi()
             second = torch.stack([(self.flat_t * cp) @ self.flat_t.t() for cp in c])
+            both = torch.bmm(torch.cat([pi, pi * self.grid]).transpose(0, 1),
+                             self.flat_t.t().reshape(-1, a, k))  # [N, 2P, 12]
+            psi_bar, phi = both[:, :p].transpose(0, 1), both[:, p:].transpose(0, 1)
         else:  # many problems: one product with the tables
             upper_idx, outer, psi_aug = self._tables
             second = torch.zeros(p, k, k, dtype=w.dtype)
             second[:, upper_idx[0], upper_idx[1]] = (outer @ c.t()).t()
             second = second + second.transpose(1, 2) * (1 - torch.eye(k, dtype=w.dtype))
-        # E_π[Ψ] and E_π[aΨ] per row: one batched [P, A] @ [A, 24] product per row; then
-        # ∇m = E_π[aΨ] − m E_π[Ψ]
-        both = torch.bmm(pi.transpose(0, 1), psi_aug)  # [N, P, 24]
-        psi_bar = both[..., :k].transpose(0, 1)  # [P, N, 12]
-        dm = both[..., k:].transpose(0, 1) - m[..., None] * psi_bar
+            both = torch.bmm(pi.transpose(0, 1), psi_aug)  # [N, P, 24]
+            psi_bar, phi = both[..., :k].transpose(0, 1), both[..., k:].transpose(0, 1)
+        dm = phi - m[..., None] * psi_bar  # ∇m = E_π[aΨ] − m E_π[Ψ]
         rb, re_dm = r[..., None] * psi_bar, (r * e)[..., None] * dm
         cross = re_dm.transpose(1, 2) @ psi_bar  # Σ r e ∇m ψ̄ᵀ
         rank = (-self.ce * rb.transpose(1, 2) @ psi_bar
