@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Unpack
@@ -626,6 +627,10 @@ def _psi_grids(model: DlirlModel, states: torch.Tensor) -> list[torch.Tensor]:
         return list(run_axes(axis))
 
 
+#: _WProblems._softmax's parts at some w: π̃ [P, N, A], 1 / Σ π̃, log-partition, expected action.
+_Softmax = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+
+
 class _WProblems:
     """P recalibration losses of one axis, each in its own w [12]: the mean over its rows of
     cross-entropy against the two-hot ``labels`` [N, A] + expected-action MSE against
@@ -673,8 +678,7 @@ class _WProblems:
             sub._weights()
         return sub
 
-    def _softmax(self, w: torch.Tensor
-                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _softmax(self, w: torch.Tensor) -> _Softmax:
         """At w [P, 12]: the unnormalised π̃ = exp(z − max z) [P, N, A] (in the logits'
         buffer), 1 / Σ_a π̃ [P, N], the log-partition [P, N] and the expected action [P, N]."""
         z = torch.mm(w, self.flat_t).view(len(w), *self.shape)
@@ -696,21 +700,27 @@ class _WProblems:
 
     def value(self, w: torch.Tensor) -> torch.Tensor:
         """The P losses [P] at w [P, 12]."""
-        _, _, log_z, m = self._softmax(w)
-        return self._value(w, log_z, m - self.y)
+        return self.value_and_softmax(w)[0]
+
+    def value_and_softmax(self, w: torch.Tensor) -> tuple[torch.Tensor, _Softmax]:
+        """The P losses [P] at w [P, 12] and the softmax they came from (_softmax's parts)."""
+        parts = self._softmax(w)
+        return self._value(w, parts[2], parts[3] - self.y), parts
 
     def expected_action(self, w: torch.Tensor) -> torch.Tensor:
         """E_π[a] [P, N] of every row under w [P, 12]."""
         return self._softmax(w)[3]
 
-    def value_grad(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The P losses [P] and their gradients [P, 12] at w [P, 12].
+    def value_grad(self, w: torch.Tensor, parts: _Softmax | None = None
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The P losses [P] and their gradients [P, 12] at w [P, 12] (``parts``: its softmax,
+        already computed at w).
 
         With m = E_π[a] and e = m − y per row: ∂/∂z_a of logsumexp is π_a, of m is
         π_a (a − m), so the loss's gradient in the logits is π_a (ce + 2·mse·e·(a − m)),
         times the row's share r: π̃_a (u + v·a) with the normalisation folded into the
         per-row u = (r·ce − v'·m) / Σπ̃ and v = v' / Σπ̃, v' = 2·mse·e·r."""
-        return self._value_grad(w, *self._softmax(w))
+        return self._value_grad(w, *(self._softmax(w) if parts is None else parts))
 
     def _value_grad(self, w: torch.Tensor, pi: torch.Tensor, inv: torch.Tensor,
                     log_z: torch.Tensor, m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -732,14 +742,23 @@ class _WProblems:
         before take() copies that should share them): the upper triangle's indices [2, 78],
         the upper triangles of every ΨΨᵀ as [78, N·A] (in Ψ's dtype: float32 tables made
         Newton crawl to its step limit on the paper encoder's ill-conditioned problems; this
-        layout, not [N·A, 78], makes the product 2.5x faster) and Ψ as [N, A, 12]."""
+        layout, not [N·A, 78], makes the product 2.5x faster) and [Ψ, a·Ψ] as [N, A, 24]."""
         if self._tables is None:
-            n, a = self.shape
             k = self.flat_t.shape[0]
             upper = torch.triu_indices(k, k)
-            # Ψ_i Ψ_j for j >= i, i by i (triu_indices' order)
-            outer = torch.cat([self.flat_t[i:i + 1] * self.flat_t[i:] for i in range(k)])
-            self._tables = (upper, outer, self.flat_t.t().contiguous().view(n, a, k))
+            # Ψ_i Ψ_j for j >= i, i by i (triu_indices' order), written in place
+            outer = torch.empty(len(upper[0]), self.flat_t.shape[1], dtype=self.flat_t.dtype)
+            start = 0
+            for i in range(k):
+                torch.mul(self.flat_t[i:i + 1], self.flat_t[i:], out=outer[start:start + k - i])
+                start += k - i
+            # [Ψ, a·Ψ] [N, A, 24]: E_π[Ψ] and E_π[aΨ] per row in one batched product
+            n, a = self.shape
+            rows = self.flat_t.t().view(n, a, k)
+            psi_aug = torch.empty(n, a, 2 * k, dtype=self.flat_t.dtype)
+            psi_aug[..., :k] = rows
+            torch.mul(rows, self.grid[:, None], out=psi_aug[..., k:])
+            self._tables = (upper, outer, psi_aug)
         return self._tables
 
     def hessian(self, w: torch.Tensor) -> torch.Tensor:
@@ -753,32 +772,39 @@ class _WProblems:
         pi, _, m = self._policy(w)
         return self._hessian(w, pi, m)
 
-    def value_grad_hessian(self, w: torch.Tensor
+    def value_grad_hessian(self, w: torch.Tensor, parts: _Softmax | None = None
                            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """value_grad and hessian at w [P, 12] from one softmax (the same numbers)."""
-        pi, inv, log_z, m = self._softmax(w)
+        """value_grad and hessian at w [P, 12] from one softmax (the same numbers); ``parts``:
+        that softmax, already computed at w (value_and_softmax; used up here)."""
+        pi, inv, log_z, m = self._softmax(w) if parts is None else parts
         value, grad = self._value_grad(w, pi, inv, log_z, m)
         return value, grad, self._hessian(w, pi.mul_(inv[..., None]), m)
 
     def _hessian(self, w: torch.Tensor, pi: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
         """hessian from π [P, N, A] and the expected action [P, N] at w."""
-        n, a = self.shape
+        a = self.shape[1]
         k, p = self.flat_t.shape[0], len(w)
         e = m - self.y
         r = self.share.expand(p, -1)
-        centred = pi * (self.grid - m[..., None])  # π (a − m) [P, N, A]
-        c = (r[..., None] * (self.ce * pi + 2 * self.mse * e[..., None] * centred)).view(p, -1)
+        # the second moments' weights r π (ce + 2 mse e (a − m)) [P, N·A]: per-row
+        # coefficients @ [1; a], times π
+        v = 2 * self.mse * r * e
+        c = torch.mm(torch.stack([self.ce * r - v * m, v]).view(2, -1).t(), self.basis)
+        c = c.mul_(pi.view(-1, a)).view(p, -1)
+        # E_π[Ψ] and E_π[aΨ] per row, ψ̄ and φ [P, N, 12], by one batched product per row
         if self._tables is None:  # one [12, N·A] @ [N·A, 12] product per problem, float64
-            psi_rows = self.flat_t.t().reshape(n, a, k)
             second = torch.stack([(self.flat_t * cp) @ self.flat_t.t() for cp in c])
+            both = torch.bmm(torch.cat([pi, pi * self.grid]).transpose(0, 1),
+                             self.flat_t.t().reshape(-1, a, k))  # [N, 2P, 12]
+            psi_bar, phi = both[:, :p].transpose(0, 1), both[:, p:].transpose(0, 1)
         else:  # many problems: one product with the tables
-            upper_idx, outer, psi_rows = self._tables
+            upper_idx, outer, psi_aug = self._tables
             second = torch.zeros(p, k, k, dtype=w.dtype)
             second[:, upper_idx[0], upper_idx[1]] = (outer @ c.t()).t()
             second = second + second.transpose(1, 2) * (1 - torch.eye(k, dtype=w.dtype))
-        # E_π[Ψ] and ∇m per row: one batched [2P, A] @ [A, 12] product per row
-        both = torch.bmm(torch.cat([pi, centred]).transpose(0, 1), psi_rows)  # [N, 2P, 12]
-        psi_bar, dm = both[:, :p].transpose(0, 1), both[:, p:].transpose(0, 1)  # [P, N, 12]
+            both = torch.bmm(pi.transpose(0, 1), psi_aug)  # [N, P, 24]
+            psi_bar, phi = both[..., :k].transpose(0, 1), both[..., k:].transpose(0, 1)
+        dm = phi - m[..., None] * psi_bar  # ∇m = E_π[aΨ] − m E_π[Ψ]
         rb, re_dm = r[..., None] * psi_bar, (r * e)[..., None] * dm
         cross = re_dm.transpose(1, 2) @ psi_bar  # Σ r e ∇m ψ̄ᵀ
         rank = (-self.ce * rb.transpose(1, 2) @ psi_bar
@@ -788,32 +814,130 @@ class _WProblems:
         return second + rank + 2 * self.prior[:, None, None] * eye
 
 
+#: The final fit's softmax takes 2^(z·log2 e − b) (torch's exp2 kernel is about twice as fast as
+#: exp on this CPU) with a shift b per row held fixed over many steps (no max pass per step): b
+#: is renewed, and the step redone, where a row's total Σ_a 2^(…) leaves [2^-SAFE_LOG2_TOTAL,
+#: 2^SAFE_LOG2_TOTAL] (there every π that counts is a normal float and nothing overflows).
+SAFE_LOG2_TOTAL = 60
+_SAFE_LOW, _SAFE_HIGH = 2.0 ** -SAFE_LOG2_TOTAL, 2.0 ** SAFE_LOG2_TOTAL
+
+
+class _OneProblem:
+    """The loss and gradient of one _WProblems problem on every row (share 1/N), the final
+    Adam fit's: value_grad's numbers (to rounding) in preallocated buffers, without a max pass
+    over the logits and with a third of its small operations (each costs a few µs, as much as
+    a pass over a [2,000] vector)."""
+
+    def __init__(self, problem: _WProblems) -> None:
+        if len(problem.share) != 1 or len(problem.prior) != 1:
+            raise ValueError("one problem on every row")
+        n, a = problem.shape
+        dtype = problem.flat_t.dtype
+        self.n, self.a = n, a
+        self.flat2 = problem.flat_t * (1.0 / math.log(2.0))  # [12, N·A]: base-2 logits
+        self.flat2_t = self.flat2.t()
+        self.shift: torch.Tensor | None = None  # −b per row as [N·A], None: b = 0
+        self.shift_value = 0.0  # the loss's share of b: ce / N · ln 2 · Σ b
+        self.y, self.w0 = problem.y, problem.w0
+        self.ce, self.mse = problem.ce / n, problem.mse / n
+        self.prior = float(problem.prior[0])
+        self.label = problem.ce_label_psi[0]  # [12]
+        # the logits' gradient is ln 2 · π̃ (α + β e (a − m)) / Σ π̃ per row (π̃ = 2^(z' − b)):
+        # [u, v] @ [α 1; β a] with v = e / Σ π̃, u = (1 − (β / α) e m) / Σ π̃, or without
+        # cross-entropy (α = 0) [u, v] @ [−β 1; β a] with u = v m
+        alpha, beta = math.log(2.0) * self.ce, math.log(2.0) * 2 * self.mse
+        self.ratio = beta / alpha if alpha else None
+        self.basis = torch.stack([torch.full_like(problem.grid, alpha if alpha else -beta),
+                                  beta * problem.grid])
+        self.sum_basis = torch.stack([torch.ones_like(problem.grid), problem.grid])
+        # the buffers, and the views of them each step uses
+        self.z = torch.empty(n * a, dtype=dtype)
+        self.pi = self.z.view(n, a)
+        self.pi_t = self.pi.t()
+        self.sums = torch.empty(2, n, dtype=dtype)  # Σ π̃ and Σ π̃ a per row
+        self.total, self.first = self.sums[0], self.sums[1]
+        self.m, self.e = torch.empty(n, dtype=dtype), torch.empty(n, dtype=dtype)
+        self.uv = torch.empty(2, n, dtype=dtype)
+        self.u, self.v, self.uv_t = self.uv[0], self.uv[1], self.uv.t()
+        self.g_z = torch.empty(n, a, dtype=dtype)
+        self.g_flat = self.g_z.view(-1)
+        self.grad = torch.empty(12, dtype=dtype)
+
+    def _exp(self, w: torch.Tensor) -> bool:
+        """π̃ at w [12] under the current shift into ``pi``, Σ π̃ and Σ π̃ a into ``sums``; False
+        where a row's total is out of range (or not finite)."""
+        if self.shift is None:
+            torch.mv(self.flat2_t, w, out=self.z)
+        else:
+            torch.addmv(self.shift, self.flat2_t, w, out=self.z)
+        self.z.exp2_()
+        torch.mm(self.sum_basis, self.pi_t, out=self.sums)
+        low, high = torch.aminmax(self.total)
+        return _SAFE_LOW <= float(low) and float(high) <= _SAFE_HIGH
+
+    def _renew_shift(self, w: torch.Tensor) -> None:
+        """b = each row's base-2 log-partition at w [12] (computed with its max)."""
+        z = torch.mv(self.flat2_t, w).view(self.n, self.a)
+        top = z.amax(-1, keepdim=True)
+        b = (z - top).exp2_().sum(-1, keepdim=True).log2_().add_(top)  # [N, 1]
+        self.shift = (-b).expand(self.n, self.a).reshape(-1)
+        self.shift_value = self.ce * math.log(2.0) * float(b.sum())
+
+    def value_grad(self, w: torch.Tensor) -> tuple[float, torch.Tensor]:
+        """The loss and its gradient [12] (a buffer, overwritten by the next call) at w [12]."""
+        if not self._exp(w):
+            self._renew_shift(w)
+            self._exp(w)  # still out of range: logits that are not finite, NaN in, NaN out
+        inv = self.total.reciprocal_()
+        m = torch.mul(self.first, inv, out=self.m)
+        e = torch.sub(m, self.y, out=self.e)
+        torch.mul(e, inv, out=self.v)
+        if self.ratio is None:
+            torch.mul(self.v, m, out=self.u)
+        else:
+            torch.addcmul(inv, self.v, m, value=-self.ratio, out=self.u)
+        torch.mm(self.uv_t, self.basis, out=self.g_z).mul_(self.pi)
+        grad = torch.mv(self.flat2, self.g_flat, out=self.grad)
+        d = w - self.w0
+        grad.add_(d, alpha=2 * self.prior).sub_(self.label)
+        # ce · mean log Z + mse · mean e² − w · (ce · label Ψ mean) + prior · ‖w − w0‖²
+        value = (-self.ce * float(inv.log_().sum()) + self.shift_value
+                 + self.mse * float(torch.dot(e, e)) - float(torch.dot(w, self.label))
+                 + self.prior * float(torch.dot(d, d)))
+        return value, grad
+
+
 def _fit_w_adam(problem: _WProblems, *, lr: float, max_steps: int, tol: float
                 ) -> tuple[torch.Tensor, int]:
-    """Full-batch Adam (torch.optim.Adam's update at its defaults, on closed-form gradients)
-    on one w [12] from the archetype's, until the relative loss change stays below ``tol`` for
-    20 steps, or ``max_steps``; returns w and the steps taken."""
-    beta1, beta2, eps = 0.9, 0.999, 1e-8
-    w = problem.w0.clone()[None]
+    """Full-batch Adam (torch.optim.Adam(fused=True)'s update at its defaults, on closed-form
+    gradients) on one w [12] from the archetype's, until the relative loss change stays below
+    ``tol`` for 20 steps, or ``max_steps``; returns w and the steps taken."""
+    objective = _OneProblem(problem)
+    w = problem.w0.clone()
     m, v = torch.zeros_like(w), torch.zeros_like(w)
+    step = torch.zeros((), dtype=torch.float32)  # Adam's step count, as the fused kernel reads it
     prev, calm, steps = float("inf"), 0, 0
     while steps < max_steps and calm < 20:
         steps += 1
-        value, grad = problem.value_grad(w)
-        m.lerp_(grad, 1 - beta1)
-        v.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-        denom = (v.sqrt() / (1 - beta2 ** steps) ** 0.5).add_(eps)
-        w.addcdiv_(m, denom, value=-lr / (1 - beta1 ** steps))
-        cur = float(value)
+        cur, grad = objective.value_grad(w)
+        step.fill_(steps)
+        # one kernel for the whole update (written out in torch ops it is 7, 3x the time)
+        torch._fused_adam_([w], [grad], [m], [v], [], [step], lr=lr, beta1=0.9, beta2=0.999,
+                           weight_decay=0.0, eps=1e-8, amsgrad=False, maximize=False)
         calm = calm + 1 if abs(prev - cur) <= tol * max(abs(cur), 1e-12) else 0
         prev = cur
-    return w[0], steps
+    return w, steps
 
 
 #: Newton's method of the cross-validation: a problem stops when the decrease its Newton step
 #: predicts is below NEWTON_TOL times its loss (float64), or after NEWTON_STEPS steps.
 NEWTON_TOL = 1e-10
 NEWTON_STEPS = 50
+#: Where every problem still running last predicted a decrease below NEWTON_REUSE times its
+#: loss (near its optimum, where the Hessian hardly changes), their last factors are used again
+#: instead of a new Hessian: on the bench's problems that is the last step, which only
+#: confirms convergence (w bit for bit as with a new Hessian, one Hessian less per half).
+NEWTON_REUSE = 1e-6
 
 
 def _newton(problems: _WProblems, w0: torch.Tensor) -> tuple[torch.Tensor, int]:
@@ -824,34 +948,55 @@ def _newton(problems: _WProblems, w0: torch.Tensor) -> tuple[torch.Tensor, int]:
     k = w.shape[1]
     eye = torch.eye(k, dtype=w.dtype)
     active = torch.ones(len(w), dtype=torch.bool)
+    factors = torch.zeros(len(w), k, k, dtype=w.dtype)  # each problem's last Cholesky factor
+    near = torch.zeros(len(w), dtype=torch.bool)
+    # the line search's softmax at the new w where every problem still running took its full
+    # step at the first try (the next step's softmax, not computed twice): (problems, parts)
+    ahead: tuple[torch.Tensor, _Softmax] | None = None
     steps = 0
     while active.any() and steps < NEWTON_STEPS:
         steps += 1
         idx = torch.nonzero(active)[:, 0]
         sub = problems.take(idx)
-        value, grad, hess = sub.value_grad_hessian(w[idx])
-        # Levenberg damping where the Hessian is not positive definite (the MSE term is not
-        # convex everywhere): a descent direction either way
-        scale = hess.diagonal(dim1=1, dim2=2).abs().mean(1).clamp(min=1e-12)
-        damping = torch.zeros(len(idx), dtype=w.dtype)
-        while True:
-            chol, info = torch.linalg.cholesky_ex(hess + (damping * scale)[:, None, None] * eye)
-            bad = info > 0
-            if not bad.any():
-                break
-            damping = torch.where(bad, torch.where(damping > 0, damping * 10, 1e-6), damping)
+        parts: _Softmax | None = None
+        if ahead is not None:
+            keep = active[ahead[0]]
+            pi, inv, log_z, m = ahead[1] if bool(keep.all()) else (x[keep] for x in ahead[1])
+            parts = (pi, inv, log_z, m)
+            ahead = None
+        if bool(near[idx].all()):
+            value, grad = sub.value_grad(w[idx], parts)
+            chol = factors[idx]
+        else:
+            value, grad, hess = sub.value_grad_hessian(w[idx], parts)
+            # Levenberg damping where the Hessian is not positive definite (the MSE term is
+            # not convex everywhere): a descent direction either way
+            scale = hess.diagonal(dim1=1, dim2=2).abs().mean(1).clamp(min=1e-12)
+            damping = torch.zeros(len(idx), dtype=w.dtype)
+            while True:
+                chol, info = torch.linalg.cholesky_ex(
+                    hess + (damping * scale)[:, None, None] * eye)
+                bad = info > 0
+                if not bad.any():
+                    break
+                damping = torch.where(bad, torch.where(damping > 0, damping * 10, 1e-6), damping)
+            factors[idx] = chol
         d = -torch.cholesky_solve(grad[..., None], chol)[..., 0]
         decrease = -(grad * d).sum(1)  # twice the decrease the quadratic model predicts
+        near[idx] = decrease <= 2 * NEWTON_REUSE * value.abs()
         done = decrease <= 2 * NEWTON_TOL * value.abs().clamp(min=1e-12)
         t = torch.ones(len(idx), dtype=w.dtype)
         pending = ~done
-        for _ in range(40):
+        for tries in range(40):
             if not pending.any():
                 break
             trial = w[idx] + t[:, None] * d
-            ok = sub.value(trial) <= value - 1e-4 * t * decrease
+            trial_value, trial_parts = sub.value_and_softmax(trial)
+            ok = trial_value <= value - 1e-4 * t * decrease
             accept = pending & ok
             w[idx[accept]] = trial[accept]
+            if tries == 0 and bool(ok[pending].all()):  # the rest stop here
+                ahead = (idx, trial_parts)
             pending &= ~ok
             t = torch.where(pending, t / 2, t)
         done |= pending  # no step lowers the loss any more: at the optimum in float64
