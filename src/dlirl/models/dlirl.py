@@ -281,16 +281,21 @@ class DlirlModel(TorchModelFile, nn.Module):
                      ) -> tuple[torch.Tensor, torch.Tensor]:
         """π(a|s) per axis ([B, A_lon], [B, A_lat]); ``group`` None with several w = GPI."""
         if self.rollout:
-            g = 0 if self.config.n_groups == 1 and group is None else group
+            g = self.group_index(group)
             lon, lat = self._rollout_psi(states)
             return (torch.softmax(self.lon.q_values(lon, g), dim=-1),
                     torch.softmax(self.lat.q_values(lat, g), dim=-1))
         x = self.transform(states)
         return self._probs(self.lon, x, group), self._probs(self.lat, x, group)
 
+    def group_index(self, group: int | None) -> int | None:
+        """The w that acts for ``group``: the only one with one group, else ``group`` (None:
+        GPI over the groups)."""
+        return 0 if self.config.n_groups == 1 and group is None else group
+
     def _probs(self, net: AxisNetwork, x: torch.Tensor, group: int | None) -> torch.Tensor:
-        g = 0 if self.config.n_groups == 1 and group is None else group
-        return torch.softmax(net.q_grid(net.hidden(net.encoder(x)), g), dim=-1)
+        return torch.softmax(net.q_grid(net.hidden(net.encoder(x)), self.group_index(group)),
+                             dim=-1)
 
     def expected_action(self, states: torch.Tensor, group: int | None = None) -> torch.Tensor:
         """E_π[a] [B, 2] = Σ_a π(a|s) a per axis."""
@@ -417,7 +422,7 @@ class DlirlPolicy:
             return lon.cpu(), lat.cpu()
         with torch.inference_mode():
             x = self.model.transform(x)
-        g = 0 if self.model.config.n_groups == 1 and self.group is None else self.group
+        g = self.model.group_index(self.group)
         nets = self.model.axes()
         with axes_side_by_side(x.device.type == "cpu"):
             lon, lat = run_axes(lambda col: _axis_probs(nets[col], x, g))

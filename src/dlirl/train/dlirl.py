@@ -433,16 +433,23 @@ def train_archetype(
         p.requires_grad_(True)
     model.to("cpu")
     model.meta = wiring.meta(history, params, role="archetype", culture=culture, fraction=1.0)
-    if lane_changes == "hazard":  # the scale is a decision of the policy, not a weight
-        model.eval()
-        scale = lane_change_scale(model, train)
-        fit: dict[str, Any] = {"open_loop": scale}
-        if wiring.dataset is not None:  # in closed loop, on the training vehicles
-            scale, fit["closed_loop"] = closed_loop_lane_change_scale(
-                model, wiring.dataset, train.vehicle_keys(), scale, seed=seed)
-        model.config = replace(model.config, lane_change_scale=scale)
-        model.meta["lane_change_scale"] = fit
+    if lane_changes == "hazard":
+        _set_lane_change_scale(model.eval(), wiring)
     return model.eval()
+
+
+def _set_lane_change_scale(model: DlirlModel, wiring: Wiring) -> None:
+    """Fit the hazard decision's scale c of an archetype (in place): the scale is a decision of
+    the policy, not a weight; in closed loop on the training vehicles where the trainer has
+    the source's dataset."""
+    train = wiring.train
+    scale = lane_change_scale(model, train)
+    fit: dict[str, Any] = {"open_loop": scale}
+    if wiring.dataset is not None:
+        scale, fit["closed_loop"] = closed_loop_lane_change_scale(
+            model, wiring.dataset, train.vehicle_keys(), scale, seed=wiring.seed)
+    model.config = replace(model.config, lane_change_scale=scale)
+    model.meta["lane_change_scale"] = fit
 
 
 def _train_rollout(wiring: Wiring, cfg: DlirlConfig, mean: np.ndarray, std: np.ndarray, *,
@@ -457,7 +464,7 @@ def _train_rollout(wiring: Wiring, cfg: DlirlConfig, mean: np.ndarray, std: np.n
     b = make_batch(model, train)
     raw = _psi_grids(model, b.states)  # phi_std is 1 here: Ψ unscaled
     model.phi_std.copy_(torch.from_numpy(rollout_scale(*raw)))
-    psi = _psi_grids(model, b.states)
+    psi = [p / model.phi_std for p in raw]  # the model's own scaling (_rollout_psi), not rerun
     history: list[dict[str, float]] = []  # per axis (0 lon, 1 lat)
     with torch.no_grad():
         for k, net in enumerate(model.axes()):
@@ -472,14 +479,8 @@ def _train_rollout(wiring: Wiring, cfg: DlirlConfig, mean: np.ndarray, std: np.n
     params = [model.lon.w, model.lat.w]
     model.meta = wiring.meta(history, params, role="archetype", culture=culture, fraction=1.0)
     model.eval()
-    if lane_changes == "hazard":  # as train_archetype's
-        scale = lane_change_scale(model, train)
-        fit: dict[str, Any] = {"open_loop": scale}
-        if wiring.dataset is not None:
-            scale, fit["closed_loop"] = closed_loop_lane_change_scale(
-                model, wiring.dataset, train.vehicle_keys(), scale, seed=wiring.seed)
-        model.config = replace(model.config, lane_change_scale=scale)
-        model.meta["lane_change_scale"] = fit
+    if lane_changes == "hazard":
+        _set_lane_change_scale(model, wiring)
     return model
 
 
