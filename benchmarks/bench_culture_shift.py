@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_culture_shift.py --work DIR [--draws 5] [--sizes 2 5 10]
         [--shifts null speedfactor tau accel lcspeedgain swap] [--source-minutes 8]
         [--lane-changes expected|hazard] [--groups none|driver_type]
-        [--cumulants learned|state|rollout] [--json OUT.json]
+        [--cumulants learned|state|rollout|idm] [--json OUT.json]
 
 A germany archetype, trained with the demo's [train] settings (src/dlirl/experiments/configs/
 demo.toml: schema, recovery, selection, epochs) on germany (``--source-minutes``, seed 0), is
@@ -34,7 +34,8 @@ type's truth and their closed loop on germany's test egos (BENCHMARKS.md, "One w
 type").
 
 ``--cumulants`` picks the archetype's cumulant mode (default learned, the demo's): with
-``rollout`` (Ψ computed by a rollout of the ego dynamics, dlirl.models.rollout) the figures also
+``rollout`` (Ψ computed by a rollout of the ego dynamics, dlirl.models.rollout) or ``idm`` (Ψ =
+the action times the IDM's terms, dlirl.models.idm_cumulants) the figures also
 hold the quantities derived from w (preferred speed and headway, w's scale) of the archetype and
 of every recalibrated w, beside the preset's truth.
 
@@ -52,12 +53,12 @@ import os
 import time
 import tomllib
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import numpy as np
 import pandas as pd
 
-from dlirl.experiments.config import ExperimentConfig, parse_config
+from dlirl.experiments.config import Cumulants, ExperimentConfig, parse_config
 from dlirl.experiments.runner import (
     CODE_VERSION,
     Context,
@@ -265,16 +266,12 @@ def fm_model(ctx: Context, target: str, n: int, draw: int, work: Path) -> Path:
 
 
 def derived_of(model_dir: Path) -> dict[str, Any] | None:
-    """The quantities a rollout model's w says (dlirl.models.rollout.derived_quantities), None
-    for the other cumulant modes."""
+    """The quantities a computed mode's w says (DlirlModel.derived_quantities: the rollout
+    mode's preferred speed and headway, the idm mode's IDM parameters), None for the learned and
+    state modes."""
     from dlirl.models.checkpoint import load_model
-    from dlirl.models.rollout import derived_quantities
 
-    model = load_model(model_dir, kind="dlirl")
-    if not model.rollout:
-        return None
-    return derived_quantities(model.lon.w.detach()[0].numpy(), model.lat.w.detach()[0].numpy(),
-                              model.phi_std.numpy())
+    return load_model(model_dir, kind="dlirl").derived_quantities()
 
 
 def mean_sd(xs: list[float | None]) -> tuple[float | None, float | None]:
@@ -320,9 +317,10 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
     ap.add_argument("--tables", type=Path, default=None, metavar="JSON",
                     help="only print the tables of a --json file (of a finished or stopped run)")
-    ap.add_argument("--cumulants", choices=["learned", "state", "rollout"], default="learned",
+    ap.add_argument("--cumulants", choices=get_args(Cumulants), default="learned",
                     help="the archetype's cumulant mode (rollout: Ψ by a rollout of the ego "
-                         "dynamics; the figures then hold the quantities w says)")
+                         "dynamics, idm: the action times the IDM's terms; with these two the "
+                         "figures hold the quantities w says)")
     args = ap.parse_args()
     global CUMULANTS
     CUMULANTS = args.cumulants

@@ -7,7 +7,6 @@ import pytest
 import torch
 
 from dlirl.errors import ConfigError
-from dlirl.features.samples import Samples
 from dlirl.features.schema import FeatureSchema
 from dlirl.models.checkpoint import load_model
 from dlirl.models.dlirl import DlirlConfig, DlirlModel
@@ -20,17 +19,8 @@ from dlirl.models.rollout import (
     rollout_steps,
 )
 from dlirl.sim.probes import free_road
+from dlirl.testing.states import SCHEMA, random_states, samples_of, state
 from dlirl.train.dlirl import recalibrate, train_archetype
-
-SCHEMA = FeatureSchema.named("driving")  # 5 Hz: dt = 0.2 s
-
-
-def state(**values: float) -> torch.Tensor:
-    """One state [1, W, F] whose frames all hold ``values`` (the other columns 0)."""
-    frame = torch.zeros(SCHEMA.n_features, dtype=torch.float64)
-    for k, v in values.items():
-        frame[SCHEMA.index(k)] = v
-    return frame.expand(1, SCHEMA.window, -1).clone()
 
 
 def term(psi: torch.Tensor, name: str) -> float:
@@ -82,30 +72,6 @@ def test_steps_and_schema_checked() -> None:
         DlirlModel(FeatureSchema.named("paper"), DlirlConfig(cumulants="rollout"))
 
 
-def random_states(n: int, seed: int) -> torch.Tensor:
-    rng = np.random.default_rng(seed)
-    cols = {"vx": rng.uniform(5, 35, n), "ax_prev": rng.uniform(-1, 1, n),
-            "gap_front": rng.uniform(5, 100, n), "ax_front": rng.uniform(-1, 1, n),
-            "front_valid": (rng.random(n) < 0.8).astype(float), "vy": rng.uniform(-0.5, 0.5, n),
-            "ay_prev": rng.uniform(-0.3, 0.3, n), "lane_offset": rng.uniform(-1, 1, n)}
-    cols["vx_front"] = cols["vx"] + rng.uniform(-5, 5, n)
-    frame = np.zeros((n, SCHEMA.n_features), np.float32)
-    for k, v in cols.items():
-        frame[:, SCHEMA.index(k)] = v
-    return torch.from_numpy(np.repeat(frame[:, None, :], SCHEMA.window, axis=1))
-
-
-def samples_of(states: torch.Tensor, actions: np.ndarray) -> Samples:
-    n = len(actions)
-    st = states.numpy()
-    return Samples(schema=SCHEMA, states=st, actions=actions.astype(np.float32),
-                   next_states=st, next_actions=actions.astype(np.float32),
-                   has_next=np.zeros(n, bool), gaps=np.zeros((n, 8), np.float32),
-                   closing_speeds=np.zeros((n, 8), np.float32),
-                   recording_id=np.array(["r"] * n), track_id=np.arange(n) // 50,
-                   frame=np.arange(n) % 50, t=(np.arange(n) % 50) * 0.2)
-
-
 W_LON = np.array([3.0, -2.0, -1.5, -2.0, 1.0, -1.0, -1.0, -0.5, 0, 0, 0, 0])
 W_LAT = np.array([0, 0, 0, 0, 0, 0, 0, 0, -1.5, -1.0, -2.0, -1.0])
 
@@ -113,7 +79,7 @@ W_LAT = np.array([0, 0, 0, 0, 0, 0, 0, 0, -1.5, -1.0, -2.0, -1.0])
 def generator(states: torch.Tensor) -> DlirlModel:
     """A rollout model with the known w (W_LON, W_LAT) on the scale of ``states``."""
     model = DlirlModel(SCHEMA, DlirlConfig(cumulants="rollout"))
-    model.phi_std.copy_(torch.from_numpy(rollout_scale(*model.raw_rollout_grids(states))))
+    model.phi_std.copy_(torch.from_numpy(rollout_scale(*model.raw_psi_grids(states))))
     with torch.no_grad():
         model.lon.w[0] = torch.from_numpy(W_LON)
         model.lat.w[0] = torch.from_numpy(W_LAT)
@@ -140,7 +106,7 @@ def test_fitted_w_recovers_the_w_that_made_the_data() -> None:
         assert cos >= 0.99
     # recalibrating on the same data from the fit moves w by little; w+head has no head
     rec = recalibrate(fitted, train.select(np.arange(500)), prior=1.0, max_steps=100)
-    assert rec.rollout and rec.meta["w_posterior"][0]["term"] == "vx"
+    assert rec.computed and rec.meta["w_posterior"][0]["term"] == "vx"
     with pytest.raises(ConfigError, match="rollout"):
         recalibrate(fitted, train, mode="w+head")
 

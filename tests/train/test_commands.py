@@ -144,14 +144,15 @@ def test_closed_loop_selection_needs_a_dataset(data: dict[str, Path],
     assert rc == 2 and "'loss', 'closed-loop'" in err
 
 
-def test_rollout_archetype_fits_24_numbers_and_needs_the_gaps(
-        data: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
-    out = data["root"] / "rollout"
+@pytest.mark.parametrize("mode", ["rollout", "idm"])
+def test_computed_archetype_fits_24_numbers_and_needs_the_gaps(
+        mode: str, data: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    out = data["root"] / mode
     rc, _, _ = _run(["train", "archetype", str(data["src"]), "-o", str(out), "--schema",
-                     "driving", "--cumulants", "rollout", "--json"], capsys)
+                     "driving", "--cumulants", mode, "--json"], capsys)
     assert rc == 0
     meta = json.loads((out / "model.json").read_text())
-    assert meta["config"]["cumulants"] == "rollout" and meta["trainable_parameters"] == 24
+    assert meta["config"]["cumulants"] == mode and meta["trainable_parameters"] == 24
     rc, _, err = _run(["train", "archetype", str(data["src"]), "-o", str(data["root"] / "r2"),
-                       "--cumulants", "rollout"], capsys)
+                       "--cumulants", mode], capsys)
     assert rc == 2 and "gap_front" in err and len(err.strip().splitlines()) == 1

@@ -41,9 +41,10 @@ from dlirl.validation import Table, key_error, unique, validate
 #: The paper's fractions: cross-cultural at 1.33 % and 2.2 %, localized at 5 ... 100 %.
 PAPER_CROSS_FRACTIONS = (0.0133, 0.022)
 PAPER_LOCALIZED_FRACTIONS = (0.05, 0.2, 0.3, 0.5, 0.8, 1.0)
-#: "rollout" (Ψ computed by a rollout of the ego dynamics, dlirl.models.rollout) is an option,
-#: not in the default CUMULANT_MODES
-Cumulants = Literal["learned", "state", "rollout"]
+#: "rollout" (Ψ computed by a rollout of the ego dynamics, dlirl.models.rollout) and "idm" (Ψ =
+#: the action times the IDM's terms, dlirl.models.idm_cumulants) are options, not in the
+#: default CUMULANT_MODES
+Cumulants = Literal["learned", "state", "rollout", "idm"]
 Ablation = Literal["w+head", "full"]
 Agents = Literal["log", "idm"]
 CUMULANT_MODES: tuple[Cumulants, ...] = ("learned", "state")

@@ -4,8 +4,9 @@ Per axis: input transform -> recurrent encoder over the 4 frames (the paper's RN
 LSTM(64) -> LSTM(64) -> GRU(64) as the authors, or one GRU(64), the faster default) -> fusion of the state code with an embedding of
 every action of the axis grid (batched: [B, A, M], no loop over actions) -> Ψ(s, a) ∈ R^12 and,
 in the ``learned`` cumulant mode, Φ(s, a) ∈ R^12. Q = Ψ·w with w ∈ R^12 (one per driver group),
-π(a|s) = softmax_a Q. In the ``rollout`` mode Ψ is not learned but computed from the raw state
-by a short rollout of the ego dynamics (dlirl.models.rollout): the encoders are not used.
+π(a|s) = softmax_a Q. In the ``rollout`` and ``idm`` modes Ψ is not learned but computed from
+the raw state, by a short rollout of the ego dynamics (dlirl.models.rollout) or as the action
+times the IDM's terms (dlirl.models.idm_cumulants): the encoders are not used.
 """
 
 from __future__ import annotations
@@ -26,9 +27,12 @@ from dlirl.features.schema import FeatureSchema
 from dlirl.models import limits
 from dlirl.models.cumulants import N_CUMULANTS
 from dlirl.models.format import TorchModelFile
+from dlirl.models.idm_cumulants import check_idm_schema, idm_grids
+from dlirl.models.idm_cumulants import derived_quantities as idm_derived
 from dlirl.models.lane_hazard import check_scale, hazard_lateral, lane_state, require_vy
 from dlirl.models.policy import Observation
 from dlirl.models.rollout import check_rollout_schema, rollout_grids, rollout_steps
+from dlirl.models.rollout import derived_quantities as rollout_derived
 from dlirl.models.transform import check_states
 
 #: The authors' encoder ("paper") and the faster default ("small"), both measured in BENCHMARKS.md.
@@ -37,6 +41,9 @@ ENCODERS: dict[str, tuple[tuple[str, int], ...]] = {
     "small": (("gru", 64),),
 }
 AXES = ("lon", "lat")
+#: The cumulant modes (DlirlConfig.cumulants), and those whose Ψ is computed, not learned.
+CUMULANT_MODES = ("learned", "state", "rollout", "idm")
+COMPUTED_MODES = ("rollout", "idm")
 
 
 @dataclass(frozen=True)
@@ -64,7 +71,8 @@ class DlirlConfig:
     """Everything that defines the networks and the losses; saved in model.json."""
 
     # "learned" (Φ head, w = 1 on the source) | "state" | "rollout" (Ψ computed by a rollout
-    # of the ego dynamics, dlirl.models.rollout; only w is fitted)
+    # of the ego dynamics, dlirl.models.rollout) | "idm" (Ψ = the action times the IDM's
+    # terms, dlirl.models.idm_cumulants); in the last two only w is fitted
     cumulants: str = "learned"
     # a key of ENCODERS; "small" by default: the paper's stack misses the speed targets on 2 cores
     # (7,300 vs 14,300 training samples/s, BENCHMARKS.md)
@@ -90,7 +98,7 @@ class DlirlConfig:
 
     def __post_init__(self) -> None:
         """Every field against dlirl.models.limits (ConfigError naming the key)."""
-        limits.choice(self.cumulants, "cumulants", ("learned", "state", "rollout"))
+        limits.choice(self.cumulants, "cumulants", CUMULANT_MODES)
         limits.number(self.rollout_horizon, "rollout_horizon", 1e-3, 60.0)
         limits.choice(self.encoder, "encoder", tuple(ENCODERS))
         limits.choice(self.itd_actions, "itd_actions", ("grid", "recorded"))
@@ -251,20 +259,36 @@ class DlirlModel(TorchModelFile, nn.Module):
                                                                N_CUMULANTS)
         if self.config.cumulants == "rollout":
             check_rollout_schema(schema)
+        if self.config.cumulants == "idm":
+            check_idm_schema(schema)
 
     @property
-    def rollout(self) -> bool:
-        """Ψ computed by a rollout of the ego dynamics (the ``rollout`` mode), not learned."""
-        return self.config.cumulants == "rollout"
+    def computed(self) -> bool:
+        """Ψ computed from the raw state (the ``rollout`` and ``idm`` modes), not learned."""
+        return self.config.cumulants in COMPUTED_MODES
 
-    def raw_rollout_grids(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The rollout mode's unscaled Ψ over both grids from raw states [B, W, F]."""
+    def raw_psi_grids(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """A computed mode's unscaled Ψ over both grids from raw states [B, W, F]."""
+        if self.config.cumulants == "idm":
+            return idm_grids(states, self.lon.grid, self.lat.grid, self.schema)
         return rollout_grids(states, self.lon.grid, self.lat.grid, self.schema,
                              gamma=self.config.gamma,
                              steps=rollout_steps(self.config.rollout_horizon, self.schema))
 
-    def _rollout_psi(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        lon, lat = self.raw_rollout_grids(states)
+    def derived_quantities(self, group: int = 0) -> dict[str, Any] | None:
+        """What a computed mode's w of ``group`` says in SI units (the rollout mode's preferred
+        speed and headway, the idm mode's IDM parameters: each module's
+        ``derived_quantities``); None for the learned and state modes."""
+        if not self.computed:
+            return None
+        w_lon, w_lat = (net.w.detach()[group].double().numpy() for net in self.axes())
+        scale = self.phi_std.detach().double().numpy()
+        if self.config.cumulants == "idm":
+            return idm_derived(w_lon, w_lat, scale)
+        return rollout_derived(w_lon, w_lat, scale)
+
+    def _computed_psi(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        lon, lat = self.raw_psi_grids(states)
         return lon / self.phi_std, lat / self.phi_std
 
     def axes(self) -> tuple[AxisNetwork, AxisNetwork]:
@@ -272,17 +296,17 @@ class DlirlModel(TorchModelFile, nn.Module):
 
     def psi_grids(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Ψ over both grids ([B, A_lon, 12], [B, A_lat, 12]) from raw states [B, W, F]."""
-        if self.rollout:
-            return self._rollout_psi(states)
+        if self.computed:
+            return self._computed_psi(states)
         x = self.transform(states)
         return self.lon.psi_grid(x), self.lat.psi_grid(x)
 
     def policy_probs(self, states: torch.Tensor, group: int | None = None
                      ) -> tuple[torch.Tensor, torch.Tensor]:
         """π(a|s) per axis ([B, A_lon], [B, A_lat]); ``group`` None with several w = GPI."""
-        if self.rollout:
+        if self.computed:
             g = self.group_index(group)
-            lon, lat = self._rollout_psi(states)
+            lon, lat = self._computed_psi(states)
             return (torch.softmax(self.lon.q_values(lon, g), dim=-1),
                     torch.softmax(self.lat.q_values(lat, g), dim=-1))
         x = self.transform(states)
@@ -306,7 +330,7 @@ class DlirlModel(TorchModelFile, nn.Module):
         """E_π[ax] [B] of the longitudinal axis alone (the unrolled loss drives with it: the
         lateral network's forward pass, and the zero gradient autograd sends back through it,
         would double that loss's cost)."""
-        if self.rollout:
+        if self.computed:
             return self.policy_probs(states, group)[0] @ self.lon.grid
         return self._probs(self.lon, self.transform(states), group) @ self.lon.grid
 
@@ -416,7 +440,7 @@ class DlirlPolicy:
 
     def _probs(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
         x = check_states(obs.states, self.schema).to(self.device)
-        if self.model.rollout:  # Ψ from the raw states: no networks to run side by side
+        if self.model.computed:  # Ψ from the raw states: no networks to run side by side
             with torch.inference_mode():
                 lon, lat = self.model.policy_probs(x, self.group)
             return lon.cpu(), lat.cpu()

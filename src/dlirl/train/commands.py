@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 from dlirl.cliutil import (
     FRACTION,
@@ -17,7 +17,7 @@ from dlirl.cliutil import (
     emit,
     output,
 )
-from dlirl.experiments.config import default
+from dlirl.experiments.config import Cumulants, default
 from dlirl.train.choices import FEATURE_MATCHING_BUDGET, RECALIBRATION_FITS
 
 #: Fewest training samples each trainer accepts (a batch of the paper's size for the networks).
@@ -334,9 +334,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
     a = tsub.add_parser("archetype", help="learn the archetype Ψ on a source culture")
     a.add_argument("dataset", metavar="DATASET", help="canonical dataset folder or features folder")
-    a.add_argument("--cumulants", choices=("learned", "state", "rollout"), default="learned",
+    a.add_argument("--cumulants", choices=get_args(Cumulants), default="learned",
                    help="learned Φ head with w = 1 (the paper), the 12 readable state cumulants, "
-                   "or rollout: Ψ computed by a 3 s rollout of the ego dynamics, only w fitted")
+                   "rollout: Ψ computed by a 3 s rollout of the ego dynamics, or idm: Ψ = the "
+                   "action times the IDM's terms (w reads as IDM parameters); the last two fit "
+                   "only w")
     a.add_argument("--encoder", choices=("paper", "small"), default=default("train.encoder"),
                    help="state encoder: the authors' RNN(32)-LSTM(64)-LSTM(64)-GRU(64) ('paper') "
                    "or one GRU(64) ('small': twice as fast); default "

@@ -22,7 +22,15 @@ from dlirl.models.cumulants import (
     cumulant_statistics,
     state_cumulants,
 )
-from dlirl.models.dlirl import AXES, DlirlConfig, DlirlModel, axes_side_by_side, run_axes
+from dlirl.models.dlirl import (
+    AXES,
+    COMPUTED_MODES,
+    DlirlConfig,
+    DlirlModel,
+    axes_side_by_side,
+    run_axes,
+)
+from dlirl.models.idm_cumulants import IDM_TERMS, check_idm_schema
 from dlirl.models.lane_hazard import (
     LC_START_AY,
     LC_START_VY,
@@ -373,8 +381,10 @@ def train_archetype(
                               "schema lacks; use the learned cumulants")
         if cfg.cumulants == "rollout":
             check_rollout_schema(train.schema)
-            if n_groups > 1:
-                raise ConfigError("rollout cumulants take one w (n_groups = 1)")
+        if cfg.cumulants == "idm":
+            check_idm_schema(train.schema)
+        if cfg.cumulants in COMPUTED_MODES and n_groups > 1:
+            raise ConfigError(f"{cfg.cumulants} cumulants take one w (n_groups = 1)")
         if n_groups > 1:
             if group_ids is None or len(group_ids) != len(train):
                 raise ConfigError(f"n_groups={n_groups} needs group_ids, one per training sample")
@@ -389,8 +399,9 @@ def train_archetype(
     pm = ps = None
     if cfg.cumulants == "state":
         pm, ps = cumulant_statistics(state_cumulants(train.states, train.next_states, train.schema))
-    if cfg.cumulants == "rollout":
-        return _train_rollout(wiring, cfg, mean, std, culture=culture, lane_changes=lane_changes)
+    if cfg.cumulants in COMPUTED_MODES:
+        return _train_computed(wiring, cfg, mean, std, culture=culture,
+                               lane_changes=lane_changes)
     model = DlirlModel(train.schema, cfg, input_mean=mean, input_std=std, phi_mean=pm, phi_std=ps)
     tb = make_batch(model, train, group_ids, lane_change_weight=lane_change_weight)
     vb = make_batch(model, val)
@@ -452,10 +463,10 @@ def _set_lane_change_scale(model: DlirlModel, wiring: Wiring) -> None:
     model.meta["lane_change_scale"] = fit
 
 
-def _train_rollout(wiring: Wiring, cfg: DlirlConfig, mean: np.ndarray, std: np.ndarray, *,
-                   culture: str | None, lane_changes: str) -> DlirlModel:
-    """The rollout-mode archetype (docs/models.md, "Cumulant modes"): Ψ is computed, so only
-    w is fitted, per axis, by Newton's method to the optimum of the recalibration's loss
+def _train_computed(wiring: Wiring, cfg: DlirlConfig, mean: np.ndarray, std: np.ndarray, *,
+                    culture: str | None, lane_changes: str) -> DlirlModel:
+    """The archetype of a computed mode, rollout or idm (docs/models.md, "Cumulant modes"):
+    Ψ is computed, so only w is fitted, per axis, by Newton's method to the optimum of the recalibration's loss
     (cross-entropy + expected-action MSE, no prior) on the source's training samples, from
     w = 0 (the uniform policy). Recovery samples, the unrolled loss and selection by driving
     do not apply (nothing is trained by epochs); the hazard lane-change scale does."""
@@ -464,7 +475,7 @@ def _train_rollout(wiring: Wiring, cfg: DlirlConfig, mean: np.ndarray, std: np.n
     b = make_batch(model, train)
     raw = _psi_grids(model, b.states)  # phi_std is 1 here: Ψ unscaled
     model.phi_std.copy_(torch.from_numpy(rollout_scale(*raw)))
-    psi = [p / model.phi_std for p in raw]  # the model's own scaling (_rollout_psi), not rerun
+    psi = [p / model.phi_std for p in raw]  # the model's own scaling (_computed_psi), not rerun
     history: list[dict[str, float]] = []  # per axis (0 lon, 1 lat)
     with torch.no_grad():
         for k, net in enumerate(model.axes()):
@@ -547,8 +558,9 @@ def recalibrate(
     dev = resolve_device(device)
     if mode not in ("w", "w+head", "full"):
         raise ConfigError(f"mode must be 'w', 'w+head' or 'full', not {mode!r}")
-    if mode != "w" and archetype.rollout:
-        raise ConfigError(f"mode {mode!r}: a rollout-cumulant model has no Ψ network to "
+    if mode != "w" and archetype.computed:
+        raise ConfigError(f"mode {mode!r}: a {archetype.config.cumulants}-cumulant model has "
+                          "no Ψ network to "
                           "fine-tune; recalibrate its w (mode 'w')")
     prior = check_prior(prior)
     target_train = for_schema(target_train, archetype.schema)
@@ -615,7 +627,7 @@ def _psi_grids(model: DlirlModel, states: torch.Tensor) -> list[torch.Tensor]:
     the two axes side by side where threads allow (run_axes; DlirlModel.psi_grids' numbers)
     on the states transformed once."""
     with torch.no_grad():
-        if model.rollout:  # computed from the raw states, chunk by chunk
+        if model.computed:  # computed from the raw states, chunk by chunk
             parts = [model.psi_grids(states[i:i + EVAL_CHUNK])
                      for i in range(0, len(states), EVAL_CHUNK)]
             return [torch.cat([p[col] for p in parts]) for col in range(2)]
@@ -1027,8 +1039,8 @@ def _fit_w(model: DlirlModel, b: Batch, vehicle_keys: np.ndarray, prior: float |
     cv_weights = torch.tensor([g / len(np.unique(vehicle[fold_of != k]))
                                for k in range(folds) for g in priors], dtype=torch.float64)
     cfg = model.config
-    terms = (CUMULANT_NAMES if cfg.cumulants == "state" else ROLLOUT_TERMS
-             if cfg.cumulants == "rollout" else tuple(f"learned_{i}" for i in range(N_CUMULANTS)))
+    terms = {"state": CUMULANT_NAMES, "rollout": ROLLOUT_TERMS, "idm": IDM_TERMS}.get(
+        cfg.cumulants, tuple(f"learned_{i}" for i in range(N_CUMULANTS)))
 
     def axis_data(k: int) -> tuple[Any, torch.Tensor, torch.Tensor, torch.Tensor]:
         net = (model.lon, model.lat)[k]

@@ -1,0 +1,47 @@
+"""Hand-built states and samples of the ``driving`` schema, for the computed cumulant modes'
+tests (rollout, idm)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from dlirl.features.samples import Samples
+from dlirl.features.schema import FeatureSchema
+
+SCHEMA = FeatureSchema.named("driving")  # 5 Hz: dt = 0.2 s
+
+
+def state(**values: float) -> torch.Tensor:
+    """One state [1, W, F] whose frames all hold ``values`` (the other columns 0)."""
+    frame = torch.zeros(SCHEMA.n_features, dtype=torch.float64)
+    for k, v in values.items():
+        frame[SCHEMA.index(k)] = v
+    return frame.expand(1, SCHEMA.window, -1).clone()
+
+
+def random_states(n: int, seed: int) -> torch.Tensor:
+    """``n`` states [n, W, F] (float32, every frame the same): speeds 5-35 m/s, a leader 5-100 m
+    ahead at ±5 m/s in 80 % of them, small lateral motion."""
+    rng = np.random.default_rng(seed)
+    cols = {"vx": rng.uniform(5, 35, n), "ax_prev": rng.uniform(-1, 1, n),
+            "gap_front": rng.uniform(5, 100, n), "ax_front": rng.uniform(-1, 1, n),
+            "front_valid": (rng.random(n) < 0.8).astype(float), "vy": rng.uniform(-0.5, 0.5, n),
+            "ay_prev": rng.uniform(-0.3, 0.3, n), "lane_offset": rng.uniform(-1, 1, n)}
+    cols["vx_front"] = cols["vx"] + rng.uniform(-5, 5, n)
+    frame = np.zeros((n, SCHEMA.n_features), np.float32)
+    for k, v in cols.items():
+        frame[:, SCHEMA.index(k)] = v
+    return torch.from_numpy(np.repeat(frame[:, None, :], SCHEMA.window, axis=1))
+
+
+def samples_of(states: torch.Tensor, actions: np.ndarray) -> Samples:
+    """Samples of ``states`` with ``actions`` [n, 2]: 50 samples per vehicle, no next state."""
+    n = len(actions)
+    st = states.numpy()
+    return Samples(schema=SCHEMA, states=st, actions=actions.astype(np.float32),
+                   next_states=st, next_actions=actions.astype(np.float32),
+                   has_next=np.zeros(n, bool), gaps=np.zeros((n, 8), np.float32),
+                   closing_speeds=np.zeros((n, 8), np.float32),
+                   recording_id=np.array(["r"] * n), track_id=np.arange(n) // 50,
+                   frame=np.arange(n) % 50, t=(np.arange(n) % 50) * 0.2)
