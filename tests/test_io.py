@@ -35,6 +35,8 @@ OWN: dict[str, Callable[[Path], object]] = {
     "features": lambda p: _json(p / "manifest.json", {"shards": {}, "split": {}}),
     "model": lambda p: _json(p / "model.json", {"format": "dlirl-model", "kind": "dlirl"}),
     "checkpoint": lambda p: _json(p / "last" / "state.json", {"format": "dlirl-checkpoint"}),
+    "ensemble-partial": lambda p: _json(p / "partial.json",
+                                        {"format": "dlirl-ensemble-partial", "identity": {}}),
     "plots": lambda p: (p.mkdir(parents=True), (p / "ttc.png").write_bytes(b"png")),
     "experiment": lambda p: _json(p / "config.json", {"source": {}, "targets": []}),
     "profile": lambda p: _json(p, {"profile_version": 1}),

@@ -65,6 +65,9 @@ OUTPUT_KINDS: dict[str, tuple[bool, str, Callable[[Path], bool]]] = {
                    lambda p: all(_has(q, "state.json",
                                       lambda d: d.get("format") == "dlirl-checkpoint")
                                  for q in p.iterdir())),
+    "ensemble-partial": (False, "partial ensemble folder",
+                         lambda p: _has(p, "partial.json",
+                                        lambda d: d.get("format") == "dlirl-ensemble-partial")),
     "plots": (False, "plots folder", _only(("densities.png", "styles.png", "ttc.png"))),
     "experiment": (False, "dlirl experiment folder",
                    lambda p: _has(p, "config.json", lambda d: "source" in d and "targets" in d)),

@@ -44,6 +44,7 @@ KINDS: dict[str, str] = {
     "dlirl": "dlirl.models.dlirl:DlirlModel",
     "localized": "dlirl.models.localized:LocalizedModel",
     "idm": "dlirl.models.idm:IDMPolicy",
+    "ensemble": "dlirl.models.ensemble:EnsembleModel",
 }
 
 
@@ -62,7 +63,8 @@ def _check_schema(meta: dict[str, Any], path: Path, schema: FeatureSchema | None
 
 def load_model(path: str | Path, *, schema: FeatureSchema | None = None,
                kind: str | None = None) -> Any:
-    """The trained model object in ``path`` (DlirlModel, LocalizedModel, IDMPolicy, ...).
+    """The trained model object in ``path`` (DlirlModel, LocalizedModel, IDMPolicy,
+    EnsembleModel, ...).
 
     Raises ModelFileError for missing/corrupt/foreign files or a kind other than ``kind``, and
     SchemaError where ``schema`` is given and differs from the model's.

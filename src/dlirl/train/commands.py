@@ -46,13 +46,18 @@ def _summary(model: Any, path: Path, started: float, **extra: Any) -> dict[str, 
 
 
 def _human(r: dict[str, Any]) -> str:
-    lines = [f"{r['kind']} model written to {r['model']} ({r['samples']['train']:,} training samples"
+    kind = (f"ensemble of {r['k']} {r['member_kind']}" if "members" in r else r["kind"])
+    lines = [f"{kind} model written to {r['model']} ({r['samples']['train']:,} training samples"
              f"{', culture ' + str(r['culture']) if r.get('culture') else ''}"
              f"{', fraction ' + format(r['fraction'], 'g') if r.get('fraction') is not None else ''})",
              f"trainable parameters: {r['trainable_parameters']:,}"]
     if "test_error" in r:
         e = r["test_error"]
         lines.append(f"one-step RMSE on the test split: ax {e['rmse_ax']:.3f}, ay {e['rmse_ay']:.3f} m/s²")
+    for m in r.get("members", []):  # an ensemble's members
+        epochs = f", {m['epochs_run']} epochs" if m.get("epochs_run") else ""
+        lines.append(f"  {m['folder']}: seed {m['seed']}{epochs}"
+                     f"{', reused from the partial folder' if m.get('reused') else ''}")
     lines.append(f"took {r['seconds']:.1f} s")
     return "\n".join(lines)
 
@@ -116,13 +121,21 @@ def _run_archetype(args: argparse.Namespace) -> int:
     if len(data.train) < MIN_SAMPLES["archetype"]:
         raise ConfigError(f"{args.dataset}: {len(data.train)} training samples; archetype training "
                           f"needs at least {MIN_SAMPLES['archetype']}")
-    model = train_archetype(data.train, data.val, cumulants=args.cumulants, epochs=args.epochs,
-                            batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-                            checkpoint_dir=ckpt, resume=args.resume, patience=args.patience,
-                            config=DlirlConfig(encoder=args.encoder), culture=data.culture,
-                            progress=not args.json, ax_prev_dropout=args.ax_prev_dropout,
-                            drop_prev_action=args.drop_prev_action, device=args.device,
-                            **_options(args, data.val, data.train.schema, args.seed))
+    def train_one(seed: int, resume: bool) -> Any:
+        return train_archetype(data.train, data.val, cumulants=args.cumulants, epochs=args.epochs,
+                               batch_size=args.batch_size, lr=args.lr, seed=seed,
+                               checkpoint_dir=ckpt, resume=resume, patience=args.patience,
+                               config=DlirlConfig(encoder=args.encoder), culture=data.culture,
+                               progress=not args.json, ax_prev_dropout=args.ax_prev_dropout,
+                               drop_prev_action=args.drop_prev_action, device=args.device,
+                               **_options(args, data.val, data.train.schema, seed))
+
+    if args.ensemble > 1:  # the members share one checkpoint folder: only its seed resumes
+        from dlirl.train.ensemble import checkpoint_seed
+
+        return _ensemble(args, lambda s: train_one(s, args.resume and checkpoint_seed(ckpt) == s),
+                         data.train, data.test, started, checkpoint_dir=str(ckpt))
+    model = train_one(args.seed, args.resume)
     model.save(args.output)
     emit(_summary(model, args.output, started, checkpoint_dir=str(ckpt),
                   test_error=one_step_error(model, data.test) if len(data.test) else None),
@@ -130,10 +143,61 @@ def _run_archetype(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ensemble(args: argparse.Namespace, train_one: Any, train: Any, test: Any, started: float,
+              **extra: Any) -> int:
+    """``--ensemble K`` > 1: K members ``train_one(seed)`` of seeds S..S+K-1 (S = --seed),
+    each finished one kept in MODEL.partial until the ensemble is written (a rerun with the
+    same arguments trains only the missing members; --force starts a partial folder of other
+    arguments over), then the ensemble folder and its summary."""
+    import json
+
+    from dlirl.io import check_output
+    from dlirl.train.dlirl import one_step_error
+    from dlirl.train.ensemble import finish_partial, partial_folder, train_ensemble
+    from dlirl.train.wiring import data_sha256
+
+    partial = check_output(partial_folder(args.output), "ensemble-partial",
+                           inputs=(args.dataset,), force=args.force, flag="-o")
+    skip = ("func", "json", "force", "output", "resume", "checkpoint_dir", "ensemble", "seed")
+    identity = json.loads(json.dumps({"data": data_sha256(train), **{
+        k: v for k, v in sorted(vars(args).items()) if k not in skip}}, default=str))
+    log: list[dict[str, Any]] = []
+    ens = train_ensemble(train_one, args.ensemble, args.seed, partial=partial,
+                         identity=identity, restart=args.force, progress=not args.json, log=log)
+    ens.save(args.output)
+    finish_partial(partial)
+    emit(_ensemble_summary(ens, args.output, started, log, **extra,
+                           test_error=one_step_error(ens, test) if len(test) else None),
+         args, _human)
+    return 0
+
+
+def _ensemble_summary(ens: Any, path: Path, started: float, log: list[dict[str, Any]] | None,
+                      **extra: Any) -> dict[str, Any]:
+    """The summary of an ensemble model: ``_summary``'s keys for the whole (trainable
+    parameters summed over the members) and per member its folder, seed and epochs (and, from
+    ``log``, whether it was reused and its seconds)."""
+    from dlirl.models.ensemble import member_folder
+
+    first = ens.members[0].meta
+    members = []
+    for k, m in enumerate(ens.members):
+        hist = m.meta.get("history") or [{}]
+        members.append({"folder": member_folder(k), "seed": ens.seeds[k],
+                        "epochs_run": sum(1 for h in hist if "epoch" in h) or None,
+                        "last": hist[-1], **(log[k] if log else {})})
+    return {"model": str(path), "kind": ens.kind, "member_kind": ens.member_kind,
+            "k": len(ens), "seeds": list(ens.seeds), "culture": first.get("culture"),
+            "fraction": first.get("fraction"), "samples": first["n_samples"],
+            "vehicles": first.get("n_vehicles"),
+            "trainable_parameters": sum(m.meta.get("trainable_parameters") or 0
+                                        for m in ens.members),
+            "members": members, "seconds": round(time.perf_counter() - started, 2), **extra}
+
+
 def _run_recalibrate(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from dlirl.models.checkpoint import load_model
     from dlirl.torchdevice import resolve_device
     from dlirl.train.data import load_split_samples
     from dlirl.train.dlirl import one_step_error, recalibrate
@@ -142,21 +206,38 @@ def _run_recalibrate(args: argparse.Namespace) -> int:
     output(args, "model", args.archetype, args.dataset)
     _check_fit(args)
     started = time.perf_counter()
-    archetype = load_model(args.archetype, kind="dlirl")
+    archetype = _load_archetype(args.archetype)
     data = load_split_samples(args.dataset, schema=archetype.schema, split_seed=args.split_seed,
                               progress=not args.json)
     train, _, _ = data.fraction(args.fraction, args.seed, what="recalibration",
                                     min_samples=MIN_SAMPLES["recalibration"])
-    model = recalibrate(archetype, train, seed=args.seed, mode=args.mode, prior=args.prior,
-                        culture=data.culture, fraction=args.fraction, progress=not args.json,
-                        device=args.device)
-    if args.fit == "feature-matching":  # the likelihood fit is its start
-        from dlirl.train.feature_matching import recalibrate_closed_loop
 
-        vehicles = np.unique(train.vehicle_keys()).tolist()
-        model = recalibrate_closed_loop(archetype, args.dataset, vehicles,
-                                        samples=train, start=model, seed=args.seed,
-                                        budget=args.budget, progress=not args.json)
+    def recalibrate_one(archetype: Any) -> Any:
+        model = recalibrate(archetype, train, seed=args.seed, mode=args.mode, prior=args.prior,
+                            culture=data.culture, fraction=args.fraction, progress=not args.json,
+                            device=args.device)
+        if args.fit == "feature-matching":  # the likelihood fit is its start
+            from dlirl.train.feature_matching import recalibrate_closed_loop
+
+            vehicles = np.unique(train.vehicle_keys()).tolist()
+            model = recalibrate_closed_loop(archetype, args.dataset, vehicles,
+                                            samples=train, start=model, seed=args.seed,
+                                            budget=args.budget, progress=not args.json)
+        return model
+
+    if archetype.kind == "ensemble":  # every member on the same target samples
+        from dlirl.models.ensemble import EnsembleModel
+
+        model = EnsembleModel([recalibrate_one(m) for m in archetype.members], archetype.seeds)
+        model.save(args.output)
+        emit(_ensemble_summary(model, args.output, started, None, mode=args.mode, fit=args.fit,
+                               test_error=(one_step_error(model, data.test) if len(data.test)
+                                           else None),
+                               changed_parameters=_changed_members(archetype, model),
+                               probes=_probes(archetype, model)),
+             args, _human_recalibrate)
+        return 0
+    model = recalibrate_one(archetype)
     model.save(args.output)
     emit(_summary(model, args.output, started, mode=args.mode, fit=args.fit,
                   feature_matching=model.meta.get("feature_matching"),
@@ -165,6 +246,20 @@ def _run_recalibrate(args: argparse.Namespace) -> int:
                   w_posterior=model.meta.get("w_posterior"), probes=_probes(archetype, model)),
          args, _human_recalibrate)
     return 0
+
+
+def _load_archetype(path: Path) -> Any:
+    """The DLIRL model, or the ensemble of DLIRL models, in ``path`` (ModelFileError naming it
+    otherwise)."""
+    from dlirl.errors import ModelFileError
+    from dlirl.models.checkpoint import load_model
+
+    model = load_model(path)
+    if model.kind == "dlirl" or (model.kind == "ensemble" and model.member_kind == "dlirl"):
+        return model
+    what = (f"an ensemble of {model.member_kind!r} models" if model.kind == "ensemble"
+            else f"a {model.kind!r} model")
+    raise ModelFileError(f"{path}: {what}, expected a 'dlirl' model or an ensemble of them")
 
 
 def _check_fit(args: argparse.Namespace) -> None:
@@ -191,6 +286,17 @@ def changed_parameters(before: Any, after: Any) -> dict[str, Any]:
     per = {k: n for k, n in sorted(per.items()) if n}
     return {"count": sum(per.values()), "of": int(sum(v.numel() for v in b.values())),
             "tensors": per}
+
+
+def _changed_members(before: Any, after: Any) -> dict[str, Any]:
+    """changed_parameters of two ensembles, member by member, summed (each member's tensors
+    named ``members/<k>/<tensor>``)."""
+    from dlirl.models.ensemble import member_folder
+
+    parts = [changed_parameters(b, a) for b, a in zip(before.members, after.members, strict=True)]
+    return {"count": sum(p["count"] for p in parts), "of": sum(p["of"] for p in parts),
+            "tensors": {f"{member_folder(k)}/{name}": n for k, p in enumerate(parts)
+                        for name, n in p["tensors"].items()}}
 
 
 def _probes(archetype: Any, model: Any) -> dict[str, Any]:
@@ -242,12 +348,17 @@ def _run_localized(args: argparse.Namespace) -> int:
                               progress=not args.json)
     train, val, _ = data.fraction(args.fraction, args.seed, what="localized training",
                                   min_samples=MIN_SAMPLES["localized"])
-    model = train_localized(train, val, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-                            seed=args.seed, patience=args.patience, culture=data.culture,
-                            fraction=args.fraction, progress=not args.json,
-                            ax_prev_dropout=args.ax_prev_dropout,
-                            drop_prev_action=args.drop_prev_action, device=args.device,
-                            prior=args.prior, **_options(args, val, train.schema, args.seed))
+    def train_one(seed: int) -> Any:  # an ensemble's members share the fraction's vehicles
+        return train_localized(train, val, epochs=args.epochs, batch_size=args.batch_size,
+                               lr=args.lr, seed=seed, patience=args.patience,
+                               culture=data.culture, fraction=args.fraction,
+                               progress=not args.json, ax_prev_dropout=args.ax_prev_dropout,
+                               drop_prev_action=args.drop_prev_action, device=args.device,
+                               prior=args.prior, **_options(args, val, train.schema, seed))
+
+    if args.ensemble > 1:
+        return _ensemble(args, train_one, train, data.test, started)
+    model = train_one(args.seed)
     model.save(args.output)
     emit(_summary(model, args.output, started,
                   test_error=one_step_error(model, data.test) if len(data.test) else None),
@@ -320,9 +431,27 @@ def _trainer_flags(p: argparse.ArgumentParser, func: Any, epochs_key: str,
                    "perturb+unroll (both); all but none need the front gap in the state "
                    "(--schema driving or car-following; default perturb there, none with the "
                    "paper state)")
+    p.add_argument("--ensemble", type=_members, default=1, metavar="K",
+                   help="train K members with seeds S..S+K-1 (S = --seed), each choosing its "
+                   "own epoch as one model does, written as one ensemble model that drives "
+                   "with their mean action; finished members wait in MODEL.partial, which a "
+                   "rerun with the same arguments resumes from (default 1: one model)")
     _common(p, seed_key)
     _epochs(p, epochs_key)
     p.set_defaults(func=func)
+
+
+def _members(text: str) -> int:
+    from dlirl.models.ensemble import MAX_MEMBERS
+
+    try:
+        k = int(text)
+    except ValueError:
+        k = 0
+    if not 1 <= k <= MAX_MEMBERS:
+        raise argparse.ArgumentTypeError(f"--ensemble must be a whole number of members in "
+                                         f"[1, {MAX_MEMBERS}], got {text!r}")
+    return k
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
