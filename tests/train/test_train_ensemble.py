@@ -171,3 +171,21 @@ def test_train_ensemble_in_python_trains_each_seed_once() -> None:
         member_seeds(3, 2**32 - 2)
     with pytest.raises(ConfigError, match="1 to 1024 members"):
         member_seeds(0, 0)
+
+
+def test_recalibrate_ensemble_in_python_is_recalibrate_of_each_member(
+        data: dict[str, Path], ensemble: Path) -> None:
+    from dlirl.train.data import load_split_samples
+    from dlirl.train.dlirl import recalibrate
+    from dlirl.train.ensemble import recalibrate_ensemble
+
+    ens = load_model(ensemble)
+    target = load_split_samples(data["tgt"], schema=ens.schema, progress=False).train
+    got = recalibrate_ensemble(ens, target, seed=2, prior=0.0)
+    assert got.seeds == ens.seeds and got.meta["role"] == "recalibrated"
+    for before, after in zip(ens.members, got.members, strict=True):
+        want = recalibrate(before, target, seed=2, prior=0.0)
+        assert all(torch.equal(v, want.state_dict()[k]) for k, v in after.state_dict().items())
+        changed = {k for k, v in before.state_dict().items()
+                   if not torch.equal(v, after.state_dict()[k])}
+        assert changed == {"lon.w", "lat.w"}

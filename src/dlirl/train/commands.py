@@ -226,9 +226,9 @@ def _run_recalibrate(args: argparse.Namespace) -> int:
         return model
 
     if archetype.kind == "ensemble":  # every member on the same target samples
-        from dlirl.models.ensemble import EnsembleModel
+        from dlirl.train.ensemble import recalibrate_ensemble
 
-        model = EnsembleModel([recalibrate_one(m) for m in archetype.members], archetype.seeds)
+        model = recalibrate_ensemble(archetype, train, recalibrate_member=recalibrate_one)
         model.save(args.output)
         emit(_ensemble_summary(model, args.output, started, None, mode=args.mode, fit=args.fit,
                                test_error=(one_step_error(model, data.test) if len(data.test)

@@ -134,16 +134,18 @@ def finish_partial(partial: str | Path) -> None:
         shutil.rmtree(folder)
 
 
-def recalibrate_ensemble(ensemble: EnsembleModel, target_train: Samples,
+def recalibrate_ensemble(ensemble: EnsembleModel, target_train: Samples, *,
+                         recalibrate_member: Callable[[Any], Any] | None = None,
                          **options: Any) -> EnsembleModel:
     """Every member's culture vector w refitted on the same ``target_train`` samples
     (dlirl.train.dlirl.recalibrate with ``options``: seed, mode, prior, culture, fraction,
-    ...); a new EnsembleModel of the recalibrated members with the same seeds."""
+    ...; or ``recalibrate_member(member)``, e.g. with the closed-loop fit after it); a new
+    EnsembleModel of the recalibrated members with the same seeds."""
     from dlirl.train.dlirl import recalibrate
 
     check_recalibratable(ensemble)
-    return EnsembleModel([recalibrate(m, target_train, **options) for m in ensemble.members],
-                         ensemble.seeds)
+    fit = recalibrate_member or (lambda m: recalibrate(m, target_train, **options))
+    return EnsembleModel([fit(m) for m in ensemble.members], ensemble.seeds)
 
 
 def check_recalibratable(ensemble: EnsembleModel) -> None:
