@@ -189,3 +189,36 @@ def test_recalibrate_ensemble_in_python_is_recalibrate_of_each_member(
         changed = {k for k, v in before.state_dict().items()
                    if not torch.equal(v, after.state_dict()[k])}
         assert changed == {"lon.w", "lat.w"}
+
+
+def test_resume_continues_the_member_in_progress_from_its_checkpoint(
+        data: dict[str, Path], monkeypatch: pytest.MonkeyPatch) -> None:
+    out, single = data["root"] / "ckpt-resumed", data["root"] / "single4-2epochs"
+    two = [a if a != "1" else "2" for a in ARCHETYPE]  # --epochs 2
+    assert main(["train", "archetype", str(data["src"]), "-o", str(single), "--seed", "4",
+                 *two]) == 0
+    real = train_dlirl.train_archetype
+    resumed: dict[int, bool] = {}
+
+    def cut_after_one_epoch(*args: Any, **kw: Any) -> Any:
+        if kw["seed"] == 4:  # its epoch 1 checkpointed, then Ctrl-C
+            real(*args, **{**kw, "epochs": 1})
+            raise KeyboardInterrupt
+        return real(*args, **kw)
+
+    monkeypatch.setattr(train_dlirl, "train_archetype", cut_after_one_epoch)
+    argv = ["train", "archetype", str(data["src"]), "-o", str(out), "--seed", "3",
+            "--ensemble", "2", *two]
+    assert main(argv) == 130
+
+    def record(*args: Any, **kw: Any) -> Any:
+        resumed[kw["seed"]] = kw["resume"]
+        return real(*args, **kw)
+
+    monkeypatch.setattr(train_dlirl, "train_archetype", record)
+    assert main([*argv, "--resume"]) == 0
+    assert resumed == {4: True}  # seed 3 reused, seed 4 continued from epoch 1
+    a, b = _weights(out / "members" / "1"), _weights(single)
+    assert a.keys() == b.keys() and all(torch.equal(a[n], b[n]) for n in a)
+    hist = json.loads((out / "members" / "1" / "model.json").read_text())["history"]
+    assert [h["epoch"] for h in hist] == [1, 2]
