@@ -35,7 +35,11 @@ def resolve_device(name: str, *, what: str = "--device") -> torch.device:
 
 def policy_to(policy: Any, device: torch.device) -> Any:
     """``policy`` computing on ``device`` (its model moved there); a policy without a torch
-    model (IDM, the references) as it is."""
+    model (IDM, the references) as it is; an ensemble's members and a wrapper's inner policy
+    (``members``, ``inner``) moved alike."""
+    for inner in (*getattr(policy, "members", ()), getattr(policy, "inner", None)):
+        if inner is not None:
+            policy_to(inner, device)
     model = getattr(policy, "model", None)
     if isinstance(model, torch.nn.Module) and device.type != "cpu":
         model.to(device)

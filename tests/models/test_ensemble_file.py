@@ -127,3 +127,16 @@ def test_hazard_members_share_one_hazard_decision(tmp_path: Path) -> None:
     assert np.allclose(want[:, 0], plain.act(obs)[:, 0], rtol=0, atol=1e-6)
     with pytest.raises(ConfigError, match=r"members \[0\] draw their lane changes"):
         EnsembleModel([_model(0, scale=0.5), _model(1)])
+
+
+def test_policy_to_moves_every_member_also_under_the_hazard(tmp_path: Path) -> None:
+    from dlirl.torchdevice import policy_to
+
+    meta = torch.device("meta")  # a device without a GPU: modules move there, nothing computes
+    for scale in (None, 0.5):
+        EnsembleModel([_model(0, scale=scale), _model(1, scale=scale)]).save(tmp_path / "ens")
+        pol = policy_to(load_policy(tmp_path / "ens"), meta)
+        members = (pol.inner if isinstance(pol, HazardLaneChanges) else pol).members
+        assert len(members) == 2
+        for p in members:
+            assert p.device == meta and next(p.model.parameters()).device == meta
