@@ -115,6 +115,8 @@ def test_an_interrupted_run_resumes_training_only_the_missing_members(
     for k in ("0", "1"):
         a, b = _weights(out / "members" / k), _weights(ensemble / "members" / k)
         assert a.keys() == b.keys() and all(torch.equal(a[n], b[n]) for n in a)
+        assert ((out / "members" / k / "model.json").read_text()
+                == (ensemble / "members" / k / "model.json").read_text())
 
 
 def test_recalibrating_an_ensemble_changes_only_the_members_w(
