@@ -63,13 +63,14 @@ import os
 import sys
 import time
 from dataclasses import asdict
-from typing import Any
+from typing import Any, get_args
 
 import numpy as np
 import pandas as pd
 
 from dlirl.data.builtin import load_builtin
 from dlirl.data.dataset import Dataset
+from dlirl.experiments.config import Cumulants
 from dlirl.features.extract import extract_samples
 from dlirl.features.resample import resample
 from dlirl.features.schema import SCHEMA_NAMES, FeatureSchema
@@ -247,6 +248,10 @@ def main() -> int:
     ap.add_argument("--val-egos", type=int, default=VALIDATION_EGOS,
                     help="validation egos of closed-loop selection (at most the validation "
                          "block's vehicles)")
+    ap.add_argument("--archetype-cumulants", choices=get_args(Cumulants), default="learned",
+                    help="the archetype's cumulant mode (docs/models.md, \"Cumulant modes\"); "
+                         "the computed ones (rollout, idm) fit w alone: recovery, epochs and "
+                         "selection do not apply to them")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--ensemble", type=int, default=1,
                     help="K: each learned model an ensemble of K members, seeds S..S+K-1")
@@ -304,7 +309,7 @@ def main() -> int:
     member_cpu: dict[str, list[float]] = {}
     trainers = (  # --models flag, row name, trainer, epochs, extra keywords
         ("localized", LEARNED[0], train_localized, le, {}),
-        ("archetype", LEARNED[1], train_archetype, ae, {}),
+        ("archetype", LEARNED[1], train_archetype, ae, {"cumulants": args.archetype_cumulants}),
         ("localized+idm", LEARNED[2], train_localized, le, {"prior": "idm"}),  # IDM residual
     )
     for method in args.recovery:
@@ -400,9 +405,9 @@ def _ratios(rows: dict[str, dict[str, Any]], better: str) -> None:
 def best_epoch(meta: dict[str, Any]) -> int | None:
     """The epoch whose parameters training kept (the lowest criterion: the closed-loop score
     under closed-loop selection, else the validation loss; the last one without validation
-    egos)."""
+    egos); None where nothing was trained by epochs (the computed cumulant modes)."""
     h = meta.get("history") or []
-    if not h:
+    if not h or "epoch" not in h[0]:
         return None
     key = CRITERION if CRITERION in h[0] else "val_loss"
     return int(min(h, key=lambda r: r[key])["epoch"])

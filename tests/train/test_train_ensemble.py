@@ -119,6 +119,20 @@ def test_an_interrupted_run_resumes_training_only_the_missing_members(
                 == (ensemble / "members" / k / "model.json").read_text())
 
 
+def test_a_foreign_folder_where_the_partial_one_goes_is_never_deleted(
+        data: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    out = data["root"] / "foreign"
+    mine = Path(f"{out}.partial")
+    mine.mkdir()
+    (mine / "notes.txt").write_text("the user's")
+    capsys.readouterr()
+    for force in ([], ["--force"]):  # --force replaces the named output, not this folder
+        assert main(["train", "archetype", str(data["src"]), "-o", str(out), "--ensemble", "2",
+                     *ARCHETYPE, *force]) == 2
+        assert "partial" in capsys.readouterr().err
+        assert (mine / "notes.txt").read_text() == "the user's" and not out.exists()
+
+
 def test_recalibrating_an_ensemble_changes_only_the_members_w(
         data: dict[str, Path], ensemble: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = data["root"] / "recal"

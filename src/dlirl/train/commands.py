@@ -156,8 +156,9 @@ def _ensemble(args: argparse.Namespace, train_one: Any, train: Any, test: Any, s
     from dlirl.train.ensemble import finish_partial, partial_folder, train_ensemble
     from dlirl.train.wiring import data_sha256
 
+    # the partial folder is not the one the user named: --force never replaces a foreign one
     partial = check_output(partial_folder(args.output), "ensemble-partial",
-                           inputs=(args.dataset,), force=args.force, flag="-o")
+                           inputs=(args.dataset,), flag="-o")
     skip = ("func", "json", "force", "output", "resume", "checkpoint_dir", "ensemble", "seed")
     identity = json.loads(json.dumps({"data": data_sha256(train), **{
         k: v for k, v in sorted(vars(args).items()) if k not in skip}}, default=str))

@@ -48,7 +48,8 @@ def partial_folder(output: str | Path) -> Path:
 def _open_partial(folder: Path, identity: dict[str, Any], restart: bool) -> None:
     """Make ``folder`` the partial folder of the run ``identity``: create it, keep it where it
     is of this run, start it over where ``restart`` and it is of another (ConfigError naming
-    the first differing setting otherwise)."""
+    the first differing setting otherwise). A folder that is no partial ensemble is never
+    deleted: the user did not name it (ConfigError)."""
     marker = folder / PARTIAL
     if marker.is_file():
         try:
@@ -65,11 +66,9 @@ def _open_partial(folder: Path, identity: dict[str, Any], restart: bool) -> None
                               f"{(old or {}).get(key)!r} there, {identity.get(key)!r} now); "
                               "remove it, or add --force to start over")
         shutil.rmtree(folder)
-    elif folder.exists() and any(folder.iterdir()):
-        if not restart:
-            raise ConfigError(f"{folder}: a folder that is not a partial ensemble; name another "
-                              "output, remove it, or add --force to replace it")
-        shutil.rmtree(folder)
+    elif folder.exists() and any(folder.iterdir()):  # not ours: never deleted, even restarted
+        raise ConfigError(f"{folder}: a folder that is not a partial ensemble; name another "
+                          "output or remove it")
     folder.mkdir(parents=True, exist_ok=True)
     write_json(marker, {"format": PARTIAL_FORMAT, "identity": identity})
 
