@@ -156,3 +156,21 @@ def test_computed_archetype_fits_24_numbers_and_needs_the_gaps(
     rc, _, err = _run(["train", "archetype", str(data["src"]), "-o", str(data["root"] / "r2"),
                        "--cumulants", mode], capsys)
     assert rc == 2 and "gap_front" in err and len(err.strip().splitlines()) == 1
+
+
+def test_recovery_settings_reach_the_trainer_only_where_given(
+        data: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    base = ["train", "localized", str(data["src"]), "--fraction", "1", "--schema", "driving",
+            "--epochs", "1", "--recovery", "perturb+unroll", "--selection", "loss", "--json"]
+    metas = {}
+    for name, extra in (("given", ["--speed-std", "4", "--unroll-every", "2"]), ("unset", [])):
+        out = data["root"] / f"rec-{name}"
+        rc, _, _ = _run([*base, "-o", str(out), *extra], capsys)
+        assert rc == 0
+        metas[name] = json.loads((out / "model.json").read_text())
+    assert metas["given"]["recovery"]["options"]["speed_std"] == 4.0
+    assert metas["given"]["unroll"]["every"] == 2
+    assert metas["unset"]["recovery"]["options"]["speed_std"] == 2.0  # RecoveryOptions' default
+    assert metas["unset"]["unroll"]["every"] == 1
+    rc, _, err = _run([*base, "-o", str(data["root"] / "rec-bad"), "--speed-std", "0"], capsys)
+    assert rc == 2 and "--speed-std" in err

@@ -93,9 +93,17 @@ def _options(args: argparse.Namespace, val: Any, schema: Any, seed: int) -> dict
     features = (Path(args.dataset) / MANIFEST).is_file()
     selection = args.selection or ("loss" if features else "closed-loop")
     recovery = args.recovery or default_recovery(schema.columns)
-    return trainer_options({"selection": selection, "recovery": recovery},
-                           None if features else args.dataset, val,
-                           longitudinal_only="vy" not in schema.columns, seed=seed)
+    out = trainer_options({"selection": selection, "recovery": recovery},
+                          None if features else args.dataset, val,
+                          longitudinal_only="vy" not in schema.columns, seed=seed)
+    # the recovery settings, passed only where given (unset: the trainer's defaults, bit for bit)
+    if args.speed_std is not None:
+        from dlirl.train.recovery import RecoveryOptions
+
+        out["recovery_options"] = RecoveryOptions(speed_std=args.speed_std)
+    if args.unroll_every is not None:
+        out["unroll_every"] = args.unroll_every
+    return out
 
 
 def _run_archetype(args: argparse.Namespace) -> int:
@@ -432,6 +440,12 @@ def _trainer_flags(p: argparse.ArgumentParser, func: Any, epochs_key: str,
                    "perturb+unroll (both); all but none need the front gap in the state "
                    "(--schema driving or car-following; default perturb there, none with the "
                    "paper state)")
+    p.add_argument("--speed-std", type=POSITIVE, default=None, metavar="M/S",
+                   help="perturbed histories: std of the ego's speed offset (default 2 m/s; 4 in "
+                   "the car-following recipe of BENCHMARKS.md)")
+    p.add_argument("--unroll-every", type=POSITIVE_INT, default=None, metavar="K",
+                   help="the unrolled loss on every K-th minibatch at K times its weight "
+                   "(default 1: every minibatch)")
     p.add_argument("--ensemble", type=_members, default=1, metavar="K",
                    help="train K members with seeds S..S+K-1 (S = --seed), each choosing its "
                    "own epoch as one model does, written as one ensemble model that drives "
