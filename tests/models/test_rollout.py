@@ -19,7 +19,7 @@ from dlirl.models.rollout import (
     rollout_steps,
 )
 from dlirl.sim.probes import free_road
-from dlirl.testing.states import SCHEMA, random_states, samples_of, state
+from dlirl.testing.states import SCHEMA, random_states, sampled_actions, samples_of, state
 from dlirl.train.dlirl import recalibrate, train_archetype
 
 
@@ -90,11 +90,7 @@ def test_fitted_w_recovers_the_w_that_made_the_data() -> None:
     states = random_states(8_000, seed=1)
     model = generator(states)
     rng = np.random.default_rng(2)
-    with torch.no_grad():
-        p_lon, p_lat = (p.numpy().astype(np.float64) for p in model.policy_probs(states))
-    pick = [(p.cumsum(1) < rng.random((len(p), 1))).sum(1).clip(max=p.shape[1] - 1)
-            for p in (p_lon, p_lat)]
-    actions = np.stack([model.lon.grid.numpy()[pick[0]], model.lat.grid.numpy()[pick[1]]], 1)
+    actions = sampled_actions(model, states, rng)
     train = samples_of(states, actions)
     fitted = train_archetype(train, train.select(np.arange(100)), cumulants="rollout",
                              progress=False)

@@ -44,6 +44,7 @@ import torch
 
 from dlirl.errors import ConfigError
 from dlirl.features.schema import FeatureSchema
+from dlirl.models.rollout import scale_and_direction
 
 IDM_TERMS: tuple[str, ...] = (
     "ax2", "ax", "ax_v4", "ax_inv_s2", "ax_v_s2", "ax_v2_s2", "ax_v2dv_s2", "ax_v2dv2_s2",
@@ -147,10 +148,4 @@ def derived_quantities(w_lon: np.ndarray, w_lat: np.ndarray, scale: np.ndarray
         "comfortable_deceleration": (1.0 / (4.0 * kappa**2 * a_max)
                                      if kappa and a_max and a_max > 0 else None),
     }
-    for axis, w, terms in (("lon", w_lon, slice(0, 8)), ("lat", w_lat, slice(8, 12))):
-        part = np.asarray(w, np.float64)[terms]
-        norm = float(np.linalg.norm(part))
-        out[f"{axis}_norm"] = norm
-        out[f"{axis}_direction"] = dict(zip(IDM_TERMS[terms],
-                                            (part / max(norm, 1e-12)).tolist(), strict=True))
-    return out
+    return {**out, **scale_and_direction(w_lon, w_lat, IDM_TERMS)}

@@ -175,14 +175,20 @@ def derived_quantities(w_lon: np.ndarray, w_lat: np.ndarray, scale: np.ndarray
     axis (‖w‖ on the terms the axis' action moves: the inverse softmax temperature) and its
     direction (w / ‖w‖ there, by term name)."""
     r = raw_weights(w_lon, scale)
-    out: dict[str, Any] = {
-        "preferred_speed": _vertex(r[0], r[1]),
-        "preferred_headway": _vertex(r[4], r[5]),
-    }
+    return {"preferred_speed": _vertex(r[0], r[1]), "preferred_headway": _vertex(r[4], r[5]),
+            **scale_and_direction(w_lon, w_lat, ROLLOUT_TERMS)}
+
+
+def scale_and_direction(w_lon: np.ndarray, w_lat: np.ndarray, names: tuple[str, ...]
+                        ) -> dict[str, Any]:
+    """w's scale per axis of a computed mode (``lon_norm``, ``lat_norm``: ‖w‖ on the terms the
+    axis' action moves, lon 0–7 and lat 8–11, the inverse softmax temperature) and its
+    direction (``lon_direction``, ``lat_direction``: w / ‖w‖ there, by term ``names``)."""
+    out: dict[str, Any] = {}
     for axis, w, terms in (("lon", w_lon, slice(0, 8)), ("lat", w_lat, slice(8, 12))):
         part = np.asarray(w, np.float64)[terms]
         norm = float(np.linalg.norm(part))
         out[f"{axis}_norm"] = norm
-        out[f"{axis}_direction"] = dict(zip(ROLLOUT_TERMS[terms],
-                                            (part / max(norm, 1e-12)).tolist(), strict=True))
+        out[f"{axis}_direction"] = dict(zip(names[terms], (part / max(norm, 1e-12)).tolist(),
+                                            strict=True))
     return out

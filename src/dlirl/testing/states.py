@@ -3,6 +3,8 @@ tests (rollout, idm)."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 
@@ -33,6 +35,15 @@ def random_states(n: int, seed: int) -> torch.Tensor:
     for k, v in cols.items():
         frame[:, SCHEMA.index(k)] = v
     return torch.from_numpy(np.repeat(frame[:, None, :], SCHEMA.window, axis=1))
+
+
+def sampled_actions(model: Any, states: torch.Tensor, rng: np.random.Generator) -> np.ndarray:
+    """Actions [n, 2] drawn from a DLIRL ``model``'s π on ``states`` (inverse CDF per axis)."""
+    with torch.no_grad():
+        probs = [p.numpy().astype(np.float64) for p in model.policy_probs(states)]
+    picks = [(p.cumsum(1) < rng.random((len(p), 1))).sum(1).clip(max=p.shape[1] - 1)
+             for p in probs]
+    return np.stack([model.lon.grid.numpy()[picks[0]], model.lat.grid.numpy()[picks[1]]], 1)
 
 
 def samples_of(states: torch.Tensor, actions: np.ndarray) -> Samples:
