@@ -66,6 +66,15 @@ class AxisGrid:
         return np.linspace(self.low, self.high, self.n, dtype=np.float32)
 
 
+def check_computed_schema(cumulants: str, schema: FeatureSchema) -> None:
+    """ConfigError naming the state columns a computed cumulant mode needs that ``schema``
+    lacks (nothing for the learned and state modes)."""
+    if cumulants == "rollout":
+        check_rollout_schema(schema)
+    if cumulants == "idm":
+        check_idm_schema(schema)
+
+
 @dataclass(frozen=True)
 class DlirlConfig:
     """Everything that defines the networks and the losses; saved in model.json."""
@@ -257,10 +266,7 @@ class DlirlModel(TorchModelFile, nn.Module):
         self.lat = AxisNetwork(self.transform.out_features, self.config, self.config.lat_grid)
         self.phi_mean, self.phi_std = self.register_statistics("phi", phi_mean, phi_std,
                                                                N_CUMULANTS)
-        if self.config.cumulants == "rollout":
-            check_rollout_schema(schema)
-        if self.config.cumulants == "idm":
-            check_idm_schema(schema)
+        check_computed_schema(self.config.cumulants, schema)
 
     @property
     def computed(self) -> bool:

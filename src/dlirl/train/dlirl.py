@@ -28,9 +28,10 @@ from dlirl.models.dlirl import (
     DlirlConfig,
     DlirlModel,
     axes_side_by_side,
+    check_computed_schema,
     run_axes,
 )
-from dlirl.models.idm_cumulants import IDM_TERMS, check_idm_schema
+from dlirl.models.idm_cumulants import IDM_TERMS
 from dlirl.models.lane_hazard import (
     LC_START_AY,
     LC_START_VY,
@@ -38,7 +39,7 @@ from dlirl.models.lane_hazard import (
     require_vy,
     start_mass,
 )
-from dlirl.models.rollout import ROLLOUT_TERMS, check_rollout_schema, rollout_scale
+from dlirl.models.rollout import ROLLOUT_TERMS, rollout_scale
 from dlirl.torchdevice import resolve_device, single_thread
 from dlirl.train.copycat import for_schema
 from dlirl.train.loop import fit
@@ -379,10 +380,7 @@ def train_archetype(
         if cfg.cumulants == "state" and missing:
             raise ConfigError(f"state cumulants need the state columns {missing}, which this "
                               "schema lacks; use the learned cumulants")
-        if cfg.cumulants == "rollout":
-            check_rollout_schema(train.schema)
-        if cfg.cumulants == "idm":
-            check_idm_schema(train.schema)
+        check_computed_schema(cfg.cumulants, train.schema)
         if cfg.cumulants in COMPUTED_MODES and n_groups > 1:
             raise ConfigError(f"{cfg.cumulants} cumulants take one w (n_groups = 1)")
         if n_groups > 1:
