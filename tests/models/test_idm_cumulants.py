@@ -15,7 +15,7 @@ from dlirl.models.dlirl import DlirlConfig, DlirlModel
 from dlirl.models.idm_cumulants import IDM_TERMS, derived_quantities, idm_grids, idm_weights
 from dlirl.models.rollout import rollout_scale
 from dlirl.sim.probes import free_road
-from dlirl.testing.states import SCHEMA, random_states, sampled_actions, samples_of, state
+from dlirl.testing.states import SCHEMA, random_states, sampled_samples, state
 from dlirl.train.dlirl import recalibrate, train_archetype
 
 #: The IDM of the tests: A 1.2 m/s², B 2.5 m/s², v0 30 m/s, T 1.5 s, s0 3 m, action sd 0.5.
@@ -105,8 +105,7 @@ def test_fitted_and_recalibrated_w_recover_the_idm_that_made_the_data() -> None:
     states = random_states(8_000, seed=1)
     model = generator(states)
     rng = np.random.default_rng(2)
-    actions = sampled_actions(model, states, rng)
-    train = samples_of(states, actions)
+    train = sampled_samples(model, states, rng)
     fitted = train_archetype(train, train.select(np.arange(100)), cumulants="idm",
                              progress=False)
     want = model.lon.w.detach()[0].double().numpy()
@@ -123,7 +122,7 @@ def test_fitted_and_recalibrated_w_recover_the_idm_that_made_the_data() -> None:
     raw = idm_weights(**{**IDM, "v0": 24.0}, precision=PRECISION)
     with torch.no_grad():
         slow.lon.w[0, :8] = torch.from_numpy(raw) * slow.phi_std.double()[:8]
-    target = samples_of(states, sampled_actions(slow, states, rng))
+    target = sampled_samples(slow, states, rng)
     rec = recalibrate(fitted, target.select(np.arange(2_000)), prior=0.0)
     rd = rec.derived_quantities()
     assert rd is not None and rd["preferred_speed"] == pytest.approx(24.0, rel=0.05)

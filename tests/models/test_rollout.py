@@ -19,7 +19,7 @@ from dlirl.models.rollout import (
     rollout_steps,
 )
 from dlirl.sim.probes import free_road
-from dlirl.testing.states import SCHEMA, random_states, sampled_actions, samples_of, state
+from dlirl.testing.states import SCHEMA, random_states, sampled_samples, state
 from dlirl.train.dlirl import recalibrate, train_archetype
 
 
@@ -90,8 +90,7 @@ def test_fitted_w_recovers_the_w_that_made_the_data() -> None:
     states = random_states(8_000, seed=1)
     model = generator(states)
     rng = np.random.default_rng(2)
-    actions = sampled_actions(model, states, rng)
-    train = samples_of(states, actions)
+    train = sampled_samples(model, states, rng)
     fitted = train_archetype(train, train.select(np.arange(100)), cumulants="rollout",
                              progress=False)
     assert torch.allclose(fitted.phi_std, model.phi_std)  # the same data: the same scale

@@ -27,7 +27,7 @@ KIND = "ensemble"
 #: The kinds an ensemble's members may be (all of one kind).
 MEMBER_KINDS = ("dlirl", "localized")
 #: Most members an ensemble file may name.
-MAX_MEMBERS = 1024
+MAX_MEMBERS = limits.MAX_MEMBERS
 #: The keys of an ensemble's model.json besides the format's header, the schema and provenance.
 ENSEMBLE_KEYS = ("member_kind", "members", "seeds")
 

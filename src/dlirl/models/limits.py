@@ -18,6 +18,7 @@ MAX_LAYER = 4096  # units of any layer (action embedding, fusion, LSTM hidden)
 MAX_GRID = 401  # actions per axis grid
 MAX_ACCELERATION = 50.0  # m/s², largest |bound| of an action grid
 MAX_GROUPS = 1024  # driver groups (one w each)
+MAX_MEMBERS = 1024  # members of a seed ensemble
 MAX_LOSS_WEIGHT = 1e6
 HAZARD_SCALE = (1e-12, 1e12)  # the lane-change hazard's scale c (dlirl.models.lane_hazard)
 

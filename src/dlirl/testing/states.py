@@ -37,13 +37,15 @@ def random_states(n: int, seed: int) -> torch.Tensor:
     return torch.from_numpy(np.repeat(frame[:, None, :], SCHEMA.window, axis=1))
 
 
-def sampled_actions(model: Any, states: torch.Tensor, rng: np.random.Generator) -> np.ndarray:
-    """Actions [n, 2] drawn from a DLIRL ``model``'s π on ``states`` (inverse CDF per axis)."""
+def sampled_samples(model: Any, states: torch.Tensor, rng: np.random.Generator) -> Samples:
+    """Samples of ``states`` whose actions are drawn from a DLIRL ``model``'s π (inverse CDF
+    per axis): data whose right w is the model's."""
     with torch.no_grad():
         probs = [p.numpy().astype(np.float64) for p in model.policy_probs(states)]
     picks = [(p.cumsum(1) < rng.random((len(p), 1))).sum(1).clip(max=p.shape[1] - 1)
              for p in probs]
-    return np.stack([model.lon.grid.numpy()[picks[0]], model.lat.grid.numpy()[picks[1]]], 1)
+    return samples_of(states, np.stack([model.lon.grid.numpy()[picks[0]],
+                                        model.lat.grid.numpy()[picks[1]]], 1))
 
 
 def samples_of(states: torch.Tensor, actions: np.ndarray) -> Samples:

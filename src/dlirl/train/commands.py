@@ -15,11 +15,16 @@ from dlirl.cliutil import (
     add_json_flag,
     add_output_flags,
     emit,
+    number,
     output,
 )
 from dlirl.experiments.config import Cumulants, default
+from dlirl.models.limits import MAX_MEMBERS
 from dlirl.train.choices import FEATURE_MATCHING_BUDGET, RECALIBRATION_FITS
 
+#: --ensemble: the members of a seed ensemble.
+MEMBERS = number(int, f"a whole number of members in [1, {MAX_MEMBERS}]",
+                 lambda v: 1 <= v <= MAX_MEMBERS)
 #: Fewest training samples each trainer accepts (a batch of the paper's size for the networks).
 MIN_SAMPLES = {"archetype": 128, "recalibration": 10, "localized": 32}
 
@@ -35,14 +40,18 @@ def _prior(text: str) -> float | str:
             f"--prior must be 'auto' or a number >= 0, got {text!r}") from None
 
 
+def _history(meta: dict[str, Any]) -> dict[str, Any]:
+    """What a trained model's history says in a summary: the epochs run and the last entry."""
+    hist = meta.get("history") or [{}]
+    return {"epochs_run": sum(1 for h in hist if "epoch" in h) or None, "last": hist[-1]}
+
+
 def _summary(model: Any, path: Path, started: float, **extra: Any) -> dict[str, Any]:
-    hist = model.meta.get("history") or [{}]
     return {"model": str(path), "kind": model.kind, "culture": model.meta.get("culture"),
             "fraction": model.meta.get("fraction"), "samples": model.meta["n_samples"],
             "vehicles": model.meta.get("n_vehicles"),
             "trainable_parameters": model.meta.get("trainable_parameters"),
-            "epochs_run": sum(1 for h in hist if "epoch" in h) or None,
-            "last": hist[-1], "seconds": round(time.perf_counter() - started, 2), **extra}
+            **_history(model.meta), "seconds": round(time.perf_counter() - started, 2), **extra}
 
 
 def _human(r: dict[str, Any]) -> str:
@@ -191,10 +200,8 @@ def _ensemble_summary(ens: Any, path: Path, started: float, log: list[dict[str, 
     first = ens.members[0].meta
     members = []
     for k, m in enumerate(ens.members):
-        hist = m.meta.get("history") or [{}]
-        members.append({"folder": member_folder(k), "seed": ens.seeds[k],
-                        "epochs_run": sum(1 for h in hist if "epoch" in h) or None,
-                        "last": hist[-1], **(log[k] if log else {})})
+        members.append({"folder": member_folder(k), "seed": ens.seeds[k], **_history(m.meta),
+                        **(log[k] if log else {})})
     return {"model": str(path), "kind": ens.kind, "member_kind": ens.member_kind,
             "k": len(ens), "seeds": list(ens.seeds), "culture": first.get("culture"),
             "fraction": first.get("fraction"), "samples": first["n_samples"],
@@ -446,7 +453,7 @@ def _trainer_flags(p: argparse.ArgumentParser, func: Any, epochs_key: str,
     p.add_argument("--unroll-every", type=POSITIVE_INT, default=None, metavar="K",
                    help="the unrolled loss on every K-th minibatch at K times its weight "
                    "(default 1: every minibatch)")
-    p.add_argument("--ensemble", type=_members, default=1, metavar="K",
+    p.add_argument("--ensemble", type=MEMBERS, default=1, metavar="K",
                    help="train K members with seeds S..S+K-1 (S = --seed), each choosing its "
                    "own epoch as one model does, written as one ensemble model that drives "
                    "with their mean action; finished members wait in MODEL.partial, which a "
@@ -454,19 +461,6 @@ def _trainer_flags(p: argparse.ArgumentParser, func: Any, epochs_key: str,
     _common(p, seed_key)
     _epochs(p, epochs_key)
     p.set_defaults(func=func)
-
-
-def _members(text: str) -> int:
-    from dlirl.models.ensemble import MAX_MEMBERS
-
-    try:
-        k = int(text)
-    except ValueError:
-        k = 0
-    if not 1 <= k <= MAX_MEMBERS:
-        raise argparse.ArgumentTypeError(f"--ensemble must be a whole number of members in "
-                                         f"[1, {MAX_MEMBERS}], got {text!r}")
-    return k
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

@@ -464,9 +464,9 @@ def _set_lane_change_scale(model: DlirlModel, wiring: Wiring) -> None:
 def _train_computed(wiring: Wiring, cfg: DlirlConfig, mean: np.ndarray, std: np.ndarray, *,
                     culture: str | None, lane_changes: str) -> DlirlModel:
     """The archetype of a computed mode, rollout or idm (docs/models.md, "Cumulant modes"):
-    Ψ is computed, so only w is fitted, per axis, by Newton's method to the optimum of the recalibration's loss
-    (cross-entropy + expected-action MSE, no prior) on the source's training samples, from
-    w = 0 (the uniform policy). Recovery samples, the unrolled loss and selection by driving
+    Ψ is computed, so only w is fitted, per axis, by Newton's method to the optimum of the
+    recalibration's loss (cross-entropy + expected-action MSE, no prior) on the source's
+    training samples, from w = 0 (the uniform policy). Recovery samples, the unrolled loss and selection by driving
     do not apply (nothing is trained by epochs); the hazard lane-change scale does."""
     train = wiring.train
     model = DlirlModel(train.schema, cfg, input_mean=mean, input_std=std)
@@ -558,8 +558,7 @@ def recalibrate(
         raise ConfigError(f"mode must be 'w', 'w+head' or 'full', not {mode!r}")
     if mode != "w" and archetype.computed:
         raise ConfigError(f"mode {mode!r}: a {archetype.config.cumulants}-cumulant model has "
-                          "no Ψ network to "
-                          "fine-tune; recalibrate its w (mode 'w')")
+                          "no Ψ network to fine-tune; recalibrate its w (mode 'w')")
     prior = check_prior(prior)
     target_train = for_schema(target_train, archetype.schema)
     archetype.schema.check_compatible(target_train.schema, what="target samples")
