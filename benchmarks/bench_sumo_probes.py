@@ -14,8 +14,9 @@ Per driver type, its car vType exactly as ``dlirl synth`` writes it (IDM, SL2015
   speed, so the probe's start above it is left out), 60 s; the mean speed over the last 10 s.
 * time headway: behind a leader held at 10, 15 and 20 m/s (its maxSpeed), started at the
   leader's speed with a 2 s headway, 60 s; the mean bumper gap over the mean speed in the last
-  10 s. A leader at or above the type's desired speed is not followed (as in ``preset_truth``). On one lane: on three lanes SUMO's drivers overtake a leader this slow rather than
-  follow it.
+  10 s. A leader at or above the type's desired speed is not followed (as in
+  ``preset_truth``). On one lane: on three lanes SUMO's drivers overtake a leader this slow
+  rather than follow it.
 
 The preset's figure is the share-weighted mean over its driver types, as in ``preset_truth``.
 """
@@ -62,8 +63,8 @@ def _attr(**kw: object) -> str:
 def _network(folder: Path, name: str, lanes: int, speed: float) -> str:
     (folder / f"{name}.nod.xml").write_text(
         f'<nodes><node id="a" x="0" y="0"/><node id="b" x="{ROAD_LENGTH}" y="0"/></nodes>\n')
-    (folder / f"{name}.edg.xml").write_text(
-        f'<edges><edge {_attr(id="e", **{"from": "a"}, to="b", numLanes=lanes, speed=speed, width=3.75)}/></edges>\n')
+    edge = _attr(id="e", **{"from": "a"}, to="b", numLanes=lanes, speed=speed, width=3.75)
+    (folder / f"{name}.edg.xml").write_text(f"<edges><edge {edge}/></edges>\n")
     net = f"{name}.net.xml"
     run_tool("netconvert", ["--node-files", f"{name}.nod.xml", "--edge-files", f"{name}.edg.xml",
                             "--output-file", net, "--no-warnings", "true"], cwd=folder)
