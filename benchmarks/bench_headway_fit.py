@@ -1,0 +1,163 @@
+"""How precisely can a closed-loop fit read tau from 2-10 target vehicles? (issue 13)
+
+    PYTHONPATH=src .venv/bin/python benchmarks/bench_headway_fit.py --work DIR [--draws 5]
+        [--sizes 2 5 10] [--json OUT.json]
+
+bench_shift_oracle.py shows that the tau shift is attainable: an estimator that knew each drawn
+germany-tau vehicle's own tau would move the headway probe by ~100 % of the truth's shift with
+a null spread of 0.10-0.24 s. Every w-only recalibration measured moves it by a few percent,
+and the spacing-calibrated IDM of the culture-shift benchmark (five parameters fitted on the
+drawn vehicles) finds the shift on average but with a null spread 3-9 x the oracle's. This
+script measures the estimator between the two: an IDM calibrated on all of germany's training
+vehicles by spacing (the source), then **only its T refitted** on the drawn target vehicles'
+car-following episodes, by the same spacing criterion (a bounded scalar search over
+``BOUNDS["T"]``). Beside it the five-parameter spacing fit on the same vehicles (the runner's
+``idm`` scheme, for reference).
+
+Targets: germany's own (source) recording, germany-null (nothing to find) and germany-tau
+(tau x 1.6), the culture-shift benchmark's cultures and draws (``select_vehicles(train keys,
+n, draw)``, the runner's draw), plus ``--presets`` (e.g. shift files of germany at other SUMO
+seeds), 8 simulated minutes each, cached in ``--work`` by the experiment runner's ``prepare``
+(which also trains the culture-shift archetype, unused here; a culture-shift ``--work`` folder
+can be reused). The same fits on every training vehicle of each recording end the output. Per estimator, size and target: the headway probe (dlirl.sim.probes.headway, the mean
+over the leaders it settles behind) of each draw's fitted IDM; "direct" is the source IDM's
+probe. As in bench_culture_shift.py: moved = (fitted - direct) / (the truth's shift), the null
+spread = RMS over the null draws of (fitted - direct), and the tau gap counts where
+|direct - the target's truth| > 3 x that spread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.optimize import minimize_scalar
+
+import bench_culture_shift as bcs
+from dlirl.experiments.runner import load_culture_data, prepare
+from dlirl.features.splits import select_vehicles
+from dlirl.io import write_json
+from dlirl.models.idm import BOUNDS, IDMPolicy, calibrate_idm, car_following_episodes, spacing_rmse
+from dlirl.sim.probes import headway, preset_truth
+from dlirl.synth.preset import load_preset
+
+#: the source's own training vehicles ("own") tell a bias of few-vehicle fits from a
+#: difference of the null culture's draw
+TARGETS = {"own": "germany", "null": "germany-null", "tau": "germany-tau"}
+
+
+def probe_headway(policy: IDMPolicy) -> tuple[float | None, int]:
+    """The headway probe's summary (mean over the leaders followed) and how many it followed."""
+    hw = [r["headway"] for r in headway(policy) if r["headway"] is not None]
+    return (float(np.mean(hw)) if hw else None), len(hw)
+
+
+def refit_t(source: IDMPolicy, samples: Any) -> IDMPolicy:
+    """The source IDM with T alone refitted on ``samples``' car-following episodes by spacing
+    RMSE; the source itself where they hold no episode."""
+    ep = car_following_episodes(samples)
+    if len(ep) == 0:
+        return source
+    lo, hi = BOUNDS["T"]
+    fit = minimize_scalar(lambda t: spacing_rmse(ep, dataclasses.replace(source.params, T=t)),
+                          bounds=(lo, hi), method="bounded", options={"xatol": 1e-3})
+    params = dataclasses.replace(source.params, T=float(fit.x))
+    return IDMPolicy(params, source.schema, {**source.meta, "calibration": "spacing, T only"})
+
+
+def rms(xs: list[float]) -> float:
+    return float(np.sqrt(np.mean(np.square(xs)))) if xs else float("nan")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, required=True, help="cache folder (reused)")
+    ap.add_argument("--draws", type=int, default=5)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[2, 5, 10])
+    ap.add_argument("--presets", nargs="*", default=[], metavar="TOML",
+                    help="more target cultures (preset names or files), fitted and probed alike "
+                         "(e.g. germany-tau at another SUMO seed: the tau shift paired with the "
+                         "null by seed)")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    wall0 = time.perf_counter()
+    targets = {**TARGETS, **{load_preset(p).name: load_preset(p).name for p in args.presets}}
+    cfg = bcs.experiment(8.0, 8.0, ["germany-null", "germany-tau", *args.presets], args.sizes,
+                         args.draws)
+    ctx = prepare(cfg, args.work, progress=False)
+    data = {name: load_culture_data(name, Path(ctx.cultures[name][0]), Path(ctx.cultures[name][1]),
+                                    ctx.cultures[name][2])
+            for name in targets.values()}
+    truth = {t: preset_truth(load_preset(t)).probe_headway for t in ["germany", "germany-tau"]}
+    shift = truth["germany-tau"] - truth["germany"]
+    source = calibrate_idm(data["germany"].train, lateral=False, method="spacing")
+    direct, _ = probe_headway(source)
+    assert direct is not None, "the source IDM follows no probe leader"
+    print(f"source IDM (spacing, {len(data['germany'].train)} samples): "
+          f"{ {k: round(v, 3) for k, v in dataclasses.asdict(source.params).items() if k in BOUNDS} }, "
+          f"headway probe {direct:.3f} s; truth germany {truth['germany']:.3f} -> "
+          f"germany-tau {truth['germany-tau']:.3f} s", flush=True)
+
+    fits = {"T only": lambda s: refit_t(source, s),
+            "5 parameters": lambda s: calibrate_idm(s, lateral=False, method="spacing")}
+    rows: list[dict[str, Any]] = []
+    for n in sorted(args.sizes):
+        for est, fit in fits.items():
+            per: dict[str, list[dict[str, Any]]] = {}
+            for key, target in targets.items():
+                d = data[target]
+                per[key] = []
+                for draw in range(args.draws):
+                    keys = select_vehicles(d.train_keys(), n, draw)  # the runner's draw
+                    pol = fit(d.subset(keys))
+                    hw, followed = probe_headway(pol)
+                    per[key].append({"draw": draw, "T": pol.params.T, "probe": hw,
+                                     "followed": followed})
+            null = [r["probe"] - direct for r in per["null"] if r["probe"] is not None]
+            tau = [r["probe"] for r in per["tau"] if r["probe"] is not None]
+            spread = rms(null)
+            gap = direct - truth["germany-tau"]
+            moved = [(p - direct) / shift for p in tau]
+            row = {"n": n, "estimator": est, "draws": per, "null_spread": spread,
+                   "gap": gap, "counts": bool(abs(gap) > 3 * spread),
+                   "moved_mean": float(np.mean(moved)) if moved else None,
+                   "moved_sd": float(np.std(moved)) if moved else None,
+                   "T_mean": {k: float(np.mean([r["T"] for r in v])) for k, v in per.items()},
+                   "probe_mean": {k: float(np.mean([r["probe"] for r in v
+                                                    if r["probe"] is not None]))
+                                  for k, v in per.items()},
+                   "unsettled": sum(r["probe"] is None for k in per for r in per[k])}
+            rows.append(row)
+            print(f"n={n:2d} {est:12s} T / probe: " + ", ".join(
+                f"{k} {row['T_mean'][k]:.2f} / {row['probe_mean'][k]:.2f}" for k in per)
+                + f" s | probe null spread {spread:.3f} s, tau moved "
+                  f"{100 * row['moved_mean']:.0f} ± {100 * row['moved_sd']:.0f} % | gap {gap:.2f} "
+                  f"(3 x spread {3 * spread:.2f}) counts {row['counts']} | unsettled "
+                  f"{row['unsettled']}", flush=True)
+    # every training vehicle of each recording: the large-n limit, where only the recording
+    # (its traffic and its drivers) is left to differ
+    whole: dict[str, dict[str, Any]] = {}
+    for key, target in targets.items():
+        whole[key] = {}
+        for est, fit in fits.items():
+            pol = fit(data[target].train)
+            hw, _ = probe_headway(pol)
+            whole[key][est] = {"T": pol.params.T, "probe": hw}
+        print(f"all {len(data[target].train_keys())} training vehicles of {key}: " + ", ".join(
+            f"{est} T {v['T']:.2f} probe {v['probe']:.2f} s" for est, v in whole[key].items()),
+            flush=True)
+    out = {"benchmark": "headway_fit", "truth": truth, "direct_probe": direct, "whole": whole,
+           "source_params": dataclasses.asdict(source.params), "rows": rows,
+           "seconds": time.perf_counter() - wall0, "load": os.getloadavg()}
+    print(f"wall {out['seconds']:.0f} s")
+    if args.json is not None:
+        write_json(args.json, out)
+
+
+if __name__ == "__main__":
+    main()
