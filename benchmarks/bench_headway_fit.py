@@ -70,10 +70,6 @@ def refit_t(source: IDMPolicy, samples: Any) -> IDMPolicy:
     return IDMPolicy(params, source.schema, {**source.meta, "calibration": "spacing, T only"})
 
 
-def rms(xs: list[float]) -> float:
-    return float(np.sqrt(np.mean(np.square(xs)))) if xs else float("nan")
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, required=True, help="cache folder (reused)")
@@ -120,24 +116,23 @@ def main() -> None:
                                      "followed": followed})
             null = [r["probe"] - direct for r in per["null"] if r["probe"] is not None]
             tau = [r["probe"] for r in per["tau"] if r["probe"] is not None]
-            spread = rms(null)
+            spread = bcs.rms(null)  # None where no null draw settled
             gap = direct - truth["germany-tau"]
             moved = [(p - direct) / shift for p in tau]
             row = {"n": n, "estimator": est, "draws": per, "null_spread": spread,
-                   "gap": gap, "counts": bool(abs(gap) > 3 * spread),
+                   "gap": gap, "counts": spread is not None and bool(abs(gap) > 3 * spread),
                    "moved_mean": float(np.mean(moved)) if moved else None,
                    "moved_sd": float(np.std(moved)) if moved else None,
                    "T_mean": {k: float(np.mean([r["T"] for r in v])) for k, v in per.items()},
-                   "probe_mean": {k: float(np.mean([r["probe"] for r in v
-                                                    if r["probe"] is not None]))
+                   "probe_mean": {k: bcs.mean_sd([r["probe"] for r in v])[0]
                                   for k, v in per.items()},
                    "unsettled": sum(r["probe"] is None for k in per for r in per[k])}
             rows.append(row)
             print(f"n={n:2d} {est:12s} T / probe: " + ", ".join(
-                f"{k} {row['T_mean'][k]:.2f} / {row['probe_mean'][k]:.2f}" for k in per)
-                + f" s | probe null spread {spread:.3f} s, tau moved "
+                f"{k} {row['T_mean'][k]:.2f} / {bcs.fmt(row['probe_mean'][k], '.2f')}" for k in per)
+                + f" s | probe null spread {bcs.fmt(spread)} s, tau moved "
                   f"{100 * row['moved_mean']:.0f} ± {100 * row['moved_sd']:.0f} % | gap {gap:.2f} "
-                  f"(3 x spread {3 * spread:.2f}) counts {row['counts']} | unsettled "
+                  f"(3 x spread {bcs.fmt(spread and 3 * spread, '.2f')}) counts {row['counts']} | unsettled "
                   f"{row['unsettled']}", flush=True)
     # every training vehicle of each recording: the large-n limit, where only the recording
     # (its traffic and its drivers) is left to differ

@@ -15,8 +15,15 @@ from dlirl.models.dlirl import DlirlConfig, DlirlModel
 from dlirl.models.idm_cumulants import IDM_TERMS, derived_quantities, idm_grids, idm_weights
 from dlirl.models.rollout import rollout_scale
 from dlirl.sim.probes import free_road
-from dlirl.testing.states import SCHEMA, random_states, sampled_samples, state
-from dlirl.train.dlirl import recalibrate, train_archetype
+from dlirl.testing.states import (
+    SCHEMA,
+    assert_recovers,
+    fitted_on_own_samples,
+    random_states,
+    sampled_samples,
+    state,
+)
+from dlirl.train.dlirl import recalibrate
 
 #: The IDM of the tests: A 1.2 m/s², B 2.5 m/s², v0 30 m/s, T 1.5 s, s0 3 m, action sd 0.5.
 IDM = {"a_max": 1.2, "b": 2.5, "v0": 30.0, "t": 1.5, "s0": 3.0}
@@ -105,14 +112,10 @@ def test_fitted_and_recalibrated_w_recover_the_idm_that_made_the_data() -> None:
     states = random_states(8_000, seed=1)
     model = generator(states)
     rng = np.random.default_rng(2)
-    train = sampled_samples(model, states, rng)
-    fitted = train_archetype(train, train.select(np.arange(100)), cumulants="idm",
-                             progress=False)
+    _, fitted = fitted_on_own_samples(model, states, "idm", rng)
     want = model.lon.w.detach()[0].double().numpy()
-    for got, true in ((fitted.lon.w.detach()[0].double().numpy()[:8], want[:8]),
-                      (fitted.lat.w.detach()[0].double().numpy()[8:], want[8:])):
-        assert np.linalg.norm(got - true) <= 0.1 * np.linalg.norm(true)
-        assert got @ true / (np.linalg.norm(got) * np.linalg.norm(true)) >= 0.99
+    assert_recovers(fitted.lon.w.detach()[0].double().numpy()[:8], want[:8])
+    assert_recovers(fitted.lat.w.detach()[0].double().numpy()[8:], want[8:])
     d = fitted.derived_quantities()
     assert d is not None
     assert d["preferred_speed"] == pytest.approx(30.0, rel=0.05)

@@ -19,8 +19,14 @@ from dlirl.models.rollout import (
     rollout_steps,
 )
 from dlirl.sim.probes import free_road
-from dlirl.testing.states import SCHEMA, random_states, sampled_samples, state
-from dlirl.train.dlirl import recalibrate, train_archetype
+from dlirl.testing.states import (
+    SCHEMA,
+    assert_recovers,
+    fitted_on_own_samples,
+    random_states,
+    state,
+)
+from dlirl.train.dlirl import recalibrate
 
 
 def term(psi: torch.Tensor, name: str) -> float:
@@ -89,16 +95,10 @@ def generator(states: torch.Tensor) -> DlirlModel:
 def test_fitted_w_recovers_the_w_that_made_the_data() -> None:
     states = random_states(8_000, seed=1)
     model = generator(states)
-    rng = np.random.default_rng(2)
-    train = sampled_samples(model, states, rng)
-    fitted = train_archetype(train, train.select(np.arange(100)), cumulants="rollout",
-                             progress=False)
+    train, fitted = fitted_on_own_samples(model, states, "rollout", np.random.default_rng(2))
     assert torch.allclose(fitted.phi_std, model.phi_std)  # the same data: the same scale
-    for got, want in ((fitted.lon.w.detach()[0].numpy(), W_LON),
-                      (fitted.lat.w.detach()[0].numpy(), W_LAT)):
-        assert np.linalg.norm(got - want) <= 0.1 * np.linalg.norm(want)
-        cos = got @ want / (np.linalg.norm(got) * np.linalg.norm(want))
-        assert cos >= 0.99
+    assert_recovers(fitted.lon.w.detach()[0].numpy(), W_LON)
+    assert_recovers(fitted.lat.w.detach()[0].numpy(), W_LAT)
     # recalibrating on the same data from the fit moves w by little; w+head has no head
     rec = recalibrate(fitted, train.select(np.arange(500)), prior=1.0, max_steps=100)
     assert rec.computed and rec.meta["w_posterior"][0]["term"] == "vx"

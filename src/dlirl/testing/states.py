@@ -48,6 +48,24 @@ def sampled_samples(model: Any, states: torch.Tensor, rng: np.random.Generator) 
                                         model.lat.grid.numpy()[picks[1]]], 1))
 
 
+def fitted_on_own_samples(model: Any, states: torch.Tensor, cumulants: str,
+                          rng: np.random.Generator) -> tuple[Samples, Any]:
+    """Samples drawn from ``model``'s π on ``states`` and the archetype of mode ``cumulants``
+    trained on them (its first 100 samples as validation): a fit whose right w is the model's."""
+    from dlirl.train.dlirl import train_archetype
+
+    train = sampled_samples(model, states, rng)
+    return train, train_archetype(train, train.select(np.arange(100)), cumulants=cumulants,
+                                  progress=False)
+
+
+def assert_recovers(got: np.ndarray, want: np.ndarray) -> None:
+    """The known-w tests' criterion: ``got`` within 10 % of ``want`` in norm and in direction
+    (cosine >= 0.99)."""
+    assert np.linalg.norm(got - want) <= 0.1 * np.linalg.norm(want)
+    assert got @ want / (np.linalg.norm(got) * np.linalg.norm(want)) >= 0.99
+
+
 def samples_of(states: torch.Tensor, actions: np.ndarray) -> Samples:
     """Samples of ``states`` with ``actions`` [n, 2]: 50 samples per vehicle, no next state."""
     n = len(actions)
