@@ -46,13 +46,13 @@ from scipy.optimize import minimize_scalar
 
 import bench_culture_shift as bcs
 from dlirl.data.dataset import Dataset
-from dlirl.errors import DataFormatError
 from dlirl.experiments.runner import (
     CultureData,
     load_culture_data,
     prepare_culture,
     prepare_features,
 )
+from dlirl.experiments.schemes import scheme_idm
 from dlirl.experiments.workspace import Workspace
 from dlirl.features.schema import FeatureSchema
 from dlirl.features.splits import select_vehicles
@@ -110,15 +110,6 @@ def refit_t(source: IDMPolicy, samples: Any) -> IDMPolicy:
     return IDMPolicy(params, source.schema, {**source.meta, "calibration": "spacing, T only"})
 
 
-def five_parameters(samples: Any) -> IDMPolicy:
-    """The runner's ``idm`` scheme: the spacing fit, the one-step fit where the vehicles hold
-    no car-following episode (dlirl.experiments.schemes)."""
-    try:
-        return calibrate_idm(samples, lateral=False, method="spacing")
-    except DataFormatError:
-        return calibrate_idm(samples, lateral=False)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, required=True, help="cache folder (reused)")
@@ -161,7 +152,23 @@ def main() -> None:
             kin["null"].append(key)
         elif t == truth["germany-tau"]:
             kin["tau"].append(key)
-    fits = {"T only": lambda s: refit_t(source, s), "5 parameters": five_parameters}
+    fits = {"T only": lambda s: refit_t(source, s),  # the runner's idm scheme beside it
+            "5 parameters": lambda s: scheme_idm(s, lateral=False)}
+    gap = direct - truth["germany-tau"]
+
+    def summary(per: dict[str, list[dict[str, Any]]], nulls: list[str], taus: list[str]
+                ) -> dict[str, Any]:
+        """The null spread of the probe over the draws of the recordings ``nulls``, whether the
+        tau gap counts against it, and the move of the draws of ``taus``."""
+        null = [r["probe"] - direct for k in nulls for r in per[k] if r["probe"] is not None]
+        moved = [(r["probe"] - direct) / shift for k in taus for r in per[k]
+                 if r["probe"] is not None]
+        spread = bcs.rms(null)  # None where no null draw settled
+        return {"null_spread": spread,
+                "counts": spread is not None and bool(abs(gap) > 3 * spread),
+                "moved_mean": float(np.mean(moved)) if moved else None,
+                "moved_sd": float(np.std(moved)) if moved else None}
+
     rows: list[dict[str, Any]] = []
     for n in sorted(args.sizes):
         for est, fit in fits.items():
@@ -175,26 +182,11 @@ def main() -> None:
                     hw, followed = probe_headway(pol)
                     per[key].append({"draw": draw, "T": pol.params.T, "probe": hw,
                                      "followed": followed})
-            null = [r["probe"] - direct for r in per["null"] if r["probe"] is not None]
-            tau = [r["probe"] for r in per["tau"] if r["probe"] is not None]
-            spread = bcs.rms(null)  # None where no null draw settled
-            gap = direct - truth["germany-tau"]
-            moved = [(p - direct) / shift for p in tau]
-            # every recording of the same culture as germany-null, and of germany-tau, pooled
-            null_all = [r["probe"] - direct for k in kin["null"] for r in per[k]
-                        if r["probe"] is not None]
-            tau_all = [(r["probe"] - direct) / shift for k in kin["tau"] for r in per[k]
-                       if r["probe"] is not None]
-            pooled = bcs.rms(null_all)
-            row = {"n": n, "estimator": est, "draws": per, "null_spread": spread,
-                   "gap": gap, "counts": spread is not None and bool(abs(gap) > 3 * spread),
-                   "moved_mean": float(np.mean(moved)) if moved else None,
-                   "moved_sd": float(np.std(moved)) if moved else None,
+            # germany-null and germany-tau alone, then every recording of their drivers pooled
+            row = {"n": n, "estimator": est, "draws": per, "gap": gap,
+                   **summary(per, ["null"], ["tau"]),
                    "pooled": {"null_recordings": kin["null"], "tau_recordings": kin["tau"],
-                              "null_spread": pooled,
-                              "counts": pooled is not None and bool(abs(gap) > 3 * pooled),
-                              "moved_mean": float(np.mean(tau_all)) if tau_all else None,
-                              "moved_sd": float(np.std(tau_all)) if tau_all else None},
+                              **summary(per, kin["null"], kin["tau"])},
                    "T_mean": {k: float(np.mean([r["T"] for r in v])) for k, v in per.items()},
                    "probe_mean": {k: bcs.mean_sd([r["probe"] for r in v])[0]
                                   for k, v in per.items()},
@@ -202,9 +194,10 @@ def main() -> None:
             rows.append(row)
             print(f"n={n:2d} {est:12s} T / probe: " + ", ".join(
                 f"{k} {row['T_mean'][k]:.2f} / {bcs.fmt(row['probe_mean'][k], '.2f')}" for k in per)
-                + f" s | probe null spread {bcs.fmt(spread)} s, tau moved "
+                + f" s | probe null spread {bcs.fmt(row['null_spread'])} s, tau moved "
                   f"{100 * row['moved_mean']:.0f} ± {100 * row['moved_sd']:.0f} % | gap {gap:.2f} "
-                  f"(3 x spread {bcs.fmt(spread and 3 * spread, '.2f')}) counts {row['counts']} | unsettled "
+                  f"(3 x spread {bcs.fmt(row['null_spread'] and 3 * row['null_spread'], '.2f')}) "
+                  f"counts {row['counts']} | unsettled "
                   f"{row['unsettled']}", flush=True)
             pl = row["pooled"]
             print(f"      pooled over {len(kin['null'])} null / {len(kin['tau'])} tau recordings: "

@@ -18,6 +18,7 @@ if TYPE_CHECKING:
     from dlirl.experiments.config import ExperimentConfig
     from dlirl.experiments.runner import CultureData, RunSpec
     from dlirl.features.samples import Samples
+    from dlirl.models.idm import IDMPolicy
 
 
 @dataclass
@@ -142,19 +143,22 @@ def _fit_localized(x: FitInput) -> Fitted:
                           longitudinal_only=x.data.longitudinal_only, seed=x.spec.seed)))
 
 
-def _fit_idm(x: FitInput) -> Fitted:
-    """Calibrated on spacing in closed loop, as traffic engineers calibrate IDM (started from the
-    one-step fit, the better of the two kept); the one-step fit where the training vehicles
-    hold no car-following episode."""
+def scheme_idm(train: Samples, *, lateral: bool) -> IDMPolicy:
+    """The ``idm`` scheme's model: calibrated on spacing in closed loop, as traffic engineers
+    calibrate IDM (started from the one-step fit, the better of the two kept); the one-step fit
+    where the training vehicles hold no car-following episode."""
     from dlirl.errors import DataFormatError
     from dlirl.models.idm import calibrate_idm
 
-    assert x.train is not None
-    lateral = not x.data.longitudinal_only
     try:
-        return Fitted(model=calibrate_idm(x.train, lateral=lateral, method="spacing"))
+        return calibrate_idm(train, lateral=lateral, method="spacing")
     except DataFormatError:  # no leader followed long enough: nothing to calibrate on spacing
-        return Fitted(model=calibrate_idm(x.train, lateral=lateral))
+        return calibrate_idm(train, lateral=lateral)
+
+
+def _fit_idm(x: FitInput) -> Fitted:
+    assert x.train is not None
+    return Fitted(model=scheme_idm(x.train, lateral=not x.data.longitudinal_only))
 
 
 def _fit_reference(name: str) -> Callable[[FitInput], Fitted]:
