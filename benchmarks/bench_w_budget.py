@@ -2,38 +2,62 @@
 plain fit run to convergence, on many target vehicles (issue 13).
 
     OMP_NUM_THREADS=1 PYTHONPATH=src .venv/bin/python benchmarks/bench_w_budget.py --work DIR
-        [--sizes 160] [--draws 2] [--targets germany germany-null germany-tau] [--json OUT.json]
+        [--sizes 160] [--draws 2] [--targets germany germany-null germany-tau] [--relative]
+        [--json OUT.json]
 
 The culture-shift benchmark's learned archetype (bench_culture_shift.py, the same ``--work``
 cache, trained there if missing) is recalibrated on ``select_vehicles(train keys, n, draw)``
 of each target twice: as the runner's cross scheme does it (``recalibrate`` defaults: prior
 auto, Adam at RECALIBRATION_LR for at most RECALIBRATION_STEPS, early-stopped) and as a plain
-fit run to a fixed 5,000 steps at lr 0.05 with no prior and no early stop (``PLAIN``). Per fit:
+fit run to a fixed 5,000 steps at lr 0.05 with no prior and no early stop (``PLAIN``), and with
+``--relative`` also as that fit run to convergence under the automatic prior (``CONVERGED``).
+Per fit:
 the headway and free-road probes (dlirl.sim.probes.probe), and the fitted model driven on the
 target's 40 test egos as the benchmark drives them (``bench_culture_shift.swap_run``: ADE,
 W1 vx, at-fault error, the log statistics). germany is the source's own recording (a fit on
 its own vehicles shows the fit's bias), germany-null the null shift, germany-tau the tau shift.
+
+``--relative`` adds each fit relative to the source's own: the plain fit on every training
+vehicle of germany gives w_source (the likelihood optimum of w on the source under the frozen
+Ψ, which is not the archetype's w), each fit is started from w_source, its prior centred there,
+and the driver gets w_archetype + (w_fitted − w_source): the fit's bias on its own source is
+subtracted, so a target that drives like the source leaves the archetype as it is.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import time
 from pathlib import Path
 from typing import Any
+
+import torch
 
 import bench_culture_shift as bcs
 from dlirl.experiments.runner import load_culture_data, prepare
 from dlirl.features.splits import select_vehicles
 from dlirl.io import write_json
 from dlirl.models.checkpoint import load_model
+from dlirl.models.dlirl import DlirlModel
 from dlirl.torchdevice import single_thread
 from dlirl.train import recalibrate
 
 #: the plain fit: no prior, a fixed budget far past the default's, no early stop
 PLAIN = {"prior": 0.0, "max_steps": 5000, "lr": 0.05, "tol": 0.0}
+#: the plain fit's budget under the automatic prior (cross-validated strength)
+CONVERGED = {**PLAIN, "prior": "auto"}
 FITS: dict[str, dict[str, Any]] = {"default": {}, "plain, 5000 steps": PLAIN}
+
+
+def with_w(model: DlirlModel, lon: torch.Tensor, lat: torch.Tensor) -> DlirlModel:
+    """A copy of ``model`` whose two w are ``lon`` and ``lat``."""
+    new = copy.deepcopy(model)
+    with torch.no_grad():
+        new.lon.w.copy_(lon)
+        new.lat.w.copy_(lat)
+    return new
 
 
 def main() -> None:
@@ -42,6 +66,8 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[160])
     ap.add_argument("--draws", type=int, default=2)
     ap.add_argument("--targets", nargs="+", default=["germany", "germany-null", "germany-tau"])
+    ap.add_argument("--relative", action="store_true",
+                    help="add every fit relative to the source's own plain fit, and CONVERGED")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     wall0 = time.perf_counter()
@@ -52,38 +78,78 @@ def main() -> None:
     direct = bcs.probe_of(Path(ctx.archetypes["learned"]), args.work)
     print(f"archetype: headway probe {bcs.fmt(direct['time_headway'], '.3f')} s, free road "
           f"{direct['free_road_mean']:.2f} m/s", flush=True)
+
+    def fitted(target: str, keys: list[str], tag: list[Any], options: dict[str, Any],
+               start: DlirlModel) -> Path:
+        """``recalibrate(start)`` on ``keys`` of ``target``, cached by ``tag``."""
+        path = (args.work / "w-budget" / bcs.content_hash(
+            [*tag, options, ctx.archetypes["learned"], bcs.CODE_VERSION]) / "model")
+        if not path.is_dir():
+            with single_thread():
+                recalibrate(start, data_of(target).subset(keys), seed=tag[2],
+                            **options).save(path)
+        return path
+
+    loaded: dict[str, Any] = {}
+
+    def data_of(target: str) -> Any:
+        if target not in loaded:
+            ds, feats, lon = ctx.cultures[target]
+            loaded[target] = load_culture_data(target, Path(ds), Path(feats), lon)
+        return loaded[target]
+
+    source = start = None
+    if args.relative:  # w_source: the plain fit on every source training vehicle (n = 0)
+        keys = data_of("germany").train_keys()
+        source_path = fitted("germany", keys, ["germany", 0, 0], PLAIN, archetype)
+        source = load_model(source_path, kind="dlirl")
+        start = with_w(archetype, source.lon.w, source.lat.w)
+        sp = bcs.probe_of(source_path, args.work)
+        print(f"w_source ({len(keys)} source vehicles): headway probe "
+              f"{bcs.fmt(sp['time_headway'], '.3f')} s, free road {sp['free_road_mean']:.2f} m/s",
+              flush=True)
+    variants = [(fit, options, False) for fit, options in FITS.items()]
+    if args.relative:
+        variants += [(fit, options, True) for fit, options in
+                     {**FITS, "converged, prior auto": CONVERGED}.items()]
     rows: list[dict[str, Any]] = []
     for target in args.targets:
-        ds, feats, lon = ctx.cultures[target]
-        data = load_culture_data(target, Path(ds), Path(feats), lon)
         for n in args.sizes:
             for draw in range(args.draws):
-                keys = select_vehicles(data.train_keys(), n, draw)  # the runner's draw
-                for fit, options in FITS.items():
-                    path = (args.work / "w-budget" / bcs.content_hash(
-                        [target, n, draw, options, ctx.archetypes["learned"], bcs.CODE_VERSION])
-                            / "model")
+                keys = select_vehicles(data_of(target).train_keys(), n, draw)  # the runner's
+                for fit, options, relative in variants:
                     t0 = time.perf_counter()
-                    if not path.is_dir():
-                        with single_thread():
-                            recalibrate(archetype, data.subset(keys), seed=draw,
-                                        **options).save(path)
+                    if not relative:
+                        path = fitted(target, keys, [target, n, draw], options, archetype)
+                    else:
+                        assert source is not None and start is not None
+                        own = load_model(fitted(target, keys, [target, n, draw, "relative"],
+                                                options, start), kind="dlirl")
+                        path = (args.work / "w-budget" / bcs.content_hash(
+                            [target, n, draw, "relative", options, ctx.archetypes["learned"],
+                             bcs.CODE_VERSION, "archetype + (fit - source)"]) / "model")
+                        if not path.is_dir():
+                            with_w(archetype, archetype.lon.w + own.lon.w - source.lon.w,
+                                   archetype.lat.w + own.lat.w - source.lat.w).save(path)
                     p = bcs.probe_of(path, args.work)
                     cl = bcs.swap_run(path, target, ctx, draw, args.work)
                     m = cl["metrics"]
                     row = {"target": target, "n": n, "draw": draw, "fit": fit,
+                           "relative": relative,
                            "probe_headway": p["time_headway"],
                            "probe_free_road": p["free_road_mean"],
                            "headline": {k: m.get(k) for k in bcs.HEADLINE},
                            "stats": cl["stats"], "seconds": time.perf_counter() - t0}
                     rows.append(row)
-                    print(f"{target:13s} n={n:3d} draw {draw} {fit:18s} headway probe "
+                    name = f"{fit}{', relative' if relative else ''}"
+                    print(f"{target:13s} n={n:3d} draw {draw} {name:31s} headway probe "
                           f"{bcs.fmt(p['time_headway'], '.3f')} s, free road "
                           f"{p['free_road_mean']:.2f} m/s | ADE {m['ade']:.2f} m, W1 vx "
                           f"{m['wasserstein.vx']:.3f}, median THW "
                           f"{bcs.fmt(cl['stats']['median_time_headway'])} s | "
                           f"{row['seconds']:.0f} s", flush=True)
-    out = {"benchmark": "w_budget", "plain": PLAIN, "direct_probe": direct, "rows": rows,
+    out = {"benchmark": "w_budget", "plain": PLAIN, "converged": CONVERGED,
+           "relative": args.relative, "direct_probe": direct, "rows": rows,
            "seconds": time.perf_counter() - wall0, "load": os.getloadavg()}
     print(f"wall {out['seconds']:.0f} s")
     if args.json is not None:
