@@ -61,6 +61,10 @@ def test_lane_change_keys_enter_the_archetype_key_only_off_their_defaults() -> N
     hazard = parse_config(_with(train={"lane_changes": "hazard", "lane_change_weight": 20}))
     key = archetype_train_key(hazard.train.__dict__)
     assert key["lane_changes"] == "hazard" and key["lane_change_weight"] == 20
+    # the localized scheme's ensemble size is no archetype setting at all
+    ens = parse_config(_with(train={"localized_ensemble": 5})).train
+    assert ens.localized_ensemble == 5 and "localized_ensemble" not in archetype_train_key(
+        ens.__dict__)
 
 
 @pytest.mark.parametrize(("changes", "key"), [
@@ -76,6 +80,8 @@ def test_lane_change_keys_enter_the_archetype_key_only_off_their_defaults() -> N
     ({"train": {"recovery": "magic"}}, "train.recovery"),
     ({"train": {"lane_changes": "always"}}, "train.lane_changes"),
     ({"train": {"lane_change_weight": 0.5}}, "train.lane_change_weight"),
+    ({"train": {"localized_ensemble": 0}}, "train.localized_ensemble"),
+    ({"train": {"localized_ensemble": 2.0}}, "train.localized_ensemble"),
     ({"train": {"recovery": "dagger", "schema": "paper"}}, "train.recovery"),  # no gap there
 ])
 def test_bad_values_name_their_key(changes: dict, key: str) -> None:

@@ -194,3 +194,31 @@ def test_ray_backend_gives_the_local_metrics(cfg: ExperimentConfig, finished: Pa
     finally:
         ray.shutdown()
     assert _run_metrics(doc) == _run_metrics(json.loads((finished / "metrics.json").read_text()))
+
+
+def test_a_localized_seed_ensemble_runs_and_its_first_member_is_the_single_lstm(
+        finished: Path, cfg: ExperimentConfig, tmp_path: Path) -> None:
+    """[train] localized_ensemble = K: the localized run trains K LSTMs of seeds S..S+K-1 on
+    its vehicles and drives them as one policy; member S is the run's single LSTM, and the
+    default K = 1 leaves the run keys (the caches) as they were."""
+    from dlirl.models.checkpoint import load_policy
+    from dlirl.models.ensemble import member_folder
+    from dlirl.models.policy import EnsemblePolicy
+
+    ctx = runner.prepare(cfg, finished, progress=False)  # all cached
+    spec = next(s for s in runner.plan_runs(cfg) if s.scheme == "localized"
+                and s.fraction == 1.0)
+    single = finished / "runs" / runner.run_key(spec, ctx)
+    assert runner.run_key(spec, dataclasses.replace(
+        ctx, train={**ctx.train, "localized_ensemble": 1})) == single.name
+    pair = dataclasses.replace(ctx, out=tmp_path, train={**ctx.train, "localized_ensemble": 2})
+    shutil.copytree(finished / "cache" / "reference", tmp_path / "cache" / "reference")
+    res = runner.execute_run(spec, pair)
+    run = tmp_path / "runs" / runner.run_key(spec, pair)
+    assert run.name != single.name
+    policy = load_policy(run / "model")
+    assert isinstance(policy, EnsemblePolicy) and len(policy.members) == 2
+    assert (run / "model" / member_folder(0) / "model.json").read_bytes() == (
+        single / "model" / "model.json").read_bytes()
+    first = json.loads((single / "result.json").read_text())["metrics"]
+    assert res.metrics["ade"] != first["ade"]  # the pair drives otherwise than its first member

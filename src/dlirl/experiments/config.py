@@ -34,6 +34,7 @@ from pydantic import (
 
 from dlirl.errors import ConfigError
 from dlirl.experiments.metric_registry import DEFAULT_HEADLINE, metric_names
+from dlirl.models.limits import MAX_MEMBERS
 from dlirl.names import check_name
 from dlirl.train.prior import check_prior
 from dlirl.validation import Table, key_error, unique, validate
@@ -255,6 +256,10 @@ class TrainSettings(Table):
     # the source; acting uses GPI over them, recalibration starts from their mean; docs/
     # models.md, "Culture vector"). Left out of the cache keys at the default
     groups: Literal["none", "driver_type"] = "none"
+    # the localized scheme's model: one LSTM (1) or a seed ensemble of K, members of seeds
+    # S..S+K-1 (S the run's seed) driven as one policy (docs/models.md, "Ensembles of seeds");
+    # left out of the cache keys at the default
+    localized_ensemble: Annotated[StrictInt, Field(ge=1, le=MAX_MEMBERS)] = 1
 
     @model_validator(mode="before")
     @classmethod

@@ -530,9 +530,10 @@ def _run_pool(execute: Executor, specs: list[RunSpec], todo: list[int], ctx: Con
 # ------------------------------------------------------------------------- experiment
 #: [train] keys that do not change the archetype, and keys left out at their defaults (added
 #: later: an archetype cached before they existed keeps its key)
-_NOT_ARCHETYPE = ("recalibration_prior", "device")
+_NOT_ARCHETYPE = ("recalibration_prior", "device", "localized_ensemble")
 _LATER_DEFAULTS = {k: default(f"train.{k}")
-                   for k in ("lane_change_weight", "lane_changes", "groups")}
+                   for k in ("lane_change_weight", "lane_changes", "groups",
+                             "localized_ensemble")}
 
 
 def at_later_default(key: str, value: Any) -> bool:

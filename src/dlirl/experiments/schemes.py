@@ -130,17 +130,28 @@ def trainer_options(settings: dict[str, Any], dataset_path: str | Path | None, v
 
 
 def _fit_localized(x: FitInput) -> Fitted:
+    """The LSTM trained on the run's target vehicles, choosing its epoch on the same share of
+    the target's validation vehicles; with ``[train] localized_ensemble`` K > 1 a seed
+    ensemble of K such LSTMs on the same vehicles (seeds S..S+K-1, S the run's seed: member S
+    is the single LSTM of the run)."""
     from dlirl.train import train_localized
+    from dlirl.train.ensemble import train_ensemble
 
     assert x.train is not None
+    train = x.train
     share = len(x.keys) / len(x.data.train_keys())
     val = x.data.val_share(share, x.spec.seed)
-    return Fitted(model=train_localized(
-        x.train, val, epochs=int(x.settings["localized_epochs"]),
-        batch_size=int(x.settings["batch_size"]), seed=x.spec.seed, progress=False,
-        device=x.settings.get("device", "cpu"),
-        **trainer_options(x.settings, x.data.dataset_path, val,
-                          longitudinal_only=x.data.longitudinal_only, seed=x.spec.seed)))
+
+    def member(seed: int) -> Any:
+        return train_localized(
+            train, val, epochs=int(x.settings["localized_epochs"]),
+            batch_size=int(x.settings["batch_size"]), seed=seed, progress=False,
+            device=x.settings.get("device", "cpu"),
+            **trainer_options(x.settings, x.data.dataset_path, val,
+                              longitudinal_only=x.data.longitudinal_only, seed=seed))
+
+    k = int(x.settings.get("localized_ensemble", 1))
+    return Fitted(model=member(x.spec.seed) if k == 1 else train_ensemble(member, k, x.spec.seed))
 
 
 def scheme_idm(train: Samples, *, lateral: bool) -> IDMPolicy:
