@@ -27,13 +27,11 @@ subtracted, so a target that drives like the source leaves the archetype as it i
 from __future__ import annotations
 
 import argparse
-import copy
+import functools
 import os
 import time
 from pathlib import Path
 from typing import Any
-
-import torch
 
 import bench_culture_shift as bcs
 from dlirl.experiments.runner import load_culture_data, prepare
@@ -43,21 +41,13 @@ from dlirl.models.checkpoint import load_model
 from dlirl.models.dlirl import DlirlModel
 from dlirl.torchdevice import single_thread
 from dlirl.train import recalibrate
+from dlirl.train.feature_matching import w_of, with_w
 
 #: the plain fit: no prior, a fixed budget far past the default's, no early stop
 PLAIN = {"prior": 0.0, "max_steps": 5000, "lr": 0.05, "tol": 0.0}
 #: the plain fit's budget under the automatic prior (cross-validated strength)
 CONVERGED = {**PLAIN, "prior": "auto"}
 FITS: dict[str, dict[str, Any]] = {"default": {}, "plain, 5000 steps": PLAIN}
-
-
-def with_w(model: DlirlModel, lon: torch.Tensor, lat: torch.Tensor) -> DlirlModel:
-    """A copy of ``model`` whose two w are ``lon`` and ``lat``."""
-    new = copy.deepcopy(model)
-    with torch.no_grad():
-        new.lon.w.copy_(lon)
-        new.lat.w.copy_(lat)
-    return new
 
 
 def main() -> None:
@@ -79,31 +69,32 @@ def main() -> None:
     print(f"archetype: headway probe {bcs.fmt(direct['time_headway'], '.3f')} s, free road "
           f"{direct['free_road_mean']:.2f} m/s", flush=True)
 
+    def model_path(parts: list[Any]) -> Path:
+        """The cached model of ``parts`` (with this archetype and code version)."""
+        return (args.work / "w-budget" / bcs.content_hash(
+            [*parts, ctx.archetypes["learned"], bcs.CODE_VERSION]) / "model")
+
     def fitted(target: str, keys: list[str], tag: list[Any], options: dict[str, Any],
                start: DlirlModel) -> Path:
         """``recalibrate(start)`` on ``keys`` of ``target``, cached by ``tag``."""
-        path = (args.work / "w-budget" / bcs.content_hash(
-            [*tag, options, ctx.archetypes["learned"], bcs.CODE_VERSION]) / "model")
+        path = model_path([*tag, options])
         if not path.is_dir():
             with single_thread():
                 recalibrate(start, data_of(target).subset(keys), seed=tag[2],
                             **options).save(path)
         return path
 
-    loaded: dict[str, Any] = {}
-
+    @functools.cache
     def data_of(target: str) -> Any:
-        if target not in loaded:
-            ds, feats, lon = ctx.cultures[target]
-            loaded[target] = load_culture_data(target, Path(ds), Path(feats), lon)
-        return loaded[target]
+        ds, feats, lon = ctx.cultures[target]
+        return load_culture_data(target, Path(ds), Path(feats), lon)
 
     source = start = None
     if args.relative:  # w_source: the plain fit on every source training vehicle (n = 0)
         keys = data_of("germany").train_keys()
         source_path = fitted("germany", keys, ["germany", 0, 0], PLAIN, archetype)
         source = load_model(source_path, kind="dlirl")
-        start = with_w(archetype, source.lon.w, source.lat.w)
+        start = with_w(archetype, w_of(source))
         sp = bcs.probe_of(source_path, args.work)
         print(f"w_source ({len(keys)} source vehicles): headway probe "
               f"{bcs.fmt(sp['time_headway'], '.3f')} s, free road {sp['free_road_mean']:.2f} m/s",
@@ -125,12 +116,11 @@ def main() -> None:
                         assert source is not None and start is not None
                         own = load_model(fitted(target, keys, [target, n, draw, "relative"],
                                                 options, start), kind="dlirl")
-                        path = (args.work / "w-budget" / bcs.content_hash(
-                            [target, n, draw, "relative", options, ctx.archetypes["learned"],
-                             bcs.CODE_VERSION, "archetype + (fit - source)"]) / "model")
+                        path = model_path([target, n, draw, "relative", options,
+                                           "archetype + (fit - source)"])
                         if not path.is_dir():
-                            with_w(archetype, archetype.lon.w + own.lon.w - source.lon.w,
-                                   archetype.lat.w + own.lat.w - source.lat.w).save(path)
+                            with_w(archetype,
+                                   w_of(archetype) + w_of(own) - w_of(source)).save(path)
                     p = bcs.probe_of(path, args.work)
                     cl = bcs.swap_run(path, target, ctx, draw, args.work)
                     m = cl["metrics"]

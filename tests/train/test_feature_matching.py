@@ -21,7 +21,7 @@ from dlirl.sim import simulate
 from dlirl.testing.train import split_by_vehicle, toy_dataset
 from dlirl.train import recalibrate, train_archetype
 from dlirl.train.commands import changed_parameters
-from dlirl.train.feature_matching import _with_w, recalibrate_closed_loop, search_directions
+from dlirl.train.feature_matching import recalibrate_closed_loop, search_directions, with_w
 
 #: Isolated vehicles of toy_dataset(12, ...): one lane, 450 m apart, so a vehicle's drive
 #: does not depend on where the others are (the target is then exactly w*'s drives).
@@ -46,7 +46,7 @@ def world() -> tuple[DlirlModel, Dataset, Samples, np.ndarray, Dataset]:
     samples = extract_samples(base)
     basis = search_directions(arch, samples, 4)
     w_star = _w(arch) + TARGET_STEP * basis[0]
-    target = simulate(_with_w(arch, w_star).policy(), base, progress=False).rollouts
+    target = simulate(with_w(arch, w_star).policy(), base, progress=False).rollouts
     return arch, base, samples, basis, target
 
 
@@ -61,7 +61,7 @@ def test_fit_drives_like_the_target_and_finds_the_known_w(world) -> None:  # typ
     w_star = w0 + TARGET_STEP * basis[0]
     # the target replays exactly: its own w matches its drives, the archetype's does not
     at_star = recalibrate_closed_loop(arch, target, KEYS, samples=samples,
-                                      start=_with_w(arch, w_star), budget=1)
+                                      start=with_w(arch, w_star), budget=1)
     assert at_star.meta["feature_matching"]["mismatch_start"] < 0.01
     fit = recalibrate_closed_loop(arch, target, KEYS, samples=samples, start=arch, budget=32,
                                   sigma=4.0)

@@ -177,7 +177,12 @@ def search_directions(model: DlirlModel, samples: Samples, k: int) -> np.ndarray
     return np.concatenate(out)
 
 
-def _with_w(start: DlirlModel, w: np.ndarray) -> DlirlModel:
+def w_of(model: DlirlModel) -> np.ndarray:
+    """The model's (lon.w, lat.w) as 24 numbers (float32)."""
+    return np.concatenate([model.lon.w.detach()[0].numpy(), model.lat.w.detach()[0].numpy()])
+
+
+def with_w(start: DlirlModel, w: np.ndarray) -> DlirlModel:
     """A copy of ``start`` whose (lon.w, lat.w) are the 24 numbers ``w``."""
     model = copy.deepcopy(start)
     with torch.no_grad():
@@ -251,13 +256,12 @@ def recalibrate_closed_loop(
     logged_drives, replay = reference_drives(ds, keys, schema)
     logged = driving_statistics(logged_drives, replay.per_ego)
     scales = statistic_scales(logged_drives, logged)
-    w0 = np.concatenate([model0.lon.w.detach()[0].numpy(),
-                         model0.lat.w.detach()[0].numpy()]).astype(np.float64)
+    w0 = w_of(model0).astype(np.float64)
     basis = search_directions(model0, samples, directions)
     weight = prior / len(keys)
 
     def objective(z: np.ndarray) -> tuple[float, float]:
-        res = simulate(_with_w(model0, w0 + z @ basis).policy(), log, egos=keys,
+        res = simulate(with_w(model0, w0 + z @ basis).policy(), log, egos=keys,
                        progress=False)
         fit = mismatch(driving_statistics(drives_table(res), res.per_ego), logged, scales)
         return fit + weight * float(z @ z), fit
@@ -283,7 +287,7 @@ def recalibrate_closed_loop(
             es.tell(cands, vals)
             if progress:
                 print(f"feature matching: {evals} simulations, best {best:.4f}", flush=True)
-    model = _with_w(model0, w0 + best_z @ basis)
+    model = with_w(model0, w0 + best_z @ basis)
     model.meta = {**model0.meta, "feature_matching": {
         "vehicles": len(keys), "simulations": evals, "directions": directions,
         "popsize": popsize, "prior": prior, "seed": seed,
