@@ -62,6 +62,16 @@ def test_estimate_by_hand_on_made_up_rates() -> None:
     assert plan["simulated_km_per_run"] == {"tgt": 15.0}
 
 
+def test_a_localized_ensemble_of_k_is_estimated_at_k_times_the_fit_and_the_drive() -> None:
+    base = plan_experiment(parse_config(HAND, check_paths=False), workers=1, rates=RATES)
+    cfg = parse_config({**HAND, "train": {**HAND["train"], "localized_ensemble": 3}},
+                       check_paths=False)
+    plan = plan_experiment(cfg, workers=1, rates=RATES)
+    # localized: 2 + 3 members x (0.001 x 3 epochs x 6000 samples + 0.002 x 3000 ego-steps)
+    assert plan["estimate_s"]["runs"] - base["estimate_s"]["runs"] == pytest.approx(
+        (2 + 3 * (18 + 6)) - (2 + 18 + 6))
+
+
 def test_raw_file_is_sized_by_its_bytes(tmp_path: Path) -> None:
     raw = tmp_path / "01_tracks.csv"
     raw.write_bytes(b"x" * 2500)

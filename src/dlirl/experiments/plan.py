@@ -154,11 +154,14 @@ def plan_experiment(cfg: ExperimentConfig, *, workers: int = 2,
         km = size.km * train_share * share
         steps = steps_of[spec.target]
         r = run_rates.get(spec.scheme, run_rates["cross"])  # ablations: as recalibration
-        per_sample = r["fit_s_per_sample"] * (cfg.train.localized_epochs
-                                              if spec.scheme == "localized" else 1)
+        # A localized seed ensemble trains K members and runs K models at every step.
+        members = cfg.train.localized_ensemble if spec.scheme == "localized" else 1
+        per_sample = r["fit_s_per_sample"] * members * (cfg.train.localized_epochs
+                                                        if spec.scheme == "localized" else 1)
         k = cfg.metrics.realism_rollouts if spec.seed == cfg.seeds[0] else 0
-        run_s += (r["fit_s"] + per_sample * samples + r["simulate_s_per_ego_step"] * steps
-                  + r["realism_s_per_ego_step"] * k * steps + r["other_s"])
+        run_s += (r["fit_s"] + per_sample * samples
+                  + members * (r["simulate_s_per_ego_step"] + r["realism_s_per_ego_step"] * k)
+                  * steps + r["other_s"])
         key = (spec.target, spec.label)
         by[key] += 1
         old = most.get(key, (0.0, 0.0))
