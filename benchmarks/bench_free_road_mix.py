@@ -8,7 +8,8 @@ The culture-shift benchmark's learned germany archetype (bench_culture_shift.py,
 ``--work`` cache, trained there if missing) and germany's training samples. Per speed bin of the
 state's last frame, for the samples with no leader within sensing range and for those with no
 neighbour at all (the probe's situation): their number, the share of each SUMO driver type
-(the canonical ``driver_type`` column), the logged mean ax and the archetype's expected ax. Then
+(the canonical ``driver_type`` column), the logged mean ax (also per type) and the archetype's
+expected ax. Then
 the free-road probe (dlirl.sim.probes.free_road) from a range of start speeds, driven 60 s (the
 probe's duration) and 180 s, beside each type's desired speed (preset_truth of that type alone).
 """
@@ -76,10 +77,14 @@ def main() -> None:
             if m.sum() < MIN_SAMPLES:
                 continue
             mix = pd.Series(types[m]).value_counts(normalize=True).round(2).to_dict()
+            by_type = {str(t): float(ax[m & (types == t)].mean()) for t in mix
+                       if (m & (types == t)).sum() >= MIN_SAMPLES}
             rows.append({"where": name, "vx": [lo, hi], "samples": int(m.sum()), "types": mix,
-                         "log_ax": float(ax[m].mean()), "model_ax": float(expected[m].mean())})
+                         "log_ax": float(ax[m].mean()), "model_ax": float(expected[m].mean()),
+                         "log_ax_by_type": by_type})
             print(f"  vx {lo:.0f}-{hi:.0f} m/s: {int(m.sum()):5d} samples, types {mix}, "
-                  f"ax log {ax[m].mean():+.3f}, archetype {expected[m].mean():+.3f} m/s^2")
+                  f"ax log {ax[m].mean():+.3f}, archetype {expected[m].mean():+.3f} m/s^2; "
+                  "logged ax by type " + ", ".join(f"{t} {v:+.2f}" for t, v in by_type.items()))
     truth = {t: v["desired_speed"] for t, v in bcs.group_truth("germany").items()}
     print("desired speed of each type (m/s): " + ", ".join(f"{t} {v:.2f}"
                                                          for t, v in truth.items()))
