@@ -2,7 +2,7 @@
 alone on the road in the source's log, and what the archetype does there (issue 13).
 
     OMP_NUM_THREADS=1 PYTHONPATH=src .venv/bin/python benchmarks/bench_free_road_mix.py \
-        --work DIR [--json OUT.json]
+        --work DIR [--per-type] [--json OUT.json]
 
 The culture-shift benchmark's learned germany archetype (bench_culture_shift.py, the same
 ``--work`` cache, trained there if missing) and germany's training samples. Per speed bin of the
@@ -12,6 +12,12 @@ neighbour at all (the probe's situation): their number, the share of each SUMO d
 expected ax. Then
 the free-road probe (dlirl.sim.probes.free_road) from a range of start speeds, driven 60 s (the
 probe's duration) and 180 s, beside each type's desired speed (preset_truth of that type alone).
+
+``--per-type`` adds the oracle of a policy conditioned on the driver: one archetype per SUMO
+driver type, trained as the runner trains the source's (its [train] settings, closed-loop
+selection on that type's validation vehicles) on that type's training samples alone, cached
+under WORK/free-road-mix/, and probed the same way; and the share-weighted mean of their
+settled speeds beside the preset's share-weighted desired speed.
 """
 
 from __future__ import annotations
@@ -30,10 +36,14 @@ import torch
 import bench_culture_shift as bcs
 from dlirl.data.dataset import TRACKS_FILE
 from dlirl.experiments.runner import load_culture_data, prepare
+from dlirl.experiments.schemes import trainer_options
+from dlirl.experiments.workspace import is_model
 from dlirl.io import write_json
 from dlirl.models.checkpoint import load_model, load_policy
+from dlirl.models.dlirl import DlirlConfig
 from dlirl.sim.probes import free_road
 from dlirl.torchdevice import single_thread
+from dlirl.train import train_archetype
 from dlirl.train.copycat import for_schema
 
 SPEED_BINS = (20.0, 24.0, 28.0, 32.0, 36.0, 40.0)  # m/s
@@ -52,6 +62,11 @@ def vehicle_types(dataset: Path, keys: np.ndarray) -> np.ndarray:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, required=True, help="cache folder (reused)")
+    ap.add_argument("--per-type", action="store_true",
+                    help="add one archetype per driver type (the oracle of a driver-conditioned "
+                         "policy)")
+    ap.add_argument("--type-seed", type=int, default=None,
+                    help="training seed of the per-type archetypes (default: the archetype's)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     wall0 = time.perf_counter()
@@ -96,8 +111,44 @@ def main() -> None:
     print("free-road probe, start -> settled after 60 s / 180 s (m/s):")
     for a, b in zip(probes[60.0], probes[180.0], strict=True):
         print(f"  {a['start_speed']:4.0f} -> {a['speed']:.2f} / {b['speed']:.2f}")
+    per_type: dict[str, Any] = {}
+    if args.per_type:
+        src = load_culture_data("germany", Path(ds), Path(feats), lon)
+        settings = ctx.train
+        val_types = vehicle_types(Path(ds), src.val.vehicle_keys())
+        shares = {d.name: d.share for d in bcs.load_preset("germany").drivers}
+        seed = settings["archetype_seed"] if args.type_seed is None else args.type_seed
+        for t in truth:
+            folder = args.work / "free-road-mix" / bcs.content_hash(
+                [t, str(path), bcs.CODE_VERSION, *([] if args.type_seed is None else [seed])]
+            ) / "model"
+            if not is_model(folder):
+                train = src.train.select(types == t)
+                val = src.val.select(val_types == t)
+                options = trainer_options(settings, ds, val, longitudinal_only=lon, seed=seed)
+                with single_thread():
+                    train_archetype(train, val, cumulants="learned",
+                                    epochs=settings["archetype_epochs"],
+                                    lane_change_weight=float(settings["lane_change_weight"]),
+                                    lane_changes=settings["lane_changes"],
+                                    batch_size=settings["batch_size"],
+                                    seed=seed, config=DlirlConfig(encoder=settings["encoder"]),
+                                    progress=False, **options).save(folder)
+            with single_thread():
+                runs = free_road(load_policy(folder), STARTS, duration=180.0)
+            settled = [r["speed"] for r in runs]
+            per_type[t] = {"desired_speed": truth[t], "share": shares[t],
+                           "samples": int((types == t).sum()), "probe_180s": runs}
+            print(f"archetype of the {t} drivers only ({int((types == t).sum())} samples): "
+                  f"after 180 s {min(settled):.2f}-{max(settled):.2f} m/s (desired "
+                  f"{truth[t]:.2f})")
+        total = sum(shares.values())
+        mean = sum(shares[t] / total * float(np.mean([r["speed"] for r in v["probe_180s"]]))
+                   for t, v in per_type.items())
+        want = sum(shares[t] / total * truth[t] for t in per_type)
+        print(f"share-weighted: per-type archetypes {mean:.2f} m/s, desired {want:.2f} m/s")
     out = {"benchmark": "free_road_mix", "archetype": str(path), "bins": rows,
-           "type_desired_speed": truth,
+           "type_desired_speed": truth, "per_type": per_type,
            "probe": {str(int(k)): v for k, v in probes.items()},
            "seconds": time.perf_counter() - wall0, "load": os.getloadavg()}
     print(f"wall {out['seconds']:.0f} s")
