@@ -90,33 +90,32 @@ def matched_source(source: Samples, target: Samples, seed: int, *, l2: float = 1
     """``source`` resampled to ``target``'s state distribution: importance weights
     p(target | s) / p(source | s) of an L2-penalised logistic regression (source = 0,
     target = 1, classes balanced), clipped at their ``clip_quantile``; returns the resampled
-    samples (as many as ``source`` holds, drawn with replacement) and the weights' effective
-    sample size as a share of the source's."""
+    samples (as many as ``source`` holds, drawn with replacement), the weights' effective
+    sample size as a share of the source's and the classifier's separation d' (the
+    difference of the two classes' mean logits over their pooled sd)."""
     xs, mean, sd = domain_features(source)
     xt, _, _ = domain_features(target, mean, sd)
+    xs, xt = (np.concatenate([a, np.ones((len(a), 1))], axis=1) for a in (xs, xt))  # intercept
     x = np.concatenate([xs, xt])
-    x = np.concatenate([x, np.ones((len(x), 1))], axis=1)
     y = np.concatenate([np.zeros(len(xs)), np.ones(len(xt))])
     cw = np.where(y == 1, len(x) / (2 * len(xt)), len(x) / (2 * len(xs)))
 
     def loss(beta: np.ndarray) -> tuple[float, np.ndarray]:
         z = x @ beta
-        # log(1 + e^z) - y z, weighted; its gradient (sigmoid(z) - y) x
+        # log(1 + e^z) - y z, weighted; its gradient (sigmoid(z) - y) x; the intercept free
         ll = cw * (np.logaddexp(0.0, z) - y * z)
         g = x.T @ (cw * (1.0 / (1.0 + np.exp(-z)) - y))
         pen = l2 * beta[:-1]
-        return (float(ll.sum() + 0.5 * l2 * beta[:-1] @ beta[:-1]),
-                g + np.append(pen, 0.0))
+        return float(ll.sum() + 0.5 * pen @ beta[:-1]), g + np.append(pen, 0.0)
 
     beta = minimize(loss, np.zeros(x.shape[1]), jac=True, method="L-BFGS-B").x
-    w = np.exp(np.concatenate([xs, np.ones((len(xs), 1))], axis=1) @ beta)  # balanced odds
+    zs, zt = xs @ beta, xt @ beta
+    w = np.exp(zs)  # the balanced odds: the density ratio up to a constant
     w = np.minimum(w, np.quantile(w, clip_quantile))
     ess = float(w.sum() ** 2 / (w * w).sum() / len(w))
     idx = np.random.default_rng(seed).choice(len(w), len(w), p=w / w.sum())
-    zt = np.concatenate([xt, np.ones((len(xt), 1))], axis=1) @ beta
-    zs = np.concatenate([xs, np.ones((len(xs), 1))], axis=1) @ beta
-    auc_like = float((zt.mean() - zs.mean()) / np.sqrt(0.5 * (zt.var() + zs.var()) + 1e-12))
-    return source.select(np.sort(idx)), {"ess_share": ess, "separation_d": auc_like}
+    separation = float((zt.mean() - zs.mean()) / np.sqrt(0.5 * (zt.var() + zs.var()) + 1e-12))
+    return source.select(np.sort(idx)), {"ess_share": ess, "separation_d": separation}
 
 
 def main() -> None:
@@ -164,7 +163,8 @@ def main() -> None:
         return load_culture_data(target, Path(ds), Path(feats), lon)
 
     source = start = None
-    if args.relative or args.matched or args.per_vehicle:  # w_source: the plain fit on every source training vehicle (n = 0)
+    if args.relative or args.matched or args.per_vehicle:
+        # w_source: the plain fit on every source training vehicle (n = 0)
         keys = data_of("germany").train_keys()
         source_path = fitted("germany", keys, ["germany", 0, 0], PLAIN, archetype)
         source = load_model(source_path, kind="dlirl")

@@ -154,10 +154,11 @@ def plan_experiment(cfg: ExperimentConfig, *, workers: int = 2,
         km = size.km * train_share * share
         steps = steps_of[spec.target]
         r = run_rates.get(spec.scheme, run_rates["cross"])  # ablations: as recalibration
-        # A localized seed ensemble trains K members and runs K models at every step.
-        members = cfg.train.localized_ensemble if spec.scheme == "localized" else 1
-        per_sample = r["fit_s_per_sample"] * members * (cfg.train.localized_epochs
-                                                        if spec.scheme == "localized" else 1)
+        localized = spec.scheme == "localized"
+        # a localized seed ensemble trains K members and runs K models at every step
+        members = cfg.train.localized_ensemble if localized else 1
+        epochs = cfg.train.localized_epochs if localized else 1
+        per_sample = r["fit_s_per_sample"] * members * epochs
         k = cfg.metrics.realism_rollouts if spec.seed == cfg.seeds[0] else 0
         run_s += (r["fit_s"] + per_sample * samples
                   + members * (r["simulate_s_per_ego_step"] + r["realism_s_per_ego_step"] * k)
