@@ -5,9 +5,9 @@ alone on the road in the source's log, and what the archetype does there (issue 
         --work DIR [--per-type] [--json OUT.json]
 
 The culture-shift benchmark's learned germany archetype (bench_culture_shift.py, the same
-``--work`` cache, trained there if missing) and germany's training samples. Per speed bin of the
-state's last frame, for the samples with no leader within sensing range and for those with no
-neighbour at all (the probe's situation): their number, the share of each SUMO driver type
+``--work`` cache, trained there if missing) and the training samples of each of ``--cultures``
+(default germany). Per speed bin of the state's last frame, for the samples with no leader
+within sensing range, with no neighbour at all (the probe's situation) and behind a leader: their number, the share of each SUMO driver type
 (the canonical ``driver_type`` column), the logged mean ax (also per type) and the archetype's
 expected ax. Then
 the free-road probe (dlirl.sim.probes.free_road) from a range of start speeds, driven 60 s (the
@@ -59,6 +59,40 @@ def vehicle_types(dataset: Path, keys: np.ndarray) -> np.ndarray:
     return tr.groupby(key)["driver_type"].first().reindex(keys).to_numpy()
 
 
+def bins(culture: str, paths: tuple[str, str, bool], model: Any) -> list[dict[str, Any]]:
+    """Per situation and speed bin of ``culture``'s training samples: the number, the driver
+    types' shares, the logged mean ax (also per type) and ``model``'s expected ax; printed."""
+    ds, feats, lon = paths
+    samples = for_schema(load_culture_data(culture, Path(ds), Path(feats), lon).train,
+                         model.schema)
+    cols = samples.schema.columns
+    last = samples.states[:, -1, :]
+    vx, ax = last[:, cols.index("vx")], samples.actions[:, 0]
+    neighbours = sum(last[:, cols.index(c)] for c in cols if c.endswith("_valid"))
+    led = last[:, cols.index("front_valid")] > 0.5
+    types = vehicle_types(Path(ds), samples.vehicle_keys())
+    with torch.no_grad(), single_thread():
+        expected = model.expected_action(torch.from_numpy(samples.states)).numpy()[:, 0]
+    rows: list[dict[str, Any]] = []
+    for name, where in (("no leader in range", ~led), ("no neighbour at all", neighbours < 0.5),
+                        ("behind a leader", led)):
+        print(f"{culture}, {name}: {int(where.sum())} of {len(where)} samples")
+        for lo, hi in itertools.pairwise(SPEED_BINS):
+            m = where & (vx >= lo) & (vx < hi)
+            if m.sum() < MIN_SAMPLES:
+                continue
+            mix = pd.Series(types[m]).value_counts(normalize=True).round(2).to_dict()
+            by_type = {str(t): float(ax[m & (types == t)].mean()) for t in mix
+                       if (m & (types == t)).sum() >= MIN_SAMPLES}
+            rows.append({"culture": culture, "where": name, "vx": [lo, hi],
+                         "samples": int(m.sum()), "types": mix, "log_ax": float(ax[m].mean()),
+                         "model_ax": float(expected[m].mean()), "log_ax_by_type": by_type})
+            print(f"  vx {lo:.0f}-{hi:.0f} m/s: {int(m.sum()):5d} samples, types {mix}, "
+                  f"ax log {ax[m].mean():+.3f}, archetype {expected[m].mean():+.3f} m/s^2; "
+                  "logged ax by type " + ", ".join(f"{t} {v:+.2f}" for t, v in by_type.items()))
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, required=True, help="cache folder (reused)")
@@ -67,39 +101,21 @@ def main() -> None:
                          "policy)")
     ap.add_argument("--type-seed", type=int, default=None,
                     help="training seed of the per-type archetypes (default: the archetype's)")
+    ap.add_argument("--cultures", nargs="+", default=["germany"],
+                    help="whose training samples to bin (the culture-shift benchmark's names)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     wall0 = time.perf_counter()
-    ctx = prepare(bcs.experiment(8.0, 8.0, [], [2], 1), args.work, progress=False)
+    others = [c for c in args.cultures if c != "germany"]
+    ctx = prepare(bcs.experiment(8.0, 8.0, others, [2], 1), args.work, progress=False)
     path = Path(ctx.archetypes["learned"])
     model = load_model(path, kind="dlirl")
-    ds, feats, lon = ctx.cultures["germany"]
-    samples = for_schema(load_culture_data("germany", Path(ds), Path(feats), lon).train,
-                         model.schema)
-    cols = samples.schema.columns
-    last = samples.states[:, -1, :]
-    vx, ax = last[:, cols.index("vx")], samples.actions[:, 0]
-    neighbours = sum(last[:, cols.index(c)] for c in cols if c.endswith("_valid"))
-    types = vehicle_types(Path(ds), samples.vehicle_keys())
-    with torch.no_grad(), single_thread():
-        expected = model.expected_action(torch.from_numpy(samples.states)).numpy()[:, 0]
     rows: list[dict[str, Any]] = []
-    for name, where in (("no leader in range", last[:, cols.index("front_valid")] < 0.5),
-                        ("no neighbour at all", neighbours < 0.5)):
-        print(f"{name}: {int(where.sum())} of {len(where)} samples")
-        for lo, hi in itertools.pairwise(SPEED_BINS):
-            m = where & (vx >= lo) & (vx < hi)
-            if m.sum() < MIN_SAMPLES:
-                continue
-            mix = pd.Series(types[m]).value_counts(normalize=True).round(2).to_dict()
-            by_type = {str(t): float(ax[m & (types == t)].mean()) for t in mix
-                       if (m & (types == t)).sum() >= MIN_SAMPLES}
-            rows.append({"where": name, "vx": [lo, hi], "samples": int(m.sum()), "types": mix,
-                         "log_ax": float(ax[m].mean()), "model_ax": float(expected[m].mean()),
-                         "log_ax_by_type": by_type})
-            print(f"  vx {lo:.0f}-{hi:.0f} m/s: {int(m.sum()):5d} samples, types {mix}, "
-                  f"ax log {ax[m].mean():+.3f}, archetype {expected[m].mean():+.3f} m/s^2; "
-                  "logged ax by type " + ", ".join(f"{t} {v:+.2f}" for t, v in by_type.items()))
+    for culture in args.cultures:
+        rows += bins(culture, ctx.cultures[culture], model)
+    ds, feats, lon = ctx.cultures["germany"]
+    types = vehicle_types(Path(ds), load_culture_data("germany", Path(ds), Path(feats), lon)
+                          .train.vehicle_keys())
     truth = {t: v["desired_speed"] for t, v in bcs.group_truth("germany").items()}
     print("desired speed of each type (m/s): " + ", ".join(f"{t} {v:.2f}"
                                                          for t, v in truth.items()))
