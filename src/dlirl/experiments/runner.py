@@ -13,6 +13,7 @@ worker process dies is retried (``RUN_RETRIES``), a finished one never.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -81,9 +82,22 @@ def load_culture(spec: CultureSpec, *, progress: bool = False) -> Dataset:
     return read_raw(spec.format, spec.raw)
 
 
+def culture_key(spec: CultureSpec) -> str:
+    """The cache key of a culture's canonical dataset: its spec and, for a synthetic culture,
+    the preset's resolved content, so that an edited preset file (or a changed built-in one)
+    is another culture, not the cached one."""
+    doc: dict[str, Any] = {"spec": spec.to_json(), "v": CODE_VERSION}
+    if spec.preset is not None:
+        from dlirl.synth.preset import load_preset
+
+        preset = dataclasses.asdict(load_preset(spec.preset))
+        doc["preset"] = {k: v for k, v in preset.items() if k not in ("source", "raw")}
+    return content_hash(doc)
+
+
 def prepare_culture(spec: CultureSpec, cache: Path, *, progress: bool = False) -> Path:
     """The culture's canonical dataset under the cache folder ``cache`` (made once)."""
-    path = Cache(cache).culture(content_hash({"spec": spec.to_json(), "v": CODE_VERSION}))
+    path = Cache(cache).culture(culture_key(spec))
     if not is_dataset(path):
         load_culture(spec, progress=progress).write(path)
     return path
