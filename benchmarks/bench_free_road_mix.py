@@ -113,9 +113,6 @@ def main() -> None:
     rows: list[dict[str, Any]] = []
     for culture in args.cultures:
         rows += bins(culture, ctx.cultures[culture], model)
-    ds, feats, lon = ctx.cultures["germany"]
-    types = vehicle_types(Path(ds), load_culture_data("germany", Path(ds), Path(feats), lon)
-                          .train.vehicle_keys())
     truth = {t: v["desired_speed"] for t, v in bcs.group_truth("germany").items()}
     print("desired speed of each type (m/s): " + ", ".join(f"{t} {v:.2f}"
                                                          for t, v in truth.items()))
@@ -129,7 +126,9 @@ def main() -> None:
         print(f"  {a['start_speed']:4.0f} -> {a['speed']:.2f} / {b['speed']:.2f}")
     per_type: dict[str, Any] = {}
     if args.per_type:
+        ds, feats, lon = ctx.cultures["germany"]
         src = load_culture_data("germany", Path(ds), Path(feats), lon)
+        types = vehicle_types(Path(ds), src.train.vehicle_keys())
         settings = ctx.train
         val_types = vehicle_types(Path(ds), src.val.vehicle_keys())
         shares = {d.name: d.share for d in bcs.load_preset("germany").drivers}

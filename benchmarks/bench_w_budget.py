@@ -198,6 +198,10 @@ def main() -> None:
             if (i + 1) % 50 == 0 or i + 1 == len(todo):
                 write_json(path, done)
         return np.array([done[k] for k in keys])
+
+    # the source's mean of its vehicles' own w, once per prior
+    source_means = {fit: vehicle_ws("germany", data_of("germany").train_keys(), options).mean(0)
+                    for fit, options, _ in variants if fit.startswith("per-vehicle")}
     rows: list[dict[str, Any]] = []
     for target in args.targets:
         for n in args.sizes:
@@ -210,12 +214,10 @@ def main() -> None:
                         path = fitted(target, keys, [target, n, draw], options, archetype)
                     elif fit.startswith("per-vehicle"):
                         own_mean = vehicle_ws(target, keys, options).mean(0)
-                        source_mean = vehicle_ws("germany", data_of("germany").train_keys(),
-                                                 options).mean(0)
                         path = model_path([target, n, draw, "per-vehicle mean", options])
                         if not path.is_dir():
-                            with_w(archetype, w_of(archetype) + own_mean - source_mean
-                                   ).save(path)
+                            with_w(archetype, w_of(archetype) + own_mean
+                                   - source_means[fit]).save(path)
                     elif fit == "plain, matched":
                         assert source is not None and start is not None
                         own = load_model(fitted(target, keys, [target, n, draw, "relative"],

@@ -21,17 +21,18 @@ from dlirl.sim import simulate
 from dlirl.testing.train import split_by_vehicle, toy_dataset
 from dlirl.train import recalibrate, train_archetype
 from dlirl.train.commands import changed_parameters
-from dlirl.train.feature_matching import recalibrate_closed_loop, search_directions, with_w
+from dlirl.train.feature_matching import (
+    recalibrate_closed_loop,
+    search_directions,
+    w_of,
+    with_w,
+)
 
 #: Isolated vehicles of toy_dataset(12, ...): one lane, 450 m apart, so a vehicle's drive
 #: does not depend on where the others are (the target is then exactly w*'s drives).
 TRACKS = (1, 4, 7, 10)
 KEYS = [f"r1/{t}" for t in TRACKS]
 TARGET_STEP = 10.0
-
-
-def _w(model: DlirlModel) -> np.ndarray:
-    return np.concatenate([model.lon.w.detach()[0].numpy(), model.lat.w.detach()[0].numpy()])
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +46,7 @@ def world() -> tuple[DlirlModel, Dataset, Samples, np.ndarray, Dataset]:
     base = toy_dataset(12, 24, seed=0, desired_speed=28.0).filter(tracks=list(TRACKS))
     samples = extract_samples(base)
     basis = search_directions(arch, samples, 4)
-    w_star = _w(arch) + TARGET_STEP * basis[0]
+    w_star = w_of(arch) + TARGET_STEP * basis[0]
     target = simulate(with_w(arch, w_star).policy(), base, progress=False).rollouts
     return arch, base, samples, basis, target
 
@@ -57,7 +58,7 @@ def _mean_vx(model: DlirlModel, ds: Dataset) -> float:
 
 def test_fit_drives_like_the_target_and_finds_the_known_w(world) -> None:  # type: ignore[no-untyped-def]
     arch, _, samples, basis, target = world
-    w0 = _w(arch).copy()
+    w0 = w_of(arch).copy()
     w_star = w0 + TARGET_STEP * basis[0]
     # the target replays exactly: its own w matches its drives, the archetype's does not
     at_star = recalibrate_closed_loop(arch, target, KEYS, samples=samples,
@@ -71,7 +72,7 @@ def test_fit_drives_like_the_target_and_finds_the_known_w(world) -> None:  # typ
     assert fm["mismatch"] < 0.5 * fm["mismatch_start"]
     assert fm["simulations"] == 32
     # the strong direction's coordinate of w - w*: -TARGET_STEP at the start, halved at least
-    coord = np.linalg.lstsq(basis.T, _w(fit) - w_star, rcond=None)[0]
+    coord = np.linalg.lstsq(basis.T, w_of(fit) - w_star, rcond=None)[0]
     assert abs(coord[0]) < 0.5 * TARGET_STEP
     # driving moved toward the target's mean speed, measured afresh
     v_target = float(target.tracks.loc[target.tracks["simulated"], "vx"].mean())
@@ -81,12 +82,12 @@ def test_fit_drives_like_the_target_and_finds_the_known_w(world) -> None:  # typ
     changed = changed_parameters(arch, fit)
     assert set(changed["tensors"]) == {"lon.w", "lat.w"}
     assert 0 < changed["count"] <= 24
-    assert np.array_equal(_w(arch), w0)  # the archetype is not modified
+    assert np.array_equal(w_of(arch), w0)  # the archetype is not modified
 
 
 def test_same_seed_same_w(world) -> None:  # type: ignore[no-untyped-def]
     arch, _, samples, _, target = world
-    runs = [_w(recalibrate_closed_loop(arch, target, KEYS, samples=samples, start=arch,
+    runs = [w_of(recalibrate_closed_loop(arch, target, KEYS, samples=samples, start=arch,
                                        budget=5, seed=s)) for s in (3, 3, 4)]
     assert np.array_equal(runs[0], runs[1])
     assert not np.array_equal(runs[0], runs[2])
@@ -142,5 +143,5 @@ def test_default_start_is_the_likelihood_fit_on_the_vehicles_samples(world) -> N
     every = extract_samples(target, arch.schema)
     mine = every.select(np.isin(every.vehicle_keys(), KEYS[:2]))
     assert 0 < len(mine) < len(every)
-    assert np.array_equal(_w(fit), _w(recalibrate(arch, mine, seed=0)))
+    assert np.array_equal(w_of(fit), w_of(recalibrate(arch, mine, seed=0)))
     assert set(changed_parameters(arch, fit)["tensors"]) == {"lon.w", "lat.w"}
